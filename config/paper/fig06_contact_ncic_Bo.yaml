@@ -1,0 +1,21 @@
+# Fig. 6: as Fig. 5 with controller.spheres[0].Bo in {10, 50, 90} N s/m, Mo = 0.5 kg.
+# The constant Ko of Fig. 6 was lost in extraction (PAPER_NOTES I7): 100 N/m is a placeholder.
+name: fig06
+robot:
+  name: planar4            # urdf/planar4.urdf: link length 0.2 m (PAPER_NOTES I1), 3.75 kg, I 0.8 kg m^2
+  task_space: planar_xy
+  q0: [1.5707963267948966, -0.7853981633974483, -0.7853981633974483, -0.7853981633974483]
+controller:
+  kind: ncic
+  acceleration: ideal      # algebraic loop solved exactly (PAPER_NOTES 7.1)
+  Me: [1, 1]               # kg
+  Be: [20, 20]             # N s/m
+  Ke: [100, 100]           # N/m
+  alpha: 1.0
+  joint: {Mj: 0.01, Bj: 0.2, Kj: 1.0}
+  trajectory: {kind: quintic, goal: [0.6828427124746190, -0.2], duration: 2.0}
+  spheres:
+    - {name: ee, at: end_effector, radius: 0.3, Mo: 0.5, Bo: 10, Ko: 100}
+objects:
+  - {kind: plane, name: surface, point: [0, 0, 0], normal: [0, 1, 0], contact: true, Mw: 0.5, Bw: 100, Kw: 10000}
+loop: {rate_hz: 1000, duration: 4.0}

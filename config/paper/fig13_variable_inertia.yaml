@@ -1,0 +1,26 @@
+# Fig. 13: virtual impedance designed by eqs. (26)-(28): zeta = 1, omega_n = 10 rad/s and a
+# position-dependent virtual inertia Mo = (|dX_o|/r) M_max; other conditions as Fig. 8.
+# Curves: controller.spheres[0].design.M_max in {0.5, 1.0, 1.5} kg.
+name: fig13
+robot:
+  name: planar4            # urdf/planar4.urdf: link length 0.2 m (PAPER_NOTES I1), 3.75 kg, I 0.8 kg m^2
+  task_space: planar_xy
+  q0: [1.5707963267948966, -0.7853981633974483, -0.7853981633974483, -0.7853981633974483]
+controller:
+  kind: ncic
+  acceleration: ideal      # algebraic loop solved exactly (PAPER_NOTES 7.1)
+  Me: [1, 1]               # kg
+  Be: [20, 20]             # N s/m
+  Ke: [100, 100]           # N/m
+  alpha: 1.0
+  joint: {Mj: 0.01, Bj: 0.2, Kj: 1.0}
+  spheres:
+    - name: ee
+      at: end_effector
+      radius: 0.3
+      design: {zeta: 1.0, omega: 10.0, M_max: 1.0}
+objects:
+  - kind: point
+    name: object
+    motion: {kind: cosine, center: [0.8828427124746190, 0.2, 0], amplitude: [0.3, 0, 0], period: 2.0}
+loop: {rate_hz: 1000, duration: 4.0}

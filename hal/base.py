@@ -1,0 +1,214 @@
+"""Hardware abstraction: the data that crosses the HAL boundary and the backend lifecycle.
+
+The controller never touches I/O; a backend never computes control. One tick is
+``state = backend.read(); objects = backend.read_objects(); ...; backend.write(cmd)``.
+
+Lifecycle (after ros2_control): ``configure -> activate -> read/write -> deactivate -> close``.
+The base class enforces it: :meth:`Backend.write` before :meth:`Backend.activate` raises
+:class:`LifecycleError`, :meth:`Backend.close` is safe to call twice, and the concrete
+backend only implements the ``_on_*`` hooks.
+"""
+
+from __future__ import annotations
+
+import enum
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+class HalError(RuntimeError):
+    """A hardware fault: the loop answers it with a safe stop and prints ``reason``."""
+
+    def __init__(self, reason: str):
+        super().__init__(reason)
+        self.reason = reason
+
+
+class LifecycleError(HalError):
+    """A call that the backend's current lifecycle state does not allow."""
+
+
+@dataclass
+class JointState:
+    """What the backend measured at controller time ``t`` (seconds).
+
+    ``q`` joint positions [rad], ``dq`` joint velocities [rad/s] when the backend measures
+    them (drives report velocity; ``None`` means "estimate it"), ``tau`` the measured joint
+    torque when available, ``f_ext`` the measured external force on the end-effector as a
+    3-D world vector [N] (zeros where no force sensor exists).
+    """
+
+    t: float
+    q: np.ndarray
+    dq: np.ndarray | None = None
+    tau: np.ndarray | None = None
+    f_ext: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+@dataclass
+class ObjectReading:
+    """Object points seen by the sensors, as 3-D world vectors (z = 0 for planar scenes).
+
+    ``positions`` (p, 3); ``valid`` (p,) bool (a point out of view or lost is invalid);
+    ``velocities`` / ``accelerations`` (p, 3) when the source knows them exactly (the
+    simulator's ground truth in ``ideal`` mode); ``None`` asks the controller's estimator.
+    ``planes`` are surfaces as (point (3,), outward unit normal (3,)) pairs: the virtual
+    sphere then uses the signed distance to the plane (PAPER_NOTES I10). ``stamp`` is the
+    time the reading refers to (camera latency makes it older than the tick).
+    """
+
+    stamp: float
+    positions: np.ndarray
+    valid: np.ndarray
+    velocities: np.ndarray | None = None
+    accelerations: np.ndarray | None = None
+    planes: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
+
+    @staticmethod
+    def empty(stamp: float = 0.0) -> ObjectReading:
+        return ObjectReading(stamp, np.zeros((0, 3)), np.zeros(0, dtype=bool))
+
+
+@dataclass
+class TorqueCommand:
+    """Joint torque command, affine in the current joint acceleration and contact force.
+
+    The applied torque is ``tau + d_tau_d_qdd @ qdd + d_tau_d_fext @ (f - f_used)``. Real
+    drives apply ``tau`` only (both matrices are ``None``). The simulator in ``ideal``
+    acceleration mode uses the matrices to solve the algebraic loop of PAPER_NOTES §7.1
+    exactly (``f_used`` is the force the law was evaluated with).
+    """
+
+    tau: np.ndarray
+    d_tau_d_qdd: np.ndarray | None = None
+    d_tau_d_fext: np.ndarray | None = None
+    f_used: np.ndarray | None = None
+
+
+class Lifecycle(enum.Enum):
+    UNCONFIGURED = "unconfigured"
+    INACTIVE = "inactive"
+    ACTIVE = "active"
+    FINALIZED = "finalized"
+
+
+class Backend(ABC):
+    """Base class of every hardware backend; subclasses implement the ``_on_*`` hooks.
+
+    ``period`` is the loop period [s]. For a simulated backend time advances by one period
+    per :meth:`write` (lockstep); for real hardware it advances with the wall clock.
+    """
+
+    #: the joint names this backend drives, in controller order
+    joint_names: tuple[str, ...] = ()
+
+    def __init__(self) -> None:
+        self.lifecycle = Lifecycle.UNCONFIGURED
+        #: set by :meth:`emergency_stop`; every later write is refused with this reason
+        self.estop_reason: str | None = None
+
+    # --- lifecycle, enforced here -------------------------------------------------------
+    def configure(self) -> None:
+        if self.lifecycle is not Lifecycle.UNCONFIGURED:
+            raise LifecycleError(f"configure() in state {self.lifecycle.value}")
+        self._on_configure()
+        self.lifecycle = Lifecycle.INACTIVE
+
+    def activate(self) -> JointState:
+        """Enable the hardware and return the first measured state (for a bumpless start)."""
+        if self.lifecycle is not Lifecycle.INACTIVE:
+            raise LifecycleError(f"activate() in state {self.lifecycle.value}")
+        self._on_activate()
+        self.lifecycle = Lifecycle.ACTIVE
+        return self.read()
+
+    def read(self) -> JointState:
+        if self.lifecycle not in (Lifecycle.INACTIVE, Lifecycle.ACTIVE):
+            raise LifecycleError(f"read() in state {self.lifecycle.value}")
+        return self._on_read()
+
+    def read_objects(self) -> ObjectReading:
+        if self.lifecycle not in (Lifecycle.INACTIVE, Lifecycle.ACTIVE):
+            raise LifecycleError(f"read_objects() in state {self.lifecycle.value}")
+        return self._on_read_objects()
+
+    def write(self, cmd: TorqueCommand) -> None:
+        if self.estop_reason is not None:
+            raise HalError(f"emergency stop: {self.estop_reason}")
+        if self.lifecycle is not Lifecycle.ACTIVE:
+            raise LifecycleError(f"write() in state {self.lifecycle.value}: activate first")
+        self._on_write(cmd)
+
+    def emergency_stop(self, reason: str) -> None:
+        """Disable torque now, from any thread (the watchdog's path when the loop stalls).
+
+        Later writes raise :class:`HalError`; :meth:`deactivate` and :meth:`close` still work.
+        """
+        if self.estop_reason is None:
+            self.estop_reason = reason
+        if self.lifecycle is Lifecycle.ACTIVE:
+            self._on_emergency_stop()
+
+    def _on_emergency_stop(self) -> None:
+        """Default: the same as deactivation (zero torque, drives disabled)."""
+        self._on_deactivate()
+
+    def deactivate(self) -> None:
+        """Disable torque. Safe to call in any state after configure."""
+        if self.lifecycle is Lifecycle.ACTIVE:
+            try:
+                self._on_deactivate()
+            finally:
+                self.lifecycle = Lifecycle.INACTIVE
+
+    def close(self) -> None:
+        """Release the hardware; safe to call twice and from any state."""
+        if self.lifecycle is Lifecycle.FINALIZED:
+            return
+        try:
+            self.deactivate()
+        finally:
+            try:
+                self._on_close()
+            finally:
+                self.lifecycle = Lifecycle.FINALIZED
+
+    def __enter__(self) -> Backend:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- what a backend implements ------------------------------------------------------
+    @abstractmethod
+    def _on_configure(self) -> None: ...
+
+    @abstractmethod
+    def _on_activate(self) -> None: ...
+
+    @abstractmethod
+    def _on_read(self) -> JointState: ...
+
+    def _on_read_objects(self) -> ObjectReading:
+        return ObjectReading.empty(self._on_read().t)
+
+    @abstractmethod
+    def _on_write(self, cmd: TorqueCommand) -> None: ...
+
+    @abstractmethod
+    def _on_deactivate(self) -> None: ...
+
+    def _on_close(self) -> None:  # noqa: B027 - optional hook
+        pass
+
+    # --- optional capabilities ----------------------------------------------------------
+    @property
+    def supports_ideal_mode(self) -> bool:
+        """True for simulators that can evaluate the law inside their integrator."""
+        return False
+
+    def contact_force(self) -> np.ndarray | None:
+        """Ground-truth environment force on the end-effector (simulators only)."""
+        return None

@@ -1,0 +1,290 @@
+"""CiA 402 master for the drives of one CAN bus: canopen for NMT/SDO/state machine, lean PDOs.
+
+configure: NMT pre-operational, heartbeat producer time 0x1017, modes of operation 0x6060 = 10
+(cyclic synchronous torque; 4 profile torque if the drive refuses), rated torque 0x6076 checked
+against config, PDO mapping through canopen's PDO API (RPDO1 = controlword 0x6040 + target
+torque 0x6071; TPDO1/2 = statusword 0x6041, position 0x6064, torque 0x6077 / velocity 0x606C,
+all transmission type 1 = every SYNC), RPDO timeout 0x1400:05 = the drive's watchdog, NMT start.
+activate: target torque 0, then canopen's :class:`BaseNode402` walks shutdown → switch on →
+enable operation over SDO (fault reset only when configured), then one SYNC exchange.
+Cyclic: RPDOs and SYNC are ``struct``-packed raw frames; TPDOs are decoded by lean callbacks on
+the very COB-IDs that were mapped (canopen's own PDO decoding is unsubscribed).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import canopen
+from canopen.emcy import EmcyError
+from canopen.profiles.p402 import BaseNode402
+from canopen.sdo import SdoAbortedError, SdoCommunicationError
+
+from hal.base import HalError
+from hal.can import codec
+from hal.can.codec import PdoLayout
+from hal.can.config import BusConfig, DriveConfig, Timing
+from hal.can.simdrive import EDS_PATH
+from hal.can.transport import BusWatch, open_bus, send
+from hal.can.units import JointUnits
+
+log = logging.getLogger(__name__)
+
+CW_ENABLE_OPERATION, CW_SWITCH_ON, CW_SHUTDOWN = 0x000F, 0x0007, 0x0006
+MODE_CST, MODE_PT = 10, 4
+
+
+class _Node402(BaseNode402):
+    """canopen's CiA 402 state machine, reading the statusword over SDO (no PDO needed yet)."""
+
+    @property
+    def statusword(self) -> int:
+        return self.sdo[codec.STATUSWORD].raw
+
+    def check_statusword(self, timeout=None) -> int:
+        return self.statusword
+
+
+class _Slot:
+    """Master-side state of one drive: last decoded TPDO values, misses, errors."""
+
+    def __init__(self, cfg: DriveConfig, index: int) -> None:
+        self.cfg, self.index = cfg, index
+        self.units = JointUnits.from_drive(cfg)
+        self.values: dict[int, int] = {codec.STATUSWORD: 0, codec.POSITION_ACTUAL: 0,
+                                       codec.VELOCITY_ACTUAL: 0, codec.TORQUE_ACTUAL: 0}
+        self.got = 0
+        self.need = 0
+        self.misses = 0
+        self.last_heartbeat = time.monotonic()
+        self.nmt_state: int | None = None
+        self.emcy: EmcyError | None = None
+        self.rpdo: PdoLayout | None = None
+        self.tpdos: list[PdoLayout] = []
+        self.mode = MODE_CST
+
+    @property
+    def name(self) -> str:
+        return f"drive {self.cfg.joint} (node {self.cfg.node_id})"
+
+
+class Cia402Bus:
+    """The CiA 402 drives of one bus, in config order; ``index`` maps each to a controller joint."""
+
+    def __init__(self, cfg: BusConfig, joint_index: dict[str, int], timing: Timing, mode: str,
+                 fault_reset: bool) -> None:
+        self.cfg, self.timing, self.fault_reset = cfg, timing, fault_reset
+        self.want_mode = MODE_CST if mode == "cst" else MODE_PT
+        self.slots = [_Slot(d, joint_index[d.joint]) for d in cfg.drives]
+        self.watch = BusWatch(cfg.name)
+        self.bus = open_bus(cfg)
+        self.network = canopen.Network(self.bus)
+        self.network.listeners.append(self.watch)
+        self.network.connect()
+        self.nodes: list[_Node402] = []
+        self._lock = threading.Lock()
+        self._done = threading.Event()
+        self._outstanding = 0
+        for s in self.slots:
+            node = _Node402(s.cfg.node_id, str(EDS_PATH))
+            node.sdo.RESPONSE_TIMEOUT = timing.sdo_timeout
+            node.TIMEOUT_SWITCH_STATE_FINAL = timing.enable_timeout
+            node.TIMEOUT_SWITCH_STATE_SINGLE = timing.enable_timeout
+            self.network.add_node(node)
+            node.emcy.add_callback(lambda err, s=s: self._on_emcy(s, err))
+            self.network.subscribe(0x700 + s.cfg.node_id, lambda cid, data, ts, s=s: self._on_heartbeat(s, data))
+            self.nodes.append(node)
+
+    # --- callbacks (notifier thread) ------------------------------------------------------
+    def _on_emcy(self, s: _Slot, err: EmcyError) -> None:
+        if err.code != 0 and s.emcy is None:
+            s.emcy = err
+
+    def _on_heartbeat(self, s: _Slot, data: bytes) -> None:
+        s.last_heartbeat = time.monotonic()
+        s.nmt_state = data[0] & 0x7F if data else None
+
+    def _tpdo_callback(self, s: _Slot, layout: PdoLayout, bit: int):
+        fmt, indices, values = layout.fmt, layout.indices, s.values
+
+        def on_tpdo(can_id: int, data: bytes, timestamp: float) -> None:
+            for i, v in zip(indices, fmt.unpack_from(data)):
+                values[i] = v
+            with self._lock:
+                if not s.got & bit:
+                    s.got |= bit
+                    self._outstanding -= 1
+                    if self._outstanding == 0:
+                        self._done.set()
+        return on_tpdo
+
+    # --- configure ------------------------------------------------------------------------
+    def _sdo(self, s: _Slot, what: str, fn):
+        try:
+            return fn()
+        except SdoAbortedError as exc:
+            raise HalError(f"{s.name}: SDO {what} refused ({exc})") from exc
+        except SdoCommunicationError as exc:
+            raise HalError(f"{s.name}: no SDO answer to {what} ({exc})") from exc
+
+    def configure(self) -> None:
+        hb_ms = max(1, round(self.timing.heartbeat_period * 1000))
+        for s, node in zip(self.slots, self.nodes):
+            node.nmt.state = "PRE-OPERATIONAL"
+            self._sdo(s, "0x1017 heartbeat", lambda node=node: setattr(node.sdo[0x1017], "raw", hb_ms))
+            s.mode = self._set_mode(s, node)
+            rated = self._sdo(s, "0x6076 rated torque", lambda node=node: node.sdo[codec.RATED_TORQUE].raw) / 1000.0
+            if abs(rated - s.units.rated_torque) > 1e-3 * max(rated, s.units.rated_torque):
+                raise HalError(f"{s.name}: rated torque 0x6076 is {rated} N·m, config says {s.units.rated_torque}")
+            self._sdo(s, "PDO mapping", lambda s=s, node=node: self._map_pdos(s, node))
+            wd_ms = max(1, round(self.timing.watchdog * 1000))
+            self._sdo(s, "0x1400:05 RPDO timeout", lambda node=node: setattr(node.sdo[0x1400][5], "raw", wd_ms))
+            node.nmt.state = "OPERATIONAL"
+            s.last_heartbeat = time.monotonic()
+
+    def _set_mode(self, s: _Slot, node: _Node402) -> int:
+        modes = [self.want_mode] + ([MODE_PT] if self.want_mode == MODE_CST else [])
+        for m in modes:
+            try:
+                node.sdo[codec.MODES].raw = m
+            except SdoAbortedError:
+                log.warning("%s refused mode %d", s.name, m)
+                continue
+            except SdoCommunicationError as exc:
+                raise HalError(f"{s.name}: no SDO answer to 0x6060 ({exc})") from exc
+            shown = self._sdo(s, "0x6061", lambda: node.sdo[codec.MODES_DISPLAY].raw)
+            if shown == m:
+                return m
+        raise HalError(f"{s.name}: refuses torque modes {modes} (0x6060)")
+
+    def _map_pdos(self, s: _Slot, node: _Node402) -> None:
+        nid = s.cfg.node_id
+        node.rpdo.read()
+        node.tpdo.read()
+        r = node.rpdo[1]
+        r.clear()
+        for idx, _ in codec.RPDO_MAP:
+            r.add_variable(idx)
+        r.cob_id, r.trans_type, r.enabled = 0x200 + nid, 1, True
+        node.rpdo[2].enabled = False
+        maps = codec.TPDO_MAPS_FD if self.cfg.fd else codec.TPDO_MAPS_CLASSIC
+        for k in (1, 2):
+            t = node.tpdo[k]
+            t.clear()
+            t.enabled = k <= len(maps)
+            if t.enabled:
+                for idx, _ in maps[k - 1]:
+                    t.add_variable(idx)
+                t.cob_id, t.trans_type = 0x180 + 0x100 * (k - 1) + nid, 1
+        node.rpdo.save()
+        node.tpdo.save()
+        # the cyclic path decodes TPDOs itself: drop canopen's PdoMap subscriptions
+        for t in node.tpdo.map.values():
+            if t.cob_id in self.network.subscribers and t.on_message in self.network.subscribers[t.cob_id]:
+                self.network.unsubscribe(t.cob_id, t.on_message)
+        s.rpdo = PdoLayout(0x200 + nid, codec.RPDO_MAP)
+        s.tpdos = [PdoLayout(0x180 + 0x100 * k + nid, m) for k, m in enumerate(maps)]
+        s.need = (1 << len(s.tpdos)) - 1
+        for k, p in enumerate(s.tpdos):
+            self.network.subscribe(p.cob_id, self._tpdo_callback(s, p, 1 << k))
+
+    # --- activate / deactivate ------------------------------------------------------------
+    def enable(self) -> None:
+        for s, node in zip(self.slots, self.nodes):
+            self._sdo(s, "0x6071 := 0", lambda node=node: setattr(node.sdo[codec.TARGET_TORQUE], "raw", 0))
+            self.send_rpdo(s, CW_SWITCH_ON if False else CW_SHUTDOWN, 0)  # a stale RPDO target is overwritten
+            try:
+                if node.state == "FAULT":
+                    if not self.fault_reset:
+                        code = self._sdo(s, "0x603F", lambda node=node: node.sdo[0x603F].raw)
+                        raise HalError(f"{s.name} is in FAULT (error code 0x{code:04X}); "
+                                       "set backend.fault_reset: true to reset it at activation")
+                    node.reset_from_fault()
+                s.emcy = None
+                node.emcy.reset()
+                node.state = "OPERATION ENABLED"
+            except RuntimeError as exc:
+                if isinstance(exc, HalError):
+                    raise
+                state = self._safe_state(node)
+                raise HalError(f"{s.name} did not reach OPERATION ENABLED within "
+                               f"{self.timing.enable_timeout} s (state {state})") from exc
+            except SdoCommunicationError as exc:
+                raise HalError(f"{s.name}: no SDO answer while enabling ({exc})") from exc
+
+    def _safe_state(self, node: _Node402) -> str:
+        try:
+            return node.state
+        except Exception:  # noqa: BLE001 - only for the message
+            return "unknown"
+
+    def disable(self) -> None:
+        """Zero torque and shut down every drive; best effort, one dead drive does not stop the rest."""
+        errors = []
+        for s, node in zip(self.slots, self.nodes):
+            try:
+                self.send_rpdo(s, CW_SHUTDOWN, 0)
+                node.sdo[codec.TARGET_TORQUE].raw = 0
+                node.sdo[codec.CONTROLWORD].raw = CW_SHUTDOWN
+            except Exception as exc:  # noqa: BLE001
+                errors.append(f"{s.name}: {exc}")
+        if errors:
+            log.warning("disable: %s", "; ".join(errors))
+
+    def close(self) -> None:
+        try:
+            self.network.nmt.state = "PRE-OPERATIONAL"
+        except Exception:  # noqa: BLE001
+            pass
+        self.network.disconnect()
+
+    # --- cyclic ---------------------------------------------------------------------------
+    def send_rpdo(self, s: _Slot, cw: int, permille: int) -> None:
+        if s.rpdo is not None:
+            send(self.bus, self.cfg.name, s.rpdo.cob_id, s.rpdo.fmt.pack(cw, permille), self.cfg.fd)
+
+    def write(self, tau) -> None:
+        """RPDO per drive: enable operation + target torque (per mille of rated motor torque)."""
+        self.watch.check()
+        for s in self.slots:
+            self.send_rpdo(s, CW_ENABLE_OPERATION, s.units.torque_to_permille(tau[s.index]))
+
+    def sync(self) -> None:
+        """Send SYNC; the TPDOs it triggers are collected by :meth:`collect`."""
+        self.watch.check()
+        with self._lock:
+            for s in self.slots:
+                s.got = 0
+            self._outstanding = sum(bin(s.need).count("1") for s in self.slots)
+            self._done.clear()
+        send(self.bus, self.cfg.name, 0x80, b"")
+
+    def collect(self, deadline: float, q, dq, tau, require_enabled: bool) -> None:
+        """Wait for this cycle's TPDOs, decode into q/dq/tau (joint side), raise on any fault."""
+        self._done.wait(max(0.0, deadline - time.monotonic()))
+        now = time.monotonic()
+        self.watch.check()
+        for s in self.slots:
+            if s.emcy is not None:
+                raise HalError(f"{s.name}: EMCY 0x{s.emcy.code:04X} ({s.emcy.get_desc() or 'no description'})")
+            if now - s.last_heartbeat > self.timing.heartbeat_timeout:
+                raise HalError(f"{s.name}: heartbeat lost (none for {now - s.last_heartbeat:.3f} s)")
+            if s.nmt_state is not None and s.nmt_state != 5:
+                raise HalError(f"{s.name}: left NMT OPERATIONAL (heartbeat state {s.nmt_state})")
+            if s.got != s.need:
+                s.misses += 1
+                if s.misses >= self.timing.missed_cycles:
+                    raise HalError(f"{s.name}: no TPDO for {s.misses} cycles")
+            else:
+                s.misses = 0
+            v = s.values
+            sw = v[codec.STATUSWORD]
+            if sw & 0x0008:
+                raise HalError(f"{s.name}: drive fault (statusword 0x{sw:04X})")
+            if require_enabled and (sw & 0x6F) != 0x27:
+                raise HalError(f"{s.name}: not operation enabled (statusword 0x{sw:04X})")
+            q[s.index] = s.units.counts_to_q(v[codec.POSITION_ACTUAL])
+            dq[s.index] = s.units.counts_to_dq(v[codec.VELOCITY_ACTUAL])
+            tau[s.index] = s.units.permille_to_torque(v[codec.TORQUE_ACTUAL])

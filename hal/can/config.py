@@ -1,0 +1,152 @@
+"""The ``backend:`` section of a run config when ``kind: can`` (or ``serial``): buses, drives, units.
+
+One schema for the three drive profiles:
+
+* ``cia402`` — CANopen drives (CiA 402, cyclic synchronous torque) on one or more CAN buses;
+* ``mit`` — MIT-protocol actuators (mini-cheetah, CubeMars AK, T-motor) on CAN buses;
+* ``odrive`` — ODrive boards over their ASCII protocol on serial ports (``kind: serial``).
+
+Per-joint units (see :mod:`hal.can.units`): the motor angle is
+``θ_m = direction · gear_ratio · (q − zero_offset)`` and the motor torque is
+``τ_m = direction · τ_joint / gear_ratio`` (ideal gear).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+Profile = Literal["cia402", "mit", "odrive"]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class MitLimits(_Strict):
+    """Ranges the actuator's firmware packs its fixed-point fields into (model-specific).
+
+    Defaults are the CubeMars AK80-9 / mini-cheetah values. Position, velocity and torque are
+    symmetric ranges ``[-X_MAX, X_MAX]``; kp in ``[0, kp_max]``, kd in ``[0, kd_max]``.
+    """
+
+    p_max: float = Field(12.5, gt=0, description="rad, output side")
+    v_max: float = Field(50.0, gt=0, description="rad/s, output side")
+    t_max: float = Field(18.0, gt=0, description="N·m, output side")
+    kp_max: float = Field(500.0, gt=0)
+    kd_max: float = Field(5.0, gt=0)
+
+
+class DriveConfig(_Strict):
+    """One drive: which joint it moves, how to address it, and its units."""
+
+    joint: str = Field(description="joint name in the robot model")
+    node_id: int = Field(ge=0, le=127, description="CANopen node id / MIT motor CAN id / ODrive axis")
+    gear_ratio: float = Field(1.0, gt=0, description="motor turns per joint turn")
+    direction: Literal[1, -1] = 1
+    zero_offset: float = Field(0.0, description="joint angle [rad] where the motor reads zero")
+    # CiA 402 units
+    counts_per_rad: float | None = Field(None, gt=0, description="encoder counts per motor radian")
+    counts_per_rev: float | None = Field(None, gt=0, description="encoder counts per motor revolution")
+    velocity_counts_per_rad_s: float | None = Field(
+        None, gt=0, description="0x606C units per motor rad/s (default: counts_per_rad, i.e. counts/s)"
+    )
+    rated_torque: float | None = Field(None, gt=0, description="motor rated torque [N·m] (0x6076)")
+    # MIT actuator ranges
+    mit: MitLimits | None = None
+
+    def cpr(self) -> float:
+        """Encoder counts per motor radian."""
+        if self.counts_per_rad is not None:
+            return self.counts_per_rad
+        if self.counts_per_rev is not None:
+            return self.counts_per_rev / (2 * math.pi)
+        raise ValueError(f"drive {self.joint}: counts_per_rad or counts_per_rev is required")
+
+
+class BusConfig(_Strict):
+    """One CAN bus opened through ``can.Bus(interface=..., channel=..., bitrate=..., **options)``."""
+
+    name: str = "can0"
+    interface: str = Field(description="any python-can interface: socketcan, slcan, pcan, virtual, ...")
+    channel: str | int
+    bitrate: int = Field(1_000_000, gt=0)
+    fd: bool = False
+    data_bitrate: int | None = Field(None, gt=0, description="CAN FD data phase bit rate")
+    options: dict[str, Any] = Field(default_factory=dict, description="extra can.Bus keyword arguments")
+    drives: list[DriveConfig] = Field(min_length=1)
+
+
+class SerialPortConfig(_Strict):
+    """One ODrive board on a serial port (pyserial URL or device)."""
+
+    port: str = Field(description="/dev/ttyACM0, or 'sim' for a simulated ODrive on a pty")
+    baudrate: int = Field(115200, gt=0)
+    drives: list[DriveConfig] = Field(min_length=1, description="node_id is the ODrive axis number")
+
+
+class Timing(_Strict):
+    """Timeouts of the master and of the drives' own watchdogs (seconds)."""
+
+    reply_timeout: float = Field(0.02, gt=0, description="wait per cycle for TPDOs / replies")
+    missed_cycles: int = Field(3, ge=1, description="consecutive missing replies that make a fault")
+    enable_timeout: float = Field(1.0, gt=0, description="activate(): all drives operation enabled by then")
+    sdo_timeout: float = Field(0.3, gt=0)
+    heartbeat_period: float = Field(0.05, gt=0, description="drive heartbeat producer time (0x1017)")
+    heartbeat_timeout: float = Field(0.5, gt=0, description="master: a drive's heartbeat lost after this")
+    watchdog: float = Field(0.1, gt=0, description="drive: no command for this long -> torque off")
+    status_every: int = Field(10, ge=1, description="odrive: poll axis error every N cycles")
+
+
+class CanBackendConfig(_Strict):
+    """The ``backend:`` section for ``kind: can`` / ``kind: serial``."""
+
+    profile: Profile
+    buses: list[BusConfig] = Field(default_factory=list)
+    serial: list[SerialPortConfig] = Field(default_factory=list)
+    simulate: bool = Field(False, description="run simulated drives (virtual bus / pty) on the simulated arm")
+    mode: Literal["cst", "pt"] = Field("cst", description="cia402: 10 cyclic sync torque, fallback 4")
+    fault_reset: bool = Field(False, description="cia402: reset a drive found in FAULT at activation")
+    bus_load_limit: float = Field(0.7, gt=0, le=1)
+    master_id: int = Field(0, ge=0, le=0x7FF, description="mit: CAN id the actuators reply to")
+    timing: Timing = Field(default_factory=Timing)
+
+    @model_validator(mode="after")
+    def _check(self) -> CanBackendConfig:
+        drives = self.drives()
+        if not drives:
+            raise ValueError("no drives: give buses (cia402/mit) or serial (odrive)")
+        if self.profile == "odrive":
+            if self.buses:
+                raise ValueError("profile odrive uses serial:, not buses:")
+        elif self.serial:
+            raise ValueError(f"profile {self.profile} uses buses:, not serial:")
+        joints = [d.joint for d in drives]
+        dup = {j for j in joints if joints.count(j) > 1}
+        if dup:
+            raise ValueError(f"joint(s) driven twice: {sorted(dup)}")
+        for b in self.buses:
+            ids = [d.node_id for d in b.drives]
+            if len(set(ids)) != len(ids):
+                raise ValueError(f"buses[{b.name}]: duplicate node_id")
+            if self.simulate and b.interface != "virtual":
+                raise ValueError(f"buses[{b.name}]: simulate needs interface 'virtual'")
+            for d in b.drives:
+                if self.profile == "cia402":
+                    if d.rated_torque is None:
+                        raise ValueError(f"drive {d.joint}: rated_torque is required for cia402")
+                    if (d.counts_per_rad is None) == (d.counts_per_rev is None):
+                        raise ValueError(f"drive {d.joint}: give exactly one of counts_per_rad, counts_per_rev")
+                    if not 1 <= d.node_id <= 127:
+                        raise ValueError(f"drive {d.joint}: CANopen node_id must be 1..127")
+        if self.profile == "mit":
+            for d in drives:
+                if d.mit is None:
+                    d.mit = MitLimits()
+        return self
+
+    def drives(self) -> list[DriveConfig]:
+        """All drives in config order (buses, then serial ports)."""
+        return [d for b in self.buses for d in b.drives] + [d for s in self.serial for d in s.drives]

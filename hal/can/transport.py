@@ -1,0 +1,54 @@
+"""Opening CAN buses through python-can only (no hand-written socket code), and watching them.
+
+``open_bus`` is ``can.Bus(interface=..., channel=..., bitrate=..., **options)`` with the FD
+flags added when the bus is CAN FD. :class:`BusWatch` is a python-can listener that records
+error frames and receive errors (bus-off on SocketCAN shows as either), so the cyclic path can
+raise :class:`HalError` with the reason at the next read/write.
+"""
+
+from __future__ import annotations
+
+import can
+
+from hal.base import HalError
+from hal.can.config import BusConfig
+
+
+def open_bus(cfg: BusConfig) -> can.BusABC:
+    kwargs = dict(cfg.options)
+    if cfg.fd:
+        kwargs["fd"] = True
+        if cfg.data_bitrate:
+            kwargs["data_bitrate"] = cfg.data_bitrate
+    try:
+        return can.Bus(interface=cfg.interface, channel=cfg.channel, bitrate=cfg.bitrate, **kwargs)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise HalError(f"bus {cfg.name}: cannot open {cfg.interface}:{cfg.channel} ({exc})") from exc
+
+
+class BusWatch(can.Listener):
+    """Remembers the first bus error seen (error frame, receive error)."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.error: str | None = None
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.is_error_frame and self.error is None:
+            self.error = f"bus {self.name}: error frame received (id 0x{msg.arbitration_id:X}, data {msg.data.hex()})"
+
+    def on_error(self, exc: Exception) -> None:
+        if self.error is None:
+            self.error = f"bus {self.name}: receive failed ({exc}) — bus-off or adapter lost"
+
+    def check(self) -> None:
+        if self.error is not None:
+            raise HalError(self.error)
+
+
+def send(bus: can.BusABC, name: str, can_id: int, data: bytes, fd: bool = False) -> None:
+    """Send one frame; any python-can failure (bus-off, closed, buffer full) is a HalError."""
+    try:
+        bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False, is_fd=fd and len(data) > 8))
+    except (can.CanError, OSError, ValueError) as exc:
+        raise HalError(f"bus {name}: send of 0x{can_id:X} failed ({exc})") from exc

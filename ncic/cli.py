@@ -1,0 +1,148 @@
+"""``ncic`` command line: run, check, log, replay.
+
+Exit codes (DESIGN.md contracts): 0 success; 2 bad input (config, file, arguments) with one
+line naming the key path or file, before anything moves; 1 a runtime fault, its reason
+printed and recorded on ``/events``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ncic import __version__
+from ncic.config import ConfigError, dump_yaml, load_config
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # argparse's default exit code is 2 as well
+        self.exit(2, f"ncic: error: {message}\n")
+
+
+def _session(args, **kw):
+    from ncic.runner import Session
+
+    cfg, raw = load_config(args.config, args.set or [])
+    text = Path(args.config).read_text()
+    return Session(cfg, config_text=text if not args.set else dump_yaml(cfg),
+                   base_dir=Path(args.config).resolve().parent, **kw)
+
+
+def _verdicts(session) -> tuple[list[str], bool]:
+    from ncic.stability import end_effector_verdict, sphere_verdicts
+
+    lines = []
+    ok_ee, line = end_effector_verdict(session.controller)
+    lines.append(line)
+    verdicts = sphere_verdicts(session.controller)
+    lines += [v.line() for v in verdicts]
+    return lines, ok_ee and all(v.stable for v in verdicts)
+
+
+def cmd_check(args) -> int:
+    s = _session(args, progress=False)
+    print(f"# ncic {__version__}: {args.config} is valid\n# resolved config")
+    print(dump_yaml(s.cfg).rstrip())
+    lim = s.limits
+    print("# limits in force")
+    print(f"  joints        {', '.join(s.robot.joint_names)}")
+    print(f"  tau_max       {np.round(lim.tau_max, 4).tolist()} N m")
+    print(f"  dq_max        {np.round(lim.dq_max, 4).tolist()} rad/s")
+    print(f"  q range       {np.round(lim.q_lower, 4).tolist()} .. {np.round(lim.q_upper, 4).tolist()} rad")
+    if lim.tau_rate_max is not None:
+        print(f"  tau_rate_max  {np.round(lim.tau_rate_max, 4).tolist()} N m/s")
+    extra = getattr(s.backend, "check_lines", None)
+    if callable(extra):
+        print("# backend")
+        for line in extra():
+            print(line)
+    lines, ok = _verdicts(s)
+    print("# stability verdicts (eq. 19 at worst-case inertia; measured-acceleration guard; discrete time)")
+    for line in lines:
+        print(line)
+    if not ok:
+        msg = "design is unstable"
+        if s.cfg.controller.allow_unstable:
+            print(f"# {msg}, but controller.allow_unstable is true")
+            return 0
+        print(f"ncic: controller.spheres: {msg} (set controller.allow_unstable: true to run anyway)",
+              file=sys.stderr)
+        return 2
+    return 0
+
+
+def cmd_run(args) -> int:
+    s = _session(args, out=args.out, fast=True if args.fast else None, duration=args.duration,
+                 progress=not args.quiet, record=False if args.no_record else None)
+    lines, ok = _verdicts(s)
+    if not ok and not s.cfg.controller.allow_unstable:
+        for line in lines:
+            print(line, file=sys.stderr)
+        print("ncic: controller.spheres: design is unstable (set controller.allow_unstable: true to run anyway)",
+              file=sys.stderr)
+        return 2
+    summary = s.run()
+    for line in summary.lines():
+        print(line)
+    return summary.exit_code
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="ncic", description="Noncontact impedance control for redundant manipulators")
+    p.add_argument("--version", action="version", version=f"ncic {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    def common(sp):
+        sp.add_argument("config", help="YAML run configuration")
+        sp.add_argument("--set", action="append", metavar="KEY.PATH=VALUE",
+                        help="override a config value (YAML-parsed), e.g. controller.spheres[0].Ko=[200,200]")
+
+    r = sub.add_parser("run", help="run a scenario (simulated or on hardware), recording to MCAP")
+    common(r)
+    r.add_argument("--duration", type=float, help="seconds of controller time (overrides loop.duration)")
+    r.add_argument("--out", help="MCAP file to write (default record.path or runs/<name>.mcap)")
+    r.add_argument("--fast", action="store_true", help="run as fast as possible (simulation), with a progress bar")
+    r.add_argument("--no-record", action="store_true", help="do not write an MCAP log")
+    r.add_argument("--quiet", action="store_true", help="no progress output")
+    r.set_defaults(func=cmd_run)
+
+    c = sub.add_parser("check", help="validate a config; print it resolved, the limits and stability verdicts")
+    common(c)
+    c.set_defaults(func=cmd_check)
+
+    try:
+        from ncic.logs.cli import register_log_commands
+    except ImportError:  # pragma: no cover - the log tools are part of the package
+        register_log_commands = None
+    if register_log_commands is not None:
+        register_log_commands(sub)
+    try:
+        from ncic.replay import register_replay_command
+    except ImportError:
+        register_replay_command = None
+    if register_replay_command is not None:
+        register_replay_command(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command == "run" and args.duration is not None and not args.duration > 0:
+        print("ncic: --duration: must be > 0", file=sys.stderr)
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except ConfigError as e:
+        print(f"ncic: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("ncic: interrupted", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,125 @@
+"""End-effector impedance without a Jacobian inverse and the Γ-filtered joint impedance.
+
+Paper eqs. (2)–(9) and the NCIC law (14)–(15), as corrected in PAPER_NOTES §1.1–§1.4.
+Pure functions over numpy arrays; m joints, l task dimensions.
+
+* ``operational_space``: Mx = (J M̂⁻¹ Jᵀ)⁻¹, J̄ = M̂⁻¹ Jᵀ Mx, A = M̂⁻¹ Jᵀ.
+* ``null_projector``: Γ = I_m − J̄ J̄⁺ = I_m − A (AᵀA)⁻¹ Aᵀ (eq. 8; cheap form, PAPER_NOTES §1.2).
+* ``tau_effector``: eq. (4).  ``tau_comp``: eq. (5) or full compensation ĥ.
+* ``tau_joint``: eq. (7).  ``sphere_mixer``: the {(1−α)I + αΓ} of eq. (15).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class OperationalSpace:
+    """Operational-space quantities of one configuration (PAPER_NOTES §0).
+
+    ``regularised`` is True when J M̂⁻¹ Jᵀ was near singular and damped (see ``damping``).
+    """
+
+    A: np.ndarray
+    Mx: np.ndarray
+    Jbar: np.ndarray
+    Gamma: np.ndarray
+    regularised: bool = False
+
+
+def operational_space(M: np.ndarray, J: np.ndarray, min_eig: float = 0.0) -> OperationalSpace:
+    """Mx = (J M̂⁻¹ Jᵀ)⁻¹ and J̄ = M̂⁻¹ Jᵀ Mx (the inertia-weighted generalized inverse, J J̄ = I).
+
+    ``min_eig`` > 0 regularises near a kinematic singularity: eigenvalues of the SPD matrix
+    Λ⁻¹ = J M̂⁻¹ Jᵀ below ``min_eig`` are lifted to it before inversion, so Mx stays bounded
+    (Mx ≤ 1/min_eig) and the law cannot blow up; J J̄ = I then holds only off the singularity.
+    """
+    A = np.linalg.solve(M, J.T)  # M̂⁻¹ Jᵀ (M̂ is SPD; one LU solve for all l columns)
+    Lam_inv = J @ A
+    regularised = False
+    if min_eig > 0.0:
+        w, V = np.linalg.eigh(Lam_inv)
+        if w[0] < min_eig:
+            regularised = True
+            Mx = (V / np.maximum(w, min_eig)) @ V.T
+        else:
+            Mx = np.linalg.inv(Lam_inv)
+    else:
+        Mx = np.linalg.inv(Lam_inv)
+    Jbar = A @ Mx
+    return OperationalSpace(A=A, Mx=Mx, Jbar=Jbar, Gamma=null_projector(A), regularised=regularised)
+
+
+def null_projector(A: np.ndarray) -> np.ndarray:
+    """Eq. (8): Γ = I_m − J̄ J̄⁺, computed as I − A (AᵀA)⁻¹ Aᵀ with A = M̂⁻¹Jᵀ.
+
+    range(J̄) = range(A) because Mx is invertible, so both forms are the orthogonal projector
+    onto null(J̄ᵀ): symmetric, idempotent, rank m − l, and J̄ᵀ Γ = 0 (eq. 9).
+    """
+    m = A.shape[0]
+    return np.eye(m) - A @ np.linalg.solve(A.T @ A, A.T)
+
+
+def tau_effector(
+    J: np.ndarray,
+    Mx: np.ndarray,
+    Me_inv: np.ndarray,
+    Be: np.ndarray,
+    Ke: np.ndarray,
+    dX: np.ndarray,
+    dXdot: np.ndarray,
+    Jdv: np.ndarray,
+    Xdd_d: np.ndarray,
+    F: np.ndarray,
+) -> np.ndarray:
+    """Eq. (4): τ_eff = −Jᵀ[ Mx{Me⁻¹(Ke dX + Be dẊ) + J̇θ̇ − Ẍ_d} + (I_l − Mx Me⁻¹) F ].
+
+    With τ = τ_eff + τ_comp the closed loop obeys eq. (2) Me dẌ + Be dẊ + Ke dX = F exactly
+    (F = F_ext; PAPER_NOTES §1.1).
+    """
+    inner = Mx @ (Me_inv @ (Ke @ dX + Be @ dXdot) + Jdv - Xdd_d)
+    return -J.T @ (inner + F - Mx @ (Me_inv @ F))
+
+
+def tau_comp(J: np.ndarray, Jbar: np.ndarray, h: np.ndarray, full: bool = False) -> np.ndarray:
+    """Eq. (5): τ_comp = (J̄ J)ᵀ ĥ = Jᵀ J̄ᵀ ĥ; or ĥ itself (``full``).
+
+    Both cancel ĥ in task space (J M̂⁻¹(τ_comp − ĥ) = 0); full compensation also removes the
+    part (I − Jᵀ J̄ᵀ) ĥ that otherwise drives the self-motion (gravity sag on 3-D arms).
+    """
+    if full:
+        return h.copy()
+    return J.T @ (Jbar.T @ h)
+
+
+def tau_joint(
+    Gamma: np.ndarray,
+    Mj: np.ndarray,
+    Bj: np.ndarray,
+    Kj: np.ndarray,
+    ddtheta: np.ndarray,
+    dtheta_dot: np.ndarray,
+    dtheta: np.ndarray,
+) -> np.ndarray:
+    """Eq. (7): τ_joint = −Γ(Mj dθ̈ + Bj dθ̇ + Kj dθ), dθ = θ − θ_d. J̄ᵀ τ_joint = 0 (eq. 9)."""
+    return -Gamma @ (Mj @ ddtheta + Bj @ dtheta_dot + Kj @ dtheta)
+
+
+def sphere_mixer(Gamma: np.ndarray, alpha: float) -> np.ndarray:
+    """Eq. (15): the filter {(1 − α) I_m + α Γ} applied to the arm spheres' torques Σ τ_o⁽ⁱ⁾.
+
+    α = 1 passes only the part with no effect on the end-effector; α = 0 passes all of it.
+    """
+    return (1.0 - alpha) * np.eye(Gamma.shape[0]) + alpha * Gamma
+
+
+def ee_sphere_gain(J: np.ndarray, Mx: np.ndarray, Me_inv: np.ndarray) -> np.ndarray:
+    """How F_o⁽ⁿ⁾ enters the torque so that eq. (14) holds exactly (PAPER_NOTES §1.4, I5).
+
+    τ_eff[F_ext → F_ext + F_o⁽ⁿ⁾] + Jᵀ F_o⁽ⁿ⁾ = τ_eff[F_ext] + Jᵀ Mx Me⁻¹ F_o⁽ⁿ⁾; returns the
+    m×l matrix Jᵀ Mx Me⁻¹.
+    """
+    return J.T @ (Mx @ Me_inv)

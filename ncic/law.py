@@ -1,0 +1,112 @@
+"""The NCIC control law, eq. (15), assembled from its parts and affine in θ̈ and F_ext.
+
+    τ = τ_eff(F_ext) + τ_comp + τ_joint + Jᵀ Mx Me⁻¹ F_o⁽ⁿ⁾ + {(1−α)I + αΓ} Σ_{i<n} J⁽ⁱ⁾ᵀ F_o⁽ⁱ⁾
+
+(F_o⁽ⁿ⁾ entering as in PAPER_NOTES §1.4, so that the closed loop obeys eq. (14) exactly.)
+
+θ̈ appears through Mj dθ̈ (7) and Mo dẌ_o (12); F_ext through (4). :func:`ncic_torque`
+returns ``tau0`` evaluated at a given θ̈ and F_ext, plus the exact sensitivities
+``T = ∂τ/∂θ̈`` and ``S = ∂τ/∂F_ext`` when asked: the simulator's ``ideal`` mode solves
+(M − T) θ̈ = τ0 − T θ̈0 − h + … exactly (PAPER_NOTES §7.1); on hardware θ̈ is measured.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ncic.impedance import (
+    OperationalSpace,
+    ee_sphere_gain,
+    sphere_mixer,
+    tau_comp,
+    tau_effector,
+    tau_joint,
+)
+from ncic.model import Kinematics
+from ncic.virtual import SphereForces
+
+
+@dataclass
+class Gains:
+    """Impedances in task space (l×l) and joint space (m×m), and the law's options."""
+
+    Me: np.ndarray
+    Be: np.ndarray
+    Ke: np.ndarray
+    Mj: np.ndarray
+    Bj: np.ndarray
+    Kj: np.ndarray
+    alpha: float
+    full_compensation: bool
+    joint_impedance: bool = True
+
+    def __post_init__(self) -> None:
+        self.Me_inv = np.linalg.inv(self.Me)
+
+
+@dataclass
+class Reference:
+    """X_d, Ẋ_d, Ẍ_d (l,) and θ_d (m,) (θ̇_d = θ̈_d = 0: a fixed posture)."""
+
+    Xd: np.ndarray
+    Xd_dot: np.ndarray
+    Xd_ddot: np.ndarray
+    theta_d: np.ndarray
+
+
+@dataclass
+class LawResult:
+    tau: np.ndarray
+    T: np.ndarray | None
+    S: np.ndarray | None
+    F: np.ndarray  # (k, l) sphere forces at the θ̈ used
+
+
+def ncic_torque(
+    kin: Kinematics,
+    os: OperationalSpace,
+    g: Gains,
+    ref: Reference,
+    sf: SphereForces,
+    ee_index: int | None,
+    f_ext: np.ndarray,
+    qdd: np.ndarray,
+    scale: float = 1.0,
+    sensitivities: bool = False,
+) -> LawResult:
+    """Eq. (15) at joint acceleration ``qdd`` and measured force ``f_ext`` (l,).
+
+    ``scale`` ∈ [0, 1] multiplies every virtual force (the safety layer's fade on stale
+    object data). Spheres other than ``ee_index`` are mixed by {(1−α)I + αΓ}.
+    """
+    J, Mx = kin.J, os.Mx
+    dX = kin.X - ref.Xd
+    dXdot = kin.Xdot - ref.Xd_dot
+    tau = tau_effector(J, Mx, g.Me_inv, g.Be, g.Ke, dX, dXdot, kin.Jdv, ref.Xd_ddot, f_ext)
+    tau += tau_comp(J, os.Jbar, kin.h, full=g.full_compensation)
+    if g.joint_impedance:
+        tau += tau_joint(os.Gamma, g.Mj, g.Bj, g.Kj, qdd, kin.v, kin.q - ref.theta_d)
+
+    Jc_qdd = kin.Jc @ qdd  # (k, l)
+    F = scale * sf.force(Jc_qdd)
+    mixer = sphere_mixer(os.Gamma, g.alpha)
+    Kee = ee_sphere_gain(J, Mx, g.Me_inv)
+    arm = [i for i in range(F.shape[0]) if i != ee_index]
+    if ee_index is not None:
+        tau += Kee @ F[ee_index]
+    if arm:
+        tau += mixer @ np.einsum("kli,kl->i", kin.Jc[arm], F[arm])
+
+    T = S = None
+    if sensitivities:
+        m = kin.q.shape[0]
+        T = -os.Gamma @ g.Mj if g.joint_impedance else np.zeros((m, m))
+        if ee_index is not None:
+            T = T - scale * Kee @ sf.G[ee_index] @ J
+        if arm:
+            JtGJ = np.einsum("kli,klj,kjn->in", kin.Jc[arm], sf.G[arm], kin.Jc[arm])
+            T = T - scale * mixer @ JtGJ
+        S = -J.T @ (np.eye(J.shape[0]) - Mx @ g.Me_inv)
+    return LawResult(tau=tau, T=T, S=S, F=F)

@@ -1,0 +1,138 @@
+"""`ncic log check`: is the recording whole and well-formed?"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .reader import scan
+from .validate import compile_schema, schema_problems
+
+GAP_PERIODS = 2.0  # a gap is an inter-message interval > 2 × the topic's median period
+IRREGULAR_TOPICS = {"/events"}
+
+
+@dataclass
+class CheckReport:
+    path: str
+    messages: int = 0
+    truncated: bool = False
+    unreadable_bytes: int = 0
+    lost_s: float | None = None  # log-time span of a cut chunk, when its header survived
+    invalid: dict[str, int] = field(default_factory=dict)
+    non_monotonic: dict[str, int] = field(default_factory=dict)
+    t_mismatch: dict[str, int] = field(default_factory=dict)
+    gaps: list[tuple[str, float, float]] = field(default_factory=list)  # (topic, t [s], gap [s])
+    dropped: int = 0
+    problems: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+    @property
+    def exit_code(self) -> int:
+        return 0 if self.ok else 1
+
+
+def check(path: str | Path, max_errors: int = 5) -> CheckReport:
+    """Schemas valid, messages valid against them, per-topic time monotonic, gaps, drops, truncation."""
+    s = scan(path)
+    r = CheckReport(path=str(path), messages=len(s.messages), truncated=s.truncated,
+                    unreadable_bytes=s.unreadable_bytes)
+    if s.truncated:
+        r.problems.append(
+            f"truncated: no footer/summary; {s.unreadable_bytes} B unreadable after byte {s.good_bytes}"
+            + (f" ({s.error})" if s.error else "")
+        )
+        if s.tail_chunk_span_ns:
+            a, b = s.tail_chunk_span_ns
+            r.lost_s = (b - a) / 1e9
+    elif s.error:
+        r.problems.append(s.error)
+    if s.chunks_bad:
+        r.problems.append(f"{s.chunks_bad} damaged chunk(s), {s.bad_bytes} B")
+    if s.footer and not s.summary:
+        r.notes.append("footer without summary section")
+    checks = {}
+    for topic, schema in s.schema_of_topic().items():
+        if schema is None:
+            r.problems.append(f"{topic}: no JSON Schema")
+            continue
+        probs = schema_problems(schema)
+        if probs:
+            r.problems.append(f"{topic}: schema invalid: {probs[0]}")
+        checks[topic] = compile_schema(schema)
+    errors_shown = 0
+    per_t: dict[str, list[int]] = {}
+    for m in s.messages:
+        topic = s.topic_of(m.channel_id)
+        per_t.setdefault(topic, []).append(m.log_time)
+        try:
+            import json
+
+            obj = json.loads(m.data)
+        except ValueError as e:
+            r.invalid[topic] = r.invalid.get(topic, 0) + 1
+            if errors_shown < max_errors:
+                r.problems.append(f"{topic} @ {m.log_time / 1e9:.6f} s: not JSON ({e})")
+                errors_shown += 1
+            continue
+        chk = checks.get(topic)
+        if chk is not None:
+            errs: list[str] = []
+            chk(obj, "", errs)
+            if errs:
+                r.invalid[topic] = r.invalid.get(topic, 0) + 1
+                if errors_shown < max_errors:
+                    r.problems.append(f"{topic} @ {m.log_time / 1e9:.6f} s: {errs[0]}")
+                    errors_shown += 1
+        if isinstance(obj, dict):
+            t = obj.get("t")
+            if isinstance(t, (int, float)) and int(round(t * 1e9)) != m.log_time:
+                r.t_mismatch[topic] = r.t_mismatch.get(topic, 0) + 1
+            if topic == "/events" and obj.get("kind") == "recorder_drop":
+                d = obj.get("data") or {}
+                r.dropped += int(d.get("dropped", 0))
+    for topic, n in r.invalid.items():
+        r.problems.append(f"{topic}: {n} message(s) violate the schema")
+    for topic, n in r.t_mismatch.items():
+        r.problems.append(f"{topic}: {n} message(s) whose 't' differs from the log time")
+    for topic, ts in per_t.items():
+        a = np.asarray(ts, dtype=np.int64)
+        d = np.diff(a)
+        bad = int(np.sum(d < 0)) + (0 if topic in IRREGULAR_TOPICS else int(np.sum(d == 0)))
+        if bad:
+            r.non_monotonic[topic] = bad
+            r.problems.append(f"{topic}: {bad} timestamp(s) not increasing")
+        if topic in IRREGULAR_TOPICS or len(d) < 2:
+            continue
+        pos = d[d > 0]
+        if not len(pos):
+            continue
+        period = float(np.median(pos))
+        for i in np.nonzero(d > GAP_PERIODS * period)[0][:1000]:
+            r.gaps.append((topic, a[i] / 1e9, d[i] / 1e9))
+    if r.gaps:
+        by = {}
+        for topic, _t, _g in r.gaps:
+            by[topic] = by.get(topic, 0) + 1
+        first = r.gaps[0]
+        r.problems.append(
+            f"gaps > {GAP_PERIODS:g} periods: " + ", ".join(f"{k}: {v}" for k, v in by.items())
+            + f" (first at {first[1]:.4f} s, {first[2] * 1e3:.1f} ms)"
+        )
+    if r.dropped:
+        r.problems.append(f"recorder dropped {r.dropped} sample(s) (see /events recorder_drop)")
+    return r
+
+
+def format_check(r: CheckReport) -> str:
+    head = f"{r.path}: {'OK' if r.ok else 'PROBLEMS'} ({r.messages} messages"
+    head += f", {r.unreadable_bytes} B unreadable" if r.unreadable_bytes else ""
+    head += ")"
+    lines = [head] + [f"  - {p}" for p in r.problems] + [f"  note: {n}" for n in r.notes]
+    return "\n".join(lines)

@@ -1,0 +1,174 @@
+"""Tolerant sequential reading of an MCAP file, including a truncated or damaged tail.
+
+Top-level records are framed ``opcode(1) length(8) body``; the scan walks them from the start,
+parses each complete one with ``mcap.stream_reader.StreamReader`` and each chunk with
+``breakup_chunk`` (CRC checked), and stops at the first record that does not fit in the file.
+Everything before that point is usable, so a file whose writer was SIGKILLed loses only the
+chunk being written (the open chunk lives in the writer's memory and never reached the file).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mcap.records import (
+    Attachment,
+    Channel,
+    Chunk,
+    DataEnd,
+    Footer,
+    Header,
+    Message,
+    Metadata,
+    Schema,
+    Statistics,
+)
+from mcap.stream_reader import StreamReader, breakup_chunk
+
+MAGIC = b"\x89MCAP0\r\n"
+_OPLEN = struct.Struct("<BQ")
+
+
+class LogError(Exception):
+    """The file is not an MCAP file at all (missing, empty, wrong magic)."""
+
+
+@dataclass
+class LogScan:
+    path: str
+    file_size: int
+    header: Header | None = None
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    messages: list[Message] = field(default_factory=list)
+    metadata: list[Metadata] = field(default_factory=list)
+    attachments: list[Attachment] = field(default_factory=list)
+    statistics: Statistics | None = None
+    data_end: bool = False
+    footer: bool = False
+    summary: bool = False
+    chunks_ok: int = 0
+    chunks_bad: int = 0
+    good_bytes: int = 0  # bytes of whole records that were read (magic included)
+    bad_bytes: int = 0  # bytes of damaged chunks that could not be decoded
+    tail_bytes: int = 0  # bytes after the last whole record (incomplete record, no footer)
+    tail_chunk_span_ns: tuple[int, int] | None = None  # log-time span of a cut chunk, if readable
+    error: str | None = None
+
+    @property
+    def truncated(self) -> bool:
+        return not self.footer
+
+    @property
+    def unreadable_bytes(self) -> int:
+        return self.bad_bytes + self.tail_bytes
+
+    def topic_of(self, channel_id: int) -> str:
+        ch = self.channels.get(channel_id)
+        return ch.topic if ch else f"<channel {channel_id}>"
+
+    def schema_of_topic(self) -> dict[str, dict | None]:
+        """Decoded JSON Schema per topic (None where it is missing or not JSON)."""
+        out: dict[str, dict | None] = {}
+        for ch in self.channels.values():
+            s = self.schemas.get(ch.schema_id)
+            try:
+                out[ch.topic] = json.loads(s.data) if s is not None and s.encoding == "jsonschema" else None
+            except ValueError:
+                out[ch.topic] = None
+        return out
+
+    def decoded(self, topic: str | None = None):
+        """Yield (topic, log_time_ns, dict) for JSON messages (of one topic when given)."""
+        ids = None
+        if topic is not None:
+            ids = {cid for cid, ch in self.channels.items() if ch.topic == topic}
+        for m in self.messages:
+            if ids is not None and m.channel_id not in ids:
+                continue
+            yield self.topic_of(m.channel_id), m.log_time, json.loads(m.data)
+
+
+def _parse_one(raw: bytes):
+    return next(iter(StreamReader(io.BytesIO(raw), skip_magic=True, emit_chunks=True).records))
+
+
+def scan(path: str | Path) -> LogScan:
+    """Read every whole record of the file; see the module docstring."""
+    p = Path(path)
+    if not p.is_file():
+        raise LogError(f"{p}: no such file")
+    data = p.read_bytes()
+    if len(data) < len(MAGIC) or data[: len(MAGIC)] != MAGIC:
+        raise LogError(f"{p}: not an MCAP file (bad or missing magic)")
+    out = LogScan(path=str(p), file_size=len(data))
+    pos = len(MAGIC)
+    n = len(data)
+    while pos < n:
+        if pos + 9 > n:
+            out.error = "file ends inside a record header"
+            break
+        op, length = _OPLEN.unpack_from(data, pos)
+        end = pos + 9 + length
+        if end > n:
+            out.error = (f"file ends inside a record (opcode 0x{op:02x}, {length} bytes announced, "
+                         f"{n - pos - 9} present)")
+            if op == 0x06 and n - pos - 9 >= 16:  # chunk: its first fields are start/end log time
+                out.tail_chunk_span_ns = struct.unpack_from("<QQ", data, pos + 9)
+            break
+        raw = data[pos:end]
+        try:
+            rec = _parse_one(raw)
+        except Exception as e:  # a record that is whole but does not parse
+            out.error = f"unparsable record at byte {pos}: {type(e).__name__}: {e}"
+            break
+        if isinstance(rec, Chunk):
+            try:
+                inner = breakup_chunk(rec, validate_crc=True)
+            except Exception as e:
+                out.chunks_bad += 1
+                out.bad_bytes += end - pos
+                out.error = f"damaged chunk at byte {pos}: {type(e).__name__}: {e}"
+                pos = end
+                continue
+            out.chunks_ok += 1
+            for r in inner:
+                if isinstance(r, Message):
+                    out.messages.append(r)
+                elif isinstance(r, Schema):
+                    out.schemas[r.id] = r
+                elif isinstance(r, Channel):
+                    out.channels[r.id] = r
+        elif isinstance(rec, Message):
+            out.messages.append(rec)
+        elif isinstance(rec, Schema):
+            out.schemas[rec.id] = rec
+        elif isinstance(rec, Channel):
+            out.channels[rec.id] = rec
+        elif isinstance(rec, Header):
+            out.header = rec
+        elif isinstance(rec, Metadata):
+            out.metadata.append(rec)
+        elif isinstance(rec, Attachment):
+            out.attachments.append(rec)
+        elif isinstance(rec, Statistics):
+            out.statistics = rec
+        elif isinstance(rec, DataEnd):
+            out.data_end = True
+        elif isinstance(rec, Footer):
+            out.footer = True
+            out.summary = rec.summary_start != 0
+            pos = end
+            if data[pos : pos + len(MAGIC)] == MAGIC:
+                pos += len(MAGIC)
+            else:
+                out.error = "footer not followed by the closing magic"
+            break
+        pos = end
+    out.good_bytes = pos - out.bad_bytes
+    out.tail_bytes = n - pos
+    return out

@@ -1,0 +1,284 @@
+"""Recorder: the control loop's only handle on logging. ``push`` never blocks.
+
+Hot-path cost (2-core VM, CPython 3.11): ``push`` snapshots the message — numpy arrays become
+lists (``ndarray.tolist``; measured 2 µs for a 4×7 /joint_state, 10 µs for 8 spheres, versus
+10 µs / 29 µs to pickle the arrays) so the caller may reuse its arrays at once — and in process
+mode ``marshal``-s it into a shared-memory ring (see :mod:`ncic.record.ring`). JSON encoding,
+MCAP framing and zstd run in the writer (process, thread or inline).
+
+Bounded buffer: at most ``buffer_ticks × (number of topics)`` messages (and, in process mode,
+``ring_bytes`` bytes) wait for the writer; beyond that a sample is dropped and counted, the
+writer writes a ``recorder_drop`` event and ``RecorderStats.dropped`` holds the total.
+Events (``event``) use a separate unbounded queue and are never dropped.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import marshal
+import multiprocessing as mp
+import os
+import queue
+import threading
+import time
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from .ring import CLOSING, CONSUMED, DROPPED, LAST_DROP_T, ShmRing
+from .writer import DEFAULT_CHUNK_BYTES, EVENTS_TOPIC, McapSink, RecorderStats, process_main
+
+_ND = np.ndarray
+_PLAIN = (float, int, str, bool, type(None))
+
+
+def snapshot(v):
+    """Deep copy into plain Python values (dict/list/float/int/str/bool/None)."""
+    t = type(v)
+    if t in _PLAIN:
+        return v
+    if t is _ND:
+        return v.tolist()
+    if t is dict:
+        return {k: snapshot(x) for k, x in v.items()}
+    if t is list or t is tuple:
+        return [snapshot(x) for x in v]
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return np.asarray(v).tolist()
+    if isinstance(v, dict):
+        return {k: snapshot(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [snapshot(x) for x in v]
+    if isinstance(v, (float, int, str)):
+        return v
+    raise TypeError(f"cannot record a {t.__name__}")
+
+
+class Recorder:
+    """Record topics to an MCAP file off the control hot path.
+
+    mode: "process" (default; writer in a separate process fed through a shared-memory ring —
+    measured to disturb a 1 kHz loop least, see tools/bench_record.py), "thread" (writer thread
+    in this process; contends for the GIL) or "inline" (synchronous; tests and tools).
+    """
+
+    def __init__(
+        self,
+        path: Path | str,
+        metadata: dict[str, dict[str, str]] | None = None,
+        attachments=(),
+        buffer_ticks: int = 2000,
+        mode: Literal["process", "thread", "inline"] = "process",
+        chunk_ms: float = 100.0,
+        chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+        ring_bytes: int | None = None,
+        start_method: str = "spawn",
+        start_timeout: float = 30.0,
+    ):
+        if mode not in ("process", "thread", "inline"):
+            raise ValueError(f"mode must be process|thread|inline, not {mode!r}")
+        if buffer_ticks < 1:
+            raise ValueError("buffer_ticks must be >= 1")
+        self.path = Path(path)
+        self.mode = mode
+        self.buffer_ticks = int(buffer_ticks)
+        self._topics: dict[str, int] = {EVENTS_TOPIC: -1}
+        self._n_topics = 1
+        self._cap = self.buffer_ticks
+        self._dropped = 0
+        self._pushed = 0
+        self._last_drop_t = 0.0
+        self._closed = False
+        self._stats: RecorderStats | None = None
+        metadata = metadata or {}
+        attachments = [(str(n), str(m), bytes(d)) for n, m, d in attachments]
+        if mode == "inline":
+            self._sink = McapSink(self.path, metadata, attachments, chunk_ms, chunk_bytes)
+        elif mode == "thread":
+            self._sink = McapSink(self.path, metadata, attachments, chunk_ms, chunk_bytes)
+            self._q: collections.deque = collections.deque()
+            self._ev: collections.deque = collections.deque()
+            self._consumed = 0
+            self._stop = threading.Event()
+            self._error: str | None = None
+            self._thread = threading.Thread(target=self._thread_main, name="ncic-recorder", daemon=True)
+            self._thread.start()
+        else:
+            ctx = mp.get_context(start_method)
+            nbytes = ring_bytes if ring_bytes is not None else max(1 << 20, self.buffer_ticks * 8192)
+            self._ring = ShmRing(capacity=nbytes)
+            self._ctrl = ctx.Queue()
+            self._result = ctx.Queue()
+            self._proc = ctx.Process(
+                target=process_main,
+                args=(self._ring.name, self._ctrl, self._result, str(self.path), metadata, attachments,
+                      chunk_ms, chunk_bytes, os.getpid()),
+                name="ncic-recorder",
+                daemon=False,
+            )
+            self._proc.start()
+            try:
+                tag, *rest = self._result.get(timeout=start_timeout)
+            except queue.Empty:
+                tag, rest = "timeout", [None, "writer process did not start"]
+            if tag != "started":
+                self._proc.join(1.0)
+                self._ring.close()
+                raise RuntimeError(f"recorder writer failed to start: {rest[-1]}")
+
+    # ------------------------------------------------------------------ topics
+    def add_topic(self, topic: str, schema: dict) -> int:
+        """Register a topic with its JSON Schema; returns the handle ``push`` takes."""
+        if topic in self._topics:
+            return self._topics[topic]
+        if self._closed:
+            raise RuntimeError("recorder is closed")
+        handle = len(self._topics) - 1
+        self._topics[topic] = handle
+        self._n_topics += 1
+        self._cap = self.buffer_ticks * self._n_topics
+        if self.mode == "process":
+            # through the ring, so it is ordered before the topic's first message; may wait
+            rec = marshal.dumps(("topic", handle, topic, json.dumps(schema)))
+            deadline = time.monotonic() + 10.0
+            while not self._ring.try_write(rec):
+                if time.monotonic() > deadline:
+                    raise RuntimeError("recorder ring full while registering a topic")
+                time.sleep(0.001)
+            self._pushed += 1  # the writer counts this record as consumed too
+        elif self.mode == "thread":
+            self._q.append(("topic", handle, topic, schema))
+        else:
+            self._sink.add_topic(handle, topic, schema)
+        return handle
+
+    # ------------------------------------------------------------------ hot path
+    def push(self, handle: int, t: float, msg: dict) -> None:
+        """Queue one message at controller time t [s]. Never blocks; drops (counted) when full."""
+        if self._closed:
+            return
+        mode = self.mode
+        if mode == "process":
+            ring = self._ring
+            if self._pushed - ring.hdr[CONSUMED] >= self._cap or not ring.try_write(
+                marshal.dumps((handle, t, snapshot(msg)))
+            ):
+                self._drop(t)
+                return
+            self._pushed += 1
+        elif mode == "thread":
+            if self._pushed - self._consumed >= self._cap:
+                self._drop(t)
+                return
+            self._q.append((handle, t, snapshot(msg)))
+            self._pushed += 1
+        else:
+            self._sink.write(handle, t, msg)
+            self._pushed += 1
+
+    def _drop(self, t: float) -> None:
+        self._dropped += 1
+        self._last_drop_t = t
+        if self.mode == "process":
+            self._ring.hdr_d[LAST_DROP_T] = float(t)
+            self._ring.hdr[DROPPED] = self._dropped
+
+    def event(self, t: float, kind: str, reason: str, data: dict | None = None) -> None:
+        """Write an /events message; never dropped."""
+        if self._closed:
+            return
+        data = None if data is None else snapshot(data)
+        if self.mode == "process":
+            self._ctrl.put(("event", float(t), str(kind), str(reason), data))
+        elif self.mode == "thread":
+            self._ev.append((float(t), str(kind), str(reason), data))
+        else:
+            self._sink.event(t, kind, reason, data)
+
+    @property
+    def dropped(self) -> int:
+        return self._dropped
+
+    @property
+    def topics(self) -> dict[str, int]:
+        return dict(self._topics)
+
+    # ------------------------------------------------------------------ writer thread
+    def _thread_main(self) -> None:
+        sink = self._sink
+        try:
+            while True:
+                stopping = self._stop.is_set()
+                n = 0
+                while self._q:
+                    item = self._q.popleft()
+                    if len(item) == 3:
+                        sink.write(*item)
+                    else:
+                        sink.add_topic(item[1], item[2], item[3])
+                    self._consumed += 1 if len(item) == 3 else 0
+                    n += 1
+                while self._ev:
+                    sink.event(*self._ev.popleft())
+                sink.report_drops(self._dropped, self._last_drop_t)
+                if stopping:
+                    return
+                if n == 0:
+                    sink.poll()
+                    time.sleep(0.001)
+        except BaseException as e:
+            self._error = f"{type(e).__name__}: {e}"
+
+    # ------------------------------------------------------------------ close
+    def close(self, timeout: float = 30.0) -> RecorderStats:
+        """Flush everything, write the summary section; returns the stats. Safe to call twice."""
+        if self._stats is not None:
+            return self._stats
+        self._closed = True
+        if self.mode == "inline":
+            self._sink.report_drops(self._dropped, self._last_drop_t)
+            self._stats = self._sink.close(dropped=self._dropped)
+        elif self.mode == "thread":
+            self._stop.set()
+            self._thread.join(timeout)
+            err = self._error
+            if self._thread.is_alive():
+                err = "writer thread did not finish in time"
+            self._stats = self._sink.close(dropped=self._dropped, error=err)
+        else:
+            self._ring.hdr[CLOSING] = 1
+            self._ctrl.put(("close",))
+            stats, err = None, None
+            try:
+                while True:
+                    tag, *rest = self._result.get(timeout=timeout)
+                    if tag == "stats":
+                        stats, err = rest
+                        break
+            except queue.Empty:
+                err = "writer process did not finish in time"
+            self._proc.join(timeout)
+            if self._proc.is_alive():
+                self._proc.kill()
+                self._proc.join(1.0)
+            if stats is None:
+                size = self.path.stat().st_size if self.path.exists() else 0
+                stats = RecorderStats(str(self.path), 0, size, self._dropped, {}, 0, err or "writer died")
+            stats.dropped = self._dropped
+            if err and not stats.error:
+                stats.error = err
+            self._ring.close()
+            self._ctrl.close()
+            self._result.close()
+            self._stats = stats
+        return self._stats
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,99 @@
+"""Single-producer / single-consumer byte ring in POSIX shared memory.
+
+The control process (producer) appends length-prefixed records; the writer process
+(consumer) takes them out. No locks: the producer owns ``write_pos``, the consumer owns
+``read_pos``; both are monotonically increasing byte counts (never wrapped), stored as aligned
+64-bit words so each store is a single machine store. The producer copies the payload *before*
+publishing the new ``write_pos``, and the consumer reads the payload *before* publishing the new
+``read_pos``, so neither ever sees a half-written record (x86-64 store order is TSO; CPython's
+interpreter issues these stores in program order).
+
+Header words (uint64): 0 write_pos, 1 read_pos, 2 dropped, 3 pushed, 4 consumed, 5 last_drop_t
+(float64 bit pattern), 6 closing, 7 spare.
+"""
+
+from __future__ import annotations
+
+import struct
+from multiprocessing import shared_memory
+
+HEADER_BYTES = 64
+W, R, DROPPED, PUSHED, CONSUMED, LAST_DROP_T, CLOSING = range(7)
+_LEN = struct.Struct("<I")
+
+
+class ShmRing:
+    """Byte ring of ``capacity`` bytes after a 64-byte header in a SharedMemory block."""
+
+    def __init__(self, capacity: int | None = None, name: str | None = None):
+        if name is None:
+            assert capacity is not None and capacity > 16
+            self.shm = shared_memory.SharedMemory(create=True, size=HEADER_BYTES + capacity)
+            self.owner = True
+        else:
+            self.shm = shared_memory.SharedMemory(name=name)
+            self.owner = False
+        self.buf = self.shm.buf
+        self.hdr = self.buf[:HEADER_BYTES].cast("Q")
+        self.hdr_d = self.buf[:HEADER_BYTES].cast("d")
+        self.data = self.buf[HEADER_BYTES:]
+        self.capacity = len(self.data) if capacity is None else capacity
+        if self.owner:
+            for i in range(8):
+                self.hdr[i] = 0
+
+    @property
+    def name(self) -> str:
+        return self.shm.name
+
+    # ------------------------------------------------------------------ producer side
+    def try_write(self, payload: bytes) -> bool:
+        """Append one record if it fits; never waits. Returns False when the ring is full."""
+        n = len(payload) + 4
+        w = self.hdr[W]
+        if self.capacity - (w - self.hdr[R]) < n:
+            return False
+        self._copy_in(w, _LEN.pack(len(payload)))
+        self._copy_in(w + 4, payload)
+        self.hdr[W] = w + n  # publish after the bytes are in place
+        return True
+
+    def _copy_in(self, pos: int, b: bytes) -> None:
+        cap = self.capacity
+        i = pos % cap
+        k = min(len(b), cap - i)
+        self.data[i : i + k] = b[:k]
+        if k < len(b):
+            self.data[: len(b) - k] = b[k:]
+
+    # ------------------------------------------------------------------ consumer side
+    def read_available(self, limit: int = 1 << 30) -> list[bytes]:
+        """Take out up to ``limit`` whole records that the producer has published."""
+        out: list[bytes] = []
+        r = self.hdr[R]
+        w = self.hdr[W]
+        while r < w and len(out) < limit:
+            (n,) = _LEN.unpack(self._copy_out(r, 4))
+            out.append(self._copy_out(r + 4, n))
+            r += 4 + n
+        self.hdr[R] = r  # free the space only after the bytes were copied out
+        return out
+
+    def _copy_out(self, pos: int, n: int) -> bytes:
+        cap = self.capacity
+        i = pos % cap
+        k = min(n, cap - i)
+        if k == n:
+            return bytes(self.data[i : i + n])
+        return bytes(self.data[i : i + k]) + bytes(self.data[: n - k])
+
+    def close(self, unlink: bool | None = None) -> None:
+        for v in (self.hdr, self.hdr_d, self.data):
+            v.release()
+        self.buf = None
+        self.shm.close()
+        if self.owner if unlink is None else unlink:
+            try:
+                self.shm.unlink()
+            except FileNotFoundError:
+                pass

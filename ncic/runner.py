@@ -1,0 +1,407 @@
+"""Run a scenario: HAL lifecycle, fixed-rate loop, safety, recording, summary.
+
+One tick (DESIGN.md): ``backend.read`` → safety check → ``controller.step`` → safety filter →
+``backend.write`` → ``recorder.push`` (never blocks). The loop owns the clock, the
+controller owns no I/O, the backend owns no control. A fault (a value from the safety layer,
+a :class:`hal.base.HalError`, a law that fails) starts the safe stop: zero task torque plus
+joint damping for ``safety.safe_stop_s``, then the drives are disabled; the reason is printed
+and recorded on ``/events`` with the last ticks of state (the flight recorder).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hal.base import Backend, HalError, JointState, ObjectReading, TorqueCommand
+from hal.registry import BackendContext, create_backend
+from ncic import __version__
+from ncic.config import ConfigError, RunConfig, as_vector, dump_yaml
+from ncic.controller import Controller
+from ncic.loop import FixedRateLoop, LoopConfig, MonotonicClock, SteppedClock, apply_realtime
+from ncic.robots import LoadedRobot, RobotLoadError, load_robot
+from ncic.safety import FaultError, FlightRecorder, SafeStop, SafetyLayer, SafetyLimits
+from ncic.watchdog import Watchdog
+
+
+@dataclass
+class RunSummary:
+    """What a run did; printed at the end and returned to callers (tests, tools)."""
+
+    ticks: int = 0
+    sim_time: float = 0.0
+    wall_time: float = 0.0
+    peak_virtual_force: dict[str, float] = field(default_factory=dict)
+    min_object_distance: float = float("inf")
+    min_surface_distance: dict[str, float] = field(default_factory=dict)
+    peak_contact_force: float = 0.0
+    max_ee_deviation: float = 0.0
+    max_joint_deviation: float = 0.0
+    log_path: str | None = None
+    fault: str | None = None
+    stop_reason: str = "duration"
+    exit_code: int = 0
+    recorder_dropped: int = 0
+    loop: dict[str, Any] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+    def lines(self) -> list[str]:
+        L = [f"ncic run: {self.stop_reason}" + (f" — FAULT: {self.fault}" if self.fault else ""),
+             f"  duration         {self.sim_time:.3f} s controller time, {self.ticks} ticks, "
+             f"{self.wall_time:.2f} s wall ({self.sim_time / max(self.wall_time, 1e-9):.1f}x real time)"]
+        if self.peak_virtual_force:
+            pk = ", ".join(f"{k} {v:.2f}" for k, v in self.peak_virtual_force.items())
+            L.append(f"  peak |F_o| [N]   {pk}")
+        L.append(f"  min distance     object to sphere centre {self.min_object_distance:.4f} m"
+                 if np.isfinite(self.min_object_distance) else "  min distance     no object seen")
+        L.append(f"  peak contact     {self.peak_contact_force:.2f} N")
+        L.append(f"  max |X - X_d|    {self.max_ee_deviation:.3e} m;  max |q - q_d| {self.max_joint_deviation:.3e} rad")
+        if self.loop:
+            lp = self.loop
+            L.append(f"  loop             lateness p50 {lp.get('lateness_p50_us', 0):.1f} us, p99 "
+                     f"{lp.get('lateness_p99_us', 0):.1f} us, max {lp.get('lateness_max_us', 0):.1f} us; compute p50 "
+                     f"{lp.get('compute_p50_us', 0):.1f} us, p99 {lp.get('compute_p99_us', 0):.1f} us; "
+                     f"overruns {lp.get('overruns', 0)}")
+        if self.recorder_dropped:
+            L.append(f"  recorder         {self.recorder_dropped} samples DROPPED")
+        L.append(f"  log              {self.log_path or '(recording off)'}")
+        return L
+
+
+class _Progress:
+    """A progress bar for --fast runs; a one-line status each second for paced runs."""
+
+    def __init__(self, duration: float, fast: bool, enabled: bool) -> None:
+        self.duration, self.fast, self.enabled = duration, fast, enabled and sys.stderr is not None
+        self.t_wall = time.monotonic()
+        self.next = self.t_wall + (0.25 if fast else 1.0)
+        self.tty = enabled and sys.stderr.isatty()
+
+    def update(self, t: float, loop: FixedRateLoop, active: int, nearest: float) -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if now < self.next:
+            return
+        self.next = now + (0.25 if self.fast else 1.0)
+        if self.fast:
+            frac = min(1.0, t / self.duration)
+            bar = "#" * int(30 * frac)
+            msg = f"[{bar:<30}] {100 * frac:5.1f}%  t={t:7.3f} s  {t / max(now - self.t_wall, 1e-9):6.1f}x"
+        else:
+            msg = (f"t={t:8.3f} s  rate {1.0 / max(loop.last_period_s, 1e-9):7.1f} Hz  lateness "
+                   f"{loop.last_lateness_s * 1e6:7.1f} us  active spheres {active}  nearest "
+                   f"{nearest if np.isfinite(nearest) else float('nan'):.3f} m")
+        sys.stderr.write(("\r" + msg) if (self.fast and self.tty) else (msg + "\n"))
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.enabled and self.fast and self.tty:
+            sys.stderr.write("\n")
+
+
+def load_robot_for(cfg: RunConfig, base_dir: Path | None = None) -> LoadedRobot:
+    try:
+        return load_robot(urdf=cfg.robot.urdf, name=cfg.robot.name, locked_joints=cfg.robot.locked_joints or None,
+                          search_dirs=[base_dir] if base_dir else ())
+    except RobotLoadError as e:
+        key = "robot.urdf" if cfg.robot.urdf else "robot.name"
+        raise ConfigError(f"{key}: {e}") from None
+
+
+def safety_limits(cfg: RunConfig, robot: LoadedRobot) -> SafetyLimits:
+    s, m = cfg.safety, robot.model.nv
+    tau_max = as_vector(s.tau_max, m, "safety.tau_max") if s.tau_max is not None else robot.effort_limit.copy()
+    tau_max = np.where(np.isfinite(tau_max) & (tau_max > 0), tau_max, 1e6)
+    dq_max = as_vector(s.dq_max, m, "safety.dq_max") if s.dq_max is not None else robot.velocity_limit.copy()
+    dq_max = np.where(np.isfinite(dq_max) & (dq_max > 0), dq_max, 1e3)
+    lo = np.where(np.isfinite(robot.lower), robot.lower, -1e9)
+    hi = np.where(np.isfinite(robot.upper), robot.upper, 1e9)
+    zone = np.minimum(s.soft_zone, 0.5 * (hi - lo))
+    rate = None if s.tau_rate_max is None else as_vector(s.tau_rate_max, m, "safety.tau_rate_max")
+    return SafetyLimits(tau_max=tau_max, q_lower=lo, q_upper=hi, dq_max=dq_max, tau_rate_max=rate,
+                        soft_zone=zone, soft_damping=s.soft_damping, object_timeout_s=s.object_timeout_s,
+                        fade_s=s.fade_s, manipulability_min=s.manipulability_min)
+
+
+def _v(x: np.ndarray) -> list[float]:
+    return x.tolist()
+
+
+class Session:
+    """Everything one run needs, built and validated before anything moves."""
+
+    def __init__(self, cfg: RunConfig, *, config_text: str = "", base_dir: Path | None = None,
+                 out: str | Path | None = None, fast: bool | None = None, duration: float | None = None,
+                 progress: bool = True, record: bool | None = None) -> None:
+        self.cfg = cfg
+        self.fast = cfg.loop.fast if fast is None else fast
+        self.duration = cfg.loop.duration if duration is None else duration
+        self.progress = progress
+        self.robot = load_robot_for(cfg, base_dir)
+        m = self.robot.model.nv
+        if cfg.robot.q0 is not None:
+            as_vector(cfg.robot.q0, m, "robot.q0")
+        self.controller = Controller(cfg, self.robot)
+        self.limits = safety_limits(cfg, self.robot)
+        self.period = 1.0 / cfg.loop.rate_hz
+        self.backend_kind = str(cfg.backend.get("kind", "sim"))
+        try:
+            self.backend: Backend = create_backend(self.backend_kind, BackendContext(cfg, self.robot, self.period))
+        except ConfigError:
+            raise
+        except (ValueError, TypeError) as e:
+            raise ConfigError(f"backend: {e}") from None
+        ideal = cfg.controller.acceleration == "ideal"
+        if ideal and not self.backend.supports_ideal_mode:
+            raise ConfigError("controller.acceleration: 'ideal' needs a simulated backend (use 'measured')")
+        if ideal and cfg.controller.kind == "robust":
+            raise ConfigError("controller.acceleration: the robust law runs with 'measured' accelerations")
+        cam = getattr(getattr(self.backend, "cfg", None), "camera", None)
+        if cam is not None and not cam.ideal and cfg.controller.estimator.objects == "exact" and cfg.objects:
+            raise ConfigError("controller.estimator.objects: 'exact' needs an ideal camera; use 'fir' or 'kalman'")
+        do_record = cfg.record.enabled if record is None else record
+        self.log_path = None
+        if do_record:
+            self.log_path = Path(out or cfg.record.path or f"runs/{cfg.name}.mcap")
+        self.config_text = config_text or dump_yaml(cfg)
+        self._signals = 0
+        self._fault: str | None = None
+        self._stop_reason = "duration"
+
+    # --- recording ----------------------------------------------------------------------
+    def _open_recorder(self):
+        from ncic.record import TOPIC_SCHEMAS, Recorder
+
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        meta = {"ncic": {"version": __version__, "config": self.config_text,
+                         "urdf_sha256": self.robot.urdf_sha256, "robot": self.robot.name,
+                         "backend": self.backend_kind, "joint_names": ",".join(self.robot.joint_names),
+                         "sphere_names": ",".join(self.controller.sphere_names)}}
+        att = [(self.robot.urdf_path.name, "application/xml", self.robot.urdf_text.encode())]
+        rec = Recorder(self.log_path, metadata=meta, attachments=att, mode=self.cfg.record.mode)
+        h = {t: rec.add_topic(t, TOPIC_SCHEMAS[t]) for t in
+             ("/joint_state", "/end_effector", "/objects", "/virtual_spheres", "/contact", "/loop", "/tf",
+              "/scene")}
+        return rec, h
+
+    # --- the run --------------------------------------------------------------------------
+    def run(self) -> RunSummary:
+        cfg, ctrl, be = self.cfg, self.controller, self.backend
+        summary = RunSummary(log_path=str(self.log_path) if self.log_path else None)
+        rec = h = None
+        names = self.controller.sphere_names
+        k = len(names)
+        peak_F = np.zeros(k)
+        state_box: dict[str, Any] = {}
+        safety = SafetyLayer(self.limits, self.period, self.robot.joint_names)
+        stop = SafeStop(cfg.safety.safe_stop_damping, self.limits.tau_max, cfg.safety.safe_stop_s,
+                        m=self.robot.model.nv)
+        flight = FlightRecorder(200, {"q": ctrl.m, "dq": ctrl.m, "tau": ctrl.m})
+        loop_cfg = LoopConfig(rate_hz=cfg.loop.rate_hz, spin_ns=int(cfg.loop.spin_us * 1e3),
+                              max_consecutive_overruns=None if self.fast else cfg.loop.max_consecutive_overruns,
+                              sched_fifo_priority=None if self.fast else cfg.loop.sched_fifo_priority,
+                              cpu_affinity=cfg.loop.cpu_affinity, mlockall=cfg.loop.mlockall, gc=cfg.loop.gc,
+                              stats_capacity=max(1, min(600_000, int(self.duration * cfg.loop.rate_hz) + 10)))
+        loop = FixedRateLoop(loop_cfg, SteppedClock() if self.fast else MonotonicClock(loop_cfg.spin_ns))
+        ideal = cfg.controller.acceleration == "ideal"
+        n_ticks = max(1, int(round(self.duration * cfg.loop.rate_hz)))
+        progress = _Progress(self.duration, self.fast, self.progress)
+        watchdog = None
+        last_valid = {"stamp": None}
+        t_wall0 = time.monotonic()
+
+        def on_signal(signum, _frame):
+            self._signals += 1
+            if self._signals >= 2:
+                loop.stop()  # a second signal: stop at once
+                be.emergency_stop("second signal: immediate stop")
+            else:
+                self._stop_reason = f"stopped by {signal.Signals(signum).name}"
+
+        def fault(t: float, kind: str, reason: str) -> None:
+            if stop.triggered:
+                return
+            self._fault = f"{kind}: {reason}"
+            self._stop_reason = "safe stop after fault"
+            stop.trigger(t, reason)
+            if rec is not None:
+                rec.event(t, "fault", f"{kind}: {reason}", {"flight_recorder": flight.dump()})
+            sys.stderr.write(f"\nncic: FAULT ({kind}) at t={t:.4f} s: {reason} — safe stop\n")
+
+        def record(t: float, state: JointState, objects: ObjectReading, tau: np.ndarray, out) -> None:
+            rec.push(h["/joint_state"], t, {"t": t, "position": _v(state.q),
+                                            "velocity": _v(state.dq if state.dq is not None else np.zeros(ctrl.m)),
+                                            "acceleration": _v(out.qdd), "torque": _v(tau),
+                                            "saturated": safety.saturated.tolist()})
+            rec.push(h["/end_effector"], t, {"t": t, "position": _v(out.X3), "desired": _v(out.Xd3),
+                                             "velocity": _v(out.Xdot3)})
+            rec.push(h["/objects"], t, {"t": t, "positions": objects.positions.tolist(),
+                                        "valid": objects.valid.tolist()})
+            rec.push(h["/virtual_spheres"], t, {"t": t, "spheres": [
+                {"name": names[i], "center": _v(out.centres3[i]), "radius": float(ctrl.spheres.radius[i]),
+                 "force": _v(out.forces3[i]), "active": bool(out.active[i])} for i in range(k)]})
+            fc = be.contact_force()
+            rec.push(h["/contact"], t, {"t": t, "force": _v(fc if fc is not None else state.f_ext)})
+            rec.push(h["/loop"], t, {"t": t, "period": loop.last_period_s, "compute": loop.last_compute_s,
+                                     "overrun": bool(loop.last_overrun)})
+
+        def record_scene(t: float, out) -> None:
+            from ncic.record import frame_transforms, scene_update
+
+            frames = [("world", name, p, qt) for name, p, qt in ctrl.model.link_frames()]
+            rec.push(h["/tf"], t, frame_transforms(t, frames))
+            spheres = [(names[i], out.centres3[i], float(ctrl.spheres.radius[i]), bool(out.active[i]))
+                       for i in range(k)]
+            objs = [p for p, ok in zip(state_box["objects"].positions, state_box["objects"].valid) if ok]
+            forces = [(out.centres3[i], out.forces3[i] * 0.01) for i in range(k) if out.active[i]]
+            rec.push(h["/scene"], t, scene_update(t, spheres, objs, forces))
+
+        scene_every = max(1, int(cfg.loop.rate_hz / 30))
+        decimate = cfg.record.decimate
+
+        def tick(tk) -> bool:
+            state = be.read()
+            objects = be.read_objects()
+            state_box["objects"] = objects
+            t = state.t
+            if watchdog is not None:
+                watchdog.kick()
+            q = np.asarray(state.q, dtype=float)
+            dq = np.zeros(ctrl.m) if state.dq is None else np.asarray(state.dq, dtype=float)
+            if self._signals and not stop.triggered:
+                stop.trigger(t, self._stop_reason)
+                if rec is not None:
+                    rec.event(t, "stop", self._stop_reason)
+            if not stop.triggered:
+                f = safety.check_state(q, dq, None, t)
+                if f is not None:
+                    fault(t, f.kind, f.reason)
+            if stop.triggered:
+                tau = stop.torque(dq).copy()
+                be.write(TorqueCommand(tau))
+                flight.push(t, q=q, dq=dq, tau=tau)
+                return not stop.done(t)
+            if objects.valid.any():
+                last_valid["stamp"] = objects.stamp
+            ctrl.fade = safety.object_fade(t, last_valid["stamp"]) if objects.positions.shape[0] else 1.0
+            try:
+                cmd = ctrl.step(state, objects)
+                tau = safety.filter_torque(cmd.tau, q, dq, t).copy()
+            except FaultError as e:
+                fault(t, e.fault.kind, e.fault.reason)
+                be.write(TorqueCommand(stop.torque(dq).copy()))
+                return True
+            except (np.linalg.LinAlgError, FloatingPointError, ValueError) as e:
+                fault(t, "law", f"control law failed: {e}")
+                be.write(TorqueCommand(stop.torque(dq).copy()))
+                return True
+            out = ctrl.out
+            if ctrl.out.regularised and rec is not None and not state_box.get("regularised"):
+                rec.event(t, "singularity", "operational-space inverse regularised near a singularity")
+            state_box["regularised"] = out.regularised
+            be.write(cmd if ideal else TorqueCommand(tau))
+            flight.push(t, q=q, dq=dq, tau=tau)
+            # summary bookkeeping
+            nF = np.linalg.norm(out.forces3, axis=1) if k else np.zeros(0)
+            np.maximum(peak_F, nF, out=peak_F)
+            if k:
+                dmin = float(np.min(out.distance + ctrl.spheres.radius))
+                summary.min_object_distance = min(summary.min_object_distance, dmin)
+            fc = be.contact_force()
+            if fc is not None:
+                summary.peak_contact_force = max(summary.peak_contact_force, float(np.linalg.norm(fc)))
+            summary.max_ee_deviation = max(summary.max_ee_deviation, float(np.linalg.norm(out.X3 - out.Xd3)))
+            summary.max_joint_deviation = max(summary.max_joint_deviation,
+                                              float(np.max(np.abs(q - ctrl.ref.theta_d))))
+            if rec is not None and tk.k % decimate == 0:
+                record(t, state, objects, tau, out)
+                if tk.k % scene_every == 0:
+                    record_scene(t, out)
+            progress.update(t, loop, int(out.active.sum()), float(np.min(out.distance)) if k else np.inf)
+            summary.ticks += 1
+            summary.sim_time = t + self.period
+            return tk.k + 1 < n_ticks
+
+        old_handlers = {}
+        in_main = threading.current_thread() is threading.main_thread()
+        try:
+            if in_main:
+                for s in (signal.SIGINT, signal.SIGTERM):
+                    old_handlers[s] = signal.signal(s, on_signal)
+            if self.log_path is not None:
+                rec, h = self._open_recorder()
+            be.configure()
+            first = be.activate()  # nothing moves before this returns: drives enabled
+            objects0 = be.read_objects()
+            ctrl.start(first, objects0)
+            safety.reset(first.tau if first.tau is not None else None)
+            if ideal:
+                be.attach_policy(ctrl.policy)
+            if rec is not None:
+                rec.event(first.t, "start", f"scenario {cfg.name!r} started", {"backend": self.backend_kind,
+                                                                               "fast": self.fast})
+            if not self.fast:
+                summary.warnings = apply_realtime(loop_cfg)
+                for w in summary.warnings:
+                    sys.stderr.write(f"ncic: warning: {w}\n")
+                watchdog = Watchdog(self.period, cfg.loop.watchdog_periods,
+                                    lambda reason: be.emergency_stop(f"watchdog: {reason}"))
+                watchdog.start()
+            try:
+                stats = loop.run(tick, max_ticks=n_ticks + int(cfg.safety.safe_stop_s * cfg.loop.rate_hz) + 2)
+            except HalError as e:
+                self._fault = f"hal: {e.reason}"
+                self._stop_reason = "hardware fault"
+                sys.stderr.write(f"\nncic: FAULT (hal): {e.reason}\n")
+                if rec is not None:
+                    rec.event(summary.sim_time, "fault", f"hal: {e.reason}", {"flight_recorder": flight.dump()})
+                stats = loop.stats
+            if stats is not None and stats.stop_reason == "overruns" and not self._fault:
+                self._fault = f"overrun: {stats.stop_detail}"
+                self._stop_reason = "safe stop after fault"
+                if rec is not None:
+                    rec.event(summary.sim_time, "fault", self._fault, {"flight_recorder": flight.dump()})
+                sys.stderr.write(f"\nncic: FAULT (overrun): {stats.stop_detail}\n")
+            if watchdog is not None and watchdog.fired and not self._fault:
+                self._fault = f"stall: {watchdog.reason}"
+                self._stop_reason = "watchdog"
+                if rec is not None:
+                    rec.event(summary.sim_time, "fault", self._fault)
+            if stats is not None:
+                la, co = stats.lateness.us(), stats.compute.us()
+                summary.loop = {"ticks": stats.ticks, "overruns": stats.overruns,
+                                "missed_deadlines": stats.missed_deadlines,
+                                **{f"lateness_{k}_us": v for k, v in la.items()},
+                                **{f"compute_{k}_us": v for k, v in co.items()}}
+        finally:
+            if watchdog is not None:
+                watchdog.stop()
+            progress.close()
+            try:
+                be.close()
+            finally:
+                if rec is not None:
+                    rec.event(summary.sim_time, "stop", self._stop_reason, {"fault": self._fault})
+                    rstats = rec.close()
+                    summary.recorder_dropped = int(getattr(rstats, "dropped", 0))
+                for s, old in old_handlers.items():
+                    signal.signal(s, old)
+        summary.peak_virtual_force = {names[i]: float(peak_F[i]) for i in range(k)}
+        summary.fault = self._fault
+        summary.stop_reason = self._stop_reason if self._signals or self._fault else "duration"
+        summary.exit_code = 1 if self._fault else 0
+        summary.wall_time = time.monotonic() - t_wall0
+        return summary
+
+
+def urdf_hash(text: str) -> str:
+    return hashlib.sha256(text.encode()).hexdigest()

@@ -1,0 +1,475 @@
+"""Safety layer between the control law and the HAL: pure numpy, preallocated, no I/O.
+
+Per tick (DESIGN.md "Data through one control tick")::
+
+    fault = layer.check_state(q, dq, ddq_est, t=t)      # None, or a Fault value
+    if fault: -> safe stop
+    fo = layer.object_fade(t, last_valid_stamp)         # multiply the virtual forces by it
+    try:
+        tau_cmd = layer.filter_torque(tau, q, dq, t=t)  # soft-limit damping, rate limit, saturation
+    except FaultError as e: -> safe stop with e.fault   # NaN/inf: never a torque from NaN
+    layer.saturated                                     # (m,) bool, this tick
+
+Faults are values (:class:`Fault`), never a stack trace for the user; the only exception
+raised on the hot path is :class:`FaultError` from :meth:`SafetyLayer.filter_torque`, so a
+torque computed from NaN can never reach the drives by forgetting a check.
+
+Near a singularity the operational-space inverse ``Mx = (J M⁻¹ Jᵀ)⁻¹`` (PAPER_NOTES §0, §5)
+blows up; :func:`regularised_inverse` bounds it (damped least squares on the small SPD matrix).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = [
+    "Fault",
+    "FaultError",
+    "FlightRecorder",
+    "ObjectFade",
+    "SafeStop",
+    "SafetyLayer",
+    "SafetyLimits",
+    "manipulability",
+    "regularised_inverse",
+]
+
+FAULT_KINDS = ("nan", "joint_limit", "velocity_limit", "overrun", "stall", "sensor", "hal")
+
+
+@dataclass(frozen=True)
+class Fault:
+    """A fault the loop answers with a safe stop. ``kind`` one of :data:`FAULT_KINDS`;
+    ``reason`` one line for the user and the ``/events`` record; ``t`` controller time [s];
+    ``joint`` the joint index (0-based) when one joint is at fault."""
+
+    kind: str
+    reason: str
+    t: float = 0.0
+    joint: int | None = None
+
+
+class FaultError(RuntimeError):
+    """Raised where returning a value would risk commanding a bad torque; carries the Fault."""
+
+    def __init__(self, fault: Fault):
+        super().__init__(fault.reason)
+        self.fault = fault
+
+
+def _vec(name: str, x, m: int | None) -> np.ndarray:
+    a = np.array(x, dtype=np.float64).reshape(-1) if np.ndim(x) else np.array([float(x)])
+    if m is not None:
+        if a.size == 1 and m > 1:
+            a = np.full(m, a[0])
+        if a.shape != (m,):
+            raise ValueError(f"{name}: expected {m} values, got {a.size}")
+    return a
+
+
+@dataclass
+class SafetyLimits:
+    """Joint-space limits, all SI. Scalars broadcast to every joint; arrays are (m,).
+
+    ``tau_max`` [N m] saturation; ``tau_rate_max`` [N m/s] slew limit (``None`` = off);
+    ``q_lower``/``q_upper`` [rad] hard limits (beyond ⇒ Fault); ``soft_zone`` [rad] width of
+    the damping band inside each hard limit (0 = off); ``soft_damping`` [N m s/rad];
+    ``dq_max`` [rad/s] (beyond ⇒ Fault); ``ddq_max`` [rad/s²] (``None`` = only a NaN check);
+    ``object_timeout_s`` / ``fade_s`` object data freshness (see :class:`ObjectFade`);
+    ``manipulability_min`` threshold on ``sqrt(det(J Jᵀ))`` for :meth:`SafetyLayer.near_singular`;
+    ``task_inertia_max`` [kg] largest task-space inertia the operational-space inverse may
+    produce (``None`` = no regularisation), see :meth:`SafetyLayer.task_inertia`.
+    """
+
+    tau_max: np.ndarray
+    q_lower: np.ndarray
+    q_upper: np.ndarray
+    dq_max: np.ndarray
+    tau_rate_max: np.ndarray | None = None
+    soft_zone: np.ndarray | float = 0.0
+    soft_damping: np.ndarray | float = 0.0
+    ddq_max: np.ndarray | None = None
+    object_timeout_s: float = 0.1
+    fade_s: float = 0.2
+    manipulability_min: float = 0.0
+    task_inertia_max: float | None = None
+
+    def __post_init__(self) -> None:
+        self.tau_max = _vec("tau_max", self.tau_max, None)
+        m = self.tau_max.size
+        self.q_lower = _vec("q_lower", self.q_lower, m)
+        self.q_upper = _vec("q_upper", self.q_upper, m)
+        self.dq_max = _vec("dq_max", self.dq_max, m)
+        self.soft_zone = _vec("soft_zone", self.soft_zone, m)
+        self.soft_damping = _vec("soft_damping", self.soft_damping, m)
+        if self.tau_rate_max is not None:
+            self.tau_rate_max = _vec("tau_rate_max", self.tau_rate_max, m)
+            if not np.all(self.tau_rate_max > 0):
+                raise ValueError("tau_rate_max: must be > 0")
+        if self.ddq_max is not None:
+            self.ddq_max = _vec("ddq_max", self.ddq_max, m)
+            if not np.all(self.ddq_max > 0):
+                raise ValueError("ddq_max: must be > 0")
+        if not np.all(self.tau_max > 0):
+            raise ValueError("tau_max: must be > 0")
+        if not np.all(self.dq_max > 0):
+            raise ValueError("dq_max: must be > 0")
+        if not np.all(self.q_lower < self.q_upper):
+            raise ValueError("q_lower/q_upper: need q_lower < q_upper for every joint")
+        if not np.all(self.soft_zone >= 0) or np.any(2 * self.soft_zone > self.q_upper - self.q_lower):
+            raise ValueError("soft_zone: must be >= 0 and at most half the joint range")
+        if not np.all(self.soft_damping >= 0):
+            raise ValueError("soft_damping: must be >= 0")
+        if not self.object_timeout_s >= 0 or not self.fade_s >= 0:
+            raise ValueError("object_timeout_s/fade_s: must be >= 0")
+        if self.task_inertia_max is not None and not self.task_inertia_max > 0:
+            raise ValueError("task_inertia_max: must be > 0")
+
+    @property
+    def m(self) -> int:
+        return self.tau_max.size
+
+
+# --------------------------------------------------------------------------------------------
+# singularity helpers
+# --------------------------------------------------------------------------------------------
+def manipulability(J: np.ndarray) -> float:
+    """Yoshikawa's manipulability ``w = sqrt(det(J Jᵀ))`` (0 at a singularity).
+
+    Planar 2-link with link lengths l1, l2: ``w = l1·l2·|sin θ2|``.
+    """
+    d = float(np.linalg.det(J @ J.T))
+    return float(np.sqrt(d)) if d > 0.0 else 0.0
+
+
+def regularised_inverse(A: np.ndarray, sigma_min: float) -> tuple[np.ndarray, bool]:
+    """Inverse of a small SPD matrix, bounded near singularity (damped least squares).
+
+    ``A`` is typically ``J M⁻¹ Jᵀ`` (l×l, the inverse task-space inertia, PAPER_NOTES §0);
+    ``A⁻¹ = Mx``. With the eigen-decomposition ``A = U diag(s) Uᵀ``::
+
+        g(s) = 1/s                        if s >= sigma_min     (exact)
+        g(s) = s / (s² + λ²),  λ² = sigma_min² − s²  = s / sigma_min²   if s < sigma_min
+        A_inv = U diag(g(s)) Uᵀ
+
+    i.e. damped least squares per direction with a damping that grows from 0 at the
+    threshold to ``sigma_min`` at the singularity (the Nakamura/Chiaverini variable damping with
+    λ_max = sigma_min). ``g`` is continuous at the threshold and ``g(s) <= 1/sigma_min``, so
+    ``||A_inv||₂ <= 1/sigma_min``; directions with ``s >= sigma_min`` are inverted exactly.
+    For ``A = J M⁻¹ Jᵀ``, ``1/sigma_min`` is the largest task-space inertia [kg] the law may
+    use. ``sigma_min <= 0`` gives the plain inverse (which fails on a singular A).
+
+    Returns ``(A_inv, regularised)``; ``regularised`` is True when some ``s < sigma_min``.
+    """
+    A = np.asarray(A, dtype=np.float64)
+    if sigma_min <= 0.0:
+        return np.linalg.inv(A), False
+    As = 0.5 * (A + A.T)  # eigh wants exact symmetry; A is SPD up to round-off
+    s, U = np.linalg.eigh(As)
+    if s[0] >= sigma_min:
+        return (U / s) @ U.T, False
+    s = np.maximum(s, 0.0)  # round-off can make a singular SPD matrix slightly indefinite
+    g = np.where(s >= sigma_min, 1.0 / np.maximum(s, sigma_min), s / (sigma_min * sigma_min))
+    return (U * g) @ U.T, True
+
+
+# --------------------------------------------------------------------------------------------
+# object data freshness
+# --------------------------------------------------------------------------------------------
+class ObjectFade:
+    """Scale factor for the virtual forces of one object source: 1 while fresh, ramps to 0.
+
+    With ``age = t − last_valid_stamp``: the target is 1 for ``age <= timeout_s`` and
+    ``max(0, 1 − (age − timeout_s)/fade_s)`` after (a step to 0 if ``fade_s == 0``; 0 when
+    nothing valid was ever seen, ``last_valid_stamp`` None or NaN). When the data comes back
+    the factor ramps *up* at the same rate ``1/fade_s`` instead of jumping, so the force never
+    jumps in either direction: ``|Δfade| <= Δt / fade_s`` per call. The first call takes the
+    target as is (nothing to be continuous with).
+    """
+
+    def __init__(self, timeout_s: float, fade_s: float):
+        self.timeout_s = float(timeout_s)
+        self.fade_s = float(fade_s)
+        self.value: float | None = None
+        self._t_prev = 0.0
+
+    def target(self, t: float, last_valid_stamp: float | None) -> float:
+        if last_valid_stamp is None or last_valid_stamp != last_valid_stamp:  # None or NaN
+            return 0.0
+        age = t - last_valid_stamp
+        if age <= self.timeout_s:
+            return 1.0
+        if self.fade_s <= 0.0:
+            return 0.0
+        return max(0.0, 1.0 - (age - self.timeout_s) / self.fade_s)
+
+    def __call__(self, t: float, last_valid_stamp: float | None) -> float:
+        tgt = self.target(t, last_valid_stamp)
+        v = self.value
+        if v is None or tgt <= v:
+            v = tgt  # fading out follows the (continuous) target ramp
+        else:  # fading back in: rate-limited
+            step = (t - self._t_prev) / self.fade_s if self.fade_s > 0.0 else 1.0
+            v = min(tgt, v + max(step, 0.0))
+        self.value = v
+        self._t_prev = t
+        return v
+
+    def reset(self) -> None:
+        self.value = None
+
+
+# --------------------------------------------------------------------------------------------
+# the layer
+# --------------------------------------------------------------------------------------------
+class SafetyLayer:
+    """State checks and torque filtering for ``m`` joints at period ``dt`` [s].
+
+    ``joint_names`` label faults (default ``j1 … jm``, 1-based as the paper's θ_1…θ_m).
+    After each :meth:`filter_torque`: ``saturated`` (m,) bool — the rate-limited torque exceeded
+    ``tau_max`` on that joint; ``rate_limited`` (m,) bool; ``saturation_ticks`` (m,) int
+    running count (saturation time = ticks·dt); ``soft_damping_active`` (m,) bool.
+    """
+
+    def __init__(self, limits: SafetyLimits, dt: float,
+                 joint_names: list[str] | tuple[str, ...] | None = None):
+        if not dt > 0:
+            raise ValueError(f"dt must be > 0, got {dt}")
+        self.limits = limits
+        self.dt = float(dt)
+        m = limits.m
+        self.m = m
+        if joint_names is None:
+            joint_names = [f"j{i + 1}" for i in range(m)]
+        self.joint_names = tuple(joint_names)
+        if len(self.joint_names) != m:
+            raise ValueError(f"joint_names: expected {m} names, got {len(self.joint_names)}")
+        self._lo_soft = limits.q_lower + limits.soft_zone
+        self._hi_soft = limits.q_upper - limits.soft_zone
+        with np.errstate(divide="ignore"):
+            self._inv_zone = np.where(limits.soft_zone > 0, 1.0 / limits.soft_zone, 0.0)
+        self._dtau_max = None if limits.tau_rate_max is None else limits.tau_rate_max * self.dt
+        self._prev = np.zeros(m)
+        self._out = np.zeros(m)
+        self._w = np.zeros(m)
+        self._w2 = np.zeros(m)
+        self.saturated = np.zeros(m, dtype=bool)
+        self.rate_limited = np.zeros(m, dtype=bool)
+        self.soft_damping_active = np.zeros(m, dtype=bool)
+        self.saturation_ticks = np.zeros(m, dtype=np.int64)
+        self.regularised = False
+        self._fade = ObjectFade(limits.object_timeout_s, limits.fade_s)
+
+    # ---- state -------------------------------------------------------------------------
+    def check_state(self, q: np.ndarray, dq: np.ndarray, ddq_est: np.ndarray | None = None,
+                    t: float = 0.0) -> Fault | None:
+        """NaN/inf in q, dq or ddq_est ⇒ Fault("nan"); q outside [q_lower, q_upper] ⇒
+        Fault("joint_limit") naming the joint; |dq| > dq_max (or |ddq| > ddq_max) ⇒
+        Fault("velocity_limit"). Returns the first fault found (in that order) or None."""
+        lim = self.limits
+        for name, x in (("q", q), ("dq", dq), ("ddq", ddq_est)):
+            if x is None:
+                continue
+            if x.shape != (self.m,):
+                return Fault("sensor", f"{name} has shape {x.shape}, expected ({self.m},)", t)
+            if not np.isfinite(x).all():
+                j = int(np.flatnonzero(~np.isfinite(x))[0])
+                return Fault("nan", f"joint {self.joint_names[j]} {name} is {x[j]} (not finite)", t, j)
+        over = q > lim.q_upper
+        under = q < lim.q_lower
+        if over.any() or under.any():
+            j = int(np.flatnonzero(over | under)[0])
+            bound = lim.q_upper[j] if over[j] else lim.q_lower[j]
+            return Fault("joint_limit", f"joint {self.joint_names[j]} position {q[j]:.2f} rad beyond hard "
+                                        f"limit {bound:.2f}", t, j)
+        fast = np.abs(dq) > lim.dq_max
+        if fast.any():
+            j = int(np.flatnonzero(fast)[0])
+            return Fault("velocity_limit", f"joint {self.joint_names[j]} velocity {dq[j]:.2f} rad/s beyond "
+                                           f"limit {lim.dq_max[j]:.2f}", t, j)
+        if ddq_est is not None and lim.ddq_max is not None:
+            hard = np.abs(ddq_est) > lim.ddq_max
+            if hard.any():
+                j = int(np.flatnonzero(hard)[0])
+                return Fault("velocity_limit", f"joint {self.joint_names[j]} acceleration {ddq_est[j]:.1f} "
+                                               f"rad/s^2 beyond limit {lim.ddq_max[j]:.1f}", t, j)
+        return None
+
+    # ---- torque ------------------------------------------------------------------------
+    def filter_torque(self, tau: np.ndarray, q: np.ndarray, dq: np.ndarray, t: float = 0.0) -> np.ndarray:
+        """Make the law's torque safe to send. Raises :class:`FaultError` (kind "nan") if tau, q
+        or dq is not finite — so a torque computed from NaN is never returned.
+
+        1. soft-limit damping: inside the band of width ``soft_zone`` next to a hard limit and
+           moving towards it, ``τ += −b·q̇·ρ`` with ``ρ`` rising linearly from 0 at the band's
+           inner edge to 1 at the limit (no torque jump entering the band, no damping moving away);
+        2. rate limit: ``|τ − τ_prev| <= tau_rate_max·dt`` (τ_prev = previous returned command,
+           zero after construction / :meth:`reset`);
+        3. saturation to ``±tau_max``; ``self.saturated`` records where it clipped.
+
+        Returns an internal buffer, valid until the next call (copy it to keep it).
+        """
+        for name, x in (("tau", tau), ("q", q), ("dq", dq)):
+            if x.shape != (self.m,):
+                raise FaultError(Fault("sensor", f"{name} has shape {x.shape}, expected ({self.m},)", t))
+            if not np.isfinite(x).all():
+                j = int(np.flatnonzero(~np.isfinite(x))[0])
+                kind = "nan"
+                raise FaultError(Fault(kind, f"joint {self.joint_names[j]} {name} is {x[j]} (not finite); "
+                                             "torque refused", t, j))
+        lim = self.limits
+        out, w, w2 = self._out, self._w, self._w2
+        np.copyto(out, tau)
+        # 1. soft zone: ramp ρ towards each limit, only when moving towards it
+        np.subtract(q, self._hi_soft, out=w)          # > 0 inside the upper band
+        np.multiply(w, self._inv_zone, out=w)
+        np.clip(w, 0.0, 1.0, out=w)
+        w *= dq > 0.0
+        np.subtract(self._lo_soft, q, out=w2)         # > 0 inside the lower band
+        np.multiply(w2, self._inv_zone, out=w2)
+        np.clip(w2, 0.0, 1.0, out=w2)
+        w2 *= dq < 0.0
+        w += w2                                       # bands are disjoint (soft_zone <= range/2)
+        np.greater(w, 0.0, out=self.soft_damping_active)
+        w *= lim.soft_damping
+        w *= dq
+        out -= w
+        # 2. rate limit relative to the previous command
+        if self._dtau_max is not None:
+            np.subtract(out, self._prev, out=w)
+            np.greater(np.abs(w, out=w2), self._dtau_max, out=self.rate_limited)
+            np.clip(w, -self._dtau_max, self._dtau_max, out=w)
+            np.add(self._prev, w, out=out)
+        # 3. saturation
+        np.greater(np.abs(out, out=w), lim.tau_max, out=self.saturated)
+        np.clip(out, -lim.tau_max, lim.tau_max, out=out)
+        self.saturation_ticks += self.saturated
+        np.copyto(self._prev, out)
+        return out
+
+    def reset(self, tau_prev: np.ndarray | None = None) -> None:
+        """Set the rate limiter's previous command (e.g. the drives' torque at activation)."""
+        if tau_prev is None:
+            self._prev[:] = 0.0
+        else:
+            np.clip(tau_prev, -self.limits.tau_max, self.limits.tau_max, out=self._prev)
+
+    # ---- objects and singularities -----------------------------------------------------
+    def object_fade(self, t: float, last_valid_stamp: float | None) -> float:
+        """Scale for the virtual forces (see :class:`ObjectFade`): 1 fresh, then → 0 over fade_s."""
+        return self._fade(t, last_valid_stamp)
+
+    def near_singular(self, J: np.ndarray) -> bool:
+        """``manipulability(J) < manipulability_min``."""
+        return manipulability(J) < self.limits.manipulability_min
+
+    def task_inertia(self, A: np.ndarray) -> np.ndarray:
+        """``Mx = A⁻¹`` for ``A = J M⁻¹ Jᵀ``, eigenvalues capped at ``task_inertia_max`` via
+        :func:`regularised_inverse`; sets ``self.regularised``."""
+        tim = self.limits.task_inertia_max
+        Mx, self.regularised = regularised_inverse(A, 0.0 if tim is None else 1.0 / tim)
+        return Mx
+
+
+# --------------------------------------------------------------------------------------------
+# safe stop
+# --------------------------------------------------------------------------------------------
+class SafeStop:
+    """The defined safe stop: for ``duration_s`` after :meth:`trigger` the command is zero task
+    torque plus joint damping ``τ = −b·q̇`` saturated to ``±tau_max``; when :meth:`done` the
+    caller disables the drives.
+
+    For a joint of inertia ``I`` the velocity then decays as ``q̇(t) = q̇₀·exp(−b t / I)``
+    (while unsaturated); pick ``duration_s`` a few time constants ``I/b``.
+    """
+
+    def __init__(self, damping: np.ndarray | float, tau_max: np.ndarray | float, duration_s: float,
+                 m: int | None = None):
+        tm = np.atleast_1d(np.asarray(tau_max, dtype=np.float64))
+        n = m if m is not None else max(tm.size, np.atleast_1d(damping).size)
+        self.b = _vec("damping", damping, n)
+        self.tau_max = _vec("tau_max", tau_max, n)
+        if not np.all(self.b >= 0) or not np.all(self.tau_max > 0) or not duration_s >= 0:
+            raise ValueError("SafeStop: need damping >= 0, tau_max > 0, duration_s >= 0")
+        self.duration_s = float(duration_s)
+        self.t_trigger: float | None = None
+        self.reason: str = ""
+        self._out = np.zeros(n)
+
+    @property
+    def triggered(self) -> bool:
+        return self.t_trigger is not None
+
+    def trigger(self, t: float, reason: str = "") -> None:
+        """Start the stop at time ``t``; a second trigger keeps the first time and reason."""
+        if self.t_trigger is None:
+            self.t_trigger = float(t)
+            self.reason = reason
+
+    def torque(self, dq: np.ndarray) -> np.ndarray:
+        """``clip(−b·q̇, ±tau_max)``; a non-finite q̇ component gives 0 on that joint (never NaN).
+        Returns an internal buffer."""
+        out = self._out
+        np.multiply(self.b, dq, out=out)
+        np.negative(out, out=out)
+        out[~np.isfinite(out)] = 0.0
+        np.clip(out, -self.tau_max, self.tau_max, out=out)
+        return out
+
+    def done(self, t: float) -> bool:
+        return self.t_trigger is not None and t - self.t_trigger >= self.duration_s
+
+
+# --------------------------------------------------------------------------------------------
+# flight recorder
+# --------------------------------------------------------------------------------------------
+@dataclass
+class FlightRecorder:
+    """Ring buffer of the last ``n_ticks`` ticks: ``t`` plus named fields of fixed width.
+
+    ``FlightRecorder(2000, {"q": 7, "dq": 7, "tau": 7})``; ``push(t, q=..., dq=..., tau=...)``
+    copies into preallocated rows (a field not given is stored as NaN, so no stale row is
+    ever dumped as current); ``dump()`` returns plain lists, oldest first, for the ``/events``
+    fault record.
+    """
+
+    n_ticks: int
+    fields: dict[str, int]
+    _t: np.ndarray = field(init=False, repr=False)
+    _data: dict[str, np.ndarray] = field(init=False, repr=False)
+    _count: int = field(init=False, default=0)
+
+    def __post_init__(self) -> None:
+        if self.n_ticks < 1:
+            raise ValueError("n_ticks must be >= 1")
+        if "t" in self.fields:
+            raise ValueError("'t' is the time column; pick another field name")
+        self._t = np.full(self.n_ticks, np.nan)
+        self._data = {k: np.full((self.n_ticks, int(w)), np.nan) for k, w in self.fields.items()}
+
+    def __len__(self) -> int:
+        return min(self._count, self.n_ticks)
+
+    def push(self, t: float, **arrays: np.ndarray) -> None:
+        if not arrays.keys() <= self._data.keys():
+            raise KeyError(f"FlightRecorder: unknown field(s) {sorted(set(arrays) - set(self._data))}")
+        i = self._count % self.n_ticks
+        self._t[i] = t
+        for k, buf in self._data.items():
+            x = arrays.get(k)
+            if x is None:
+                buf[i] = np.nan
+            else:
+                buf[i] = x
+        self._count += 1
+
+    def dump(self) -> dict[str, list]:
+        n = len(self)
+        start = self._count % self.n_ticks if self._count > self.n_ticks else 0
+        idx = (np.arange(n) + start) % self.n_ticks
+        out: dict[str, list] = {"t": self._t[idx].tolist()}
+        for k, buf in self._data.items():
+            out[k] = buf[idx].tolist()
+        return out
