@@ -166,6 +166,7 @@ class CosineMotion(Strict):
     amplitude: Vec
     period: float = Field(gt=0)
     phase_deg: float = 0.0
+    until: float = math.inf  # the object stops (holds its position) from this time on
 
 
 class LinearMotion(Strict):
@@ -215,6 +216,14 @@ class PlaneObjectCfg(Strict):
     Mw: float = Field(0.0, ge=0)
     Bw: float = Field(0.0, ge=0)
     Kw: float = Field(1.0e4, ge=0)
+
+    @model_validator(mode="after")
+    def _normal(self) -> PlaneObjectCfg:
+        if len(self.point) != 3 or len(self.normal) != 3:
+            raise ValueError("point and normal: 3 elements each")
+        if math.hypot(*self.normal) < 1e-9:
+            raise ValueError("normal: must be a non-zero vector")
+        return self
 
 
 ObjectCfg = Annotated[PointObjectCfg | PlaneObjectCfg, Field(discriminator="kind")]

@@ -50,16 +50,20 @@ def operational_space(M: np.ndarray, J: np.ndarray, min_eig: float = 0.0) -> Ope
     else:
         Mx = np.linalg.inv(Lam_inv)
     Jbar = A @ Mx
-    return OperationalSpace(A=A, Mx=Mx, Jbar=Jbar, Gamma=null_projector(A), regularised=regularised)
+    return OperationalSpace(A=A, Mx=Mx, Jbar=Jbar, Gamma=null_projector(A, robust=regularised),
+                            regularised=regularised)
 
 
-def null_projector(A: np.ndarray) -> np.ndarray:
+def null_projector(A: np.ndarray, robust: bool = False) -> np.ndarray:
     """Eq. (8): Γ = I_m − J̄ J̄⁺, computed as I − A (AᵀA)⁻¹ Aᵀ with A = M̂⁻¹Jᵀ.
 
     range(J̄) = range(A) because Mx is invertible, so both forms are the orthogonal projector
-    onto null(J̄ᵀ): symmetric, idempotent, rank m − l, and J̄ᵀ Γ = 0 (eq. 9).
+    onto null(J̄ᵀ): symmetric, idempotent, rank m − l, and J̄ᵀ Γ = 0 (eq. 9). ``robust`` (at a
+    singularity, where AᵀA is singular) uses the SVD pseudo-inverse: Γ = I − A A⁺.
     """
     m = A.shape[0]
+    if robust:
+        return np.eye(m) - A @ np.linalg.pinv(A, rcond=1e-10)
     return np.eye(m) - A @ np.linalg.solve(A.T @ A, A.T)
 
 

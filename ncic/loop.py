@@ -442,7 +442,10 @@ class FixedRateLoop:
         return self.last_compute_ns * 1e-9
 
     def stop(self) -> None:
-        """Ask the loop to exit after the current tick. Thread- and signal-handler-safe."""
+        """Ask the loop to exit after the current tick. Thread- and signal-handler-safe.
+
+        Called before :meth:`run` (e.g. a signal during start-up) it makes run() stop after
+        its first tick."""
         self._stop = True
 
     def _alloc(self, cap: int) -> None:
@@ -480,7 +483,6 @@ class FixedRateLoop:
         now = clock.now_ns
         sleep_until = clock.sleep_until
         tick = Tick()
-        self._stop = False
         self.last_compute_ns = 0
         self.last_overrun = False
 
@@ -566,6 +568,7 @@ class FixedRateLoop:
                     reason = StopReason.MAX_TICKS
                     break
         finally:
+            self._stop = False  # consumed; a stop() before run() is not lost (it ends tick 0)
             if cfg.gc != "default":
                 if cfg.gc == "freeze":
                     gc.unfreeze()

@@ -15,6 +15,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -141,8 +142,11 @@ class Session:
 
     def __init__(self, cfg: RunConfig, *, config_text: str = "", base_dir: Path | None = None,
                  out: str | Path | None = None, fast: bool | None = None, duration: float | None = None,
-                 progress: bool = True, record: bool | None = None) -> None:
+                 progress: bool = True, record: bool | None = None,
+                 observer: Callable[[JointState, ObjectReading, Any], None] | None = None) -> None:
         self.cfg = cfg
+        #: called after every control tick with the measured state and ``controller.out``
+        self.observer = observer
         self.fast = cfg.loop.fast if fast is None else fast
         self.duration = cfg.loop.duration if duration is None else duration
         self.progress = progress
@@ -326,6 +330,8 @@ class Session:
                 record(t, state, objects, tau, out)
                 if tk.k % scene_every == 0:
                     record_scene(t, out)
+            if self.observer is not None:
+                self.observer(state, objects, out)
             progress.update(t, loop, int(out.active.sum()), float(np.min(out.distance)) if k else np.inf)
             summary.ticks += 1
             summary.sim_time = t + self.period

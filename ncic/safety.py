@@ -20,6 +20,7 @@ blows up; :func:`regularised_inverse` bounds it (damped least squares on the sma
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -261,13 +262,49 @@ class SafetyLayer:
         self.saturation_ticks = np.zeros(m, dtype=np.int64)
         self.regularised = False
         self._fade = ObjectFade(limits.object_timeout_s, limits.fade_s)
+        # fast-path buffers: each check writes a margin (> 0 = violated) into a view of one
+        # stacked array, and a single max() decides; NaN/inf anywhere makes the max NaN/inf
+        self._chk = np.zeros(4 * m)
+        self._chk_v = tuple(self._chk[i * m:(i + 1) * m] for i in range(4))
+        self._pre = np.zeros(m)
+        self._chk3 = self._chk[:3 * m]
+        self._neg_tau_max = -limits.tau_max
+        self._neg_dtau_max = None if self._dtau_max is None else -self._dtau_max
+        self._w3 = np.zeros(m)
+        self._b1 = np.zeros(m, dtype=bool)
+        self._ddq_lim = limits.ddq_max if limits.ddq_max is not None else np.full(m, np.finfo(np.float64).max)
+        self._damp_on = bool(np.any((limits.soft_zone > 0) & (limits.soft_damping > 0)))
 
     # ---- state -------------------------------------------------------------------------
     def check_state(self, q: np.ndarray, dq: np.ndarray, ddq_est: np.ndarray | None = None,
                     t: float = 0.0) -> Fault | None:
         """NaN/inf in q, dq or ddq_est ⇒ Fault("nan"); q outside [q_lower, q_upper] ⇒
         Fault("joint_limit") naming the joint; |dq| > dq_max (or |ddq| > ddq_max) ⇒
-        Fault("velocity_limit"). Returns the first fault found (in that order) or None."""
+        Fault("velocity_limit"). Returns the first fault found (in that order) or None.
+
+        Fast path (~3 µs for 7 joints): all margins into one buffer, one ``max``; only when it
+        is not ``<= 0`` (a violation, NaN or inf) are the checks redone one by one for the message.
+        """
+        lim = self.limits
+        try:
+            v0, v1, v2, v3 = self._chk_v
+            np.subtract(q, lim.q_upper, out=v0)
+            np.subtract(lim.q_lower, q, out=v1)
+            np.abs(dq, out=v2)
+            v2 -= lim.dq_max
+            if ddq_est is None:
+                v3.fill(0.0)
+            else:  # without ddq_max the bound is the largest float: only NaN/inf exceed it
+                np.abs(ddq_est, out=v3)
+                v3 -= self._ddq_lim
+            if self._chk.max() <= 0.0:
+                return None
+        except ValueError:  # wrong shape: the slow path names it
+            pass
+        return self._diagnose_state(q, dq, ddq_est, t)
+
+    def _diagnose_state(self, q: np.ndarray, dq: np.ndarray, ddq_est: np.ndarray | None,
+                        t: float) -> Fault | None:
         lim = self.limits
         for name, x in (("q", q), ("dq", dq), ("ddq", ddq_est)):
             if x is None:
@@ -309,45 +346,74 @@ class SafetyLayer:
            zero after construction / :meth:`reset`);
         3. saturation to ``±tau_max``; ``self.saturated`` records where it clipped.
 
-        Returns an internal buffer, valid until the next call (copy it to keep it).
+        Returns an internal buffer, valid until the next call (copy it to keep it). ~8 µs for
+        7 joints outside the soft bands.
         """
-        for name, x in (("tau", tau), ("q", q), ("dq", dq)):
-            if x.shape != (self.m,):
-                raise FaultError(Fault("sensor", f"{name} has shape {x.shape}, expected ({self.m},)", t))
-            if not np.isfinite(x).all():
-                j = int(np.flatnonzero(~np.isfinite(x))[0])
-                kind = "nan"
-                raise FaultError(Fault(kind, f"joint {self.joint_names[j]} {name} is {x[j]} (not finite); "
-                                             "torque refused", t, j))
+        m = self.m
+        if tau.shape != (m,) or q.shape != (m,) or dq.shape != (m,):
+            bad = next(n for n, x in (("tau", tau), ("q", q), ("dq", dq)) if x.shape != (m,))
+            raise FaultError(Fault("sensor", f"{bad} has shape {dict(tau=tau, q=q, dq=dq)[bad].shape}, "
+                                             f"expected ({m},)", t))
+        v0, v1, v2, _ = self._chk_v
+        np.abs(tau, out=v0)
+        np.abs(q, out=v1)
+        np.abs(dq, out=v2)
+        if not math.isfinite(float(self._chk3.max())):  # max propagates NaN; no overflow possible
+            for name, x in (("tau", tau), ("q", q), ("dq", dq)):
+                if not np.isfinite(x).all():
+                    j = int(np.flatnonzero(~np.isfinite(x))[0])
+                    raise FaultError(Fault("nan", f"joint {self.joint_names[j]} {name} is {x[j]} (not finite); "
+                                                  "torque refused", t, j))
         lim = self.limits
         out, w, w2 = self._out, self._w, self._w2
         np.copyto(out, tau)
-        # 1. soft zone: ramp ρ towards each limit, only when moving towards it
+        # 1. soft zone: depth into either band (> 0 inside); skip the rest when no joint is in one
+        if self._damp_on:
+            np.subtract(q, self._hi_soft, out=w)
+            np.subtract(self._lo_soft, q, out=w2)
+            np.maximum(w, w2, out=w2)
+            if w2.max() > 0.0:
+                self._soft_damping(q, dq)
+            else:
+                self.soft_damping_active.fill(False)
+        # 2. rate limit relative to the previous command
+        if self._dtau_max is not None:
+            np.subtract(out, self._prev, out=w)
+            np.copyto(w2, w)
+            np.minimum(w, self._dtau_max, out=w)
+            np.maximum(w, self._neg_dtau_max, out=w)
+            np.not_equal(w, w2, out=self.rate_limited)
+            np.add(self._prev, w, out=out)
+        # 3. saturation
+        pre = self._pre
+        np.copyto(pre, out)
+        np.minimum(out, lim.tau_max, out=out)
+        np.maximum(out, self._neg_tau_max, out=out)
+        np.not_equal(out, pre, out=self.saturated)
+        self.saturation_ticks += self.saturated
+        np.copyto(self._prev, out)
+        return out
+
+    def _soft_damping(self, q: np.ndarray, dq: np.ndarray) -> None:
+        """``out −= b·q̇·ρ`` with ρ ∈ [0, 1] the normalised depth into the band, towards the limit only."""
+        lim, out, w, w2, b1 = self.limits, self._out, self._w, self._w3, self._b1
         np.subtract(q, self._hi_soft, out=w)          # > 0 inside the upper band
-        np.multiply(w, self._inv_zone, out=w)
-        np.clip(w, 0.0, 1.0, out=w)
-        w *= dq > 0.0
+        w *= self._inv_zone
+        np.minimum(w, 1.0, out=w)
+        np.maximum(w, 0.0, out=w)
+        np.greater(dq, 0.0, out=b1)
+        w *= b1
         np.subtract(self._lo_soft, q, out=w2)         # > 0 inside the lower band
-        np.multiply(w2, self._inv_zone, out=w2)
-        np.clip(w2, 0.0, 1.0, out=w2)
-        w2 *= dq < 0.0
+        w2 *= self._inv_zone
+        np.minimum(w2, 1.0, out=w2)
+        np.maximum(w2, 0.0, out=w2)
+        np.less(dq, 0.0, out=b1)
+        w2 *= b1
         w += w2                                       # bands are disjoint (soft_zone <= range/2)
         np.greater(w, 0.0, out=self.soft_damping_active)
         w *= lim.soft_damping
         w *= dq
         out -= w
-        # 2. rate limit relative to the previous command
-        if self._dtau_max is not None:
-            np.subtract(out, self._prev, out=w)
-            np.greater(np.abs(w, out=w2), self._dtau_max, out=self.rate_limited)
-            np.clip(w, -self._dtau_max, self._dtau_max, out=w)
-            np.add(self._prev, w, out=out)
-        # 3. saturation
-        np.greater(np.abs(out, out=w), lim.tau_max, out=self.saturated)
-        np.clip(out, -lim.tau_max, lim.tau_max, out=out)
-        self.saturation_ticks += self.saturated
-        np.copyto(self._prev, out)
-        return out
 
     def reset(self, tau_prev: np.ndarray | None = None) -> None:
         """Set the rate limiter's previous command (e.g. the drives' torque at activation)."""

@@ -82,6 +82,44 @@ def test_stepped_clock_absolute_deadlines_do_not_drift():
     assert st.duration_ns == 2999 * P
 
 
+class OversleepingClock(SteppedClock):
+    """A SteppedClock whose wake-ups come late by a known pseudo-random 0..300 us (like a
+    kernel timer), to check that lateness and compute never accumulate into the schedule."""
+
+    def __init__(self, seed: int = 1):
+        super().__init__()
+        self.rng = np.random.default_rng(seed)
+        self.late: list[int] = []
+
+    def sleep_until(self, deadline_ns: int) -> None:
+        super().sleep_until(deadline_ns)
+        j = int(self.rng.integers(0, 300_000))
+        self.late.append(j)
+        self.advance(j)
+
+
+def test_jitter_and_compute_time_do_not_accumulate():
+    cfg = LoopConfig(rate_hz=1000.0, max_consecutive_overruns=None)
+    P = cfg.period_ns
+    clock = OversleepingClock()
+    wakes, lat = [], []
+
+    def cb(t: Tick) -> bool:
+        wakes.append(clock.now_ns())
+        lat.append(t.lateness_ns)
+        clock.advance(400_000)  # 0.4 ms of compute: late wake + compute < P, no overrun
+        return True
+
+    st = FixedRateLoop(cfg, clock).run(cb, max_ticks=2000)
+    k = np.arange(2000)
+    late = np.array(clock.late)
+    np.testing.assert_array_equal(np.array(wakes) - k * P, late)  # wake k = k*P + its own jitter only
+    np.testing.assert_array_equal(lat, late)
+    assert st.overruns == 0 and st.missed_deadlines == 0
+    assert st.mean_period_ns == pytest.approx(P, abs=300_000 / 1999)  # exact up to end-point jitter
+    assert st.lateness.max == late.max() and st.compute.p50 == 400_000
+
+
 def test_overrun_accounting_is_exact_with_stepped_clock():
     cfg = LoopConfig(rate_hz=1000.0)
     P = cfg.period_ns
@@ -238,6 +276,14 @@ def test_stop_from_another_thread_exits_after_the_current_tick():
     assert st.stop_reason is StopReason.STOP_REQUESTED
     assert 10 <= st.ticks < 1000
     assert exited - called[0] < 20 * MS  # within a tick or two (+ VM noise), not the 10 s run
+
+
+def test_stop_before_run_is_not_lost_and_is_consumed():
+    loop = FixedRateLoop(LoopConfig(rate_hz=1000.0), SteppedClock())
+    loop.stop()
+    st = loop.run(lambda t: True, max_ticks=100)
+    assert st.stop_reason is StopReason.STOP_REQUESTED and st.ticks == 1
+    assert loop.run(lambda t: True, max_ticks=100).stop_reason is StopReason.MAX_TICKS
 
 
 @pytest.mark.skipif(not hasattr(signal, "setitimer"), reason="needs setitimer")

@@ -85,6 +85,12 @@ def test_saturation_to_exact_limits_and_counting():
     np.testing.assert_array_equal(layer.saturation_ticks, [5, 5, 0])
 
 
+def test_huge_finite_torque_is_saturated_not_refused():
+    layer = SafetyLayer(limits(), DT)
+    out = layer.filter_torque(np.array([1e200, -1e200, 0.0]), np.zeros(3), np.zeros(3))
+    np.testing.assert_array_equal(out, [10.0, -20.0, 0.0])
+
+
 def test_rate_limit_is_exact_one_newton_metre_per_tick():
     # step of 100 N m with 1000 N m/s at dt = 1 ms => +1 N m per tick until reached
     layer = SafetyLayer(limits(tau_max=[200.0] * 3, tau_rate_max=[1000.0] * 3), DT)

@@ -80,7 +80,7 @@ def throughput(tmp: Path, n_ticks: int = 2000) -> dict:
             rec.push(h[tp], t, m)
     dt = time.perf_counter() - t0
     stats = rec.close()
-    for tp, m in tick.messages(0, 0.0, True):
+    for _tp, m in tick.messages(0, 0.0, True):
         per_tick_bytes += len(encode(m))
     json_bytes = per_tick_bytes * n_ticks
     return {

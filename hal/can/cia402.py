@@ -131,6 +131,7 @@ class Cia402Bus:
 
     def configure(self) -> None:
         hb_ms = max(1, round(self.timing.heartbeat_period * 1000))
+        wd_ms = max(1, round(self.timing.watchdog * 1000))
         for s, node in zip(self.slots, self.nodes):
             node.nmt.state = "PRE-OPERATIONAL"
             self._sdo(s, "0x1017 heartbeat", lambda node=node: setattr(node.sdo[0x1017], "raw", hb_ms))
@@ -139,10 +140,18 @@ class Cia402Bus:
             if abs(rated - s.units.rated_torque) > 1e-3 * max(rated, s.units.rated_torque):
                 raise HalError(f"{s.name}: rated torque 0x6076 is {rated} N·m, config says {s.units.rated_torque}")
             self._sdo(s, "PDO mapping", lambda s=s, node=node: self._map_pdos(s, node))
-            wd_ms = max(1, round(self.timing.watchdog * 1000))
             self._sdo(s, "0x1400:05 RPDO timeout", lambda node=node: setattr(node.sdo[0x1400][5], "raw", wd_ms))
             node.nmt.state = "OPERATIONAL"
             s.last_heartbeat = time.monotonic()
+        # heartbeats sent before the NMT start still say pre-operational: wait for a fresh one
+        deadline = time.monotonic() + self.timing.heartbeat_timeout
+        for s in self.slots:
+            s.nmt_state = None
+        while any(s.nmt_state != 5 for s in self.slots):
+            if time.monotonic() > deadline:
+                bad = [s.name for s in self.slots if s.nmt_state != 5]
+                raise HalError(f"{', '.join(bad)}: no OPERATIONAL heartbeat within {self.timing.heartbeat_timeout} s")
+            time.sleep(0.002)
 
     def _set_mode(self, s: _Slot, node: _Node402) -> int:
         modes = [self.want_mode] + ([MODE_PT] if self.want_mode == MODE_CST else [])
@@ -194,7 +203,7 @@ class Cia402Bus:
     def enable(self) -> None:
         for s, node in zip(self.slots, self.nodes):
             self._sdo(s, "0x6071 := 0", lambda node=node: setattr(node.sdo[codec.TARGET_TORQUE], "raw", 0))
-            self.send_rpdo(s, CW_SWITCH_ON if False else CW_SHUTDOWN, 0)  # a stale RPDO target is overwritten
+            self.send_rpdo(s, CW_SHUTDOWN, 0)  # a stale RPDO target is overwritten
             try:
                 if node.state == "FAULT":
                     if not self.fault_reset:
@@ -261,9 +270,8 @@ class Cia402Bus:
             self._done.clear()
         send(self.bus, self.cfg.name, 0x80, b"")
 
-    def collect(self, deadline: float, q, dq, tau, require_enabled: bool) -> None:
-        """Wait for this cycle's TPDOs, decode into q/dq/tau (joint side), raise on any fault."""
-        self._done.wait(max(0.0, deadline - time.monotonic()))
+    def check(self) -> None:
+        """Faults that arrive asynchronously: bus errors, EMCY, heartbeat lost or not operational."""
         now = time.monotonic()
         self.watch.check()
         for s in self.slots:
@@ -273,6 +281,12 @@ class Cia402Bus:
                 raise HalError(f"{s.name}: heartbeat lost (none for {now - s.last_heartbeat:.3f} s)")
             if s.nmt_state is not None and s.nmt_state != 5:
                 raise HalError(f"{s.name}: left NMT OPERATIONAL (heartbeat state {s.nmt_state})")
+
+    def collect(self, deadline: float, q, dq, tau, require_enabled: bool) -> None:
+        """Wait for this cycle's TPDOs, decode into q/dq/tau (joint side), raise on any fault."""
+        self._done.wait(max(0.0, deadline - time.monotonic()))
+        self.check()
+        for s in self.slots:
             if s.got != s.need:
                 s.misses += 1
                 if s.misses >= self.timing.missed_cycles:

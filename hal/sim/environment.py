@@ -32,12 +32,15 @@ class Motion:
     velocity: np.ndarray | None = None
     points: np.ndarray | None = None
     times: np.ndarray | None = None
+    until: float = np.inf
 
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         z = np.zeros(3)
         if self.kind == "static":
             return self.p0, z, z
         if self.kind == "cosine":
+            if t > self.until:
+                return self(self.until)[0], z, z
             w = 2.0 * np.pi / self.period
             arg = w * t + self.phase
             A = self.amplitude
@@ -106,7 +109,7 @@ def build_environment(objects_cfg) -> tuple[list[PointObject], list[Plane]]:
             motion = Motion("static", _vec3(o.position))
         elif o.motion.kind == "cosine":
             motion = Motion("cosine", _vec3(o.motion.center), amplitude=_vec3(o.motion.amplitude),
-                            period=o.motion.period, phase=np.deg2rad(o.motion.phase_deg))
+                            period=o.motion.period, phase=np.deg2rad(o.motion.phase_deg), until=o.motion.until)
         elif o.motion.kind == "linear":
             motion = Motion("linear", _vec3(o.motion.start), velocity=_vec3(o.motion.velocity))
         else:

@@ -134,5 +134,7 @@ def format_check(r: CheckReport) -> str:
     head = f"{r.path}: {'OK' if r.ok else 'PROBLEMS'} ({r.messages} messages"
     head += f", {r.unreadable_bytes} B unreadable" if r.unreadable_bytes else ""
     head += ")"
+    if r.lost_s is not None:
+        head += f"\n  cut chunk spans {r.lost_s * 1e3:.1f} ms of log time"
     lines = [head] + [f"  - {p}" for p in r.problems] + [f"  note: {n}" for n in r.notes]
     return "\n".join(lines)

@@ -1,10 +1,11 @@
 """Recorder: the control loop's only handle on logging. ``push`` never blocks.
 
-Hot-path cost (2-core VM, CPython 3.11): ``push`` snapshots the message — numpy arrays become
-lists (``ndarray.tolist``; measured 2 µs for a 4×7 /joint_state, 10 µs for 8 spheres, versus
-10 µs / 29 µs to pickle the arrays) so the caller may reuse its arrays at once — and in process
-mode ``marshal``-s it into a shared-memory ring (see :mod:`ncic.record.ring`). JSON encoding,
-MCAP framing and zstd run in the writer (process, thread or inline).
+Hot-path cost (2-core VM, CPython 3.11): ``push`` snapshots the message into bytes with a C
+pickler whose reducer turns numpy arrays into lists (``ndarray.tolist``) — so the caller may
+reuse its arrays at once. Measured per message: /joint_state (4×7) ≈ 3–4 µs, 8 spheres ≈ 9 µs,
+/scene ≈ 8 µs; numpy's own array pickling costs 10 µs / 29 µs and a Python-level walk + marshal
+20 µs / 56 µs for the last two. In process mode the bytes go into a shared-memory ring
+(:mod:`ncic.record.ring`, ≈ 2 µs); JSON encoding, MCAP framing and zstd run in the writer.
 
 Bounded buffer: at most ``buffer_ticks × (number of topics)`` messages (and, in process mode,
 ``ring_bytes`` bytes) wait for the writer; beyond that a sample is dropped and counted, the
@@ -15,10 +16,12 @@ Events (``event``) use a separate unbounded queue and are never dropped.
 from __future__ import annotations
 
 import collections
+import copyreg
+import io
 import json
-import marshal
 import multiprocessing as mp
 import os
+import pickle
 import queue
 import threading
 import time
@@ -58,6 +61,34 @@ def snapshot(v):
     raise TypeError(f"cannot record a {t.__name__}")
 
 
+def _as_list(a: np.ndarray):
+    return (list, (a.tolist(),))
+
+
+class _Pickler(pickle.Pickler):
+    dispatch_table = copyreg.dispatch_table.copy()
+    dispatch_table[np.ndarray] = _as_list
+    for _t, _py in ((np.float64, float), (np.float32, float), (np.int64, int), (np.int32, int),
+                    (np.bool_, bool)):
+        dispatch_table[_t] = lambda x, _py=_py: (_py, (_py(x),))
+
+
+class Packer:
+    """Reusable pickler: message -> bytes with numpy arrays already turned into lists."""
+
+    def __init__(self):
+        self._buf = io.BytesIO()
+        self._p = _Pickler(self._buf, protocol=pickle.HIGHEST_PROTOCOL)
+
+    def dumps(self, obj) -> bytes:
+        b = self._buf
+        b.seek(0)
+        b.truncate()
+        self._p.clear_memo()
+        self._p.dump(obj)
+        return b.getvalue()
+
+
 class Recorder:
     """Record topics to an MCAP file off the control hot path.
 
@@ -94,6 +125,7 @@ class Recorder:
         self._last_drop_t = 0.0
         self._closed = False
         self._stats: RecorderStats | None = None
+        self._pack = Packer().dumps
         metadata = metadata or {}
         attachments = [(str(n), str(m), bytes(d)) for n, m, d in attachments]
         if mode == "inline":
@@ -121,10 +153,16 @@ class Recorder:
                 daemon=False,
             )
             self._proc.start()
-            try:
-                tag, *rest = self._result.get(timeout=start_timeout)
-            except queue.Empty:
-                tag, rest = "timeout", [None, "writer process did not start"]
+            tag, rest = "timeout", [f"writer process did not start within {start_timeout:g} s"]
+            deadline = time.monotonic() + start_timeout
+            while time.monotonic() < deadline:
+                try:
+                    tag, *rest = self._result.get(timeout=0.05)
+                    break
+                except queue.Empty:
+                    if not self._proc.is_alive():  # e.g. spawn could not re-import __main__
+                        tag, rest = "died", [f"writer process exited with code {self._proc.exitcode}"]
+                        break
             if tag != "started":
                 self._proc.join(1.0)
                 self._ring.close()
@@ -143,7 +181,7 @@ class Recorder:
         self._cap = self.buffer_ticks * self._n_topics
         if self.mode == "process":
             # through the ring, so it is ordered before the topic's first message; may wait
-            rec = marshal.dumps(("topic", handle, topic, json.dumps(schema)))
+            rec = self._pack(("topic", handle, topic, json.dumps(schema)))
             deadline = time.monotonic() + 10.0
             while not self._ring.try_write(rec):
                 if time.monotonic() > deadline:
@@ -165,7 +203,7 @@ class Recorder:
         if mode == "process":
             ring = self._ring
             if self._pushed - ring.hdr[CONSUMED] >= self._cap or not ring.try_write(
-                marshal.dumps((handle, t, snapshot(msg)))
+                self._pack((handle, t, msg))
             ):
                 self._drop(t)
                 return
@@ -174,7 +212,7 @@ class Recorder:
             if self._pushed - self._consumed >= self._cap:
                 self._drop(t)
                 return
-            self._q.append((handle, t, snapshot(msg)))
+            self._q.append(self._pack((handle, t, msg)))
             self._pushed += 1
         else:
             self._sink.write(handle, t, msg)
@@ -216,6 +254,8 @@ class Recorder:
                 n = 0
                 while self._q:
                     item = self._q.popleft()
+                    if type(item) is bytes:
+                        item = pickle.loads(item)
                     if len(item) == 3:
                         sink.write(*item)
                     else:

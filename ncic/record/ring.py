@@ -14,6 +14,8 @@ Header words (uint64): 0 write_pos, 1 read_pos, 2 dropped, 3 pushed, 4 consumed,
 
 from __future__ import annotations
 
+import os
+import secrets
 import struct
 from multiprocessing import shared_memory
 
@@ -28,7 +30,11 @@ class ShmRing:
     def __init__(self, capacity: int | None = None, name: str | None = None):
         if name is None:
             assert capacity is not None and capacity > 16
-            self.shm = shared_memory.SharedMemory(create=True, size=HEADER_BYTES + capacity)
+            # named after the creating pid, so a segment left by a SIGKILLed process group is
+            # attributable (and removable: /dev/shm/ncic-rec-<pid>-*)
+            self.shm = shared_memory.SharedMemory(
+                name=f"ncic-rec-{os.getpid()}-{secrets.token_hex(4)}", create=True, size=HEADER_BYTES + capacity
+            )
             self.owner = True
         else:
             self.shm = shared_memory.SharedMemory(name=name)

@@ -3,12 +3,13 @@
 This runs off the control hot path: in the writer process (``mode="process"``), in the writer
 thread (``mode="thread"``) or synchronously (``mode="inline"``, tests and tools).
 
-Chunking: a chunk is closed *before* a message whose log time is ≥ ``chunk_ms`` after the
-first message of the open chunk, so every chunk spans < chunk_ms of log time and a SIGKILL
+Chunking: a chunk is closed *before* a message that would stretch the open chunk's log-time span
+to ≥ ``chunk_ms``, so every chunk spans < chunk_ms of log time and a SIGKILL
 loses at most that much (the data of closed chunks is already handed to the kernel with
-``Writer.flush``). ``chunk_bytes`` is only a backstop; at 1 kHz with all standard topics a
-100 ms chunk is ≈ 150–250 kB of JSON (7 joints, 8 spheres, a few objects, /tf and /scene
-included), so the backstop (DEFAULT_CHUNK_BYTES = 1 MiB) never decides in normal runs.
+``Writer.flush``). ``chunk_bytes`` is only a backstop. Measured (tools/bench_record.py; 7 joints,
+8 spheres, 3 objects): the six ncic topics are 1.15 kB of JSON per tick, 5.2 kB with /tf (8 frames)
+and /scene added, so a 100 ms chunk at 1 kHz holds 115 kB — 517 kB with every topic at 1 kHz —
+before zstd (×13); the backstop DEFAULT_CHUNK_BYTES = 1 MiB is above that and never decides.
 A wall-clock rule closes a chunk left open for 2 × chunk_ms when the controller stalls.
 """
 
@@ -87,7 +88,8 @@ class McapSink:
             self._w.add_attachment(create_time=0, log_time=0, name=name, media_type=media_type, data=data)
         self._f.flush()
         self._chunk_ns = int(chunk_ms * 1e6)
-        self._chunk_t0: int | None = None
+        self._chunk_t0: int | None = None  # log-time span [t0, t1] of the open chunk
+        self._chunk_t1 = 0
         self._chunk_wall0 = 0.0
         self._chunk_wall_s = 2.0 * chunk_ms / 1000.0
         self._channels: dict[int, int] = {}
@@ -112,11 +114,17 @@ class McapSink:
     def write(self, handle: int, t: float, msg, now: float | None = None) -> None:
         """Encode and add one message (msg: dict, or already-encoded JSON bytes)."""
         ns = to_ns(t)
-        if self._chunk_t0 is not None and ns - self._chunk_t0 >= self._chunk_ns:
+        if self._chunk_t0 is not None and (
+            max(ns, self._chunk_t1) - min(ns, self._chunk_t0) >= self._chunk_ns
+        ):  # adding it would make the chunk span ≥ chunk_ms (also for a late, out-of-order event)
             self.flush()
         if self._chunk_t0 is None:
-            self._chunk_t0 = ns
+            self._chunk_t0 = self._chunk_t1 = ns
             self._chunk_wall0 = time.monotonic() if now is None else now
+        elif ns < self._chunk_t0:
+            self._chunk_t0 = ns
+        elif ns > self._chunk_t1:
+            self._chunk_t1 = ns
         data = msg if isinstance(msg, bytes) else encode(msg)
         seq = self._seq[handle]
         self._seq[handle] = seq + 1
@@ -182,7 +190,7 @@ def process_main(ring_name: str, ctrl, result, path: str, metadata, attachments,
     without closing (SIGKILL, crash), this process notices the re-parenting, writes what the
     ring still holds plus an event, and finishes the file so it still has its summary.
     """
-    import marshal
+    import pickle
     import queue
 
     from .ring import CLOSING, CONSUMED, DROPPED, LAST_DROP_T, ShmRing
@@ -206,7 +214,7 @@ def process_main(ring_name: str, ctrl, result, path: str, metadata, attachments,
                 if not recs:
                     return n
                 for rec in recs:
-                    item = marshal.loads(rec)
+                    item = pickle.loads(rec)
                     if len(item) == 3:
                         sink.write(item[0], item[1], item[2])
                     else:  # ("topic", handle, topic, schema_json)

@@ -1,0 +1,1 @@
+"""Shipped object dictionaries (EDS) of the simulated drives."""

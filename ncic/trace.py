@@ -1,0 +1,86 @@
+"""Time histories of a simulated run, for tests, the paper reproduction and tools.
+
+``simulate(config, sets)`` runs a scenario exactly as ``ncic run --fast`` does (same
+Session, same loop) and returns a :class:`Trace` of what the controller saw and did.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ncic.config import RunConfig, load_config, parse
+
+
+@dataclass
+class Trace:
+    """Per-tick arrays: ``t`` (N,), ``q``/``dq``/``tau`` (N, m), ``X``/``Xd``/``Xdot`` (N, 3)
+    end-effector, ``C``/``F`` (N, k, 3) sphere centres and virtual forces, ``active`` (N, k),
+    ``f_ext`` (N, 3) the measured contact force, ``objects`` (N, p, 3)."""
+
+    t: np.ndarray
+    q: np.ndarray
+    dq: np.ndarray
+    tau: np.ndarray
+    X: np.ndarray
+    Xd: np.ndarray
+    Xdot: np.ndarray
+    C: np.ndarray
+    F: np.ndarray
+    active: np.ndarray
+    f_ext: np.ndarray
+    objects: np.ndarray
+    sphere_names: list[str] = field(default_factory=list)
+
+    @property
+    def ee_deviation(self) -> np.ndarray:
+        return np.linalg.norm(self.X - self.Xd, axis=1)
+
+
+class _Collector:
+    def __init__(self, session) -> None:
+        self.session = session
+        self.rows: dict[str, list] = {k: [] for k in ("t", "q", "dq", "tau", "X", "Xd", "Xdot", "C", "F",
+                                                      "active", "f_ext", "objects")}
+
+    def __call__(self, state, objects, out) -> None:
+        r = self.rows
+        r["t"].append(state.t)
+        r["q"].append(np.array(state.q, dtype=float))
+        r["dq"].append(np.zeros_like(r["q"][-1]) if state.dq is None else np.array(state.dq, dtype=float))
+        r["tau"].append(out.tau.copy())
+        r["X"].append(out.X3.copy())
+        r["Xd"].append(out.Xd3.copy())
+        r["Xdot"].append(out.Xdot3.copy())
+        r["C"].append(out.centres3.copy())
+        r["F"].append(out.forces3.copy())
+        r["active"].append(out.active.copy())
+        r["f_ext"].append(np.array(state.f_ext, dtype=float))  # as measured at this tick
+        r["objects"].append(objects.positions.copy())
+
+    def trace(self) -> Trace:
+        arr = {k: np.array(v) for k, v in self.rows.items()}
+        return Trace(**arr, sphere_names=list(self.session.controller.sphere_names))
+
+
+def simulate(config: str | Path | RunConfig | dict, sets: list[str] | tuple[str, ...] = (),
+             duration: float | None = None, record: str | Path | None = None):
+    """Run a scenario as ``ncic run --fast`` would; returns ``(trace, summary, session)``."""
+    from ncic.runner import Session
+
+    base_dir = None
+    if isinstance(config, RunConfig):
+        cfg = config
+    elif isinstance(config, dict):
+        cfg = parse(config)
+    else:
+        cfg, _ = load_config(config, list(sets))
+        base_dir = Path(config).resolve().parent
+    session = Session(cfg, base_dir=base_dir, fast=True, duration=duration, progress=False,
+                      record=record is not None, out=record)
+    col = _Collector(session)
+    session.observer = col
+    summary = session.run()
+    return col.trace(), summary, session

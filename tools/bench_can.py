@@ -1,0 +1,121 @@
+"""Benchmark one CiA 402 control cycle over python-can's virtual bus against simulated drives.
+
+One cycle = RPDOs out (controlword + target torque per drive), SYNC, every drive's TPDOs in,
+for 3 and 7 drives, through (a) this backend's lean struct codec and (b) canopen's PDO objects
+(``PdoMap`` variables, ``transmit()``, ``SyncProducer``, decoding callbacks), in one run.
+The simulated drives (and the plant step they do on SYNC) are in the same process, so the
+numbers are a round trip including the drive side, not the master's CPU alone.
+
+    python tools/bench_can.py [--cycles 2000] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import threading
+import time
+
+import numpy as np
+
+from hal.base import TorqueCommand
+from hal.can.backend import build_can_backend
+from hal.can.testarm import planar_chain
+from hal.sim.plant import ArmPlant
+
+
+def _backend(n: int, channel: str):
+    names = tuple(f"joint{k + 1}" for k in range(n))
+    cfg = {"profile": "cia402", "simulate": True, "timing": {"reply_timeout": 0.1, "watchdog": 1.0},
+           "buses": [{"name": "bench", "interface": "virtual", "channel": channel, "drives": [
+               {"joint": j, "node_id": k + 1, "counts_per_rev": 2**17, "rated_torque": 1.0}
+               for k, j in enumerate(names)]}]}
+    model = planar_chain(n)
+    return build_can_backend(cfg, names, 0.001, lambda: ArmPlant(model, np.zeros(n)))
+
+
+def _stats(samples: list[float]) -> dict:
+    a = np.asarray(samples) * 1e6
+    return {"p50_us": float(np.percentile(a, 50)), "p99_us": float(np.percentile(a, 99)),
+            "mean_us": float(a.mean()), "cycles": len(a)}
+
+
+def bench_lean(be, cycles: int) -> dict:
+    tau = np.full(len(be.joint_names), 0.01)
+    out = []
+    for _ in range(cycles):
+        t0 = time.perf_counter()
+        be.write(TorqueCommand(tau))
+        be.read()
+        out.append(time.perf_counter() - t0)
+    return _stats(out)
+
+
+def bench_canopen(be, cycles: int) -> dict:
+    link = be.links[0]
+    net = link.network
+    for cob in [p.cob_id for s in link.slots for p in s.tpdos]:
+        net.unsubscribe(cob)  # drop the lean decoders: canopen's PdoMap decodes instead
+    maps = []
+    for node in link.nodes:
+        node.tpdo.read()  # re-upload the mapping; subscribes canopen's PdoMap decoding
+        node.rpdo.read()
+        maps += [t for t in node.tpdo.map.values() if t.enabled]
+    done = threading.Event()
+    left = [0]
+    lock = threading.Lock()
+
+    def on_tpdo(_map):
+        with lock:
+            left[0] -= 1
+            if left[0] == 0:
+                done.set()
+    for t in maps:
+        t.add_callback(on_tpdo)
+    out = []
+    for _ in range(cycles):
+        t0 = time.perf_counter()
+        for node in link.nodes:
+            r = node.rpdo[1]
+            r["Controlword"].raw = 0x000F
+            r["Target torque"].raw = 10
+            r.transmit()
+        with lock:
+            left[0] = len(maps)
+            done.clear()
+        net.sync.transmit()
+        if not done.wait(0.1):
+            raise RuntimeError("canopen path: TPDO missing")
+        samples = [m["Statusword"].raw for m in maps if "Statusword" in [v.name for v in m]]  # decoded values
+        assert samples
+        out.append(time.perf_counter() - t0)
+    return _stats(out)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cycles", type=int, default=2000)
+    ap.add_argument("--json", metavar="FILE")
+    args = ap.parse_args(argv)
+    rows = []
+    for n in (3, 7):
+        be = _backend(n, f"bench{n}")
+        try:
+            be.configure()
+            be.activate()
+            bench_lean(be, 100)  # warm-up
+            rows.append({"drives": n, "path": "lean struct codec", **bench_lean(be, args.cycles)})
+            rows.append({"drives": n, "path": "canopen PDO objects", **bench_canopen(be, args.cycles)})
+        finally:
+            be.close()
+    print(f"{'drives':>6}  {'path':<22} {'p50 µs':>8} {'p99 µs':>8} {'mean µs':>8}")
+    for r in rows:
+        print(f"{r['drives']:>6}  {r['path']:<22} {r['p50_us']:>8.0f} {r['p99_us']:>8.0f} {r['mean_us']:>8.0f}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"cycle": "RPDOs + SYNC + TPDOs, virtual bus, simulated drives", "rows": rows}, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
