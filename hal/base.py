@@ -78,13 +78,15 @@ class TorqueCommand:
     The applied torque is ``tau + d_tau_d_qdd @ qdd + d_tau_d_fext @ (f - f_used)``. Real
     drives apply ``tau`` only (both matrices are ``None``). The simulator in ``ideal``
     acceleration mode uses the matrices to solve the algebraic loop of PAPER_NOTES §7.1
-    exactly (``f_used`` is the force the law was evaluated with).
+    exactly (``f_used`` is the force the law was evaluated with; ``t`` the state time the
+    command was computed for).
     """
 
     tau: np.ndarray
     d_tau_d_qdd: np.ndarray | None = None
     d_tau_d_fext: np.ndarray | None = None
     f_used: np.ndarray | None = None
+    t: float | None = None
 
 
 class Lifecycle(enum.Enum):

@@ -1,8 +1,9 @@
 """``ncic`` command line: run, check, log, replay.
 
-Exit codes (DESIGN.md contracts): 0 success; 2 bad input (config, file, arguments) with one
-line naming the key path or file, before anything moves; 1 a runtime fault, its reason
-printed and recorded on ``/events``.
+Exit codes (DESIGN.md contracts): 0 success (also a run stopped by one SIGINT/SIGTERM: safe
+stop, then exit); 2 bad input (config, file, arguments) with one line naming the key path or
+file, before anything moves; 1 a runtime fault, its reason printed and recorded on ``/events``;
+128 + N when a second signal N stopped the run at once (130 SIGINT, 143 SIGTERM).
 """
 
 from __future__ import annotations
@@ -31,7 +32,9 @@ def _session(args, **kw):
                    base_dir=Path(args.config).resolve().parent, **kw)
 
 
-def _verdicts(session) -> tuple[list[str], bool]:
+def _verdicts(session) -> tuple[list[str], bool, str]:
+    """The stability verdict lines, whether all are stable, and the one-line error naming the
+    first unstable part by its key path (``controller.spheres[i]`` or ``controller``)."""
     from ncic.stability import end_effector_verdict, sphere_verdicts
 
     lines = []
@@ -39,7 +42,18 @@ def _verdicts(session) -> tuple[list[str], bool]:
     lines.append(line)
     verdicts = sphere_verdicts(session.controller)
     lines += [v.line() for v in verdicts]
-    return lines, ok_ee and all(v.stable for v in verdicts)
+    error = ""
+    hint = " (set controller.allow_unstable: true to run anyway)"
+    if not ok_ee:
+        error = f"controller: end-effector impedance (Me, Be, Ke) is unstable: {line.strip()}{hint}"
+    else:
+        bad = [(i, v) for i, v in enumerate(verdicts) if not v.stable]
+        if bad:
+            i, v = bad[0]
+            more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
+            error = (f"controller.spheres[{i}]: design of sphere {v.name!r} is unstable: "
+                     f"{'; '.join(v.reasons)}{more}{hint}")
+    return lines, ok_ee and all(v.stable for v in verdicts), error
 
 
 def cmd_check(args) -> int:
@@ -59,17 +73,15 @@ def cmd_check(args) -> int:
         print("# backend")
         for line in extra():
             print(line)
-    lines, ok = _verdicts(s)
+    lines, ok, error = _verdicts(s)
     print("# stability verdicts (eq. 19 at worst-case inertia; measured-acceleration guard; discrete time)")
     for line in lines:
         print(line)
     if not ok:
-        msg = "design is unstable"
         if s.cfg.controller.allow_unstable:
-            print(f"# {msg}, but controller.allow_unstable is true")
+            print("# design is unstable, but controller.allow_unstable is true")
             return 0
-        print(f"ncic: controller.spheres: {msg} (set controller.allow_unstable: true to run anyway)",
-              file=sys.stderr)
+        print(f"ncic: {error}", file=sys.stderr)
         return 2
     return 0
 
@@ -77,12 +89,11 @@ def cmd_check(args) -> int:
 def cmd_run(args) -> int:
     s = _session(args, out=args.out, fast=True if args.fast else None, duration=args.duration,
                  progress=not args.quiet, record=False if args.no_record else None)
-    lines, ok = _verdicts(s)
+    lines, ok, error = _verdicts(s)
     if not ok and not s.cfg.controller.allow_unstable:
-        for line in lines:
-            print(line, file=sys.stderr)
-        print("ncic: controller.spheres: design is unstable (set controller.allow_unstable: true to run anyway)",
-              file=sys.stderr)
+        for line in lines:  # the details on stdout; the one error line on stderr
+            print(line)
+        print(f"ncic: {error}", file=sys.stderr)
         return 2
     summary = s.run()
     for line in summary.lines():
@@ -137,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except ConfigError as e:
-        print(f"ncic: {e}", file=sys.stderr)
+        print(f"ncic: {' '.join(str(e).split())}", file=sys.stderr)  # always one line
         return 2
     except KeyboardInterrupt:
         print("ncic: interrupted", file=sys.stderr)

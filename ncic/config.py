@@ -15,11 +15,32 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 Number = float
 Vec = list[float]
 Mat = float | list[float] | list[list[float]]
+
+
+def _len_2_or_3(v: list[float]) -> list[float]:
+    if len(v) not in (2, 3):
+        raise ValueError(f"expected 2 (x, y) or 3 (x, y, z) elements, got {len(v)}")
+    if not all(math.isfinite(x) for x in v):
+        raise ValueError("must be finite")
+    return v
+
+
+def _len_3(v: list[float]) -> list[float]:
+    if len(v) != 3:
+        raise ValueError(f"expected 3 elements, got {len(v)}")
+    if not all(math.isfinite(x) for x in v):
+        raise ValueError("must be finite")
+    return v
+
+
+#: a point or vector in the world: [x, y] (z = 0) or [x, y, z] [m, m/s]
+Vec23 = Annotated[list[float], AfterValidator(_len_2_or_3)]
+Vec3 = Annotated[list[float], AfterValidator(_len_3)]
 
 
 class ConfigError(ValueError):
@@ -46,15 +67,13 @@ class RobotCfg(Strict):
     task_space: Literal["planar_xy", "translation"] = "planar_xy"
     locked_joints: list[str] = []
     q0: Vec | None = None
-    gravity: Vec | None = None
+    gravity: Vec3 | None = None
     model_error: ModelErrorCfg = ModelErrorCfg()
 
     @model_validator(mode="after")
     def _one_source(self) -> RobotCfg:
         if (self.name is None) == (self.urdf is None):
             raise ValueError("give exactly one of 'name' or 'urdf'")
-        if self.gravity is not None and len(self.gravity) != 3:
-            raise ValueError("gravity: must have 3 elements")
         return self
 
 
@@ -126,7 +145,7 @@ class EstimatorCfg(Strict):
     objects: Literal["exact", "fir", "kalman"] = "exact"
     n: int = Field(3, ge=1)
     m: int = Field(3, ge=1)
-    rate_hz: float = Field(1000.0, gt=0)
+    rate_hz: float | None = Field(None, gt=0)  # object estimator rate; None: the camera's frame rate
     kalman_jerk_psd: float = Field(50.0, gt=0)
     kalman_noise_std: float = Field(0.002, gt=0)
 
@@ -162,8 +181,8 @@ class ControllerCfg(Strict):
 # --- environment ----------------------------------------------------------------------------
 class CosineMotion(Strict):
     kind: Literal["cosine"]
-    center: Vec
-    amplitude: Vec
+    center: Vec23
+    amplitude: Vec23
     period: float = Field(gt=0)
     phase_deg: float = 0.0
     until: float = math.inf  # the object stops (holds its position) from this time on
@@ -171,13 +190,13 @@ class CosineMotion(Strict):
 
 class LinearMotion(Strict):
     kind: Literal["linear"]
-    start: Vec
-    velocity: Vec
+    start: Vec23
+    velocity: Vec23
 
 
 class WaypointMotion(Strict):
     kind: Literal["waypoints"]
-    points: list[Vec]
+    points: list[Vec23]
     times: Vec
 
     @model_validator(mode="after")
@@ -192,7 +211,7 @@ class WaypointMotion(Strict):
 class PointObjectCfg(Strict):
     kind: Literal["point"]
     name: str = "object"
-    position: Vec | None = None
+    position: Vec23 | None = None
     motion: Annotated[CosineMotion | LinearMotion | WaypointMotion, Field(discriminator="kind")] | None = None
     appear: float = 0.0
     disappear: float = math.inf
@@ -210,8 +229,8 @@ class PlaneObjectCfg(Strict):
 
     kind: Literal["plane"]
     name: str = "surface"
-    point: Vec
-    normal: Vec
+    point: Vec3
+    normal: Vec3
     contact: bool = True
     Mw: float = Field(0.0, ge=0)
     Bw: float = Field(0.0, ge=0)
@@ -219,8 +238,6 @@ class PlaneObjectCfg(Strict):
 
     @model_validator(mode="after")
     def _normal(self) -> PlaneObjectCfg:
-        if len(self.point) != 3 or len(self.normal) != 3:
-            raise ValueError("point and normal: 3 elements each")
         if math.hypot(*self.normal) < 1e-9:
             raise ValueError("normal: must be a non-zero vector")
         return self
@@ -256,6 +273,8 @@ class SafetyCfg(Strict):
     soft_zone: float = Field(0.1, ge=0)
     soft_damping: float = Field(5.0, ge=0)
     dq_max: Vec | None = None
+    q_lower: Vec | None = None  # overrides the URDF's lower joint limits [rad]
+    q_upper: Vec | None = None  # overrides the URDF's upper joint limits [rad]
     object_timeout_s: float = Field(0.2, gt=0)
     fade_s: float = Field(0.2, gt=0)
     manipulability_min: float = Field(1e-4, ge=0)
@@ -277,16 +296,25 @@ class RunConfig(Strict):
 
 
 # --- loading --------------------------------------------------------------------------------
+_OBJECT_TAGS = ("point", "plane")
+_MOTION_TAGS = ("cosine", "linear", "waypoints")
+
+
 def format_loc(loc: tuple[Any, ...]) -> str:
+    """pydantic's error location as a key path, ``("objects", 0, "plane", "point")`` ⇒
+    ``objects[0].point``: union branch tags are dropped (an object's tag only right after its
+    index, a motion's only right after ``motion``: ``point`` is also a key of a plane)."""
     out = ""
+    prev: Any = None
     for part in loc:
         if isinstance(part, int):
             out += f"[{part}]"
-        elif part in ("FrameAt", "LinkAt", "point", "plane", "cosine", "linear", "waypoints") or \
-                str(part).startswith(("literal[", "function-")):
-            continue  # union branch tags, not keys
+        elif part in ("FrameAt", "LinkAt") or str(part).startswith(("literal[", "function-")) or \
+                (part in _OBJECT_TAGS and isinstance(prev, int)) or (part in _MOTION_TAGS and prev == "motion"):
+            pass  # union branch tags, not keys
         else:
             out += ("." if out else "") + str(part)
+        prev = part
     return out or "<root>"
 
 
@@ -305,14 +333,40 @@ def _message(err: dict[str, Any]) -> str:
     return msg.removeprefix("Value error, ")
 
 
+_KEY_MSG_RE = re.compile(r"^([A-Za-z_]\w*): (.*)$", re.S)
+
+
 def validation_to_config_error(e: ValidationError, prefix: str = "") -> ConfigError:
+    """One-line :class:`ConfigError` naming the key path of the most specific pydantic error.
+
+    A model validator's message ``"key: what"`` is folded into the path (``robot.gravity: ...``);
+    an unknown tag of a tagged union names the tag key (``objects[0].kind: ...``).
+    """
     errs = e.errors()
-    # Unions report one error per branch; the most specific (longest path) is the useful one.
-    best = max(errs, key=lambda x: len(format_loc(x["loc"])))
+
+    # A union (a sphere's ``at``) reports every branch's errors: the branch with the fewest
+    # errors is the one meant, and its most specific (longest path) error the useful one.
+    def branch(err: dict[str, Any]) -> str | None:
+        return next((str(p) for p in err["loc"] if p in ("FrameAt", "LinkAt") or str(p).startswith("literal[")),
+                    None)
+
+    count: dict[str | None, int] = {}
+    for x in errs:
+        count[branch(x)] = count.get(branch(x), 0) + 1
+    best = max(errs, key=lambda x: (-count[branch(x)] if branch(x) else 0, len(format_loc(x["loc"]))))
     path = format_loc(best["loc"])
     if prefix:
         path = prefix if path == "<root>" else f"{prefix}.{path}"
-    return ConfigError(f"{path}: {_message(best)}")
+    msg = _message(best)
+    if best["type"] == "union_tag_invalid":
+        tag = str(best.get("ctx", {}).get("discriminator", "kind")).strip("'")
+        path = tag if path == "<root>" else f"{path}.{tag}"
+    else:
+        m = _KEY_MSG_RE.match(msg)
+        if m:
+            path = m.group(1) if path == "<root>" else f"{path}.{m.group(1)}"
+            msg = m.group(2)
+    return ConfigError(f"{path}: {' '.join(msg.split())}")
 
 
 _SET_RE = re.compile(r"^([A-Za-z_][\w]*(?:\[\d+\])*(?:\.[A-Za-z_][\w]*(?:\[\d+\])*)*)=(.*)$", re.S)
@@ -369,7 +423,9 @@ def load_raw(path: str | Path) -> dict[str, Any]:
     try:
         raw = yaml.safe_load(p.read_text())
     except yaml.YAMLError as e:
-        raise ConfigError(f"{p}: not valid YAML ({e})") from None
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        raise ConfigError(f"{p}: not valid YAML{where} ({getattr(e, 'problem', None) or e})") from None
     if not isinstance(raw, dict):
         raise ConfigError(f"{p}: the top level must be a mapping")
     raw.setdefault("_source", str(p.resolve()))
@@ -413,7 +469,7 @@ def as_matrix(value: Mat, n: int, path: str, kind: Literal["spd", "psd", "any"] 
     """Scalar ⇒ s·I, list of n ⇒ diag, n×n ⇒ full. ``spd``/``psd``: symmetric and (semi)definite."""
     a = np.asarray(value, dtype=float)
     if a.ndim == 0:
-        A = float(a) * np.eye(n)
+        A = np.where(np.eye(n, dtype=bool), float(a), 0.0)  # s·I without inf·0 = NaN off the diagonal
     elif a.ndim == 1:
         if a.shape != (n,):
             raise ConfigError(f"{path}: expected {n} diagonal elements or a {n}x{n} matrix, got {a.size}")

@@ -117,6 +117,8 @@ class Controller:
         self.out: TickOutput | None = None
         self.min_eig = 0.0
         self.fade = 1.0
+        #: object sample period [s]: the camera's frame period (set by the runner), else the loop's
+        self.object_dt = self.dt
 
     # --- construction ---------------------------------------------------------------------
     def _sphere_set(self, spheres: list[SphereCfg]) -> SphereSet:
@@ -182,8 +184,9 @@ class Controller:
             params = {}
             if c.estimator.objects == "kalman":
                 params = {"jerk_psd": c.estimator.kalman_jerk_psd, "meas_std": c.estimator.kalman_noise_std}
-            self._obj_est = make_object_estimator(c.estimator.objects, objects.positions.shape[0],
-                                                  1.0 / c.estimator.rate_hz, **params)
+            rate = c.estimator.rate_hz
+            dt = 1.0 / rate if rate else self.object_dt  # the FIR assumes one sample per camera frame
+            self._obj_est = make_object_estimator(c.estimator.objects, objects.positions.shape[0], dt, **params)
         if c.kind == "robust":
             from ncic.robust import RobustLaw
 
@@ -275,7 +278,7 @@ class Controller:
         if ideal and res.T is not None:
             S3 = np.zeros((self.m, 3))
             S3[:, : self.l] = res.S
-            cmd = TorqueCommand(res.tau, res.T, S3, np.asarray(state.f_ext, dtype=float).copy())
+            cmd = TorqueCommand(res.tau, res.T, S3, np.asarray(state.f_ext, dtype=float).copy(), state.t)
         self._held = cmd
         model = self.model
         self.out = TickOutput(

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ncic.linalg import spd_inv, spd_solve
+
 
 @dataclass
 class OperationalSpace:
@@ -37,7 +39,7 @@ def operational_space(M: np.ndarray, J: np.ndarray, min_eig: float = 0.0) -> Ope
     Λ⁻¹ = J M̂⁻¹ Jᵀ below ``min_eig`` are lifted to it before inversion, so Mx stays bounded
     (Mx ≤ 1/min_eig) and the law cannot blow up; J J̄ = I then holds only off the singularity.
     """
-    A = np.linalg.solve(M, J.T)  # M̂⁻¹ Jᵀ (M̂ is SPD; one LU solve for all l columns)
+    A = spd_solve(M, J.T)  # M̂⁻¹ Jᵀ (M̂ is SPD: one Cholesky solve for all l columns)
     Lam_inv = J @ A
     regularised = False
     if min_eig > 0.0:
@@ -46,9 +48,9 @@ def operational_space(M: np.ndarray, J: np.ndarray, min_eig: float = 0.0) -> Ope
             regularised = True
             Mx = (V / np.maximum(w, min_eig)) @ V.T
         else:
-            Mx = np.linalg.inv(Lam_inv)
+            Mx = spd_inv(Lam_inv)
     else:
-        Mx = np.linalg.inv(Lam_inv)
+        Mx = spd_inv(Lam_inv)
     Jbar = A @ Mx
     return OperationalSpace(A=A, Mx=Mx, Jbar=Jbar, Gamma=null_projector(A, robust=regularised),
                             regularised=regularised)
@@ -64,7 +66,7 @@ def null_projector(A: np.ndarray, robust: bool = False) -> np.ndarray:
     m = A.shape[0]
     if robust:
         return np.eye(m) - A @ np.linalg.pinv(A, rcond=1e-10)
-    return np.eye(m) - A @ np.linalg.solve(A.T @ A, A.T)
+    return np.eye(m) - A @ spd_solve(A.T @ A, A.T)
 
 
 def tau_effector(

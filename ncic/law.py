@@ -19,7 +19,6 @@ import numpy as np
 from ncic.impedance import (
     OperationalSpace,
     ee_sphere_gain,
-    sphere_mixer,
     tau_comp,
     tau_effector,
     tau_joint,
@@ -89,24 +88,27 @@ def ncic_torque(
     if g.joint_impedance:
         tau += tau_joint(os.Gamma, g.Mj, g.Bj, g.Kj, qdd, kin.v, kin.q - ref.theta_d)
 
-    Jc_qdd = kin.Jc @ qdd  # (k, l)
-    F = scale * sf.force(Jc_qdd)
-    mixer = sphere_mixer(os.Gamma, g.alpha)
+    # Only spheres with an object inside carry force; the others add nothing (eq. 12).
+    act = np.flatnonzero(sf.active)
+    F = np.zeros_like(sf.F0)
+    if act.size:
+        F[act] = scale * (sf.F0[act] - np.einsum("kij,kj->ki", sf.G[act], kin.Jc[act] @ qdd))
     Kee = ee_sphere_gain(J, Mx, g.Me_inv)
-    arm = [i for i in range(F.shape[0]) if i != ee_index]
-    if ee_index is not None:
+    ee_active = ee_index is not None and sf.active[ee_index]
+    arm = act[act != ee_index] if ee_index is not None else act
+    if ee_active:
         tau += Kee @ F[ee_index]
-    if arm:
-        tau += mixer @ np.einsum("kli,kl->i", kin.Jc[arm], F[arm])
+    if arm.size:
+        tau_o = np.einsum("kli,kl->i", kin.Jc[arm], F[arm])  # Σ J⁽ⁱ⁾ᵀ F_o⁽ⁱ⁾ (13)
+        tau += (1.0 - g.alpha) * tau_o + g.alpha * (os.Gamma @ tau_o)  # {(1−α)I + αΓ}, eq. (15)
 
     T = S = None
     if sensitivities:
-        m = kin.q.shape[0]
-        T = -os.Gamma @ g.Mj if g.joint_impedance else np.zeros((m, m))
-        if ee_index is not None:
+        T = -os.Gamma @ g.Mj if g.joint_impedance else np.zeros((kin.q.shape[0],) * 2)
+        if ee_active:
             T = T - scale * Kee @ sf.G[ee_index] @ J
-        if arm:
+        if arm.size:
             JtGJ = np.einsum("kli,klj,kjn->in", kin.Jc[arm], sf.G[arm], kin.Jc[arm])
-            T = T - scale * mixer @ JtGJ
+            T = T - scale * ((1.0 - g.alpha) * JtGJ + g.alpha * (os.Gamma @ JtGJ))
         S = -J.T @ (np.eye(J.shape[0]) - Mx @ g.Me_inv)
     return LawResult(tau=tau, T=T, S=S, F=F)

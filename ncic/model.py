@@ -178,15 +178,12 @@ class RobotModel:
         kin.X[:] = kin.X3[rows]
         kin.Jdv[:] = pin.getFrameClassicalAcceleration(m, d, fid, _LWA).linear[rows]
         np.dot(kin.J, v, out=kin.Xdot)
-        for i, f in enumerate(self.point_frames):
-            if f == fid:
-                kin.Jc[i] = kin.J
-                kin.C3[i] = kin.X3
-                kin.Jcdv[i] = kin.Jdv
-            else:
-                kin.Jc[i] = pin.getFrameJacobian(m, d, f, _LWA)[rows]
-                kin.C3[i] = d.oMf[f].translation
-                kin.Jcdv[i] = pin.getFrameClassicalAcceleration(m, d, f, _LWA).linear[rows]
+        frames = self.point_frames
+        if frames:
+            oMf = d.oMf
+            kin.Jc[:] = [kin.J if f == fid else pin.getFrameJacobian(m, d, f, _LWA)[rows] for f in frames]
+            kin.C3[:] = [oMf[f].translation for f in frames]
+            kin.Jcdv[:] = [pin.getFrameClassicalAcceleration(m, d, f, _LWA).linear[rows] for f in frames]
         kin.C[:] = kin.C3[:, rows]
         np.matmul(kin.Jc, v, out=kin.Cdot)
         return kin

@@ -11,6 +11,7 @@ and recorded on ``/events`` with the last ticks of state (the flight recorder).
 from __future__ import annotations
 
 import hashlib
+import re
 import signal
 import sys
 import threading
@@ -21,13 +22,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 
 from hal.base import Backend, HalError, JointState, ObjectReading, TorqueCommand
-from hal.registry import BackendContext, create_backend
+from hal.registry import BackendContext, available_backends, create_backend
 from ncic import __version__
-from ncic.config import ConfigError, RunConfig, as_vector, dump_yaml
-from ncic.controller import Controller
+from ncic.config import ConfigError, RunConfig, as_vector, dump_yaml, validation_to_config_error
+from ncic.controller import Controller, point_spec
 from ncic.loop import FixedRateLoop, LoopConfig, MonotonicClock, SteppedClock, apply_realtime
+from ncic.model import ModelError, RobotModel
 from ncic.robots import LoadedRobot, RobotLoadError, load_robot
 from ncic.safety import FaultError, FlightRecorder, SafeStop, SafetyLayer, SafetyLimits
 from ncic.watchdog import Watchdog
@@ -115,22 +118,105 @@ def load_robot_for(cfg: RunConfig, base_dir: Path | None = None) -> LoadedRobot:
                           search_dirs=[base_dir] if base_dir else ())
     except RobotLoadError as e:
         key = "robot.urdf" if cfg.robot.urdf else "robot.name"
+        if "cannot lock joint" in str(e):
+            key = "robot.locked_joints"
         raise ConfigError(f"{key}: {e}") from None
 
 
+def _positive(x: np.ndarray, path: str) -> np.ndarray:
+    if np.any(x <= 0):
+        j = int(np.flatnonzero(x <= 0)[0])
+        raise ConfigError(f"{path}: must be > 0 (element [{j}] is {x[j]:g})")
+    return x
+
+
 def safety_limits(cfg: RunConfig, robot: LoadedRobot) -> SafetyLimits:
+    """The limits in force: ``safety.*`` where given, else the URDF's (unknown URDF limits ⇒ wide).
+
+    A user value is checked (length = the robot's joints, > 0, q_lower < q_upper) with its key
+    path; only an *unknown* URDF limit (0 or inf) is replaced by a wide default.
+    """
     s, m = cfg.safety, robot.model.nv
-    tau_max = as_vector(s.tau_max, m, "safety.tau_max") if s.tau_max is not None else robot.effort_limit.copy()
-    tau_max = np.where(np.isfinite(tau_max) & (tau_max > 0), tau_max, 1e6)
-    dq_max = as_vector(s.dq_max, m, "safety.dq_max") if s.dq_max is not None else robot.velocity_limit.copy()
-    dq_max = np.where(np.isfinite(dq_max) & (dq_max > 0), dq_max, 1e3)
+    if s.tau_max is not None:
+        tau_max = _positive(as_vector(s.tau_max, m, "safety.tau_max"), "safety.tau_max")
+    else:
+        tau_max = robot.effort_limit.copy()
+        tau_max = np.where(np.isfinite(tau_max) & (tau_max > 0), tau_max, 1e6)
+    if s.dq_max is not None:
+        dq_max = _positive(as_vector(s.dq_max, m, "safety.dq_max"), "safety.dq_max")
+    else:
+        dq_max = robot.velocity_limit.copy()
+        dq_max = np.where(np.isfinite(dq_max) & (dq_max > 0), dq_max, 1e3)
     lo = np.where(np.isfinite(robot.lower), robot.lower, -1e9)
     hi = np.where(np.isfinite(robot.upper), robot.upper, 1e9)
+    if s.q_lower is not None:
+        lo = as_vector(s.q_lower, m, "safety.q_lower")
+    if s.q_upper is not None:
+        hi = as_vector(s.q_upper, m, "safety.q_upper")
+    if np.any(lo >= hi):
+        j = int(np.flatnonzero(lo >= hi)[0])
+        key = "safety.q_upper" if s.q_upper is not None else "safety.q_lower"
+        raise ConfigError(f"{key}: joint {robot.joint_names[j]}: need q_lower < q_upper "
+                          f"({lo[j]:g} >= {hi[j]:g})")
     zone = np.minimum(s.soft_zone, 0.5 * (hi - lo))
-    rate = None if s.tau_rate_max is None else as_vector(s.tau_rate_max, m, "safety.tau_rate_max")
-    return SafetyLimits(tau_max=tau_max, q_lower=lo, q_upper=hi, dq_max=dq_max, tau_rate_max=rate,
-                        soft_zone=zone, soft_damping=s.soft_damping, object_timeout_s=s.object_timeout_s,
-                        fade_s=s.fade_s, manipulability_min=s.manipulability_min)
+    rate = None
+    if s.tau_rate_max is not None:
+        rate = _positive(as_vector(s.tau_rate_max, m, "safety.tau_rate_max"), "safety.tau_rate_max")
+    try:
+        return SafetyLimits(tau_max=tau_max, q_lower=lo, q_upper=hi, dq_max=dq_max, tau_rate_max=rate,
+                            soft_zone=zone, soft_damping=s.soft_damping, object_timeout_s=s.object_timeout_s,
+                            fade_s=s.fade_s, manipulability_min=s.manipulability_min)
+    except ValueError as e:  # SafetyLimits' own checks: "name: what"
+        raise ConfigError(f"safety.{e}") from None
+
+
+def validate_for_robot(cfg: RunConfig, robot: LoadedRobot) -> None:
+    """The checks that need the loaded robot and that the controller would report without the
+    exact key path (or only after activation): ``robot.q0`` and ``robot.end_effector``,
+    each ``controller.spheres[i].at``, and the trajectory's vector lengths."""
+    m = robot.model.nv
+    if cfg.robot.q0 is not None:
+        as_vector(cfg.robot.q0, m, "robot.q0")
+    ee = cfg.robot.end_effector or robot.end_effector
+    if not robot.model.existFrame(ee):
+        raise ConfigError(f"robot.end_effector: frame {ee!r} not in the model of {robot.name!r}")
+    for i, sph in enumerate(cfg.controller.spheres):
+        try:
+            RobotModel(robot.model, ee, [point_spec(sph)], cfg.robot.task_space)
+        except ModelError as e:
+            raise ConfigError(f"controller.spheres[{i}].at: {e}") from None
+
+
+def _validate_after_controller(cfg: RunConfig, ctrl: Controller, limits: SafetyLimits,
+                               joint_names: list[str]) -> None:
+    c = cfg.controller
+    if c.trajectory.start is not None:
+        as_vector(c.trajectory.start, ctrl.l, "controller.trajectory.start")
+    if c.trajectory.goal is not None:
+        as_vector(c.trajectory.goal, ctrl.l, "controller.trajectory.goal")
+    if c.kind == "robust":
+        from ncic.robust import RobustLaw
+
+        try:
+            RobustLaw.from_config(c, ctrl.gains, ctrl.control_period)
+        except ConfigError as e:
+            mm = re.match(r"^controller\.robust: ([A-Za-z_]\w*): (.*)$", str(e), re.S)
+            raise (ConfigError(f"controller.robust.{mm.group(1)}: {mm.group(2)}") if mm else e) from None
+    if cfg.robot.q0 is not None:
+        q0 = np.asarray(cfg.robot.q0, dtype=float)
+        bad = (q0 < limits.q_lower) | (q0 > limits.q_upper)
+        if bad.any():
+            j = int(np.flatnonzero(bad)[0])
+            raise ConfigError(f"robot.q0: joint {joint_names[j]} at {q0[j]:g} rad is outside its limits "
+                              f"[{limits.q_lower[j]:g}, {limits.q_upper[j]:g}]")
+    if str(cfg.backend.get("kind", "sim")) == "sim" and isinstance(cfg.backend.get("torque_limit"), list):
+        try:
+            tl = as_vector(cfg.backend["torque_limit"], ctrl.m, "backend.torque_limit")
+        except ConfigError:
+            raise
+        except (TypeError, ValueError) as e:
+            raise ConfigError(f"backend.torque_limit: {e}") from None
+        _positive(tl, "backend.torque_limit")
 
 
 def _v(x: np.ndarray) -> list[float]:
@@ -151,19 +237,23 @@ class Session:
         self.duration = cfg.loop.duration if duration is None else duration
         self.progress = progress
         self.robot = load_robot_for(cfg, base_dir)
-        m = self.robot.model.nv
-        if cfg.robot.q0 is not None:
-            as_vector(cfg.robot.q0, m, "robot.q0")
+        validate_for_robot(cfg, self.robot)
         self.controller = Controller(cfg, self.robot)
         self.limits = safety_limits(cfg, self.robot)
+        _validate_after_controller(cfg, self.controller, self.limits, list(self.robot.joint_names))
         self.period = 1.0 / cfg.loop.rate_hz
         self.backend_kind = str(cfg.backend.get("kind", "sim"))
+        if self.backend_kind not in available_backends():
+            raise ConfigError(f"backend.kind: unknown backend {self.backend_kind!r}; "
+                              f"available: {', '.join(available_backends())}")
         try:
             self.backend: Backend = create_backend(self.backend_kind, BackendContext(cfg, self.robot, self.period))
         except ConfigError:
             raise
-        except (ValueError, TypeError) as e:
-            raise ConfigError(f"backend: {e}") from None
+        except ValidationError as e:  # the backend's own schema (SimCfg, CanBackendConfig)
+            raise validation_to_config_error(e, prefix="backend") from None
+        except (ValueError, TypeError, HalError) as e:
+            raise ConfigError(f"backend: {' '.join(str(e).split())}") from None
         ideal = cfg.controller.acceleration == "ideal"
         if ideal and not self.backend.supports_ideal_mode:
             raise ConfigError("controller.acceleration: 'ideal' needs a simulated backend (use 'measured')")
@@ -172,12 +262,20 @@ class Session:
         cam = getattr(getattr(self.backend, "cfg", None), "camera", None)
         if cam is not None and not cam.ideal and cfg.controller.estimator.objects == "exact" and cfg.objects:
             raise ConfigError("controller.estimator.objects: 'exact' needs an ideal camera; use 'fir' or 'kalman'")
+        if cam is not None and cam.rate_hz:
+            self.controller.object_dt = 1.0 / cam.rate_hz
+        est_rate = cfg.controller.estimator.rate_hz
+        if est_rate and cfg.controller.estimator.objects == "fir" and abs(1.0 / est_rate - self.controller.object_dt) > 1e-9:
+            raise ConfigError(f"controller.estimator.rate_hz: {est_rate:g} Hz differs from the object sample rate "
+                              f"{1.0 / self.controller.object_dt:g} Hz (camera frames); leave it unset")
         do_record = cfg.record.enabled if record is None else record
         self.log_path = None
         if do_record:
             self.log_path = Path(out or cfg.record.path or f"runs/{cfg.name}.mcap")
         self.config_text = config_text or dump_yaml(cfg)
         self._signals = 0
+        #: the signal number of a second signal (immediate stop, exit code 128 + signum)
+        self._immediate: int | None = None
         self._fault: str | None = None
         self._stop_reason = "duration"
 
@@ -199,6 +297,22 @@ class Session:
 
     # --- the run --------------------------------------------------------------------------
     def run(self) -> RunSummary:
+        """Activate, run the loop until the duration, a signal or a fault, stop safely, close.
+
+        Stop paths (DESIGN.md contracts), all recorded on ``/events``:
+
+        * duration reached — exit 0;
+        * first SIGINT/SIGTERM — a ``stop`` event naming the signal, then the safe stop, exit 0;
+        * a fault (safety check, NaN, law failure, overrun storm) — a ``fault`` event with the
+          flight recorder (``data.flight_recorder``, the last 200 ticks of q, dq, τ), then the
+          safe stop: zero task torque + joint damping ``−b·q̇`` for ``safety.safe_stop_s``, then
+          the drives are disabled (``disabled`` event); exit 1;
+        * a stall (no tick for ``loop.watchdog_periods`` periods) — the watchdog thread
+          emergency-stops the HAL; the next write fails and the run ends with a ``stall`` fault,
+          exit 1; a :class:`HalError` likewise (kind ``hal``), exit 1;
+        * a second signal — the HAL is emergency-stopped at once, exit 128 + signal number
+          (130 for SIGINT, 143 for SIGTERM) unless a fault came first (exit 1).
+        """
         cfg, ctrl, be = self.cfg, self.controller, self.backend
         summary = RunSummary(log_path=str(self.log_path) if self.log_path else None)
         rec = h = None
@@ -218,27 +332,37 @@ class Session:
         loop = FixedRateLoop(loop_cfg, SteppedClock() if self.fast else MonotonicClock(loop_cfg.spin_ns))
         ideal = cfg.controller.acceleration == "ideal"
         n_ticks = max(1, int(round(self.duration * cfg.loop.rate_hz)))
+        stop_ticks = int(np.ceil(cfg.safety.safe_stop_s * cfg.loop.rate_hz)) + 2
         progress = _Progress(self.duration, self.fast, self.progress)
         watchdog = None
-        last_valid = {"stamp": None}
+        last_valid: dict[str, Any] = {"stamp": None, "reading": None}
+        prev_dq = {"dq": None}
         t_wall0 = time.monotonic()
 
         def on_signal(signum, _frame):
             self._signals += 1
             if self._signals >= 2:
+                self._immediate = signum
                 loop.stop()  # a second signal: stop at once
-                be.emergency_stop("second signal: immediate stop")
+                be.emergency_stop(f"second signal ({signal.Signals(signum).name}): immediate stop")
             else:
                 self._stop_reason = f"stopped by {signal.Signals(signum).name}"
 
+        def begin_stop(t: float, reason: str) -> None:
+            stop.trigger(t, reason)
+            if ideal:
+                # the simulator would otherwise keep evaluating the law inside its integrator
+                # and ignore the safe-stop torque
+                be.attach_policy(None)
+
         def fault(t: float, kind: str, reason: str) -> None:
-            if stop.triggered:
+            if stop.triggered and self._fault:
                 return
             self._fault = f"{kind}: {reason}"
             self._stop_reason = "safe stop after fault"
-            stop.trigger(t, reason)
+            begin_stop(t, reason)
             if rec is not None:
-                rec.event(t, "fault", f"{kind}: {reason}", {"flight_recorder": flight.dump()})
+                rec.event(t, "fault", f"{kind}: {reason}", {"kind": kind, "flight_recorder": flight.dump()})
             sys.stderr.write(f"\nncic: FAULT ({kind}) at t={t:.4f} s: {reason} — safe stop\n")
 
         def record(t: float, state: JointState, objects: ObjectReading, tau: np.ndarray, out) -> None:
@@ -255,6 +379,9 @@ class Session:
                  "force": _v(out.forces3[i]), "active": bool(out.active[i])} for i in range(k)]})
             fc = be.contact_force()
             rec.push(h["/contact"], t, {"t": t, "force": _v(fc if fc is not None else state.f_ext)})
+            record_loop(t)
+
+        def record_loop(t: float) -> None:
             rec.push(h["/loop"], t, {"t": t, "period": loop.last_period_s, "compute": loop.last_compute_s,
                                      "overrun": bool(loop.last_overrun)})
 
@@ -272,48 +399,82 @@ class Session:
         scene_every = max(1, int(cfg.loop.rate_hz / 30))
         decimate = cfg.record.decimate
 
+        def held_objects(objects: ObjectReading) -> ObjectReading:
+            """Camera dropout (no point valid): hold the last valid frame, its points at rest, so
+            that the virtual forces fade out over ``safety.fade_s`` (ObjectFade) instead of
+            jumping to zero; the fade factor reaches 0 ``object_timeout_s + fade_s`` after it."""
+            if objects.valid.any():
+                last_valid["stamp"] = objects.stamp
+                last_valid["reading"] = objects
+                return objects
+            held = last_valid["reading"]
+            if held is None or held.positions.shape != objects.positions.shape:
+                return objects
+            z = np.zeros_like(held.positions)
+            return ObjectReading(held.stamp, held.positions, held.valid,
+                                 None if held.velocities is None else z,
+                                 None if held.accelerations is None else z, objects.planes)
+
+        def stopping_tick(tk, t: float, q: np.ndarray, dq: np.ndarray) -> bool:
+            """Safe stop: zero task torque, joint damping only; then disable the drives."""
+            tau = stop.torque(dq).copy()
+            be.write(TorqueCommand(tau))
+            flight.push(t, q=q, dq=dq, tau=tau)
+            if rec is not None and tk.k % decimate == 0:
+                pd = prev_dq["dq"]
+                qdd = (dq - pd) / self.period if pd is not None else np.zeros(ctrl.m)
+                rec.push(h["/joint_state"], t, {"t": t, "position": _v(q), "velocity": _v(dq),
+                                                "acceleration": _v(qdd), "torque": _v(tau),
+                                                "saturated": (np.abs(tau) >= self.limits.tau_max).tolist()})
+                record_loop(t)
+            prev_dq["dq"] = dq
+            summary.ticks += 1
+            summary.sim_time = t + self.period
+            if stop.done(t):
+                be.deactivate()
+                if rec is not None:
+                    rec.event(t, "disabled", f"safe stop complete after {cfg.safety.safe_stop_s:g} s: "
+                                             "drives disabled", {"reason": stop.reason})
+                return False
+            return True
+
         def tick(tk) -> bool:
             state = be.read()
             objects = be.read_objects()
-            state_box["objects"] = objects
             t = state.t
             if watchdog is not None:
                 watchdog.kick()
             q = np.asarray(state.q, dtype=float)
             dq = np.zeros(ctrl.m) if state.dq is None else np.asarray(state.dq, dtype=float)
             if self._signals and not stop.triggered:
-                stop.trigger(t, self._stop_reason)
+                begin_stop(t, self._stop_reason)
+                sys.stderr.write(f"\nncic: {self._stop_reason} at t={t:.4f} s — safe stop\n")
                 if rec is not None:
                     rec.event(t, "stop", self._stop_reason)
             if not stop.triggered:
                 f = safety.check_state(q, dq, None, t)
                 if f is not None:
                     fault(t, f.kind, f.reason)
+            if not stop.triggered:
+                objects = held_objects(objects)
+                ctrl.fade = safety.object_fade(t, last_valid["stamp"]) if objects.positions.shape[0] else 1.0
+                try:
+                    cmd = ctrl.step(state, objects)
+                    tau = safety.filter_torque(cmd.tau, q, dq, t).copy()
+                except FaultError as e:
+                    fault(t, e.fault.kind, e.fault.reason)
+                except (np.linalg.LinAlgError, FloatingPointError, ValueError) as e:
+                    fault(t, "law", f"control law failed: {e}")
             if stop.triggered:
-                tau = stop.torque(dq).copy()
-                be.write(TorqueCommand(tau))
-                flight.push(t, q=q, dq=dq, tau=tau)
-                return not stop.done(t)
-            if objects.valid.any():
-                last_valid["stamp"] = objects.stamp
-            ctrl.fade = safety.object_fade(t, last_valid["stamp"]) if objects.positions.shape[0] else 1.0
-            try:
-                cmd = ctrl.step(state, objects)
-                tau = safety.filter_torque(cmd.tau, q, dq, t).copy()
-            except FaultError as e:
-                fault(t, e.fault.kind, e.fault.reason)
-                be.write(TorqueCommand(stop.torque(dq).copy()))
-                return True
-            except (np.linalg.LinAlgError, FloatingPointError, ValueError) as e:
-                fault(t, "law", f"control law failed: {e}")
-                be.write(TorqueCommand(stop.torque(dq).copy()))
-                return True
+                return stopping_tick(tk, t, q, dq)
+            state_box["objects"] = objects
             out = ctrl.out
             if ctrl.out.regularised and rec is not None and not state_box.get("regularised"):
                 rec.event(t, "singularity", "operational-space inverse regularised near a singularity")
             state_box["regularised"] = out.regularised
             be.write(cmd if ideal else TorqueCommand(tau))
             flight.push(t, q=q, dq=dq, tau=tau)
+            prev_dq["dq"] = dq
             # summary bookkeeping
             nF = np.linalg.norm(out.forces3, axis=1) if k else np.zeros(0)
             np.maximum(peak_F, nF, out=peak_F)
@@ -335,7 +496,29 @@ class Session:
             progress.update(t, loop, int(out.active.sum()), float(np.min(out.distance)) if k else np.inf)
             summary.ticks += 1
             summary.sim_time = t + self.period
-            return tk.k + 1 < n_ticks
+            return summary.ticks < n_ticks
+
+        def hal_failed(e: HalError) -> None:
+            if self._immediate is not None and not self._fault:
+                self._stop_reason = f"immediate stop by a second {signal.Signals(self._immediate).name}"
+                return
+            if self._fault:
+                return
+            if watchdog is not None and watchdog.fired:
+                kind, reason, self._stop_reason = "stall", str(watchdog.reason), "watchdog"
+            else:
+                kind, reason, self._stop_reason = "hal", e.reason, "hardware fault"
+            self._fault = f"{kind}: {reason}"
+            sys.stderr.write(f"\nncic: FAULT ({kind}): {reason} — HAL emergency-stopped\n")
+            if rec is not None:
+                rec.event(summary.sim_time, "fault", self._fault, {"kind": kind, "flight_recorder": flight.dump()})
+
+        def run_loop(max_ticks: int):
+            try:
+                return loop.run(tick, max_ticks=max_ticks)
+            except HalError as e:
+                hal_failed(e)
+                return loop.stats
 
         old_handlers = {}
         in_main = threading.current_thread() is threading.main_thread()
@@ -344,7 +527,10 @@ class Session:
                 for s in (signal.SIGINT, signal.SIGTERM):
                     old_handlers[s] = signal.signal(s, on_signal)
             if self.log_path is not None:
-                rec, h = self._open_recorder()
+                try:
+                    rec, h = self._open_recorder()
+                except OSError as e:  # before anything is enabled: a bad --out / record.path
+                    raise ConfigError(f"record.path: cannot write {self.log_path}: {e.strerror or e}") from None
             be.configure()
             first = be.activate()  # nothing moves before this returns: drives enabled
             objects0 = be.read_objects()
@@ -359,35 +545,29 @@ class Session:
                 summary.warnings = apply_realtime(loop_cfg)
                 for w in summary.warnings:
                     sys.stderr.write(f"ncic: warning: {w}\n")
-                watchdog = Watchdog(self.period, cfg.loop.watchdog_periods,
-                                    lambda reason: be.emergency_stop(f"watchdog: {reason}"))
+                watchdog = Watchdog(self.period, cfg.loop.watchdog_periods, be.emergency_stop)
                 watchdog.start()
-            try:
-                stats = loop.run(tick, max_ticks=n_ticks + int(cfg.safety.safe_stop_s * cfg.loop.rate_hz) + 2)
-            except HalError as e:
-                self._fault = f"hal: {e.reason}"
-                self._stop_reason = "hardware fault"
-                sys.stderr.write(f"\nncic: FAULT (hal): {e.reason}\n")
-                if rec is not None:
-                    rec.event(summary.sim_time, "fault", f"hal: {e.reason}", {"flight_recorder": flight.dump()})
-                stats = loop.stats
+            stats = run_loop(n_ticks + stop_ticks)
             if stats is not None and stats.stop_reason == "overruns" and not self._fault:
-                self._fault = f"overrun: {stats.stop_detail}"
-                self._stop_reason = "safe stop after fault"
-                if rec is not None:
-                    rec.event(summary.sim_time, "fault", self._fault, {"flight_recorder": flight.dump()})
-                sys.stderr.write(f"\nncic: FAULT (overrun): {stats.stop_detail}\n")
+                # the loop cannot keep its period: stop safely (the stop ticks are cheap)
+                t = summary.sim_time
+                fault(t, "overrun", f"{stats.stop_detail} (loop.max_consecutive_overruns = "
+                                    f"{cfg.loop.max_consecutive_overruns})")
+                run_loop(stop_ticks)
             if watchdog is not None and watchdog.fired and not self._fault:
                 self._fault = f"stall: {watchdog.reason}"
                 self._stop_reason = "watchdog"
                 if rec is not None:
-                    rec.event(summary.sim_time, "fault", self._fault)
+                    rec.event(summary.sim_time, "fault", self._fault, {"kind": "stall",
+                                                                       "flight_recorder": flight.dump()})
             if stats is not None:
                 la, co = stats.lateness.us(), stats.compute.us()
                 summary.loop = {"ticks": stats.ticks, "overruns": stats.overruns,
                                 "missed_deadlines": stats.missed_deadlines,
                                 **{f"lateness_{k}_us": v for k, v in la.items()},
                                 **{f"compute_{k}_us": v for k, v in co.items()}}
+        except HalError as e:  # configure/activate: a bus that does not open, a drive that does not enable
+            hal_failed(e)
         finally:
             if watchdog is not None:
                 watchdog.stop()
@@ -396,7 +576,8 @@ class Session:
                 be.close()
             finally:
                 if rec is not None:
-                    rec.event(summary.sim_time, "stop", self._stop_reason, {"fault": self._fault})
+                    rec.event(summary.sim_time, "stop", self._stop_reason, {"fault": self._fault,
+                                                                            "ticks": summary.ticks})
                     rstats = rec.close()
                     summary.recorder_dropped = int(getattr(rstats, "dropped", 0))
                 for s, old in old_handlers.items():
@@ -404,7 +585,12 @@ class Session:
         summary.peak_virtual_force = {names[i]: float(peak_F[i]) for i in range(k)}
         summary.fault = self._fault
         summary.stop_reason = self._stop_reason if self._signals or self._fault else "duration"
-        summary.exit_code = 1 if self._fault else 0
+        if self._fault:
+            summary.exit_code = 1
+        elif self._immediate is not None:
+            summary.exit_code = 128 + int(self._immediate)
+        else:
+            summary.exit_code = 0
         summary.wall_time = time.monotonic() - t_wall0
         return summary
 

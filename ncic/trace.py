@@ -18,7 +18,8 @@ from ncic.config import RunConfig, load_config, parse
 class Trace:
     """Per-tick arrays: ``t`` (N,), ``q``/``dq``/``tau`` (N, m), ``X``/``Xd``/``Xdot`` (N, 3)
     end-effector, ``C``/``F`` (N, k, 3) sphere centres and virtual forces, ``active`` (N, k),
-    ``f_ext`` (N, 3) the measured contact force, ``objects`` (N, p, 3)."""
+    ``f_ext`` (N, 3) the measured contact force, ``objects`` (N, p, 3), ``Mo`` (N, k, l, l) the
+    virtual inertia in force (eq. 28 makes it vary)."""
 
     t: np.ndarray
     q: np.ndarray
@@ -32,6 +33,7 @@ class Trace:
     active: np.ndarray
     f_ext: np.ndarray
     objects: np.ndarray
+    Mo: np.ndarray
     sphere_names: list[str] = field(default_factory=list)
 
     @property
@@ -43,7 +45,7 @@ class _Collector:
     def __init__(self, session) -> None:
         self.session = session
         self.rows: dict[str, list] = {k: [] for k in ("t", "q", "dq", "tau", "X", "Xd", "Xdot", "C", "F",
-                                                      "active", "f_ext", "objects")}
+                                                      "active", "f_ext", "objects", "Mo")}
 
     def __call__(self, state, objects, out) -> None:
         r = self.rows
@@ -59,6 +61,7 @@ class _Collector:
         r["active"].append(out.active.copy())
         r["f_ext"].append(np.array(state.f_ext, dtype=float))  # as measured at this tick
         r["objects"].append(objects.positions.copy())
+        r["Mo"].append(out.Mo_eff.copy())
 
     def trace(self) -> Trace:
         arr = {k: np.array(v) for k, v in self.rows.items()}

@@ -94,35 +94,43 @@ def virtual_forces(
     G = np.zeros((k, l, l))
     Mo_eff = np.zeros((k, l, l))
     distance = np.full(k, np.inf)
-    eye = np.eye(l)
 
     if obj_pos.shape[0]:
         Xr = obj_pos[None, :, :] - C[:, None, :]  # (k, p, l)
-        rho = np.linalg.norm(Xr, axis=2)
+        rho = np.sqrt(np.einsum("kpl,kpl->kp", Xr, Xr))
         r = s.radius[:, None]
         dist = np.where(obj_valid[None, :], rho - r, np.inf)
-        distance = np.minimum(distance, dist.min(axis=1))
+        distance = dist.min(axis=1)
         # (11): a = 0 at the centre, so the force vanishes there (the paper's convention)
-        inside = (rho < r) & obj_valid[None, :] & (rho > 0.0)
-        for i, j in zip(*np.nonzero(inside)):
-            a = Xr[i, j] / rho[i, j]
-            dXo = Xr[i, j] - s.radius[i] * a
-            Xr_d = obj_vel[j] - Cdot[i]
-            Xr_dd0 = obj_acc[j] - Jcdv[i]  # without the −J⁽ⁱ⁾θ̈ part
-            P = eye
-            dXo_d, dXo_dd0 = Xr_d, Xr_dd0
+        inside = (dist < 0.0) & (rho > 0.0)
+        if inside.any():
+            I, Jo = np.nonzero(inside)
+            rI = s.radius[I]
+            rho_p = rho[I, Jo]
+            a = Xr[I, Jo] / rho_p[:, None]
+            dXo = Xr[I, Jo] - rI[:, None] * a
+            Xr_d = obj_vel[Jo] - Cdot[I]
+            Xr_dd0 = obj_acc[Jo] - Jcdv[I]  # without the −J⁽ⁱ⁾θ̈ part
+            Mo, Bo, Ko = _impedances(s, I, rho_p - rI)
             if s.exact_direction:
-                Pa = eye - np.outer(a, a)
-                rho_i = rho[i, j]
-                a_d = Pa @ Xr_d / rho_i
-                rho_d = a @ Xr_d
-                dXo_d = Xr_d - s.radius[i] * a_d
-                P = eye - (s.radius[i] / rho_i) * Pa
-                dXo_dd0 = P @ Xr_dd0 + s.radius[i] * (2.0 * rho_d * a_d / rho_i + (a_d @ a_d) * a)
-            Mo, Bo, Ko = _impedance(s, i, float(np.linalg.norm(dXo)))
-            F0[i] += Mo @ dXo_dd0 + Bo @ dXo_d + Ko @ dXo
-            G[i] += Mo @ P
-            Mo_eff[i] += Mo
+                # ȧ = P Ẋ_r/ρ, ä = (P Ẍ_r − 2ρ̇ȧ)/ρ − |ȧ|²a, P = I − aaᵀ (PAPER_NOTES §1.3)
+                Pa = np.eye(l)[None] - a[:, :, None] * a[:, None, :]
+                a_d = np.einsum("pij,pj->pi", Pa, Xr_d) / rho_p[:, None]
+                rho_d = np.einsum("pi,pi->p", a, Xr_d)
+                dXo_d = Xr_d - rI[:, None] * a_d
+                P = np.eye(l)[None] - (rI / rho_p)[:, None, None] * Pa
+                dXo_dd0 = np.einsum("pij,pj->pi", P, Xr_dd0) + rI[:, None] * (
+                    2.0 * (rho_d / rho_p)[:, None] * a_d + np.einsum("pi,pi->p", a_d, a_d)[:, None] * a)
+                Gp = Mo @ P
+            else:
+                dXo_d, dXo_dd0, Gp = Xr_d, Xr_dd0, Mo
+            f = (Mo @ dXo_dd0[:, :, None] + Bo @ dXo_d[:, :, None] + Ko @ dXo[:, :, None])[:, :, 0]
+            if I.size == 1 or np.all(I[1:] != I[:-1]):  # one object per sphere (I is sorted)
+                F0[I], G[I], Mo_eff[I] = f, Gp, Mo
+            else:
+                np.add.at(F0, I, f)
+                np.add.at(G, I, Gp)
+                np.add.at(Mo_eff, I, Mo)
 
     for point, normal in planes:
         d = (C - point) @ normal  # signed distance of each centre (k,)
@@ -132,7 +140,7 @@ def virtual_forces(
             dXo = (s.radius[i] - d[i]) * normal  # continuous through contact (I10)
             dXo_d = -nn @ Cdot[i]
             dXo_dd0 = -nn @ Jcdv[i]
-            Mo, Bo, Ko = _impedance(s, i, float(np.linalg.norm(dXo)))
+            Mo, Bo, Ko = (x[0] for x in _impedances(s, np.array([i]), np.array([d[i] - s.radius[i]])))
             F0[i] += Mo @ dXo_dd0 + Bo @ dXo_d + Ko @ dXo
             G[i] += Mo @ nn
             Mo_eff[i] += Mo
@@ -141,10 +149,16 @@ def virtual_forces(
     return SphereForces(F0=F0, G=G, active=active, distance=distance, Mo_eff=Mo_eff)
 
 
-def _impedance(s: SphereSet, i: int, dXo_norm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    if not s.design[i]:
-        return s.Mo[i], s.Bo[i], s.Ko[i]
-    return variable_impedance(
-        dXo_norm, float(s.radius[i]), s.M_max[i], s.zeta[i], s.omega[i],
-        s.Me_modes, s.Be_modes, s.Ke_modes, s.T,
-    )
+def _impedances(s: SphereSet, I: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(Mo, Bo, Ko) (n, l, l) for n sphere-object pairs; ``depth`` = ρ − r < 0 inside, so
+    |dX_o| = −depth. Design spheres follow (26)–(28) per pair (ncic.design)."""
+    Mo, Bo, Ko = s.Mo[I], s.Bo[I], s.Ko[I]
+    d = s.design[I]
+    if d.any():
+        for n in np.flatnonzero(d):
+            i = I[n]
+            Mo[n], Bo[n], Ko[n] = variable_impedance(
+                float(-depth[n]), float(s.radius[i]), s.M_max[i], s.zeta[i], s.omega[i],
+                s.Me_modes, s.Be_modes, s.Ke_modes, s.T,
+            )
+    return Mo, Bo, Ko

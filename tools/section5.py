@@ -52,6 +52,8 @@ class Trace:
     q_true: np.ndarray  # the plant's joint angles
     obj: np.ndarray  # (N, p, l) object positions as read
     theta_d: np.ndarray
+    t_loop: np.ndarray  # every loop tick (1 kHz): time and the torque written to the drives
+    tau_loop: np.ndarray
     summary: object = None
     info: dict = field(default_factory=dict)
 
@@ -88,11 +90,20 @@ def simulate(config: str | Path, sets: list[str] = (), duration: float | None = 
         rows["obj"].append(np.where(objects.valid[:, None], objects.positions[:, :l], np.nan))
         return cmd
 
+    loop_rows: dict[str, list] = {"t_loop": [], "tau_loop": []}
+    write = be.write
+
+    def write_capture(cmd):
+        loop_rows["t_loop"].append(be.plant.t)
+        loop_rows["tau_loop"].append(np.asarray(cmd.tau, dtype=float).copy())
+        return write(cmd)
+
     ctrl.step = step
+    be.write = write_capture
     summary = s.run()
     if summary.fault:
         raise RuntimeError(f"{config} {sets}: run faulted: {summary.fault}")
-    arr = {k: np.asarray(v, dtype=float) for k, v in rows.items()}
+    arr = {k: np.asarray(v, dtype=float) for k, v in (rows | loop_rows).items()}
     n = arr["t"].shape[0]
     for k in ("Xv", "e", "E_V"):
         if arr[k].size == 0:
@@ -106,8 +117,9 @@ def _log(msg: str) -> None:
 
 
 # --- Fig. 17 ----------------------------------------------------------------------------------
-def fig17_metrics(tr: Trace) -> dict:
-    """Error max |X − X_v|, steady displacement and overshoot of the y step (Fig. 17)."""
+def fig17_metrics(tr: Trace, steady_analytic: float = -0.05) -> dict:
+    """Error max |X − X_v|, steady displacement (mean of the last 0.3 s) and overshoot of the y
+    step beyond the analytic steady value −Ko·0.1/(Ke + Ko) = −0.05 m (Fig. 17, PAPER_NOTES §6.7)."""
     y = tr.X[:, 1] - tr.Xd[:, 1]
     tail = tr.t >= tr.t[-1] - 0.3
     steady = float(np.mean(y[tail]))
@@ -115,13 +127,13 @@ def fig17_metrics(tr: Trace) -> dict:
     return {"max_err_mm": 1e3 * float(np.max(np.linalg.norm(tr.e, axis=1))),
             "max_err_y_mm": 1e3 * float(np.max(np.abs(tr.e[:, 1]))),
             "steady_m": steady,
-            "overshoot_mm": 1e3 * max(0.0, steady - peak) if steady < 0 else 0.0,
+            "overshoot_mm": 1e3 * max(0.0, steady_analytic - peak),
             "peak_force_N": float(np.max(np.linalg.norm(tr.F[:, 0], axis=1)))}
 
 
 def run_fig17(quick: bool = False) -> tuple[dict, dict]:
     cfg = CONFIG / "fig17_step_Bo.yaml"
-    dur = ["loop.duration=2.5"] if quick else []
+    dur = ["loop.duration=3.0"] if quick else []
     traces, table = {}, {}
     for Bo in BO_VALUES:
         for ev in (True, False):

@@ -36,5 +36,5 @@ backend:
   measure_velocity: false  # velocities come from the 3f3 filter, not the drive
   torque_limit: [200, 100, 30]
   camera: {rate_hz: 1000, latency_s: 0.001, noise: 0.0}   # PSD camera; noise: 0.003 for +-3 mm
-loop: {rate_hz: 1000, duration: 3.0}
+loop: {rate_hz: 1000, duration: 4.0}
 record: {enabled: false}

@@ -11,19 +11,29 @@ the target torque is zeroed at activation and at deactivation, so no stale comma
 With ``simulate: true`` the backend builds the simulated arm (``plant_factory()`` or an
 :class:`ArmPlant` from the run config's robot) and starts the simulated drives on the virtual
 bus / a pty; time is lockstep (one period per cycle), so ``--fast`` runs are deterministic.
+The run config's ``objects:`` are then seen by an ideal camera and contact surfaces act on
+the simulated arm (:mod:`hal.can.simworld`); ``backend.simulation.faults`` injects drive and
+bus faults at given controller times (:class:`hal.can.config.FaultInjection`).
+
+From a run config (``ncic run``) the factory validates the section, checks that the drives
+match the robot's joints and that every bus stays under ``bus_load_limit`` at the loop rate,
+and raises :class:`ncic.config.ConfigError` with the key path (``backend.buses[0].bitrate: ...``).
 """
 
 from __future__ import annotations
 
 import logging
+import re
 import time
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 
-from hal.base import Backend, HalError, JointState, TorqueCommand
-from hal.can.config import CanBackendConfig
+from hal.base import Backend, HalError, JointState, ObjectReading, TorqueCommand
+from hal.can.busload import BusLoad, bus_load
+from hal.can.config import CanBackendConfig, FaultInjection
 from hal.can.units import JointUnits
 from hal.registry import BackendContext, register_backend
 
@@ -34,7 +44,7 @@ class CanBackend(Backend):
     """Drives grouped per bus (or serial port); controller joint order is ``joint_names``."""
 
     def __init__(self, cfg: CanBackendConfig, joint_names, period: float,
-                 plant_factory: Callable[[], Any] | None = None) -> None:
+                 plant_factory: Callable[[], Any] | None = None, world: Any | None = None) -> None:
         super().__init__()
         self.cfg, self.period = cfg, float(period)
         self.joint_names = tuple(joint_names)
@@ -54,6 +64,13 @@ class CanBackend(Backend):
         self._cycles = 0
         self._t0 = time.monotonic()
         self._fresh = False
+        self._t = 0.0
+        #: simulated world (objects seen by an ideal camera, contact); only with simulate
+        self.world = world
+        self._faults: list[FaultInjection] = sorted(
+            (f for f in cfg.simulation.faults if f.kind != "refuse_enable"), key=lambda f: f.at)
+        #: per-bus utilisation at the loop rate (CAN profiles)
+        self.bus_loads: list[BusLoad] = bus_load(cfg, 1.0 / self.period) if cfg.buses else []
 
     # --- simulated drives -----------------------------------------------------------------
     def _start_sim(self) -> list[str]:
@@ -63,11 +80,14 @@ class CanBackend(Backend):
         if self._plant_factory is None:
             raise HalError("simulate: true needs a plant (plant_factory or the run config's robot)")
         self.arm = SimArm(self._plant_factory(), self.period, self.joint_names)
+        if self.world is not None and self.world.contact_planes:
+            self.arm.external = self.world.external_torque
         devices = []
         if self.cfg.profile == "odrive":
             from hal.can.odrive import SimOdrive
 
             self.sim = [SimOdrive(self.arm, p) for p in self.cfg.serial]
+            self._refuse_enable()
             return [s.device for s in self.sim]
         eng = SimDriveEngine(self.arm, self.cfg.profile)
         for b in self.cfg.buses:
@@ -78,8 +98,56 @@ class CanBackend(Backend):
                     eng.add_cia402(link, d.joint, d.node_id, u)
                 else:
                     eng.add_mit(link, d.joint, d.node_id, u, d.mit, self.cfg.master_id, self.cfg.timing.watchdog)
+        self._refuse_enable()
         self.sim = eng.start()
         return devices
+
+    def _sim_drive(self, joint: str):
+        return next(d for d in self.arm.drives if d.joint == joint)
+
+    def _refuse_enable(self) -> None:
+        for f in self.cfg.simulation.faults:
+            if f.kind == "refuse_enable":
+                d = self._sim_drive(f.joint)
+                if self.cfg.profile == "cia402":
+                    d.refuse_enable = True
+                elif self.cfg.profile == "mit":
+                    d.mute = True  # an actuator that does not answer "enter motor mode"
+                else:
+                    d.refuse_closed_loop = True
+
+    def _inject_due(self, t: float) -> None:
+        """Start the injected faults whose time has come (before measuring the cycle at ``t``)."""
+        while self._faults and self._faults[0].at <= t + 1e-12:
+            f = self._faults.pop(0)
+            log.warning("simulation: injecting %s fault (%s) at t=%.4f s", f.kind, f.joint or f.bus or "bus 0", t)
+            if f.kind in ("bus_error", "bus_off"):
+                names = [b.name for b in self.cfg.buses]
+                k = names.index(f.bus) if f.bus is not None else 0
+                if f.kind == "bus_error":  # an error frame on the wire (SocketCAN: CAN_ERR_BUSERROR)
+                    import can
+
+                    self.sim.links[k].bus.send(can.Message(arbitration_id=0x20000080, is_extended_id=True,
+                                                           is_error_frame=True, data=bytes(8)))
+                    time.sleep(0.002)  # let the master's receive thread see it
+                else:  # the master's adapter is gone: every later send fails
+                    self.links[k].bus.shutdown()
+                continue
+            d = self._sim_drive(f.joint)
+            if f.kind == "mute":
+                if self.cfg.profile == "cia402":
+                    d.mute_tpdo = True
+                else:
+                    d.mute = True
+            elif f.kind == "heartbeat_lost":
+                d.stop_heartbeat()
+            elif self.cfg.profile == "cia402":  # fault
+                d.inject_fault(f.code)
+                time.sleep(0.002)  # the EMCY reaches the master's receive thread
+            else:  # odrive axis error: the axis drops to IDLE (seen at the next status poll)
+                from hal.can.odrive import AXIS_STATE_IDLE
+
+                d.state, d.error = AXIS_STATE_IDLE, d.error | f.code
 
     # --- lifecycle hooks ------------------------------------------------------------------
     def _on_configure(self) -> None:
@@ -137,6 +205,8 @@ class CanBackend(Backend):
         if not (active and self._fresh):
             # lockstep like the simulator: a new cycle only after a command was written; a second
             # read() without write() returns the state already measured (e.g. right after activate)
+            if self._faults and active:
+                self._inject_due((self._cycles + 1) * self.period)
             self._exchange(require_enabled=active)
             self._cycles += 1
             self._fresh = active
@@ -145,8 +215,31 @@ class CanBackend(Backend):
                 if hasattr(link, "check"):
                     link.check()
         t = self._cycles * self.period if self.cfg.simulate else time.monotonic() - self._t0
+        self._t = t
         tau = None if self.cfg.profile == "odrive" else self._tau.copy()
-        return JointState(t=t, q=self._q.copy(), dq=self._dq.copy(), tau=tau)
+        f_ext = self.contact_force()
+        return JointState(t=t, q=self._q.copy(), dq=self._dq.copy(), tau=tau,
+                          f_ext=np.zeros(3) if f_ext is None else f_ext)
+
+    def _on_read_objects(self) -> ObjectReading:
+        if self.world is None:
+            return ObjectReading.empty(self._t)
+        return self.world.objects(self._t)
+
+    def contact_force(self) -> np.ndarray | None:
+        """The simulated wrist force sensor (simulate with contact surfaces only)."""
+        if self.world is None or not self.world.contact_planes or self.arm is None:
+            return None
+        with self.arm.cond:
+            q, v = self.arm.plant.q.copy(), self.arm.plant.v.copy()
+        return self.world.contact_force(q, v)
+
+    # --- ncic check -----------------------------------------------------------------------
+    def check_lines(self) -> list[str]:
+        """What ``ncic check`` prints: profile, each bus's load at the loop rate, units, timing."""
+        from hal.can.checklines import backend_check_lines
+
+        return backend_check_lines(self)
 
     def _on_write(self, cmd: TorqueCommand) -> None:
         tau = np.asarray(cmd.tau, dtype=float)
@@ -182,39 +275,98 @@ def build_can_backend(cfg: CanBackendConfig, joint_names, period: float,
     return CanBackend(cfg, joint_names, period, plant_factory)
 
 
-def _q0_from_run_config(config: Any, n: int) -> np.ndarray:
-    """Initial joint angles from the run config: ``robot.q0`` / ``q0`` / ``initial.q`` (else zeros)."""
-    for path in (("robot", "q0"), ("q0",), ("initial", "q"), ("scenario", "q0")):
-        obj = config
-        for key in path:
-            obj = obj.get(key) if isinstance(obj, dict) else getattr(obj, key, None)
-            if obj is None:
-                break
-        if obj is not None:
-            return np.asarray(obj, dtype=float)
-    return np.zeros(n)
+_PATH_MSG = re.compile(r"^([A-Za-z_][\w]*(?:\[\d+\])*(?:\.[A-Za-z_][\w]*(?:\[\d+\])*)*):\s*(.*)$", re.S)
+
+
+def config_error(exc: ValidationError, prefix: str = "backend"):
+    """A pydantic error of :class:`CanBackendConfig` as a one-line ``ncic.config.ConfigError``.
+
+    Field errors carry their location; the cross-field checks of ``CanBackendConfig._check``
+    put the key path at the start of their message. Either way the path gets ``prefix.``.
+    """
+    from ncic.config import ConfigError, format_loc, validation_to_config_error
+
+    errs = exc.errors()
+    best = max(errs, key=lambda x: len(format_loc(x["loc"])))
+    if format_loc(best["loc"]) == "<root>" and best["type"] == "value_error":
+        msg = best["msg"].removeprefix("Value error, ")
+        m = _PATH_MSG.match(msg)
+        if m:
+            return ConfigError(f"{prefix}.{m.group(1)}: {m.group(2)}")
+        return ConfigError(f"{prefix}: {msg}")
+    return validation_to_config_error(exc, prefix=prefix)
+
+
+def _plant_factory(ctx: BackendContext) -> Callable[[], Any]:
+    """The simulated arm, exactly as the sim backend builds it: the true model (URDF masses,
+    friction), ``robot.gravity`` if given, ``robot.q0`` else the robot's neutral posture."""
+    import pinocchio as pin
+
+    from hal.sim.plant import ArmPlant
+
+    rc, robot = ctx.config.robot, ctx.robot
+    model = robot.model.copy()
+    if rc.gravity is not None:
+        model.gravity = pin.Motion(np.asarray(rc.gravity, dtype=float), np.zeros(3))
+    q0 = np.asarray(rc.q0, dtype=float) if rc.q0 is not None else np.asarray(robot.q_neutral, dtype=float)
+    damping = np.asarray(robot.damping, dtype=float)
+    return lambda: ArmPlant(model, q0, damping=damping)
+
+
+def _world(ctx: BackendContext, cfg: CanBackendConfig):
+    """Objects and contact surfaces of the run config, for the simulated arm (None if there are none)."""
+    from ncic.config import ConfigError
+
+    objects = list(getattr(ctx.config, "objects", []) or [])
+    if not objects:
+        return None
+    if not cfg.simulate:
+        raise ConfigError("objects: the CAN/serial backend has no camera; objects are only seen by the "
+                          "simulated arm (backend.simulate: true) — remove them to run on hardware")
+    for i, o in enumerate(objects):
+        if o.kind == "plane" and o.contact and o.Mw > 0:
+            raise ConfigError(f"objects[{i}].Mw: the simulated drives' arm supports contact with Mw = 0 only")
+    from hal.can.simworld import SimWorld
+    from hal.sim.environment import build_environment
+
+    points, planes = build_environment(objects)
+    ee = ctx.config.robot.end_effector or ctx.robot.end_effector
+    if not ctx.robot.model.existFrame(ee):
+        raise ConfigError(f"robot.end_effector: frame {ee!r} not in the model")
+    return SimWorld(ctx.robot.model, ee, points, planes)
 
 
 def _from_context(ctx: BackendContext) -> CanBackend:
+    from ncic.config import ConfigError
+
     section = ctx.config.get("backend") if isinstance(ctx.config, dict) else getattr(ctx.config, "backend", None)
     if isinstance(section, CanBackendConfig):
         cfg = section
     elif isinstance(section, dict):
-        cfg = CanBackendConfig.model_validate({k: v for k, v in section.items() if k != "kind"})
-    elif hasattr(section, "model_dump"):
-        cfg = CanBackendConfig.model_validate({k: v for k, v in section.model_dump().items() if k != "kind"})
+        try:
+            cfg = CanBackendConfig.model_validate(section)
+        except ValidationError as e:
+            raise config_error(e) from None
     else:
-        raise HalError("backend: section missing for kind can/serial")
-    model = ctx.robot.model
-    names = tuple(getattr(ctx.robot, "joint_names", None) or list(model.names)[1:])
-    plant_factory = None
-    if cfg.simulate:
-        from hal.sim.plant import ArmPlant
-
-        damping = getattr(ctx.robot, "damping", None)
-        q0 = _q0_from_run_config(ctx.config, model.nq)
-        plant_factory = lambda: ArmPlant(model, q0, damping=damping)
-    return CanBackend(cfg, names, ctx.period, plant_factory)
+        raise ConfigError("backend: section missing for kind can/serial")
+    names = tuple(ctx.robot.joint_names)
+    driven = [d.joint for d in cfg.drives()]
+    key = "backend.serial" if cfg.profile == "odrive" else "backend.buses"
+    missing = [j for j in names if j not in driven]
+    extra = [j for j in driven if j not in names]
+    if missing or extra:
+        raise ConfigError(f"{key}: the drives' joints {driven} do not match the robot's {list(names)}"
+                          + (f"; no drive for {missing}" if missing else "")
+                          + (f"; not in the robot: {extra}" if extra else ""))
+    rate = 1.0 / ctx.period
+    for i, bl in enumerate(bus_load(cfg, rate) if cfg.buses else []):
+        if not bl.ok:
+            raise ConfigError(f"backend.buses[{i}]: bus {bl.bus} would be {100 * bl.load:.1f} % loaded at "
+                              f"{rate:g} Hz ({bl.busy_per_cycle * 1e6:.0f} µs per cycle), over bus_load_limit "
+                              f"{100 * bl.limit:.0f} % — move drives to another bus, use CAN FD or lower loop.rate_hz")
+    world = _world(ctx, cfg)
+    plant_factory = _plant_factory(ctx) if cfg.simulate else None
+    return CanBackend(cfg, names, ctx.period, plant_factory, world)
 
 
 @register_backend("can")

@@ -32,6 +32,16 @@ from hal.can.units import JointUnits
 
 log = logging.getLogger(__name__)
 
+
+class _FdPdoSizeFilter(logging.Filter):
+    """canopen's PDO map assumes classic CAN (≤ 64 bits) and warns for every 12-byte FD TPDO."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.getMessage().startswith("Max size of PDO exceeded")
+
+
+logging.getLogger("canopen.pdo.base").addFilter(_FdPdoSizeFilter())
+
 CW_ENABLE_OPERATION, CW_SWITCH_ON, CW_SHUTDOWN = 0x000F, 0x0007, 0x0006
 MODE_CST, MODE_PT = 10, 4
 

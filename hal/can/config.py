@@ -100,13 +100,54 @@ class Timing(_Strict):
     status_every: int = Field(10, ge=1, description="odrive: poll axis error every N cycles")
 
 
-class CanBackendConfig(_Strict):
-    """The ``backend:`` section for ``kind: can`` / ``kind: serial``."""
+FaultKind = Literal["mute", "fault", "bus_error", "bus_off", "refuse_enable", "heartbeat_lost"]
 
+#: which injected faults each simulated drive profile can show (MIT has no fault word or heartbeat,
+#: an ODrive no bus)
+FAULTS_BY_PROFILE: dict[str, frozenset[str]] = {
+    "cia402": frozenset(("mute", "fault", "bus_error", "bus_off", "refuse_enable", "heartbeat_lost")),
+    "mit": frozenset(("mute", "bus_error", "bus_off", "refuse_enable")),
+    "odrive": frozenset(("mute", "fault", "refuse_enable")),
+}
+
+
+class FaultInjection(_Strict):
+    """One fault of a simulated drive or bus, from controller time ``at`` on (tests, drills).
+
+    ``mute`` — the drive stops answering (CiA 402: no TPDO; MIT: no reply; ODrive: no feedback);
+    ``fault`` — the drive enters FAULT and sends EMCY ``code`` (ODrive: axis error ``code``, IDLE);
+    ``bus_error`` — an error frame appears on ``bus``; ``bus_off`` — the master's adapter of ``bus``
+    is gone (every send fails); ``refuse_enable`` — the drive never reaches operation enabled /
+    motor mode / closed loop (``at`` is ignored: it refuses at activation); ``heartbeat_lost`` —
+    the drive's heartbeat producer stops (detected after ``timing.heartbeat_timeout`` wall time).
+    """
+
+    kind: FaultKind
+    joint: str | None = Field(None, description="the drive, by joint name (drive faults)")
+    bus: str | None = Field(None, description="the bus, by name (bus faults; default: the first bus)")
+    at: float = Field(0.0, ge=0, description="controller time [s] the fault starts")
+    code: int = Field(0x2310, ge=0, le=0xFFFF, description="fault: EMCY / axis error code")
+
+
+class SimulationCfg(_Strict):
+    """``backend.simulation``: knobs of the simulated drives (only with ``simulate: true``)."""
+
+    faults: list[FaultInjection] = Field(default_factory=list)
+
+
+class CanBackendConfig(_Strict):
+    """The ``backend:`` section for ``kind: can`` / ``kind: serial``.
+
+    Errors found across fields are raised as ``"<key path>: <message>"`` (path relative to
+    ``backend``) so that the run-config loader can prefix ``backend.``.
+    """
+
+    kind: Literal["can", "serial"] | None = Field(None, description="can: cia402/mit; serial: odrive")
     profile: Profile
     buses: list[BusConfig] = Field(default_factory=list)
     serial: list[SerialPortConfig] = Field(default_factory=list)
     simulate: bool = Field(False, description="run simulated drives (virtual bus / pty) on the simulated arm")
+    simulation: SimulationCfg = Field(default_factory=SimulationCfg)
     mode: Literal["cst", "pt"] = Field("cst", description="cia402: 10 cyclic sync torque, fallback 4")
     fault_reset: bool = Field(False, description="cia402: reset a drive found in FAULT at activation")
     bus_load_limit: float = Field(0.7, gt=0, le=1)
@@ -116,36 +157,64 @@ class CanBackendConfig(_Strict):
     @model_validator(mode="after")
     def _check(self) -> CanBackendConfig:
         drives = self.drives()
+        if self.kind is not None and (self.kind == "serial") != (self.profile == "odrive"):
+            want = "serial" if self.profile == "odrive" else "can"
+            raise ValueError(f"kind: profile {self.profile} runs with kind {want!r}, not {self.kind!r}")
         if not drives:
-            raise ValueError("no drives: give buses (cia402/mit) or serial (odrive)")
+            key = "serial" if self.profile == "odrive" else "buses"
+            raise ValueError(f"{key}: no drives: give buses (cia402/mit) or serial (odrive)")
         if self.profile == "odrive":
             if self.buses:
-                raise ValueError("profile odrive uses serial:, not buses:")
+                raise ValueError("buses: profile odrive uses serial:, not buses:")
         elif self.serial:
-            raise ValueError(f"profile {self.profile} uses buses:, not serial:")
+            raise ValueError(f"serial: profile {self.profile} uses buses:, not serial:")
         joints = [d.joint for d in drives]
         dup = {j for j in joints if joints.count(j) > 1}
         if dup:
-            raise ValueError(f"joint(s) driven twice: {sorted(dup)}")
-        for b in self.buses:
+            raise ValueError(f"buses: joint(s) driven twice: {sorted(dup)}")
+        names = [b.name for b in self.buses]
+        if len(set(names)) != len(names):
+            raise ValueError(f"buses: bus names must be unique (got {names})")
+        for bi, b in enumerate(self.buses):
             ids = [d.node_id for d in b.drives]
             if len(set(ids)) != len(ids):
-                raise ValueError(f"buses[{b.name}]: duplicate node_id")
+                raise ValueError(f"buses[{bi}].drives: duplicate node_id on bus {b.name}")
             if self.simulate and b.interface != "virtual":
-                raise ValueError(f"buses[{b.name}]: simulate needs interface 'virtual'")
-            for d in b.drives:
+                raise ValueError(f"buses[{bi}].interface: simulate: true needs interface 'virtual'")
+            if b.fd and self.profile == "mit":
+                raise ValueError(f"buses[{bi}].fd: MIT actuators speak classic CAN")
+            for di, d in enumerate(b.drives):
+                at = f"buses[{bi}].drives[{di}]"
                 if self.profile == "cia402":
                     if d.rated_torque is None:
-                        raise ValueError(f"drive {d.joint}: rated_torque is required for cia402")
+                        raise ValueError(f"{at}.rated_torque: required for cia402 (0x6076, N·m)")
                     if (d.counts_per_rad is None) == (d.counts_per_rev is None):
-                        raise ValueError(f"drive {d.joint}: give exactly one of counts_per_rad, counts_per_rev")
+                        raise ValueError(f"{at}: give exactly one of counts_per_rad, counts_per_rev")
                     if not 1 <= d.node_id <= 127:
-                        raise ValueError(f"drive {d.joint}: CANopen node_id must be 1..127")
+                        raise ValueError(f"{at}.node_id: CANopen node_id must be 1..127")
         if self.profile == "mit":
             for d in drives:
                 if d.mit is None:
                     d.mit = MitLimits()
+        self._check_faults(joints, names)
         return self
+
+    def _check_faults(self, joints: list[str], buses: list[str]) -> None:
+        allowed = FAULTS_BY_PROFILE[self.profile]
+        for k, f in enumerate(self.simulation.faults):
+            at = f"simulation.faults[{k}]"
+            if not self.simulate:
+                raise ValueError(f"{at}: fault injection needs simulate: true")
+            if f.kind not in allowed:
+                raise ValueError(f"{at}.kind: {f.kind!r} is not a fault of profile {self.profile} "
+                                 f"(one of {sorted(allowed)})")
+            if f.kind in ("bus_error", "bus_off"):
+                if f.bus is not None and f.bus not in buses:
+                    raise ValueError(f"{at}.bus: no bus named {f.bus!r} (buses: {buses})")
+            elif f.joint is None:
+                raise ValueError(f"{at}.joint: required for a {f.kind!r} fault")
+            elif f.joint not in joints:
+                raise ValueError(f"{at}.joint: no drive for joint {f.joint!r} (drives: {joints})")
 
     def drives(self) -> list[DriveConfig]:
         """All drives in config order (buses, then serial ports)."""

@@ -162,6 +162,7 @@ class _SimAxis:
         self.watchdog_enabled = False
         self.last_feed = time.monotonic()
         self.refuse_closed_loop = False
+        self.mute = False  # fault injection: no feedback replies
 
     def joint_torque(self) -> float:
         return self.units.joint_torque(self.torque) if self.state == AXIS_STATE_CLOSED_LOOP else 0.0
@@ -241,6 +242,8 @@ class SimOdrive:
                 return None
             if cmd == "f":
                 ax = self.axes[int(args[0])]
+                if ax.mute:
+                    return None
                 self.arm.wait_commanded(ax, 0.5)
                 q, v = self.arm.joint_state(ax.joint_index)
                 return f"{ax.units.motor_angle(q) / TWO_PI:.9f} {ax.units.motor_velocity(v) / TWO_PI:.9f}"

@@ -80,6 +80,8 @@ class SimArm:
         self.cycle = 0
         self.cond = threading.Condition(threading.RLock())
         self._pending: set[int] = set()
+        #: optional extra joint torque (t, q, v) -> τ_ext, e.g. surface contact mapped by Jᵀ
+        self.external = None
 
     def index(self, joint: str) -> int:
         return self.joint_names.index(joint)
@@ -90,7 +92,7 @@ class SimArm:
             tau = np.zeros(len(self.joint_names))
             for d in self.drives:
                 tau[d.joint_index] += d.joint_torque()
-            self.plant.step(tau, self.period)
+            self.plant.step(tau, self.period, self.external)
             self.cycle += 1
             self._pending.clear()
             self.cond.notify_all()

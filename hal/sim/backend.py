@@ -28,6 +28,7 @@ from hal.base import Backend, HalError, JointState, ObjectReading, TorqueCommand
 from hal.registry import BackendContext, register_backend
 from hal.sim.environment import Plane, PointObject, build_environment
 from hal.sim.plant import ArmPlant
+from ncic.linalg import solve
 
 Policy = Callable[[float, np.ndarray, np.ndarray, ObjectReading, np.ndarray], TorqueCommand]
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
@@ -80,6 +81,7 @@ class SimBackend(Backend):
             self.tau_limit = np.broadcast_to(np.asarray(cfg.torque_limit, dtype=float), (nv,)).copy()
         self._tau = np.zeros(nv)
         self._policy: Policy | None = None
+        self._stage1: TorqueCommand | None = None
         self._f_contact = np.zeros(3)
         self._cam_next = 0.0
         self._cam_reading = ObjectReading.empty()
@@ -158,6 +160,11 @@ class SimBackend(Backend):
             raise HalError(f"sim: torque command must be {self.model.nv} finite values")
         self._tau = np.clip(tau, -self.tau_limit, self.tau_limit)
         if self._policy is not None:
+            # The tick's own command was computed at exactly this state (lockstep, no encoder
+            # quantisation): reuse it for the first RK4 stage instead of evaluating the law again.
+            exact = (cmd.d_tau_d_qdd is not None and cmd.t == self.plant.t and not self.cfg.encoder_cpr
+                     and self.cfg.measure_velocity)
+            self._stage1 = cmd if exact else None
             self.plant.step_policy(self._ideal_acceleration, self.period)
         else:
             held = self._tau
@@ -192,10 +199,10 @@ class SimBackend(Backend):
             Fn0, Mw = terms
             n = pl.normal
             A_c = A + Mw * np.outer(SJ @ n, n @ J)
-            qdd = np.linalg.solve(A_c, rhs + SJ @ n * Fn0)
+            qdd = solve(A_c, rhs + SJ @ n * Fn0)
             if Fn0 - Mw * float(n @ (J @ qdd)) >= 0.0:  # still pushing: contact holds
                 A, rhs = A_c, rhs + SJ @ n * Fn0
-        return np.linalg.solve(A, rhs)
+        return solve(A, rhs)
 
     def _ideal_acceleration(self, t: float, q: np.ndarray, v: np.ndarray) -> np.ndarray:
         M, h, J, X, Xdot, Jdv = self._ee_terms(q, v)
@@ -204,7 +211,10 @@ class SimBackend(Backend):
             terms = pl.contact_terms(X, Xdot, Jdv)
             if terms is not None:
                 f0 += pl.normal * max(terms[0], 0.0)
-        cmd = self._policy(t, q, v, self.exact_objects(t), f0)
+        if self._stage1 is not None and t == self._stage1.t:
+            cmd, self._stage1 = self._stage1, None
+        else:
+            cmd = self._policy(t, q, v, self.exact_objects(t), f0)
         tau = np.clip(cmd.tau, -self.tau_limit, self.tau_limit)
         if not np.all(np.isfinite(tau)):
             raise HalError("sim: the law returned a non-finite torque inside the integrator")

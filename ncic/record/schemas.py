@@ -65,7 +65,11 @@ TOPIC_SCHEMAS: dict[str, dict] = {
             "t": _T,
             "positions": {"type": "array", "items": _vec(3)},
             "valid": {"type": "array", "items": _BOOL},
+            # optional: the time the reading refers to (camera latency makes it older than t);
+            # ncic replay feeds it back to the object estimator (t when absent)
+            "stamp": {"type": "number"},
         },
+        ["t", "positions", "valid"],
     ),
     "/virtual_spheres": _obj(
         "ncic.VirtualSpheres",

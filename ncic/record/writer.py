@@ -237,6 +237,19 @@ def process_main(ring_name: str, ctrl, result, path: str, metadata, attachments,
                     closing = True
             sink.report_drops(int(ring.hdr[DROPPED]), ring.hdr_d[LAST_DROP_T])
             if closing or ring.hdr[CLOSING]:
+                # CLOSING is set before ("close",) is queued, and a multiprocessing.Queue put is
+                # delivered by a feeder thread: wait for "close" so that the events queued just
+                # before it (the run's "stop") are not lost.
+                deadline = time.monotonic() + 5.0
+                while not closing and time.monotonic() < deadline:
+                    try:
+                        msg = ctrl.get(timeout=0.05)
+                    except queue.Empty:
+                        continue
+                    if msg[0] == "event":
+                        sink.event(*msg[1:])
+                    elif msg[0] == "close":
+                        closing = True
                 drain()
                 sink.report_drops(int(ring.hdr[DROPPED]), ring.hdr_d[LAST_DROP_T])
                 break

@@ -1,0 +1,345 @@
+"""``ncic replay FILE``: re-run a recorded run's inputs through the controller (issue 6, item 5).
+
+What a log holds is enough to re-run it: the resolved config (metadata ``ncic.config``), the
+URDF (an attachment, checked against ``ncic.urdf_sha256``) and the object points the
+controller saw (``/objects``). A replay rebuilds the run from these, applies ``--set``
+changes and writes a new log, so a parameter change (``controller.spheres[0].Ko=…``) can be
+judged against the same inputs.
+
+Object source (``objects=``):
+
+* ``"scenario"`` — the default for simulated runs: the recorded config is re-run as is. The
+  simulator is deterministic for a given config and seed, so with no ``--set`` the replay
+  reproduces every recorded torque bit for bit; with changes, the objects move exactly as
+  before (they are scripted) while the arm responds to the new parameters.
+* ``"recorded"`` — the default for hardware runs (and available for sim runs): the arm is the
+  simulated plant of the recorded robot, started at the first recorded posture, and each tick
+  the object reading is the recorded ``/objects`` message at or before the tick's time
+  (:class:`ReplayBackend`). The reading's ``stamp`` is the recorded one when the log has it,
+  else the message time. Recorded readings carry no velocities, so an ``exact`` object
+  estimator sees zero object velocity; a replay of a hardware run reproduces the controller's
+  response to the recorded objects, not the recorded arm motion (the plant is a model).
+
+The replay's own config (recorded in the new log) has ``backend: {kind: replay, source: FILE,
+sim: {...}}`` for the recorded-objects mode, so a replay of a replay works the same way.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from hal.base import Backend, JointState, ObjectReading, TorqueCommand
+from hal.registry import BackendContext, create_backend, register_backend
+from ncic.config import ConfigError, RunConfig, apply_set, dump_yaml, parse
+from ncic.logs.reader import LogError, LogScan, scan
+
+
+class ReplayError(ConfigError):
+    """The log cannot be replayed (no ncic metadata, no config, nothing recorded)."""
+
+
+# ------------------------------------------------------------------ what the log holds
+@dataclass
+class RecordedObjects:
+    """The ``/objects`` stream of a log: times t [s], positions (p, 3), validity, stamps."""
+
+    t: np.ndarray
+    positions: list[np.ndarray]
+    valid: list[np.ndarray]
+    stamps: np.ndarray
+
+    @staticmethod
+    def from_scan(s: LogScan) -> RecordedObjects:
+        ts, pos, val, st = [], [], [], []
+        for _topic, ns, m in s.decoded("/objects"):
+            t = float(m.get("t", ns / 1e9))
+            p = np.asarray(m.get("positions", []), dtype=float).reshape(-1, 3)
+            v = np.asarray(m.get("valid", [True] * len(p)), dtype=bool).reshape(-1)
+            ts.append(t)
+            pos.append(p)
+            val.append(v if len(v) == len(p) else np.ones(len(p), dtype=bool))
+            st.append(float(m.get("stamp", t)))
+        order = np.argsort(np.asarray(ts), kind="stable")
+        return RecordedObjects(np.asarray(ts)[order], [pos[i] for i in order], [val[i] for i in order],
+                               np.asarray(st)[order])
+
+    def at(self, t: float, planes: tuple = ()) -> ObjectReading:
+        """The latest recorded reading at or before t (the first one before the recording starts)."""
+        if not len(self.t):
+            return ObjectReading(t, np.zeros((0, 3)), np.zeros(0, dtype=bool), planes=planes)
+        k = max(0, int(np.searchsorted(self.t, t + 1e-9, side="right")) - 1)
+        return ObjectReading(float(self.stamps[k]), self.positions[k].copy(), self.valid[k].copy(), None, None,
+                             planes)
+
+
+def log_metadata(s: LogScan) -> dict[str, str]:
+    for m in s.metadata:
+        if m.name == "ncic":
+            return dict(m.metadata)
+    raise ReplayError(f"{s.path}: no 'ncic' metadata: not a recording of ncic run, cannot replay")
+
+
+def recorded_torques(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """(t [s], torque (n, m)) of a log's ``/joint_state``, in log order."""
+    ts, tau = [], []
+    for _topic, ns, m in scan(path).decoded("/joint_state"):
+        ts.append(float(m.get("t", ns / 1e9)))
+        tau.append(m["torque"])
+    return np.asarray(ts, dtype=float), np.asarray(tau, dtype=float).reshape(len(ts), -1)
+
+
+def compare_torques(a: str | Path, b: str | Path) -> dict[str, Any]:
+    """Message-by-message comparison of two logs' ``/joint_state.torque`` on their common ticks."""
+    ta, qa = recorded_torques(a)
+    tb, qb = recorded_torques(b)
+    n = min(len(ta), len(tb))
+    same_t = bool(np.array_equal(ta[:n], tb[:n]))
+    d = np.abs(qa[:n] - qb[:n]) if n and qa.shape[1] == qb.shape[1] else np.full((n, 1), np.nan)
+    per_tick = d.max(axis=1) if n else np.zeros(0)
+    return {"ticks": n, "ticks_a": len(ta), "ticks_b": len(tb), "same_times": same_t,
+            "max_abs_diff": float(per_tick.max()) if n else float("nan"),
+            "ticks_differing": int(np.sum(per_tick > 1e-9)),
+            "first_difference_t": float(ta[int(np.argmax(per_tick > 1e-9))]) if np.any(per_tick > 1e-9) else None}
+
+
+def _duration(s: LogScan, rate_hz: float) -> float:
+    """Controller time the recorded run covered: the ``stop`` event's t (= ticks × period), else
+    the last ``/joint_state`` time + one period."""
+    period = 1.0 / rate_hz
+    t_stop = None
+    for _topic, _ns, m in s.decoded("/events"):
+        if m.get("kind") == "stop":
+            t_stop = float(m["t"])
+    t_js = None
+    for _topic, ns, m in s.decoded("/joint_state"):
+        t_js = float(m.get("t", ns / 1e9))
+    cands = [x for x in (t_stop, None if t_js is None else t_js + period) if x is not None and x > 0]
+    if not cands:
+        raise ReplayError(f"{s.path}: no /joint_state and no stop event: nothing to replay")
+    return max(cands)
+
+
+# ------------------------------------------------------------------ the replay backend
+class ReplayBackend(Backend):
+    """The simulated plant of the recorded robot, fed the recorded object readings.
+
+    Everything but the objects is the wrapped :class:`hal.sim.backend.SimBackend` (plant, contact
+    planes, torque limits, lockstep time). In ``ideal`` acceleration mode the policy evaluated
+    at every integrator stage sees the recorded objects too.
+    """
+
+    def __init__(self, inner: Backend, objects: RecordedObjects) -> None:
+        super().__init__()
+        self.inner = inner
+        self.recorded = objects
+        self.joint_names = inner.joint_names
+        #: the sim options (the Session looks at ``cfg.camera``); replayed readings are exact copies
+        self.cfg = getattr(inner, "cfg", None)
+        self._planes = tuple((pl.point, pl.normal) for pl in getattr(inner, "planes", ()))
+
+    def _now(self) -> float:
+        return float(self.inner.read().t)
+
+    def _on_configure(self) -> None:
+        self.inner.configure()
+
+    def _on_activate(self) -> None:
+        self.inner.activate()
+
+    def _on_read(self) -> JointState:
+        return self.inner.read()
+
+    def _on_read_objects(self) -> ObjectReading:
+        return self.recorded.at(self._now(), self._planes)
+
+    def _on_write(self, cmd: TorqueCommand) -> None:
+        self.inner.write(cmd)
+
+    def _on_deactivate(self) -> None:
+        self.inner.deactivate()
+
+    def _on_emergency_stop(self) -> None:
+        self.inner.emergency_stop(self.estop_reason or "emergency stop")
+
+    def _on_close(self) -> None:
+        self.inner.close()
+
+    @property
+    def supports_ideal_mode(self) -> bool:
+        return self.inner.supports_ideal_mode
+
+    def attach_policy(self, policy) -> None:
+        if policy is None:
+            self.inner.attach_policy(None)
+            return
+        planes = self._planes
+
+        def with_recorded(t, q, v, _objects, f_ext):
+            return policy(t, q, v, self.recorded.at(t, planes), f_ext)
+
+        self.inner.attach_policy(with_recorded)
+
+    def contact_force(self) -> np.ndarray | None:
+        return self.inner.contact_force()
+
+
+@register_backend("replay")
+def _make_replay(ctx: BackendContext) -> ReplayBackend:
+    """``backend: {kind: replay, source: FILE.mcap, sim: {<sim backend options>}}``."""
+    b = dict(ctx.config.backend)
+    source = b.get("source")
+    if not source:
+        raise ConfigError("backend.source: the recording to take /objects from is required")
+    extra = set(b) - {"kind", "source", "sim"}
+    if extra:
+        raise ConfigError(f"backend.{sorted(extra)[0]}: unknown key")
+    sim = dict(b.get("sim") or {"kind": "sim"})
+    sim.setdefault("kind", "sim")
+    inner_cfg = ctx.config.model_copy(update={"backend": sim})
+    inner = create_backend("sim", BackendContext(inner_cfg, ctx.robot, ctx.period))
+    try:
+        objs = RecordedObjects.from_scan(scan(source))
+    except LogError as e:
+        raise ConfigError(f"backend.source: {e}") from None
+    return ReplayBackend(inner, objs)
+
+
+# ------------------------------------------------------------------ replay()
+def replay_config(path: str | Path, sets: list[str] | tuple[str, ...] = (), objects: str = "auto"
+                  ) -> tuple[RunConfig, dict[str, Any]]:
+    """The config a replay of ``path`` runs: recorded config, object source, ``--set`` changes.
+
+    Returns (config, info) with info keys ``meta`` (the log's ncic metadata), ``objects`` (the
+    mode used), ``duration`` [s] and ``scan``.
+    """
+    s = scan(path)
+    meta = log_metadata(s)
+    text = meta.get("config")
+    if not text:
+        raise ReplayError(f"{path}: metadata ncic.config is empty: cannot replay")
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise ReplayError(f"{path}: recorded config is not valid YAML ({e})") from None
+    if not isinstance(raw, dict):
+        raise ReplayError(f"{path}: recorded config is not a mapping")
+    raw.pop("_source", None)
+    backend = dict(raw.get("backend") or {"kind": "sim"})
+    kind = str(backend.get("kind", "sim"))
+    if kind == "replay":
+        sim = dict(backend.get("sim") or {"kind": "sim"})
+    elif kind == "sim":
+        sim = backend
+    else:  # hardware: the plant becomes the simulated model of the recorded robot
+        sim = {"kind": "sim"}
+    mode = objects
+    if mode == "auto":
+        mode = "scenario" if kind == "sim" else "recorded"
+    if mode not in ("scenario", "recorded"):
+        raise ReplayError(f"--objects: expected auto, scenario or recorded, not {objects!r}")
+    if mode == "scenario":
+        if kind != "sim":
+            raise ReplayError(f"--objects scenario: the recording is of a {kind!r} run; its objects "
+                              "exist only as recorded (use --objects recorded)")
+        raw["backend"] = sim
+    else:
+        raw["backend"] = {"kind": "replay", "source": str(Path(path).resolve()), "sim": sim}
+        if kind not in ("sim", "replay"):
+            # the arm starts where the real one did
+            for _topic, _ns, m in s.decoded("/joint_state"):
+                raw.setdefault("robot", {})["q0"] = [float(x) for x in m["position"]]
+                break
+            if (raw.get("controller") or {}).get("acceleration") == "ideal":
+                raw["controller"]["acceleration"] = "measured"
+    raw.setdefault("record", {})
+    if isinstance(raw["record"], dict):
+        raw["record"].pop("path", None)
+    base_rate = parse(copy.deepcopy(raw)).loop.rate_hz
+    duration = _duration(s, base_rate)
+    for a in sets:
+        apply_set(raw, a)
+    cfg = parse(raw)
+    return cfg, {"meta": meta, "objects": mode, "duration": duration, "scan": s, "kind": kind}
+
+
+def replay(path: str | Path, sets: list[str] | tuple[str, ...] = (), out: str | Path | None = None, *,
+           fast: bool | None = True, objects: str = "auto", progress: bool = False, observer=None,
+           duration: float | None = None):
+    """Re-run the recording at ``path`` with ``sets`` applied, writing a new log to ``out``
+    (default ``<path stem>.replay.mcap``). Returns the run's :class:`ncic.runner.RunSummary`;
+    a URDF that differs from the recorded one (hash) is a warning in ``summary.warnings``."""
+    from ncic.runner import Session
+
+    path = Path(path)
+    cfg, info = replay_config(path, sets, objects)
+    out = Path(out) if out is not None else path.with_name(path.stem + ".replay.mcap")
+    if out.resolve() == path.resolve():
+        raise ReplayError("--out: the replay must not overwrite its source")
+    meta, s = info["meta"], info["scan"]
+    want_sha = meta.get("urdf_sha256", "")
+    dur = info["duration"] if duration is None else duration
+    with tempfile.TemporaryDirectory(prefix="ncic-replay-") as tmp:
+        kw = dict(out=out, fast=fast, duration=dur, progress=progress, record=True, observer=observer)
+        session = Session(cfg, config_text=dump_yaml(cfg), base_dir=path.resolve().parent, **kw)
+        warnings = []
+        if want_sha and session.robot.urdf_sha256 != want_sha and cfg.robot.urdf and s.attachments:
+            # the recorded URDF itself, from the attachment
+            att = next((a for a in s.attachments if a.media_type == "application/xml"), s.attachments[0])
+            urdf = Path(tmp) / Path(att.name).name
+            urdf.write_bytes(att.data)
+            cfg = cfg.model_copy(update={"robot": cfg.robot.model_copy(update={"urdf": str(urdf)})})
+            session = Session(cfg, config_text=dump_yaml(cfg), base_dir=path.resolve().parent, **kw)
+        if want_sha and session.robot.urdf_sha256 != want_sha:
+            warnings.append(f"the robot's URDF differs from the recorded one (sha256 {want_sha[:12]}… recorded, "
+                            f"{session.robot.urdf_sha256[:12]}… now)")
+        summary = session.run()
+    summary.warnings = warnings + list(summary.warnings)
+    return summary
+
+
+# ------------------------------------------------------------------ CLI
+def _cmd_replay(args) -> int:
+    if not Path(args.file).is_file():
+        print(f"ncic replay: {args.file}: no such file", file=sys.stderr)
+        return 2
+    try:
+        summary = replay(args.file, args.set or [], args.out, fast=True if args.fast else None, objects=args.objects,
+                         progress=not args.quiet, duration=args.duration)
+    except LogError as e:
+        print(f"ncic replay: {e}", file=sys.stderr)
+        return 2
+    for w in summary.warnings:
+        print(f"ncic replay: warning: {w}", file=sys.stderr)
+    for line in summary.lines():
+        print(line)
+    if summary.log_path:
+        c = compare_torques(args.file, summary.log_path)
+        verdict = ("identical" if c["ticks_differing"] == 0 else
+                   f"{c['ticks_differing']} tick(s) differ, first at t = {c['first_difference_t']:.4f} s")
+        print(f"  vs source        {c['ticks']} common ticks; max |Δτ| {c['max_abs_diff']:.3e} N m; {verdict}")
+    return summary.exit_code
+
+
+def register_replay_command(subparsers) -> argparse.ArgumentParser:
+    """Add ``ncic replay FILE [--set K=V ...] [--out NEW.mcap] [--fast] [--objects MODE]``."""
+    p = subparsers.add_parser("replay", help="re-run a recording's inputs with changed parameters, to a new log")
+    p.add_argument("file", help="recording (.mcap) of an ncic run")
+    p.add_argument("--set", action="append", metavar="KEY.PATH=VALUE",
+                   help="change a config value (YAML-parsed), e.g. controller.spheres[0].Ko=300")
+    p.add_argument("--out", "-o", help="new MCAP file (default <file>.replay.mcap)")
+    p.add_argument("--fast", action="store_true", help="run as fast as possible (otherwise paced in real time)")
+    p.add_argument("--objects", choices=["auto", "scenario", "recorded"], default="auto",
+                   help="object source: the sim scenario (sim runs' default) or the recorded /objects")
+    p.add_argument("--duration", type=float, help="seconds of controller time (default: as recorded)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=_cmd_replay)
+    return p

@@ -1,0 +1,19 @@
+# expect: robot.q0: expected 4 elements
+# why: q0 shorter than the joints
+name: bad
+robot:
+  name: planar4
+  q0: [0.1, 0.2]
+controller:
+  acceleration: measured
+  Me: [1, 1]
+  Be: [20, 20]
+  Ke: [100, 100]
+  joint: {Mj: 0.01, Bj: 0.2, Kj: 1.0}
+  spheres:
+  - {name: ee, at: end_effector, radius: 0.3, Mo: 0.5, Bo: 10, Ko: 50}
+objects:
+- kind: point
+  name: object
+  position: [0.632842712474619, 0.2, 0]
+loop: {rate_hz: 1000, duration: 0.05}
