@@ -64,7 +64,7 @@ class RobotCfg(Strict):
     name: str | None = None
     urdf: str | None = None
     end_effector: str | None = None
-    task_space: Literal["planar_xy", "translation"] = "planar_xy"
+    task_space: Literal["planar_xy", "translation", "pose"] = "planar_xy"
     locked_joints: list[str] = []
     q0: Vec | None = None
     gravity: Vec3 | None = None

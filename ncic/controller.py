@@ -86,7 +86,9 @@ class Controller:
         except ModelError as e:
             raise ConfigError(f"controller.spheres: {e}") from None
         m, l = self.model.m, self.model.l
-        self.m, self.l = m, l
+        self.m, self.l, self.lp = m, l, self.model.lp
+        if c.kind == "robust" and l != self.lp:
+            raise ConfigError("controller.kind: the robust law supports the planar_xy and translation task spaces")
         self.dt = 1.0 / cfg.loop.rate_hz
         self.control_period = 1.0 / c.rate_hz if c.rate_hz else self.dt
         self.gains = Gains(
@@ -122,13 +124,15 @@ class Controller:
 
     # --- construction ---------------------------------------------------------------------
     def _sphere_set(self, spheres: list[SphereCfg]) -> SphereSet:
-        l, k = self.l, len(spheres)
+        """Sphere impedances live in point coordinates (lp); in the ``pose`` task space the
+        design rule uses the translational block of Me, Be, Ke."""
+        l, k = self.lp, len(spheres)
         Mo, Bo, Ko = np.zeros((k, l, l)), np.zeros((k, l, l)), np.zeros((k, l, l))
         design = np.zeros(k, dtype=bool)
         zeta, omega, M_max = np.zeros((k, l)), np.zeros((k, l)), np.zeros((k, l))
         g = self.gains
         try:
-            Me_m, Be_m, Ke_m, T = common_modes(g.Me, g.Be, g.Ke)
+            Me_m, Be_m, Ke_m, T = common_modes(g.Me[:l, :l], g.Be[:l, :l], g.Ke[:l, :l])
         except DesignError:
             Me_m = Be_m = Ke_m = np.zeros(l)
             T = np.eye(l)
@@ -163,15 +167,16 @@ class Controller:
             self.gains.full_compensation = bool(np.max(np.abs(kin.g)) > 1e-9)
         else:
             self.gains.full_compensation = c.compensation == "full"
-        X0 = kin.X.copy() if c.trajectory.start is None else as_vector(c.trajectory.start, self.l,
+        X0 = kin.X.copy() if c.trajectory.start is None else as_vector(c.trajectory.start, self.lp,
                                                                        "controller.trajectory.start")
         if c.trajectory.kind == "hold":
             self.trajectory = Hold(X0)
         else:
-            X1 = as_vector(c.trajectory.goal, self.l, "controller.trajectory.goal")
+            X1 = as_vector(c.trajectory.goal, self.lp, "controller.trajectory.goal")
             self.trajectory = Quintic(X0, X1, c.trajectory.duration, c.trajectory.t0)
         Xd, Xdd, Xddd = self.trajectory(state.t)
-        self.ref = Reference(Xd.copy(), Xdd.copy(), Xddd.copy(), q.copy())
+        self.ref = Reference(Xd.copy(), Xdd.copy(), Xddd.copy(), q.copy(),
+                             kin.R.copy() if self.model.pose else None)
         self.min_eig = 0.0
         if c.estimator.joints == "fir":
             from ncic.filters import JointEstimator
@@ -198,7 +203,7 @@ class Controller:
     # --- the tick -------------------------------------------------------------------------
     def _reference(self, t: float, theta_d: np.ndarray) -> Reference:
         Xd, Xdd, Xddd = self.trajectory(t)
-        return Reference(Xd, Xdd, Xddd, theta_d)
+        return Reference(Xd, Xdd, Xddd, theta_d, self.ref.Rd)
 
     def _objects_task(self, obj: ObjectReading, estimate: bool):
         model = self.model
@@ -248,7 +253,7 @@ class Controller:
         res = ncic_torque(kin, os, self.gains, self._reference(t, self.ref.theta_d), sf, self.ee_index, f,
                           np.zeros(self.m), scale=self.fade, sensitivities=True)
         S3 = np.zeros((self.m, 3))
-        S3[:, : self.l] = res.S if self.l == 3 else res.S[:, : self.l]
+        S3[:, : self.lp] = res.S
         return TorqueCommand(res.tau, res.T, S3, np.asarray(f_ext3, dtype=float).copy())
 
     def step(self, state: JointState, objects: ObjectReading) -> TorqueCommand:
@@ -277,12 +282,12 @@ class Controller:
         cmd = TorqueCommand(res.tau)
         if ideal and res.T is not None:
             S3 = np.zeros((self.m, 3))
-            S3[:, : self.l] = res.S
+            S3[:, : self.lp] = res.S
             cmd = TorqueCommand(res.tau, res.T, S3, np.asarray(state.f_ext, dtype=float).copy(), state.t)
         self._held = cmd
         model = self.model
         self.out = TickOutput(
-            t=state.t, X3=kin.X3.copy(), Xd3=model.to_world(ref.Xd), Xdot3=model.to_world(kin.Xdot),
+            t=state.t, X3=kin.X3.copy(), Xd3=model.to_world(ref.Xd), Xdot3=model.to_world(kin.Xdot[: self.lp]),
             centres3=kin.C3.copy(), forces3=model.to_world(res.F), active=sf.active.copy(),
             distance=sf.distance.copy(), qdd=qdd.copy(), tau=res.tau.copy(),
             f_ext3=np.asarray(state.f_ext, dtype=float).copy(), regularised=os.regularised,

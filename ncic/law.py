@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import pinocchio as pin
 
 from ncic.impedance import (
     OperationalSpace,
@@ -47,12 +48,30 @@ class Gains:
 
 @dataclass
 class Reference:
-    """X_d, Ẋ_d, Ẍ_d (l,) and θ_d (m,) (θ̇_d = θ̈_d = 0: a fixed posture)."""
+    """X_d, Ẋ_d, Ẍ_d (lp,) positions and θ_d (m,) (θ̇_d = θ̈_d = 0: a fixed posture); in the
+    ``pose`` task space also the desired orientation ``Rd`` (held: ω_d = ω̇_d = 0)."""
 
     Xd: np.ndarray
     Xd_dot: np.ndarray
     Xd_ddot: np.ndarray
     theta_d: np.ndarray
+    Rd: np.ndarray | None = None
+
+
+def task_error(kin: Kinematics, ref: Reference) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """dX, dẊ, Ẍ_d in task coordinates. Positions: X − X_d. ``pose``: the orientation error is
+    log₃(R R_dᵀ) (world frame, the rotation vector taking R_d to R), its rate ω."""
+    l, lp = kin.J.shape[0], kin.X.shape[0]
+    if l == lp:
+        return kin.X - ref.Xd, kin.Xdot - ref.Xd_dot, ref.Xd_ddot
+    dX = np.empty(l)
+    dX[:lp] = kin.X - ref.Xd
+    dX[lp:] = pin.log3(kin.R @ ref.Rd.T)
+    dXdot = kin.Xdot.copy()
+    dXdot[:lp] -= ref.Xd_dot
+    Xdd = np.zeros(l)
+    Xdd[:lp] = ref.Xd_ddot
+    return dX, dXdot, Xdd
 
 
 @dataclass
@@ -75,15 +94,19 @@ def ncic_torque(
     scale: float = 1.0,
     sensitivities: bool = False,
 ) -> LawResult:
-    """Eq. (15) at joint acceleration ``qdd`` and measured force ``f_ext`` (l,).
+    """Eq. (15) at joint acceleration ``qdd`` and measured force ``f_ext`` (lp,) on the EE.
 
     ``scale`` ∈ [0, 1] multiplies every virtual force (the safety layer's fade on stale
     object data). Spheres other than ``ee_index`` are mixed by {(1−α)I + αΓ}.
     """
     J, Mx = kin.J, os.Mx
-    dX = kin.X - ref.Xd
-    dXdot = kin.Xdot - ref.Xd_dot
-    tau = tau_effector(J, Mx, g.Me_inv, g.Be, g.Ke, dX, dXdot, kin.Jdv, ref.Xd_ddot, f_ext)
+    l, lp = J.shape[0], kin.X.shape[0]
+    dX, dXdot, Xdd = task_error(kin, ref)
+    F_ext = f_ext
+    if l != lp:  # pose: the force is the wrench [f; 0]
+        F_ext = np.zeros(l)
+        F_ext[:lp] = f_ext
+    tau = tau_effector(J, Mx, g.Me_inv, g.Be, g.Ke, dX, dXdot, kin.Jdv, Xdd, F_ext)
     tau += tau_comp(J, os.Jbar, kin.h, full=g.full_compensation)
     if g.joint_impedance:
         tau += tau_joint(os.Gamma, g.Mj, g.Bj, g.Kj, qdd, kin.v, kin.q - ref.theta_d)
@@ -93,7 +116,7 @@ def ncic_torque(
     F = np.zeros_like(sf.F0)
     if act.size:
         F[act] = scale * (sf.F0[act] - np.einsum("kij,kj->ki", sf.G[act], kin.Jc[act] @ qdd))
-    Kee = ee_sphere_gain(J, Mx, g.Me_inv)
+    Kee = ee_sphere_gain(J, Mx, g.Me_inv)[:, :lp]  # a sphere force is a pure force (pose: wrench [F; 0])
     ee_active = ee_index is not None and sf.active[ee_index]
     arm = act[act != ee_index] if ee_index is not None else act
     if ee_active:
@@ -106,9 +129,9 @@ def ncic_torque(
     if sensitivities:
         T = -os.Gamma @ g.Mj if g.joint_impedance else np.zeros((kin.q.shape[0],) * 2)
         if ee_active:
-            T = T - scale * Kee @ sf.G[ee_index] @ J
+            T = T - scale * Kee @ sf.G[ee_index] @ J[:lp]
         if arm.size:
             JtGJ = np.einsum("kli,klj,kjn->in", kin.Jc[arm], sf.G[arm], kin.Jc[arm])
             T = T - scale * ((1.0 - g.alpha) * JtGJ + g.alpha * (os.Gamma @ JtGJ))
-        S = -J.T @ (np.eye(J.shape[0]) - Mx @ g.Me_inv)
+        S = (-J.T @ (np.eye(l) - Mx @ g.Me_inv))[:, :lp]
     return LawResult(tau=tau, T=T, S=S, F=F)

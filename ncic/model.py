@@ -11,8 +11,12 @@
   ``Jc[i]`` (l×m, zero columns for joints distal to it, eq. 13) and ``Jcdv[i]``.
 
 Task spaces: ``planar_xy`` (l = 2: rows x, y of the world-aligned linear Jacobian; the arm
-moves in the horizontal plane) and ``translation`` (l = 3). 3-D world vectors for logging are
-``X3`` and ``C3``.
+moves in the horizontal plane), ``translation`` (l = 3) and ``pose`` (l = 6: position and
+orientation; ``J`` is the full world-aligned frame Jacobian [linear; angular], ``Xdot`` the
+twist [v; ω], ``Jdv`` [classical linear; angular] acceleration at q̈ = 0, ``R`` the
+end-effector rotation). Points (sphere centres) live in ``lp`` = 2 (planar) or 3 dimensions;
+``X`` is always the end-effector *position* (lp,). 3-D world vectors for logging are ``X3``
+and ``C3``.
 
 The calls are ``computeAllTerms`` (M, nle, g, joint Jacobians), ``forwardKinematics(q, v, 0)``
 (so classical accelerations equal J̇q̇), ``updateFramePlacements``, then one
@@ -26,7 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-TASK_ROWS = {"planar_xy": (0, 2), "translation": (0, 3)}
+TASK_ROWS = {"planar_xy": (0, 2), "translation": (0, 3), "pose": (0, 6)}
+POINT_ROWS = {"planar_xy": 2, "translation": 3, "pose": 3}
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
 
@@ -70,6 +75,7 @@ class Kinematics:
     Jcdv: np.ndarray
     X3: np.ndarray
     C3: np.ndarray
+    R: np.ndarray
 
 
 class RobotModel:
@@ -90,6 +96,9 @@ class RobotModel:
         r0, r1 = TASK_ROWS[task_space]
         self._rows = slice(r0, r1)
         self.l = r1 - r0
+        self.lp = POINT_ROWS[task_space]
+        self._prows = slice(0, self.lp)
+        self.pose = task_space == "pose"
         self.m = self.model.nv
         self.damping = np.zeros(self.m) if damping is None else np.asarray(damping, dtype=float).copy()
         if not self.model.existFrame(end_effector):
@@ -98,13 +107,13 @@ class RobotModel:
         self.point_frames = [self._add_point(i, p) for i, p in enumerate(points)]
         # Re-create data after adding frames (PAPER_NOTES §7.3).
         self.data = self.model.createData()
-        k, l, m = len(points), self.l, self.m
+        k, l, m, lp = len(points), self.l, self.m, self.lp
         self._zero_v = np.zeros(m)
         self._kin = Kinematics(
             q=np.zeros(m), v=np.zeros(m), M=np.zeros((m, m)), h=np.zeros(m), g=np.zeros(m),
-            X=np.zeros(l), Xdot=np.zeros(l), J=np.zeros((l, m)), Jdv=np.zeros(l),
-            C=np.zeros((k, l)), Cdot=np.zeros((k, l)), Jc=np.zeros((k, l, m)), Jcdv=np.zeros((k, l)),
-            X3=np.zeros(3), C3=np.zeros((k, 3)),
+            X=np.zeros(lp), Xdot=np.zeros(l), J=np.zeros((l, m)), Jdv=np.zeros(l),
+            C=np.zeros((k, lp)), Cdot=np.zeros((k, lp)), Jc=np.zeros((k, lp, m)), Jcdv=np.zeros((k, lp)),
+            X3=np.zeros(3), C3=np.zeros((k, 3)), R=np.eye(3),
         )
 
     @property
@@ -162,7 +171,7 @@ class RobotModel:
 
     def update(self, q: np.ndarray, v: np.ndarray) -> Kinematics:
         """One pass: M, h (+ friction), g, and position/Jacobian/J̇q̇ of EE and every centre."""
-        m, d, kin, rows = self.model, self.data, self._kin, self._rows
+        m, d, kin, rows, prows = self.model, self.data, self._kin, self._rows, self._prows
         kin.q[:] = q
         kin.v[:] = v
         pin.computeAllTerms(m, d, q, v)
@@ -174,31 +183,40 @@ class RobotModel:
         pin.updateFramePlacements(m, d)
         fid = self.ee_frame
         kin.J[:] = pin.getFrameJacobian(m, d, fid, _LWA)[rows]
-        kin.X3[:] = d.oMf[fid].translation
-        kin.X[:] = kin.X3[rows]
-        kin.Jdv[:] = pin.getFrameClassicalAcceleration(m, d, fid, _LWA).linear[rows]
+        oM = d.oMf[fid]
+        kin.X3[:] = oM.translation
+        kin.X[:] = kin.X3[prows]
+        acc = pin.getFrameClassicalAcceleration(m, d, fid, _LWA)
+        if self.pose:
+            kin.R[:] = oM.rotation
+            kin.Jdv[:3] = acc.linear
+            kin.Jdv[3:] = acc.angular  # classical and spatial angular accelerations coincide
+        else:
+            kin.Jdv[:] = acc.linear[rows]
         np.dot(kin.J, v, out=kin.Xdot)
         frames = self.point_frames
         if frames:
             oMf = d.oMf
-            kin.Jc[:] = [kin.J if f == fid else pin.getFrameJacobian(m, d, f, _LWA)[rows] for f in frames]
+            kin.Jc[:] = [kin.J[prows] if f == fid else pin.getFrameJacobian(m, d, f, _LWA)[prows]
+                         for f in frames]
             kin.C3[:] = [oMf[f].translation for f in frames]
-            kin.Jcdv[:] = [pin.getFrameClassicalAcceleration(m, d, f, _LWA).linear[rows] for f in frames]
-        kin.C[:] = kin.C3[:, rows]
+            kin.Jcdv[:] = [pin.getFrameClassicalAcceleration(m, d, f, _LWA).linear[prows] for f in frames]
+        kin.C[:] = kin.C3[:, prows]
         np.matmul(kin.Jc, v, out=kin.Cdot)
         return kin
 
     def to_world(self, x: np.ndarray) -> np.ndarray:
-        """Task-space vector(s) -> 3-D world vector(s) (z = 0 in ``planar_xy``)."""
-        x = np.asarray(x, dtype=float)
-        if self.l == 3:
+        """Point vector(s) (lp,) -> 3-D world vector(s) (z = 0 in ``planar_xy``)."""
+        x = np.asarray(x, dtype=float)[..., : self.lp]
+        if self.lp == 3:
             return x
         out = np.zeros(x.shape[:-1] + (3,))
-        out[..., : self.l] = x
+        out[..., : self.lp] = x
         return out
 
     def to_task(self, x3: np.ndarray) -> np.ndarray:
-        return np.asarray(x3, dtype=float)[..., self._rows]
+        """3-D world vector(s) -> point coordinates (lp,)."""
+        return np.asarray(x3, dtype=float)[..., self._prows]
 
     def link_frames(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
         """(name, translation, quaternion xyzw) of every body frame after the last update."""

@@ -10,6 +10,7 @@ and recorded on ``/events`` with the last ticks of state (the flight recorder).
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import re
 import signal
@@ -86,20 +87,25 @@ class _Progress:
     def __init__(self, duration: float, fast: bool, enabled: bool) -> None:
         self.duration, self.fast, self.enabled = duration, fast, enabled and sys.stderr is not None
         self.t_wall = time.monotonic()
-        self.next = self.t_wall + (0.25 if fast else 1.0)
+        self.next = self.t_wall if fast else self.t_wall + 1.0  # the bar shows at once
         self.tty = enabled and sys.stderr.isatty()
+        self.last_t: float | None = None
+
+    def _bar(self, t: float, now: float) -> str:
+        frac = min(1.0, t / self.duration)
+        bar = "#" * int(30 * frac)
+        return f"[{bar:<30}] {100 * frac:5.1f}%  t={t:7.3f} s  {t / max(now - self.t_wall, 1e-9):6.1f}x"
 
     def update(self, t: float, loop: FixedRateLoop, active: int, nearest: float) -> None:
         if not self.enabled:
             return
+        self.last_t = t
         now = time.monotonic()
         if now < self.next:
             return
         self.next = now + (0.25 if self.fast else 1.0)
         if self.fast:
-            frac = min(1.0, t / self.duration)
-            bar = "#" * int(30 * frac)
-            msg = f"[{bar:<30}] {100 * frac:5.1f}%  t={t:7.3f} s  {t / max(now - self.t_wall, 1e-9):6.1f}x"
+            msg = self._bar(t, now)
         else:
             msg = (f"t={t:8.3f} s  rate {1.0 / max(loop.last_period_s, 1e-9):7.1f} Hz  lateness "
                    f"{loop.last_lateness_s * 1e6:7.1f} us  active spheres {active}  nearest "
@@ -107,9 +113,17 @@ class _Progress:
         sys.stderr.write(("\r" + msg) if (self.fast and self.tty) else (msg + "\n"))
         sys.stderr.flush()
 
-    def close(self) -> None:
-        if self.enabled and self.fast and self.tty:
+    def close(self, t_end: float | None = None) -> None:
+        """The fast run's bar at its final state (100 % when the duration was reached)."""
+        if not (self.enabled and self.fast):
+            return
+        t = t_end if t_end is not None else self.last_t
+        if t is not None:
+            msg = self._bar(t, time.monotonic())
+            sys.stderr.write(("\r" + msg + "\n") if self.tty else (msg + "\n"))
+        elif self.tty:
             sys.stderr.write("\n")
+        sys.stderr.flush()
 
 
 def load_robot_for(cfg: RunConfig, base_dir: Path | None = None) -> LoadedRobot:
@@ -265,7 +279,8 @@ class Session:
         if cam is not None and cam.rate_hz:
             self.controller.object_dt = 1.0 / cam.rate_hz
         est_rate = cfg.controller.estimator.rate_hz
-        if est_rate and cfg.controller.estimator.objects == "fir" and abs(1.0 / est_rate - self.controller.object_dt) > 1e-9:
+        fir = cfg.controller.estimator.objects == "fir"
+        if est_rate and fir and abs(1.0 / est_rate - self.controller.object_dt) > 1e-9:
             raise ConfigError(f"controller.estimator.rate_hz: {est_rate:g} Hz differs from the object sample rate "
                               f"{1.0 / self.controller.object_dt:g} Hz (camera frames); leave it unset")
         do_record = cfg.record.enabled if record is None else record
@@ -373,7 +388,7 @@ class Session:
             rec.push(h["/end_effector"], t, {"t": t, "position": _v(out.X3), "desired": _v(out.Xd3),
                                              "velocity": _v(out.Xdot3)})
             rec.push(h["/objects"], t, {"t": t, "positions": objects.positions.tolist(),
-                                        "valid": objects.valid.tolist()})
+                                        "valid": objects.valid.tolist(), "stamp": float(objects.stamp)})
             rec.push(h["/virtual_spheres"], t, {"t": t, "spheres": [
                 {"name": names[i], "center": _v(out.centres3[i]), "radius": float(ctrl.spheres.radius[i]),
                  "force": _v(out.forces3[i]), "active": bool(out.active[i])} for i in range(k)]})
@@ -385,15 +400,15 @@ class Session:
             rec.push(h["/loop"], t, {"t": t, "period": loop.last_period_s, "compute": loop.last_compute_s,
                                      "overrun": bool(loop.last_overrun)})
 
-        def record_scene(t: float, out) -> None:
+        def record_scene(t: float, out, link_frames) -> None:
             from ncic.record import frame_transforms, scene_update
 
-            frames = [("world", name, p, qt) for name, p, qt in ctrl.model.link_frames()]
+            frames = [("world", name, p, qt) for name, p, qt in link_frames]
             rec.push(h["/tf"], t, frame_transforms(t, frames))
             spheres = [(names[i], out.centres3[i], float(ctrl.spheres.radius[i]), bool(out.active[i]))
                        for i in range(k)]
             objs = [p for p, ok in zip(state_box["objects"].positions, state_box["objects"].valid) if ok]
-            forces = [(out.centres3[i], out.forces3[i] * 0.01) for i in range(k) if out.active[i]]
+            forces = [(out.centres3[i], out.forces3[i]) for i in range(k) if out.active[i]]  # 1 cm per N
             rec.push(h["/scene"], t, scene_update(t, spheres, objs, forces))
 
         scene_every = max(1, int(cfg.loop.rate_hz / 30))
@@ -472,6 +487,10 @@ class Session:
             if ctrl.out.regularised and rec is not None and not state_box.get("regularised"):
                 rec.event(t, "singularity", "operational-space inverse regularised near a singularity")
             state_box["regularised"] = out.regularised
+            scene_tick = rec is not None and tk.k % decimate == 0 and tk.k % scene_every == 0
+            # the link frames of this tick's posture: in ideal mode the simulator's integrator
+            # evaluates the law (and so the model) at later states inside write()
+            link_frames = ctrl.model.link_frames() if scene_tick else None
             be.write(cmd if ideal else TorqueCommand(tau))
             flight.push(t, q=q, dq=dq, tau=tau)
             prev_dq["dq"] = dq
@@ -489,8 +508,8 @@ class Session:
                                               float(np.max(np.abs(q - ctrl.ref.theta_d))))
             if rec is not None and tk.k % decimate == 0:
                 record(t, state, objects, tau, out)
-                if tk.k % scene_every == 0:
-                    record_scene(t, out)
+                if scene_tick:
+                    record_scene(t, out, link_frames)
             if self.observer is not None:
                 self.observer(state, objects, out)
             progress.update(t, loop, int(out.active.sum()), float(np.min(out.distance)) if k else np.inf)
@@ -531,6 +550,9 @@ class Session:
                     rec, h = self._open_recorder()
                 except OSError as e:  # before anything is enabled: a bad --out / record.path
                     raise ConfigError(f"record.path: cannot write {self.log_path}: {e.strerror or e}") from None
+            if cfg.loop.gc == "freeze":  # the loop's full gc pass holds the GIL for tens of ms: do it
+                gc.collect()  # before the drives are enabled, whose watchdogs (e.g. a 20 ms CiA 402
+                gc.freeze()   # RPDO timeout) run from then on; the loop's own pass is then short
             be.configure()
             first = be.activate()  # nothing moves before this returns: drives enabled
             objects0 = be.read_objects()
@@ -571,7 +593,7 @@ class Session:
         finally:
             if watchdog is not None:
                 watchdog.stop()
-            progress.close()
+            progress.close(summary.sim_time if summary.ticks else None)
             try:
                 be.close()
             finally:

@@ -48,6 +48,8 @@ def _ratio(Me: np.ndarray, Mo: np.ndarray) -> float:
 def sphere_verdicts(controller) -> list[SphereVerdict]:
     """Verdict per sphere of a built :class:`ncic.controller.Controller`."""
     g, s = controller.gains, controller.spheres
+    lp = controller.lp  # spheres act on positions; pose: the translational block of Me, Be, Ke
+    Me, Be, Ke = g.Me[:lp, :lp], g.Be[:lp, :lp], g.Ke[:lp, :lp]
     measured = controller.cfg.controller.acceleration == "measured"
     T = controller.control_period
     out = []
@@ -60,13 +62,13 @@ def sphere_verdicts(controller) -> list[SphereVerdict]:
         reasons: list[str] = []
         worst_ratio, worst_poles, omega_T = 0.0, np.zeros(0, dtype=complex), 0.0
         for Mo, Bo, Ko in cands:
-            poles = endpoint_poles(g.Me, g.Be, g.Ke, Mo, Bo, Ko)
-            ratio = _ratio(g.Me, Mo)
+            poles = endpoint_poles(Me, Be, Ke, Mo, Bo, Ko)
+            ratio = _ratio(Me, Mo)
             if ratio >= worst_ratio:
                 worst_ratio, worst_poles = ratio, poles
             if np.max(poles.real) >= 0.0:
                 reasons.append(f"eq.(19) pole at {np.max(poles.real):.3g} >= 0")
-            w = np.linalg.eigvals(np.linalg.solve(g.Me + Mo, g.Ke + Ko))
+            w = np.linalg.eigvals(np.linalg.solve(Me + Mo, Ke + Ko))
             omega_T = max(omega_T, float(np.sqrt(np.max(np.abs(w)))) * T)
         if measured and worst_ratio >= 1.0:
             reasons.append(f"Mo >= Me in a mode (ratio {worst_ratio:.2f}) with measured accelerations "

@@ -128,8 +128,12 @@ def metrics(runs: dict[str, dict]) -> tuple[dict, list[dict]]:
             if m["contact"]:
                 exp = ncic_steady_force(Ko, r)
                 m["steady_force_formula_N"] = exp
-                checks.append(check(f"{key} steady force vs static formula (rel.)", m["steady_force_N"] / exp - 1,
-                                    0.01, "PAPER_NOTES 6.5"))
+                if exp > 0:
+                    checks.append(check(f"{key} steady force vs static formula (rel.)",
+                                        m["steady_force_N"] / exp - 1, 0.01, "PAPER_NOTES 6.5"))
+                else:  # touched on impact only: the static balance leaves the EE off the surface
+                    checks.append(check(f"{key} steady force vs static formula (0 N) [N]", m["steady_force_N"],
+                                        0.05, "PAPER_NOTES 6.5"))
             else:
                 checks.append(check(f"{key}: no contact iff Ke(ys-yd) <= Ko r", float(m["static_contact_condition"]),
                                     0.0, "PAPER_NOTES I11"))

@@ -24,7 +24,7 @@ controller:
   alpha: 1.0
   joint: {Mj: 0.02, Bj: 0.9, Kj: 2.0}
   robust: {poles: [-6, -6, -6], enabled: true}   # K = (5400, 2300, 250) per axis (I2: not 0.925 Ke)
-  estimator: {joints: fir, objects: fir, n: 3, m: 3, rate_hz: 1000}
+  estimator: {joints: fir, objects: fir, n: 3, m: 3}
   spheres:
     - {name: ee, at: end_effector, radius: 0.3, Mo: 4, Bo: 20, Ko: 400}
 objects:

@@ -24,7 +24,7 @@ controller:
   alpha: 1.0
   joint: {Mj: 0.02, Bj: 0.9, Kj: 2.0}
   robust: {poles: [-6, -6, -6], enabled: true}
-  estimator: {joints: fir, objects: fir, n: 3, m: 3, rate_hz: 1000}
+  estimator: {joints: fir, objects: fir, n: 3, m: 3}
   spheres:
     - {name: joint2, at: {frame: j2}, radius: 0.3, Mo: 4, Bo: 80, Ko: 400}
     - {name: ee, at: end_effector, radius: 0.1, Mo: 4, Bo: 80, Ko: 400}

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import re
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -65,6 +66,7 @@ class CanBackend(Backend):
         self._t0 = time.monotonic()
         self._fresh = False
         self._t = 0.0
+        self._keepalive: tuple[threading.Event, threading.Thread] | None = None
         #: simulated world (objects seen by an ideal camera, contact); only with simulate
         self.world = world
         self._faults: list[FaultInjection] = sorted(
@@ -178,8 +180,11 @@ class CanBackend(Backend):
 
     def _on_activate(self) -> None:
         self._q[:] = self._dq[:] = self._tau[:] = 0.0
-        for link in self.links:
-            link.enable()
+        if self.cfg.profile == "cia402":
+            self._enable_keeping_alive()
+        else:
+            for link in self.links:
+                link.enable()
         self._cycles = 0
         self._t0 = time.monotonic()
         if self.cfg.profile == "cia402":
@@ -190,6 +195,45 @@ class CanBackend(Backend):
             for link in self.links:
                 link.collect(time.monotonic(), self._q, self._dq, self._tau, False)
         self._fresh = True
+
+    def _enable_keeping_alive(self) -> None:
+        """Enable every CiA 402 drive over SDO while a helper thread sends zero-torque RPDOs to
+        those already enabled, at a quarter of their watchdog (RPDO timeout 0x1400:05).
+
+        Enabling the drives one by one over SDO, and the controller's start-up before its first
+        command, take longer than a short watchdog (measured: 30 ms and 24 ms for 4 drives on
+        two buses). The thread runs until the first :meth:`write` (which joins it *before*
+        sending, so no zero RPDO overtakes a command) or deactivation. It sends no SYNC: the
+        drives hold zero torque and the cycle (and the simulated arm) does not start.
+        """
+        self._stop_keepalive()
+        stop = threading.Event()
+        every = self.cfg.timing.watchdog / 4.0
+        links = list(self.links)
+
+        def keep() -> None:
+            while not stop.wait(every):
+                for link in links:
+                    try:
+                        link.keepalive()
+                    except HalError:  # the bus is gone: the enabling / cyclic path reports it
+                        pass
+
+        th = threading.Thread(target=keep, name="cia402-keepalive", daemon=True)
+        self._keepalive = (stop, th)
+        th.start()
+        try:
+            for link in self.links:
+                link.enable()
+        except BaseException:
+            self._stop_keepalive()
+            raise
+
+    def _stop_keepalive(self) -> None:
+        ka, self._keepalive = getattr(self, "_keepalive", None), None
+        if ka is not None:
+            ka[0].set()
+            ka[1].join(1.0)
 
     def _exchange(self, require_enabled: bool) -> None:
         for link in self.links:
@@ -246,15 +290,19 @@ class CanBackend(Backend):
         if tau.shape != (self._n,) or not np.all(np.isfinite(tau)):
             raise HalError(f"torque command must be {self._n} finite values, got {tau!r}")
         self._fresh = False
+        if self._keepalive is not None:
+            self._stop_keepalive()
         for link in self.links:
             link.write(tau)
 
     def _on_deactivate(self) -> None:
         self._fresh = False
+        self._stop_keepalive()
         for link in self.links:
             link.disable()
 
     def _on_close(self) -> None:
+        self._stop_keepalive()
         for link in self.links:
             try:
                 link.close()

@@ -97,6 +97,8 @@ class Cia402Bus:
         self._lock = threading.Lock()
         self._done = threading.Event()
         self._outstanding = 0
+        #: drives already in OPERATION ENABLED during activate(): kept alive by :meth:`keepalive`
+        self.live: list[_Slot] = []
         for s in self.slots:
             node = _Node402(s.cfg.node_id, str(EDS_PATH))
             node.sdo.RESPONSE_TIMEOUT = timing.sdo_timeout
@@ -211,6 +213,7 @@ class Cia402Bus:
 
     # --- activate / deactivate ------------------------------------------------------------
     def enable(self) -> None:
+        self.live = []
         for s, node in zip(self.slots, self.nodes):
             self._sdo(s, "0x6071 := 0", lambda node=node: setattr(node.sdo[codec.TARGET_TORQUE], "raw", 0))
             self.send_rpdo(s, CW_SHUTDOWN, 0)  # a stale RPDO target is overwritten
@@ -224,6 +227,7 @@ class Cia402Bus:
                 s.emcy = None
                 node.emcy.reset()
                 node.state = "OPERATION ENABLED"
+                self.live.append(s)
             except RuntimeError as exc:
                 if isinstance(exc, HalError):
                     raise
@@ -239,8 +243,15 @@ class Cia402Bus:
         except Exception:  # noqa: BLE001 - only for the message
             return "unknown"
 
+    def keepalive(self) -> None:
+        """Zero-torque RPDO to every drive enabled so far (activation of the others can take longer
+        than their RPDO timeout 0x1400:05; without it they would fault before the first cycle)."""
+        for s in list(self.live):
+            self.send_rpdo(s, CW_ENABLE_OPERATION, 0)
+
     def disable(self) -> None:
         """Zero torque and shut down every drive; best effort, one dead drive does not stop the rest."""
+        self.live = []
         errors = []
         for s, node in zip(self.slots, self.nodes):
             try:

@@ -91,7 +91,8 @@ class OdrivePort:
 
     def enable(self) -> None:
         for a in self.axes:
-            self._tx(f"c {a.axis} 0")  # no stale torque
+            # no stale torque; a property write, not `c`, which a multi-board lockstep sim counts as a cycle
+            self._tx(f"w axis{a.axis}.controller.input_torque 0")
             self._tx(f"u {a.axis}")
             self._tx(f"w axis{a.axis}.requested_state {AXIS_STATE_CLOSED_LOOP}")
         deadline = time.monotonic() + self.timing.enable_timeout
@@ -126,7 +127,10 @@ class OdrivePort:
         pass
 
     def _feedback(self, a: _Axis) -> tuple[float, float]:
-        txt = self._query(f"f {a.axis}", f"f {a.axis}")
+        try:
+            txt = self._query(f"f {a.axis}", f"f {a.axis}")
+        except HalError as exc:  # name the axis: the port alone does not say which drive is silent
+            raise HalError(f"{a.name}: {exc.reason}") from None
         try:
             pos, vel = (float(x) for x in txt.split()[:2])
         except ValueError:
@@ -263,6 +267,8 @@ class SimOdrive:
                     ax.watchdog_timeout = val
                 elif prop == "config.enable_watchdog":
                     ax.watchdog_enabled = bool(val)
+                elif prop == "controller.input_torque":
+                    ax.torque = val
                 elif prop == "controller.config.control_mode":
                     ax.control_mode = int(val)
                 elif prop == "error":

@@ -21,6 +21,8 @@ class CheckReport:
     truncated: bool = False
     unreadable_bytes: int = 0
     lost_s: float | None = None  # log-time span of a cut chunk, when its header survived
+    last_t: float | None = None  # controller time [s] of the last data message read
+    lost_bound_s: float | None = None  # truncated: data after last_t lost, at most this much (open chunk)
     invalid: dict[str, int] = field(default_factory=dict)
     non_monotonic: dict[str, int] = field(default_factory=dict)
     t_mismatch: dict[str, int] = field(default_factory=dict)
@@ -57,6 +59,14 @@ def check(path: str | Path, max_errors: int = 5) -> CheckReport:
         r.problems.append(f"{s.chunks_bad} damaged chunk(s), {s.bad_bytes} B")
     if s.footer and not s.summary:
         r.notes.append("footer without summary section")
+    if s.truncated:
+        # the writer holds the open chunk in memory and closes it before it spans chunk_ms of
+        # log time (ncic.record.writer): a crash loses < chunk_ms after the last chunk written
+        rec_meta = next((dict(m.metadata) for m in s.metadata if m.name == "ncic.record"), {})
+        try:
+            r.lost_bound_s = float(rec_meta.get("chunk_ms", "100")) / 1e3
+        except ValueError:
+            r.lost_bound_s = None
     checks = {}
     for topic, schema in s.schema_of_topic().items():
         if schema is None:
@@ -92,6 +102,8 @@ def check(path: str | Path, max_errors: int = 5) -> CheckReport:
                     errors_shown += 1
         if isinstance(obj, dict):
             t = obj.get("t")
+            if topic not in IRREGULAR_TOPICS and isinstance(t, (int, float)) and (r.last_t is None or t > r.last_t):
+                r.last_t = float(t)
             if isinstance(t, (int, float)) and int(round(t * 1e9)) != m.log_time:
                 r.t_mismatch[topic] = r.t_mismatch.get(topic, 0) + 1
             if topic == "/events" and obj.get("kind") == "recorder_drop":
@@ -134,6 +146,13 @@ def format_check(r: CheckReport) -> str:
     head = f"{r.path}: {'OK' if r.ok else 'PROBLEMS'} ({r.messages} messages"
     head += f", {r.unreadable_bytes} B unreadable" if r.unreadable_bytes else ""
     head += ")"
+    if r.truncated:
+        head += ("\n  truncated: the recording stops at t = "
+                 + ("?" if r.last_t is None else f"{r.last_t:.3f} s") + " (last data written)")
+        if r.lost_bound_s is not None:
+            head += (f"; lost: what followed, at most the writer's open chunk (< {r.lost_bound_s * 1e3:.0f} ms"
+                     " of log time) plus samples not yet handed to the writer")
+        head += "\n  repair: ncic log recover FILE"
     if r.lost_s is not None:
         head += f"\n  cut chunk spans {r.lost_s * 1e3:.1f} ms of log time"
     lines = [head] + [f"  - {p}" for p in r.problems] + [f"  note: {n}" for n in r.notes]

@@ -32,10 +32,8 @@ def _style(ax, xlabel: str, ylabel: str, title: str) -> None:
 
 def plot(path: str | Path, out_png: str | Path, topic: str | None = None,
          width_px: int = 1200, height_px: int = 900) -> Path:
-    """Write a PNG of exactly width_px × height_px. Without ``topic``: (a) x–y end-effector path
-    with the desired path and the objects, (b) end-effector position vs time (desired dashed),
-    (c) virtual force magnitude per sphere, (d) contact force magnitude. With ``topic``: every
-    numeric field of that topic vs time."""
+    """Write a PNG of exactly width_px × height_px. Without ``topic``: the paper-style overview of
+    :func:`_overview`. With ``topic``: every numeric field of that topic vs time."""
     if width_px < 100 or height_px < 100:
         raise ValueError("plot size must be at least 100 × 100 px")
     s = scan(path)
@@ -57,48 +55,106 @@ def plot(path: str | Path, out_png: str | Path, topic: str | None = None,
         if cols:
             ax.legend(fontsize=7, ncol=4)
     else:
-        axs = fig.subplots(2, 2)
-        t, ee = topic_messages(s, "/end_effector")
-        ax = axs[0, 0]
-        if ee:
-            x, xd = stack(ee, "position", 3), stack(ee, "desired", 3)
-            ax.plot(xd[:, 0], xd[:, 1], "k--", lw=0.9, label="desired")
-            ax.plot(x[:, 0], x[:, 1], "C0", lw=1.2, label="end effector")
-        to, ob = topic_messages(s, "/objects")
-        if ob:
-            pts = [np.asarray(m["positions"], float).reshape(-1, 3) for m in ob]
-            n = max(len(p) for p in pts)
-            for i in range(n):
-                tr = np.array([p[i] for p in pts if len(p) > i])
-                ax.plot(tr[:, 0], tr[:, 1], "C3", lw=0.8, label="objects" if i == 0 else None)
-                ax.plot(tr[-1, 0], tr[-1, 1], "o", color="C3", ms=4)
-        ax.set_aspect("equal", adjustable="datalim")
-        _style(ax, "x [m]", "y [m]", "(a) end-effector path")
-        ax.legend(fontsize=7)
-        ax = axs[0, 1]
-        if ee:
-            for i, c in enumerate("xyz"):
-                if np.nanmax(np.abs(x[:, i])) > 0 or np.nanmax(np.abs(xd[:, i])) > 0:
-                    ax.plot(t, x[:, i], f"C{i}", lw=1.0, label=c)
-                    ax.plot(t, xd[:, i], f"C{i}--", lw=0.8)
-            ax.legend(fontsize=7)
-        _style(ax, "t [s]", "position [m]", "(b) end-effector position (dashed: desired)")
-        ax = axs[1, 0]
-        ts, sp = topic_messages(s, "/virtual_spheres")
-        if sp:
-            names = [q["name"] for q in sp[0]["spheres"]]
-            for j, name in enumerate(names):
-                f = [np.linalg.norm(m["spheres"][j]["force"]) if len(m["spheres"]) > j else np.nan
-                     for m in sp]
-                ax.plot(ts, f, lw=0.9, label=name)
-            ax.legend(fontsize=7, ncol=2)
-        _style(ax, "t [s]", "|F_o| [N]", "(c) virtual force per sphere")
-        ax = axs[1, 1]
-        tc, ct = topic_messages(s, "/contact")
-        if ct:
-            ax.plot(tc, np.linalg.norm(stack(ct, "force", 3), axis=1), "C4", lw=1.0)
-        _style(ax, "t [s]", "|F_c| [N]", "(d) contact force")
+        _overview(fig, s)
     fig.tight_layout()
     out_png = Path(out_png)
     fig.savefig(out_png, dpi=DPI, format="png")  # no bbox_inches: keeps the exact pixel size
     return out_png
+
+
+def _arm_chain(tf_msgs: list[dict]) -> list[np.ndarray]:
+    """Frame origins of each /tf message, in recorded order (base → links → end-effector)."""
+    return [np.array([[tr["translation"][k] for k in "xyz"] for tr in m["transforms"]]) for m in tf_msgs]
+
+
+def _overview(fig, s) -> None:
+    """(a) x–y: arm postures from /tf (light → dark with time), end-effector path (desired
+    dashed), object paths, virtual spheres at the end; (b) joint angles; (c) end-effector
+    tracking error |x − x_d|; (d) |F_o| per sphere (spheres that never act are left out of the
+    legend); (e) joint torques, with the contact force when there is any."""
+    gs = fig.add_gridspec(3, 2, width_ratios=[1.0, 1.25])
+    ax = fig.add_subplot(gs[0:2, 0])
+    t_tf, tf = topic_messages(s, "/tf")
+    if tf:
+        chains = _arm_chain(tf)
+        n = len(chains)
+        picks = np.unique(np.linspace(0, n - 1, min(n, 9)).round().astype(int))
+        for j, k in enumerate(picks):
+            c = chains[k]
+            shade = 0.8 - 0.65 * j / max(1, len(picks) - 1)
+            ax.plot(c[:, 0], c[:, 1], "-o", color=str(shade), lw=1.6, ms=2.5, zorder=2,
+                    label=f"arm, {t_tf[picks[0]]:.2f}–{t_tf[picks[-1]]:.2f} s" if j == len(picks) - 1 else None)
+    t, ee = topic_messages(s, "/end_effector")
+    x = xd = None
+    if ee:
+        x, xd = stack(ee, "position", 3), stack(ee, "desired", 3)
+        ax.plot(xd[:, 0], xd[:, 1], "k--", lw=0.9, label="desired", zorder=3)
+        ax.plot(x[:, 0], x[:, 1], "C0", lw=1.4, label="end effector", zorder=4)
+    to, ob = topic_messages(s, "/objects")
+    if ob:
+        pts = [np.asarray(m["positions"], float).reshape(-1, 3) for m in ob]
+        for i in range(max(len(p) for p in pts)):
+            tr = np.array([p[i] for p in pts if len(p) > i])
+            ax.plot(tr[:, 0], tr[:, 1], "C3", lw=1.0, label="objects" if i == 0 else None, zorder=3)
+            ax.plot(tr[-1, 0], tr[-1, 1], "o", color="C3", ms=4)
+    ts, sp = topic_messages(s, "/virtual_spheres")
+    if sp:
+        import matplotlib.patches as mpatches
+
+        for q in sp[-1]["spheres"]:
+            ax.add_patch(mpatches.Circle(q["center"][:2], q["radius"], fill=False, lw=0.6, ls=":",
+                                         color="C1" if q["active"] else "0.6", zorder=1))
+    ax.set_aspect("equal", adjustable="datalim")
+    _style(ax, "x [m]", "y [m]", "(a) arm, end-effector and objects (circles: spheres at the end)")
+    ax.legend(fontsize=7, loc="best")
+    # (b) joint angles
+    ax = fig.add_subplot(gs[0, 1])
+    tj, js = topic_messages(s, "/joint_state")
+    if js:
+        q = stack(js, "position")
+        for i in range(q.shape[1]):
+            ax.plot(tj, q[:, i], lw=1.0, label=f"q{i + 1}")
+        ax.legend(fontsize=7, ncol=min(q.shape[1], 7), loc="best")
+    _style(ax, "t [s]", "q [rad]", "(b) joint angles")
+    # (c) tracking error
+    ax = fig.add_subplot(gs[1, 1])
+    if ee:
+        e = np.linalg.norm(x - xd, axis=1) * 1e3
+        ax.plot(t, e, "C0", lw=1.0)
+        ax.text(0.99, 0.95, f"max {np.nanmax(e):.3g} mm", transform=ax.transAxes, ha="right", va="top", fontsize=8)
+    _style(ax, "t [s]", "|x − x_d| [mm]", "(c) end-effector tracking error")
+    # (d) virtual forces
+    ax = fig.add_subplot(gs[2, 0])
+    if sp:
+        names = [q["name"] for q in sp[0]["spheres"]]
+        idle = 0
+        for j, name in enumerate(names):
+            f = np.array([np.linalg.norm(m["spheres"][j]["force"]) if len(m["spheres"]) > j else np.nan
+                          for m in sp])
+            if np.nanmax(f) > 0:
+                ax.plot(ts, f, lw=1.0, label=f"{name} (peak {np.nanmax(f):.1f} N)")
+            else:
+                idle += 1
+        if idle:
+            ax.plot([], [], " ", label=f"{idle} sphere(s) never active")
+        ax.legend(fontsize=7, loc="best")
+    _style(ax, "t [s]", "|F_o| [N]", "(d) virtual force per sphere")
+    # (e) torques and contact
+    ax = fig.add_subplot(gs[2, 1])
+    if js:
+        tau = stack(js, "torque")
+        for i in range(tau.shape[1]):
+            ax.plot(tj, tau[:, i], lw=0.9, label=f"τ{i + 1}")
+        ax.legend(fontsize=7, ncol=min(tau.shape[1], 7), loc="upper left")
+    tc, ct = topic_messages(s, "/contact")
+    contact = False
+    if ct:
+        fc = np.linalg.norm(stack(ct, "force", 3), axis=1)
+        contact = bool(np.nanmax(fc) > 0)
+        if contact:
+            ax2 = ax.twinx()
+            ax2.plot(tc, fc, "k", lw=1.0, alpha=0.7, label="|F_c|")
+            ax2.set_ylabel("contact |F_c| [N]")
+            ax2.tick_params(direction="in", labelsize=8)
+            ax2.legend(fontsize=7, loc="upper right")
+    _style(ax, "t [s]", "τ [N m]", "(e) joint torque command" + (" and contact force" if contact else ""))

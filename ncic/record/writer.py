@@ -84,6 +84,8 @@ class McapSink:
         self._w.start(profile="", library="ncic")
         for name, data in (metadata or {}).items():
             self._w.add_metadata(str(name), {str(k): str(v) for k, v in data.items()})
+        # how much a crash can lose: `ncic log check` reads this back for a truncated file
+        self._w.add_metadata("ncic.record", {"chunk_ms": f"{chunk_ms:g}", "chunk_bytes": str(int(chunk_bytes))})
         for name, media_type, data in attachments or ():
             self._w.add_attachment(create_time=0, log_time=0, name=name, media_type=media_type, data=data)
         self._f.flush()
