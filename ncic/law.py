@@ -17,13 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from ncic.impedance import (
-    OperationalSpace,
-    ee_sphere_gain,
-    tau_comp,
-    tau_effector,
-    tau_joint,
-)
+from ncic.impedance import OperationalSpace, ee_sphere_gain
 from ncic.model import Kinematics
 from ncic.virtual import SphereForces
 
@@ -44,6 +38,8 @@ class Gains:
 
     def __post_init__(self) -> None:
         self.Me_inv = np.linalg.inv(self.Me)
+        self.MeinvKe = self.Me_inv @ self.Ke
+        self.MeinvBe = self.Me_inv @ self.Be
 
 
 @dataclass
@@ -99,39 +95,57 @@ def ncic_torque(
     ``scale`` ∈ [0, 1] multiplies every virtual force (the safety layer's fade on stale
     object data). Spheres other than ``ee_index`` are mixed by {(1−α)I + αΓ}.
     """
-    J, Mx = kin.J, os.Mx
+    J, Mx, Gam = kin.J, os.Mx, os.Gamma
     l, lp = J.shape[0], kin.X.shape[0]
     dX, dXdot, Xdd = task_error(kin, ref)
-    F_ext = f_ext
-    if l != lp:  # pose: the force is the wrench [f; 0]
-        F_ext = np.zeros(l)
-        F_ext[:lp] = f_ext
-    tau = tau_effector(J, Mx, g.Me_inv, g.Be, g.Ke, dX, dXdot, kin.Jdv, Xdd, F_ext)
-    tau += tau_comp(J, os.Jbar, kin.h, full=g.full_compensation)
-    if g.joint_impedance:
-        tau += tau_joint(os.Gamma, g.Mj, g.Bj, g.Kj, qdd, kin.v, kin.q - ref.theta_d)
 
     # Only spheres with an object inside carry force; the others add nothing (eq. 12).
     act = np.flatnonzero(sf.active)
     F = np.zeros_like(sf.F0)
     if act.size:
         F[act] = scale * (sf.F0[act] - np.einsum("kij,kj->ki", sf.G[act], kin.Jc[act] @ qdd))
-    Kee = ee_sphere_gain(J, Mx, g.Me_inv)[:, :lp]  # a sphere force is a pure force (pose: wrench [F; 0])
     ee_active = ee_index is not None and sf.active[ee_index]
     arm = act[act != ee_index] if ee_index is not None else act
-    if ee_active:
-        tau += Kee @ F[ee_index]
+
+    # Eqs. (4), (5), (14) fused into one task-space force w, so that τ_eff + τ_comp + Jᵀ Mx Me⁻¹ F_o⁽ⁿ⁾
+    # = Jᵀ w (+ the part of ĥ outside the task space with full compensation):
+    #   w = −Mx{Me⁻¹(Ke dX + Be dẊ − F_ext − F_o⁽ⁿ⁾) + J̇θ̇ − Ẍ_d} − F_ext + [J̄ᵀ ĥ]
+    u = g.MeinvKe @ dX + g.MeinvBe @ dXdot
+    if np.any(f_ext) or ee_active:
+        Ft = np.zeros(l)
+        Ft[:lp] = f_ext
+        if ee_active:
+            Ft[:lp] += F[ee_index]
+        u -= g.Me_inv @ Ft
+        u += kin.Jdv - Xdd
+        w = -(Mx @ u)
+        w[:lp] -= f_ext
+    else:
+        u += kin.Jdv - Xdd
+        w = -(Mx @ u)
+    if g.full_compensation:
+        tau = J.T @ w + kin.h
+    else:
+        w += os.Jbar.T @ kin.h
+        tau = J.T @ w
+    # Eq. (7) and the arm spheres' {(1−α)I + αΓ} Σ J⁽ⁱ⁾ᵀ F_o⁽ⁱ⁾ of eq. (15), sharing one Γ product
+    null = np.zeros(kin.q.shape[0])
+    if g.joint_impedance:
+        null -= g.Mj @ qdd + g.Bj @ kin.v + g.Kj @ (kin.q - ref.theta_d)
     if arm.size:
         tau_o = np.einsum("kli,kl->i", kin.Jc[arm], F[arm])  # Σ J⁽ⁱ⁾ᵀ F_o⁽ⁱ⁾ (13)
-        tau += (1.0 - g.alpha) * tau_o + g.alpha * (os.Gamma @ tau_o)  # {(1−α)I + αΓ}, eq. (15)
+        null += g.alpha * tau_o
+        tau += (1.0 - g.alpha) * tau_o
+    tau += Gam @ null
+    Kee = ee_sphere_gain(J, Mx, g.Me_inv)[:, :lp] if (sensitivities and ee_active) else None
 
     T = S = None
     if sensitivities:
-        T = -os.Gamma @ g.Mj if g.joint_impedance else np.zeros((kin.q.shape[0],) * 2)
+        T = -Gam @ g.Mj if g.joint_impedance else np.zeros((kin.q.shape[0],) * 2)
         if ee_active:
             T = T - scale * Kee @ sf.G[ee_index] @ J[:lp]
         if arm.size:
             JtGJ = np.einsum("kli,klj,kjn->in", kin.Jc[arm], sf.G[arm], kin.Jc[arm])
-            T = T - scale * ((1.0 - g.alpha) * JtGJ + g.alpha * (os.Gamma @ JtGJ))
+            T = T - scale * ((1.0 - g.alpha) * JtGJ + g.alpha * (Gam @ JtGJ))
         S = (-J.T @ (np.eye(l) - Mx @ g.Me_inv))[:, :lp]
     return LawResult(tau=tau, T=T, S=S, F=F)

@@ -177,7 +177,7 @@ class ReplayBackend(Backend):
     def supports_ideal_mode(self) -> bool:
         return self.inner.supports_ideal_mode
 
-    def attach_policy(self, policy) -> None:
+    def attach_policy(self, policy, tau_max=None) -> None:
         if policy is None:
             self.inner.attach_policy(None)
             return
@@ -186,7 +186,7 @@ class ReplayBackend(Backend):
         def with_recorded(t, q, v, _objects, f_ext):
             return policy(t, q, v, self.recorded.at(t, planes), f_ext)
 
-        self.inner.attach_policy(with_recorded)
+        self.inner.attach_policy(with_recorded, tau_max=tau_max)
 
     def contact_force(self) -> np.ndarray | None:
         return self.inner.contact_force()

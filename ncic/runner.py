@@ -283,7 +283,7 @@ class Session:
         if est_rate and fir and abs(1.0 / est_rate - self.controller.object_dt) > 1e-9:
             raise ConfigError(f"controller.estimator.rate_hz: {est_rate:g} Hz differs from the object sample rate "
                               f"{1.0 / self.controller.object_dt:g} Hz (camera frames); leave it unset")
-        do_record = cfg.record.enabled if record is None else record
+        do_record = (cfg.record.enabled or out is not None) if record is None else record
         self.log_path = None
         if do_record:
             self.log_path = Path(out or cfg.record.path or f"runs/{cfg.name}.mcap")
@@ -559,7 +559,7 @@ class Session:
             ctrl.start(first, objects0)
             safety.reset(first.tau if first.tau is not None else None)
             if ideal:
-                be.attach_policy(ctrl.policy)
+                be.attach_policy(ctrl.policy, tau_max=self.limits.tau_max)
             if rec is not None:
                 rec.event(first.t, "start", f"scenario {cfg.name!r} started", {"backend": self.backend_kind,
                                                                                "fast": self.fast})

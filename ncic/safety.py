@@ -319,8 +319,8 @@ class SafetyLayer:
         if over.any() or under.any():
             j = int(np.flatnonzero(over | under)[0])
             bound = lim.q_upper[j] if over[j] else lim.q_lower[j]
-            return Fault("joint_limit", f"joint {self.joint_names[j]} position {q[j]:.2f} rad beyond hard "
-                                        f"limit {bound:.2f}", t, j)
+            return Fault("joint_limit", f"joint {self.joint_names[j]} position {q[j]:.4f} rad beyond hard "
+                                        f"limit {bound:.4f}", t, j)
         fast = np.abs(dq) > lim.dq_max
         if fast.any():
             j = int(np.flatnonzero(fast)[0])

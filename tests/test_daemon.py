@@ -333,7 +333,7 @@ def test_joint_limit_violation_faults_naming_the_joint(tmp_path, inject, capsys)
     np.testing.assert_allclose(s.limits.q_lower[2], q3 - 0.005)
     summary = s.run()
     assert summary.exit_code == 1
-    assert re.match(r"joint_limit: joint j3 position -0\.7\d rad beyond hard limit -0\.7\d", summary.fault)
+    assert re.match(r"joint_limit: joint j3 position -0\.79\d\d rad beyond hard limit -0\.79\d\d", summary.fault)
     be = made[0]
     k = next(i for i, st in enumerate(be.states) if abs(st.q[2] - q3) > 0.005)
     ev = [e for e in _events(tmp_path / "run.mcap") if e["kind"] == "fault"]

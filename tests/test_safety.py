@@ -45,9 +45,9 @@ def test_hard_limit_fault_names_joint_and_values():
     layer = SafetyLayer(limits(), DT)
     assert layer.check_state(np.array([2.0, -2.0, 2.30]), np.zeros(3)) is None  # on the limit: ok
     f = layer.check_state(np.array([0.0, 0.0, 2.31]), np.zeros(3), t=0.25)
-    assert f == Fault("joint_limit", "joint j3 position 2.31 rad beyond hard limit 2.30", 0.25, 2)
+    assert f == Fault("joint_limit", "joint j3 position 2.3100 rad beyond hard limit 2.3000", 0.25, 2)
     f = layer.check_state(np.array([-2.05, 0.0, 0.0]), np.zeros(3))
-    assert f.kind == "joint_limit" and f.reason == "joint j1 position -2.05 rad beyond hard limit -2.00"
+    assert f.kind == "joint_limit" and f.reason == "joint j1 position -2.0500 rad beyond hard limit -2.0000"
     named = SafetyLayer(limits(), DT, joint_names=["shoulder", "elbow", "wrist"])
     assert "joint elbow" in named.check_state(np.array([0.0, 2.5, 0.0]), np.zeros(3)).reason
 

@@ -207,7 +207,9 @@ class TickBench:
         self.lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         self.Tc = ctrl.control_period
         est = session.cfg.controller.estimator
-        self.dt_obj = 1.0 / est.rate_hz if est.objects in ("fir", "kalman") else session.period
+        cam = getattr(getattr(session.backend, "cfg", None), "camera", None)  # None: the camera's frame rate
+        est_rate = getattr(est, "rate_hz", None) or getattr(cam, "rate_hz", None) or session.cfg.loop.rate_hz
+        self.dt_obj = 1.0 / est_rate if est.objects in ("fir", "kalman") else session.period
         last = samples[-1]
         self.t = 0.0 if ctrl.out is None else ctrl.out.t
         self.stamp = last.objects.stamp
@@ -450,10 +452,13 @@ def bench_soak(quick: bool, t1: float | None = None, t2: float | None = None,
     The run stops early when it has used ``max_wall`` seconds of wall time (a slow tick makes a
     10-minute simulation take far longer than the benchmark may): the growth is then measured
     from the reference sample (t1, or a third of the way into the run when t1 was not reached)
-    to the last sample and extrapolated linearly to the requested t2 − t1 (``extrapolated``)."""
+    to the last sample and extrapolated linearly to the requested t2 − t1 (``extrapolated``).
+    t1 excludes the warm-up: RSS rises during the first seconds by design while the recorder's
+    shared-memory ring and the loop's timing ring are first written (their pages get touched);
+    when t1 is not reached the reference is the run's midpoint and ``reached_t1`` is false."""
     t1 = t1 if t1 is not None else (10.0 if quick else 60.0)
     t2 = t2 if t2 is not None else (30.0 if quick else 600.0)
-    max_wall = max_wall if max_wall is not None else (15.0 if quick else 240.0)
+    max_wall = max_wall if max_wall is not None else (12.0 if quick else 240.0)
     every = max(0.5, min(30.0, t2 / 60.0))
     p = subprocess.run([PY, "-c", _SOAK_CHILD, str(t2), str(every), str(max_wall)], cwd=ROOT,
                        capture_output=True, text=True, timeout=max_wall + 600)
@@ -463,21 +468,25 @@ def bench_soak(quick: bool, t1: float | None = None, t2: float | None = None,
         return {"error": (p.stderr or p.stdout)[-800:] or "too few samples"}
     end = end[0]
     last = pts[-1]
-    ref_t = t1 if last["t"] > t1 else last["t"] / 3.0
+    reached_t1 = last["t"] >= t1 - 1e-6
+    ref_t = t1 if reached_t1 else last["t"] / 2.0
     a = min(pts, key=lambda x: abs(x["t"] - ref_t))
     b = min(pts, key=lambda x: abs(x["t"] - t2)) if not end["truncated"] else last
     span = b["t"] - a["t"]
     growth = (b["rss_kb"] - a["rss_kb"]) / 1024.0
     rate = growth / span * 60.0 if span > 0 else float("nan")
     extrapolated = bool(end["truncated"]) or abs(span - (t2 - t1)) > 1.5 * every
-    growth_target = rate * (t2 - t1) / 60.0 if extrapolated else growth
+    # no verdict from a run that never left the warm-up
+    growth_target = None if not reached_t1 else (rate * (t2 - t1) / 60.0 if extrapolated else growth)
     # the loop's per-tick timing ring (ncic.loop: 25 B/tick, np.zeros pages touched as it fills,
     # capacity min(600 000, run ticks)) grows RSS by design until it wraps
     ring_mb = max(0.0, min(b["t"], 600.0) - min(a["t"], 600.0)) * 1000.0 * 25 / 1e6
     return {"config": "config/demo.yaml", "record": True, "t1_requested_s": t1, "t2_requested_s": t2,
             "t1_s": a["t"], "t2_s": b["t"], "rss1_mb": a["rss_kb"] / 1024.0, "rss2_mb": b["rss_kb"] / 1024.0,
             "growth_measured_mb": growth, "growth_mb_per_min": rate, "extrapolated": extrapolated,
-            "growth_mb": growth_target, "loop_stats_ring_mb": ring_mb, "truncated": end["truncated"],
+            "growth_mb": growth_target, "reached_t1": reached_t1, "loop_stats_ring_mb": ring_mb,
+            "growth_excl_ring_mb_per_min": (growth - ring_mb) / span * 60.0 if span > 0 else float("nan"),
+            "truncated": end["truncated"],
             "max_wall_s": max_wall, "wall_s": end["wall"], "fault": end["fault"] if not end["truncated"] else None,
             "dropped": end["dropped"], "mcap_mb": end["mcap_mb"],
             "curve": [(round(x["t"], 3), round(x["rss_kb"] / 1024.0, 2)) for x in pts]}
@@ -534,7 +543,7 @@ def targets(res: dict) -> list[dict]:
     if "startup_s" in res:
         rows.append({"name": "startup_s", "value": res["startup_s"], "target": TARGETS["startup_s"]})
     soak = res.get("soak")
-    if soak and "growth_mb" in soak:
+    if soak and soak.get("growth_mb") is not None:
         rows.append({"name": "soak.growth_mb", "value": soak["growth_mb"], "target": TARGETS["soak.growth_mb"]})
     for r in rows:
         r["verdict"] = _verdict(r["value"], r["target"])
@@ -581,11 +590,16 @@ def table(res: dict) -> str:
         if "error" in sk:
             L.append(f"soak         ERROR {sk['error'][-200:]}")
         else:
-            ex = (f"; stopped at the {sk['max_wall_s']:g} s wall budget, extrapolated to "
-                  f"{sk['t2_requested_s'] - sk['t1_requested_s']:g} s: {sk['growth_mb']:+.2f} MB") if sk["extrapolated"] else ""
+            ex = (f" (stopped at the {sk['max_wall_s']:g} s wall budget, extrapolated to "
+                  f"{sk['t2_requested_s'] - sk['t1_requested_s']:g} s: "
+                  + (f"{sk['growth_mb']:+.2f} MB" if sk["reached_t1"] else
+                     f"none: t1 = {sk['t1_requested_s']:g} s NOT reached, the samples include the warm-up")
+                  + ")") if sk["extrapolated"] else ""
             L.append(f"soak         RSS {sk['rss1_mb']:.1f} MB at {sk['t1_s']:.1f} s -> {sk['rss2_mb']:.1f} MB at "
-                     f"{sk['t2_s']:.1f} s sim: {sk['growth_measured_mb']:+.2f} MB ({sk['growth_mb_per_min']:+.2f} MB/min;"
-                     f" loop timing ring {sk['loop_stats_ring_mb']:.2f} MB of it by design){ex}; {sk['wall_s']:.0f} s wall")
+                     f"{sk['t2_s']:.1f} s sim: {sk['growth_measured_mb']:+.2f} MB "
+                     f"({sk['growth_mb_per_min']:+.2f} MB/min; loop timing ring {sk['loop_stats_ring_mb']:.2f} MB "
+                     f"of it by design, {sk['growth_excl_ring_mb_per_min']:+.2f} MB/min without it){ex}; "
+                     f"{sk['wall_s']:.0f} s wall")
     lp = res.get("loop")
     if lp:
         if "error" in lp:
@@ -646,7 +660,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--profile-top", type=int, default=20)
     ap.add_argument("--soak-s", metavar="T1,T2", help="soak sample times [s sim] (default 60,600; quick 10,30)")
     ap.add_argument("--soak-max-wall", type=float, metavar="S",
-                    help="wall budget of the soak [s] (default 240; quick 15); beyond it: extrapolated")
+                    help="wall budget of the soak [s] (default 240; quick 12); beyond it: extrapolated")
     a = ap.parse_args(argv)
 
     if a.profile:

@@ -82,6 +82,7 @@ class SimBackend(Backend):
         self._tau = np.zeros(nv)
         self._policy: Policy | None = None
         self._stage1: TorqueCommand | None = None
+        self._stage_limit = self.tau_limit
         self._f_contact = np.zeros(3)
         self._cam_next = 0.0
         self._cam_reading = ObjectReading.empty()
@@ -92,9 +93,18 @@ class SimBackend(Backend):
     def supports_ideal_mode(self) -> bool:
         return True
 
-    def attach_policy(self, policy: Policy | None) -> None:
-        """Ideal mode: evaluate ``policy(t, q, v, objects_exact, f_ext)`` at every RK4 stage."""
+    def attach_policy(self, policy: Policy | None, tau_max: np.ndarray | None = None) -> None:
+        """Ideal mode: evaluate ``policy(t, q, v, objects_exact, f_ext)`` at every RK4 stage.
+
+        The torque evaluated inside the integrator bypasses the controller's stateful safety
+        filter; ``tau_max`` (the safety layer's saturation) is applied to it at every stage, and
+        a non-finite torque raises :class:`HalError` (the daemon's safe stop).
+        """
         self._policy = policy
+        if tau_max is not None:
+            self._stage_limit = np.minimum(self.tau_limit, np.asarray(tau_max, dtype=float))
+        else:
+            self._stage_limit = self.tau_limit
 
     def contact_force(self) -> np.ndarray:
         return self._f_contact.copy()
@@ -215,7 +225,7 @@ class SimBackend(Backend):
             cmd, self._stage1 = self._stage1, None
         else:
             cmd = self._policy(t, q, v, self.exact_objects(t), f0)
-        tau = np.clip(cmd.tau, -self.tau_limit, self.tau_limit)
+        tau = np.clip(cmd.tau, -self._stage_limit, self._stage_limit)
         if not np.all(np.isfinite(tau)):
             raise HalError("sim: the law returned a non-finite torque inside the integrator")
         return self._solve(q, v, tau, cmd.d_tau_d_qdd, cmd.d_tau_d_fext, cmd.f_used, M, h, J, X, Xdot, Jdv)
