@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import sys
 import xml.etree.ElementTree as ET
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -125,8 +126,16 @@ _UNBOUNDED = 1.0e9
 
 
 def shipped_urdf_dir() -> Path:
-    """The repository's ``urdf/`` folder (``ncic/../urdf``)."""
-    return (Path(__file__).resolve().parent.parent / "urdf").resolve()
+    """The shipped ``urdf/`` folder: the repository's (``ncic/../urdf``, source checkouts and
+    editable installs) or the copy a wheel installs under ``<prefix>/share/ncic/urdf``."""
+    repo = (Path(__file__).resolve().parent.parent / "urdf").resolve()
+    if repo.is_dir():
+        return repo
+    for prefix in (sys.prefix, sys.base_prefix):
+        installed = Path(prefix) / "share" / "ncic" / "urdf"
+        if installed.is_dir():
+            return installed
+    return repo
 
 
 def _repo_root() -> Path:
