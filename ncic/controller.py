@@ -234,7 +234,8 @@ class Controller:
 
     def _forces(self, kin: Kinematics, obj) -> SphereForces:
         pos, vel, acc, valid, planes = obj
-        return virtual_forces(self.spheres, kin.C, kin.Cdot, kin.Jcdv, pos, vel, acc, valid, planes)
+        return virtual_forces(self.spheres, kin.C, kin.Cdot, kin.Jcdv, pos, vel, acc, valid, planes,
+                              rates=self.model.point_rates)
 
     def _os(self, kin: Kinematics) -> OperationalSpace:
         return operational_space(kin.M, kin.J, self.min_eig)
@@ -246,7 +247,7 @@ class Controller:
         Pure in its arguments (no estimator or filter state advances); the simulator calls it
         at every integrator stage.
         """
-        kin = self.model.update(q, v)
+        kin = self.model.update(q, v, rates=False)
         os = self._os(kin)
         sf = self._forces(kin, self._objects_task(objects, estimate=False))
         f = self.model.to_task(f_ext3)
@@ -267,7 +268,7 @@ class Controller:
         self._next_control = state.t if not np.isfinite(self._next_control) else self._next_control
         while self._next_control <= state.t + 1e-12:
             self._next_control += self.control_period
-        kin = self.model.update(q, dq)
+        kin = self.model.update(q, dq, rates=False)
         os = self._os(kin)
         sf = self._forces(kin, obj)
         ref = self._reference(state.t, self.ref.theta_d)

@@ -454,6 +454,10 @@ class FixedRateLoop:
         self.compute_ns = np.zeros(cap, dtype=np.int64)
         self.overrun = np.zeros(cap, dtype=bool)
         self.missed = np.zeros(cap, dtype=np.int64)
+        # np.zeros maps pages lazily: touch them now, so the resident size does not grow while
+        # the loop runs (no page faults in the loop, no apparent memory growth in a soak)
+        for a in (self.lateness_ns, self.compute_ns, self.overrun, self.missed):
+            a.fill(0)
 
     def run(self, callback: Callable[[Tick], bool], max_ticks: int | None = None) -> LoopStats:
         """Call ``callback`` once per period until it returns False, ``max_ticks`` ticks ran,

@@ -169,8 +169,13 @@ class RobotModel:
             raise ModelError(f"link {link.name!r} has no child joint or tip frame: give 'to'")
         return tip.copy()
 
-    def update(self, q: np.ndarray, v: np.ndarray) -> Kinematics:
-        """One pass: M, h (+ friction), g, and position/Jacobian/J̇q̇ of EE and every centre."""
+    def update(self, q: np.ndarray, v: np.ndarray, rates: bool = True) -> Kinematics:
+        """One pass: M, h (+ friction), g, and position/Jacobian/J̇q̇ of EE and every centre.
+
+        ``rates=False`` computes only the centres' positions; :meth:`point_rates` then fills
+        ``Jc``, ``Jcdv`` and ``Cdot`` for the spheres that need them (those with an object
+        inside), from the same pass — the control tick's way of not paying for idle spheres.
+        """
         m, d, kin, rows, prows = self.model, self.data, self._kin, self._rows, self._prows
         kin.q[:] = q
         kin.v[:] = v
@@ -197,13 +202,24 @@ class RobotModel:
         frames = self.point_frames
         if frames:
             oMf = d.oMf
-            kin.Jc[:] = [kin.J[prows] if f == fid else pin.getFrameJacobian(m, d, f, _LWA)[prows]
-                         for f in frames]
             kin.C3[:] = [oMf[f].translation for f in frames]
-            kin.Jcdv[:] = [pin.getFrameClassicalAcceleration(m, d, f, _LWA).linear[prows] for f in frames]
-        kin.C[:] = kin.C3[:, prows]
-        np.matmul(kin.Jc, v, out=kin.Cdot)
+            kin.C[:] = kin.C3[:, prows]
+            if rates:
+                self.point_rates(range(len(frames)))
         return kin
+
+    def point_rates(self, idx) -> None:
+        """Fill ``Jc``, ``Jcdv``, ``Cdot`` of the centres ``idx`` from the last :meth:`update`."""
+        m, d, kin, prows, fid = self.model, self.data, self._kin, self._prows, self.ee_frame
+        for i in idx:
+            f = self.point_frames[i]
+            if f == fid:
+                kin.Jc[i] = kin.J[prows]
+                kin.Jcdv[i] = kin.Jdv[prows]
+            else:
+                kin.Jc[i] = pin.getFrameJacobian(m, d, f, _LWA)[prows]
+                kin.Jcdv[i] = pin.getFrameClassicalAcceleration(m, d, f, _LWA).linear[prows]
+            np.dot(kin.Jc[i], kin.v, out=kin.Cdot[i])
 
     def to_world(self, x: np.ndarray) -> np.ndarray:
         """Point vector(s) (lp,) -> 3-D world vector(s) (z = 0 in ``planar_xy``)."""

@@ -83,11 +83,14 @@ def virtual_forces(
     obj_acc: np.ndarray,
     obj_valid: np.ndarray,
     planes: tuple[tuple[np.ndarray, np.ndarray], ...] = (),
+    rates=None,
 ) -> SphereForces:
     """Eqs. (10)–(12) for every sphere and object, summed over the objects inside each sphere.
 
     ``C``/``Cdot``/``Jcdv`` (k, l): centre position, velocity and J̇⁽ⁱ⁾θ̇. Objects (p, l) in task
-    coordinates. Returns the forces affine in θ̈ (see module docstring).
+    coordinates. Returns the forces affine in θ̈ (see module docstring). ``rates(idx)``, when
+    given, is called with the spheres that have an object inside before their ``Cdot``/``Jcdv``
+    rows are read (see :meth:`ncic.model.RobotModel.point_rates`).
     """
     k, l = C.shape
     F0 = np.zeros((k, l))
@@ -105,6 +108,8 @@ def virtual_forces(
         inside = (dist < 0.0) & (rho > 0.0)
         if inside.any():
             I, Jo = np.nonzero(inside)
+            if rates is not None:
+                rates(np.unique(I))
             rI = s.radius[I]
             rho_p = rho[I, Jo]
             a = Xr[I, Jo] / rho_p[:, None]
@@ -135,7 +140,10 @@ def virtual_forces(
     for point, normal in planes:
         d = (C - point) @ normal  # signed distance of each centre (k,)
         distance = np.minimum(distance, d - s.radius)
-        for i in np.nonzero(d < s.radius)[0]:
+        near = np.nonzero(d < s.radius)[0]
+        if rates is not None and near.size:
+            rates(near)
+        for i in near:
             nn = np.outer(normal, normal)
             dXo = (s.radius[i] - d[i]) * normal  # continuous through contact (I10)
             dXo_d = -nn @ Cdot[i]

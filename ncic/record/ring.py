@@ -19,6 +19,8 @@ import secrets
 import struct
 from multiprocessing import shared_memory
 
+import numpy as np
+
 HEADER_BYTES = 64
 W, R, DROPPED, PUSHED, CONSUMED, LAST_DROP_T, CLOSING = range(7)
 _LEN = struct.Struct("<I")
@@ -47,6 +49,9 @@ class ShmRing:
         if self.owner:
             for i in range(8):
                 self.hdr[i] = 0
+            # touch every page now: the segment is then resident from the start and the control
+            # process's RSS does not creep up while the ring fills for the first time
+            np.frombuffer(self.data, dtype=np.uint8)[:] = 0
 
     @property
     def name(self) -> str:
