@@ -323,6 +323,37 @@ def figures(runs: dict[str, dict], out: Path) -> list[str]:
     return files
 
 
+def section5_checks(s5: dict) -> list[dict]:
+    """Issue 3's Section V criteria from the simulated DD robot (PAPER_NOTES §4.4, §6.7)."""
+    out = []
+    f17 = s5.get("fig17", {})
+    bos = sorted((int(k[2:]), v) for k, v in f17.items() if k.startswith("Bo"))
+    for bo, m in bos:
+        out.append(check(f"Fig. 17 Bo={bo}: max |X - X_v| with E_V above 4 mm [mm]",
+                         max(0.0, m["max_err_with_EV_mm"] - 4.0), 0.0, "paper Sec. V, PAPER_NOTES 4.4"))
+        out.append(check(f"Fig. 17 Bo={bo}: E_V shrinks the error by less than 2x (shortfall)",
+                         max(0.0, 2.0 - m["max_err_without_EV_mm"] / m["max_err_with_EV_mm"]), 0.0,
+                         "PAPER_NOTES 4.4"))
+        out.append(check(f"Fig. 17 Bo={bo}: steady displacement vs -0.050 m [m]", m["steady_m"] + 0.05, 1e-3,
+                         "PAPER_NOTES 6.7"))
+    f19 = s5.get("fig19_20", {})
+    if {"alpha0", "alpha1", "alpha1_no_joint_impedance"} <= set(f19):
+        a0, a1, nj = f19["alpha0"], f19["alpha1"], f19["alpha1_no_joint_impedance"]
+        out.append(check("Figs. 19/20: posture returns with joint impedance (final |q - q_d| < 20 % of removal) "
+                         "[shortfall rad]", max(0.0, a1["final_joint_err_rad"] - 0.2 * a1["joint_disp_at_removal_rad"]),
+                         0.0, "paper Sec. V"))
+        out.append(check("Figs. 19/20: without joint impedance it does not return (> 80 % left) [shortfall rad]",
+                         max(0.0, 0.8 * nj["joint_disp_at_removal_rad"] - nj["final_joint_err_rad"]), 0.0,
+                         "paper Sec. V"))
+        out.append(check("Figs. 19/20: alpha=1 moves the EE less than alpha=0 [excess mm]",
+                         max(0.0, a1["max_ee_disp_mm"] - a0["max_ee_disp_mm"]), 0.0, "paper Sec. V"))
+    if len(bos) > 1:
+        over = [m["overshoot_mm"] for _, m in bos]
+        out.append(check("Fig. 17: overshoot decreases as Bo grows (increase, mm)",
+                         max(0.0, max(b - a for a, b in zip(over, over[1:]))), 0.0, "PAPER_NOTES 6.7"))
+    return out
+
+
 def write_results(out: Path, M: dict, checks: list[dict], files: list[str], extra: dict) -> None:
     data = {"metrics": M, "checks": checks, "figures": files, **extra}
     (out / "results.json").write_text(json.dumps(data, indent=2, default=float))
@@ -372,7 +403,7 @@ def main(argv: list[str] | None = None) -> int:
             print("Section V: simulated direct-drive robot", file=sys.stderr)
             s5 = run_section5(out, quick=args.quick)
             extra["section5"] = s5
-            checks += s5.get("checks", [])
+            checks += s5.get("checks", []) or section5_checks(s5)
             files += s5.get("figures", [])
     extra["wall_s"] = time.monotonic() - t0
     write_results(out, M, checks, files, extra)

@@ -19,7 +19,7 @@ import numpy as np
 import pinocchio as pin
 
 from hal.base import ObjectReading
-from hal.sim.environment import Plane, PointObject
+from hal.sim.environment import Plane, PointObject, observe
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
@@ -37,13 +37,7 @@ class SimWorld:
 
     def objects(self, t: float) -> ObjectReading:
         """What an ideal camera sees at time ``t`` (same as the sim backend's ideal camera)."""
-        n = len(self.points)
-        pos, vel, acc = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
-        valid = np.zeros(n, dtype=bool)
-        for i, o in enumerate(self.points):
-            pos[i], vel[i], acc[i] = o.motion(t)
-            valid[i] = o.present(t)
-        return ObjectReading(t, pos, valid, vel, acc, tuple((p.point, p.normal) for p in self.planes))
+        return observe(self.points, self.planes, t)
 
     def _force(self, data: pin.Data, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         if not self.contact_planes:

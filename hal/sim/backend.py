@@ -26,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from hal.base import Backend, HalError, JointState, ObjectReading, TorqueCommand
 from hal.registry import BackendContext, register_backend
-from hal.sim.environment import Plane, PointObject, build_environment
+from hal.sim.environment import Plane, PointObject, build_environment, observe
 from hal.sim.plant import ArmPlant
 from ncic.linalg import solve
 
@@ -131,14 +131,7 @@ class SimBackend(Backend):
         return JointState(t=p.t, q=q, dq=dq, tau=self._tau.copy(), f_ext=self._f_contact.copy())
 
     def exact_objects(self, t: float) -> ObjectReading:
-        n = len(self.points)
-        pos, vel, acc = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
-        valid = np.zeros(n, dtype=bool)
-        for i, o in enumerate(self.points):
-            pos[i], vel[i], acc[i] = o.motion(t)
-            valid[i] = o.present(t)
-        planes = tuple((pl.point, pl.normal) for pl in self.planes)
-        return ObjectReading(t, pos, valid, vel, acc, planes)
+        return observe(self.points, self.planes, t)
 
     def _on_read_objects(self) -> ObjectReading:
         t = self.plant.t

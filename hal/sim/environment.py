@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hal.base import ObjectReading
+
 
 @dataclass
 class Motion:
@@ -89,6 +91,17 @@ class Plane:
             return None
         vn = float(self.normal @ Xdot)
         return self.Kw * delta - self.Bw * vn - self.Mw * float(self.normal @ Jdv), self.Mw
+
+
+def observe(points: list[PointObject], planes: list[Plane], t: float) -> ObjectReading:
+    """What an ideal camera sees at time ``t``: exact positions, velocities and accelerations."""
+    n = len(points)
+    pos, vel, acc = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+    valid = np.zeros(n, dtype=bool)
+    for i, o in enumerate(points):
+        pos[i], vel[i], acc[i] = o.motion(t)
+        valid[i] = o.present(t)
+    return ObjectReading(t, pos, valid, vel, acc, tuple((pl.point, pl.normal) for pl in planes))
 
 
 def _vec3(v) -> np.ndarray:
