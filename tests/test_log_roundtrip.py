@@ -207,7 +207,7 @@ OFFICIAL_ENTITY_REQUIRED = ["timestamp", "frame_id", "id", "lifetime", "frame_lo
 @pytest.fixture(scope="module")
 def demo_log(tmp_path_factory):
     out = tmp_path_factory.mktemp("fox") / "demo.mcap"
-    summary = _session(out, CHEAP, duration=1.5).run()
+    summary = _session(out, CHEAP, duration=3.0).run()
     return out, summary
 
 

@@ -18,7 +18,10 @@ DEMO = ROOT / "config" / "demo.yaml"
 # y = 0.40 m enters sphere joint3 (centre (0.141, 0.341), r = 0.1) at t ≈ 0.89 s
 TWO_SPHERES = ("controller.spheres=[{name: joint4, at: {frame: j4}, radius: 0.1, Mo: 0.5, Bo: 40, Ko: 200},"
                " {name: joint3, at: {frame: j3}, radius: 0.1, Mo: 0.5, Bo: 40, Ko: 200}]")
-BASE = ["--set", "controller.acceleration=measured", "--set", TWO_SPHERES]
+# the object's path is pinned here (left to right along y = 0.40) so that these tests do not
+# depend on how the demo scenario is tuned
+PATH = "objects[0].motion={kind: linear, start: [-0.25, 0.40, 0], velocity: [0.35, 0, 0]}"
+BASE = ["--set", "controller.acceleration=measured", "--set", TWO_SPHERES, "--set", PATH]
 
 
 def _run(out: Path, *extra: str, duration: float = 1.5) -> Path:

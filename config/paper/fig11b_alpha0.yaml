@@ -22,8 +22,8 @@ controller:
     - {name: joint3, at: {frame: j3}, radius: 0.1, Mo: 2, Bo: 40, Ko: 200}
     - {name: joint4, at: {frame: j4}, radius: 0.1, Mo: 2, Bo: 40, Ko: 200}
     - {name: ee, at: end_effector, radius: 0.1, Mo: 2, Bo: 40, Ko: 200}
-objects:                   # passes along y = 0.40 m at 0.35 m/s
+objects:                   # passes along y = 0.40 m at 0.35 m/s, from right to left
   - kind: point
     name: object
-    motion: {kind: linear, start: [-0.25, 0.40, 0], velocity: [0.35, 0, 0]}
-loop: {rate_hz: 1000, duration: 3.0}
+    motion: {kind: linear, start: [1.0, 0.40, 0], velocity: [-0.35, 0, 0]}
+loop: {rate_hz: 1000, duration: 4.0}
