@@ -69,7 +69,10 @@ class RunSummary:
                  if np.isfinite(self.min_object_distance) else "  min distance     no object seen")
         L.append(f"  peak contact     {self.peak_contact_force:.2f} N")
         L.append(f"  max |X - X_d|    {self.max_ee_deviation:.3e} m;  max |q - q_d| {self.max_joint_deviation:.3e} rad")
-        if self.loop:
+        if self.loop.get("fast"):
+            L.append(f"  loop             --fast: not paced (lockstep simulation), "
+                     f"{1e6 * self.wall_time / max(self.ticks, 1):.0f} us wall per tick")
+        elif self.loop:
             lp = self.loop
             L.append(f"  loop             lateness p50 {lp.get('lateness_p50_us', 0):.1f} us, p99 "
                      f"{lp.get('lateness_p99_us', 0):.1f} us, max {lp.get('lateness_max_us', 0):.1f} us; compute p50 "
@@ -584,7 +587,7 @@ class Session:
                                                                        "flight_recorder": flight.dump()})
             if stats is not None:
                 la, co = stats.lateness.us(), stats.compute.us()
-                summary.loop = {"ticks": stats.ticks, "overruns": stats.overruns,
+                summary.loop = {"fast": self.fast, "ticks": stats.ticks, "overruns": stats.overruns,
                                 "missed_deadlines": stats.missed_deadlines,
                                 **{f"lateness_{k}_us": v for k, v in la.items()},
                                 **{f"compute_{k}_us": v for k, v in co.items()}}
