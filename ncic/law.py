@@ -100,7 +100,7 @@ def ncic_torque(
     dX, dXdot, Xdd = task_error(kin, ref)
 
     # Only spheres with an object inside carry force; the others add nothing (eq. 12).
-    act = np.flatnonzero(sf.active)
+    act = sf.active.nonzero()[0]
     F = np.zeros_like(sf.F0)
     if act.size:
         F[act] = scale * (sf.F0[act] - np.einsum("kij,kj->ki", sf.G[act], kin.Jc[act] @ qdd))
@@ -111,7 +111,7 @@ def ncic_torque(
     # = Jᵀ w (+ the part of ĥ outside the task space with full compensation):
     #   w = −Mx{Me⁻¹(Ke dX + Be dẊ − F_ext − F_o⁽ⁿ⁾) + J̇θ̇ − Ẍ_d} − F_ext + [J̄ᵀ ĥ]
     u = g.MeinvKe @ dX + g.MeinvBe @ dXdot
-    if np.any(f_ext) or ee_active:
+    if f_ext.any() or ee_active:
         Ft = np.zeros(l)
         Ft[:lp] = f_ext
         if ee_active:
@@ -145,7 +145,9 @@ def ncic_torque(
         if ee_active:
             T = T - scale * Kee @ sf.G[ee_index] @ J[:lp]
         if arm.size:
-            JtGJ = np.einsum("kli,klj,kjn->in", kin.Jc[arm], sf.G[arm], kin.Jc[arm])
+            Jc = kin.Jc[arm]
+            JtGJ = (Jc.transpose(0, 2, 1) @ (sf.G[arm] @ Jc)).sum(axis=0)  # Σ J⁽ⁱ⁾ᵀ G⁽ⁱ⁾ J⁽ⁱ⁾
             T = T - scale * ((1.0 - g.alpha) * JtGJ + g.alpha * (Gam @ JtGJ))
-        S = (-J.T @ (np.eye(l) - Mx @ g.Me_inv))[:, :lp]
+        S = (J.T @ (Mx @ g.Me_inv[:, :lp]))  # ∂τ/∂F_ext = −Jᵀ(I − Mx Me⁻¹), force columns
+        S[:, :] -= J.T[:, :lp]
     return LawResult(tau=tau, T=T, S=S, F=F)

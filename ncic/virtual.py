@@ -54,6 +54,9 @@ class SphereSet:
     T: np.ndarray
     exact_direction: bool = False
 
+    def __post_init__(self) -> None:
+        self.any_design = bool(np.any(self.design))
+
 
 @dataclass
 class SphereForces:
@@ -98,18 +101,21 @@ def virtual_forces(
     Mo_eff = np.zeros((k, l, l))
     distance = np.full(k, np.inf)
 
-    if obj_pos.shape[0]:
+    p = obj_pos.shape[0]
+    if p:
         Xr = obj_pos[None, :, :] - C[:, None, :]  # (k, p, l)
         rho = np.sqrt(np.einsum("kpl,kpl->kp", Xr, Xr))
-        r = s.radius[:, None]
-        dist = np.where(obj_valid[None, :], rho - r, np.inf)
+        dist = rho - s.radius[:, None]
+        if not obj_valid.all():
+            dist[:, ~obj_valid] = np.inf
         distance = dist.min(axis=1)
         # (11): a = 0 at the centre, so the force vanishes there (the paper's convention)
-        inside = (dist < 0.0) & (rho > 0.0)
+        inside = dist < 0.0
         if inside.any():
+            inside &= rho > 0.0
             I, Jo = np.nonzero(inside)
             if rates is not None:
-                rates(np.unique(I))
+                rates(I if p == 1 else np.unique(I))
             rI = s.radius[I]
             rho_p = rho[I, Jo]
             a = Xr[I, Jo] / rho_p[:, None]
@@ -130,7 +136,7 @@ def virtual_forces(
             else:
                 dXo_d, dXo_dd0, Gp = Xr_d, Xr_dd0, Mo
             f = (Mo @ dXo_dd0[:, :, None] + Bo @ dXo_d[:, :, None] + Ko @ dXo[:, :, None])[:, :, 0]
-            if I.size == 1 or np.all(I[1:] != I[:-1]):  # one object per sphere (I is sorted)
+            if p == 1 or np.all(I[1:] != I[:-1]):  # one object per sphere (I is sorted)
                 F0[I], G[I], Mo_eff[I] = f, Gp, Mo
             else:
                 np.add.at(F0, I, f)
@@ -153,7 +159,7 @@ def virtual_forces(
             G[i] += Mo @ nn
             Mo_eff[i] += Mo
 
-    active = np.isfinite(distance) & (distance < 0.0)
+    active = distance < 0.0  # (+inf where no object: never active)
     return SphereForces(F0=F0, G=G, active=active, distance=distance, Mo_eff=Mo_eff)
 
 
@@ -161,8 +167,7 @@ def _impedances(s: SphereSet, I: np.ndarray, depth: np.ndarray) -> tuple[np.ndar
     """(Mo, Bo, Ko) (n, l, l) for n sphere-object pairs; ``depth`` = ρ − r < 0 inside, so
     |dX_o| = −depth. Design spheres follow (26)–(28) per pair (ncic.design)."""
     Mo, Bo, Ko = s.Mo[I], s.Bo[I], s.Ko[I]
-    d = s.design[I]
-    if d.any():
+    if s.any_design and (d := s.design[I]).any():
         for n in np.flatnonzero(d):
             i = I[n]
             Mo[n], Bo[n], Ko[n] = variable_impedance(
