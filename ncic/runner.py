@@ -11,7 +11,6 @@ and recorded on ``/events`` with the last ticks of state (the flight recorder).
 from __future__ import annotations
 
 import gc
-import hashlib
 import re
 import signal
 import sys
@@ -618,7 +617,3 @@ class Session:
             summary.exit_code = 0
         summary.wall_time = time.monotonic() - t_wall0
         return summary
-
-
-def urdf_hash(text: str) -> str:
-    return hashlib.sha256(text.encode()).hexdigest()

@@ -6,7 +6,15 @@ import numpy as np
 import pytest
 
 from ncic.design import common_modes, design_gains, endpoint_poles, variable_impedance
-from ncic.impedance import null_projector, operational_space, tau_comp, tau_effector, tau_joint
+from ncic.impedance import (
+    ee_sphere_gain,
+    null_projector,
+    operational_space,
+    sphere_mixer,
+    tau_comp,
+    tau_effector,
+    tau_joint,
+)
 from ncic.law import Gains, Reference, ncic_torque
 from ncic.model import PointSpec, RobotModel
 from ncic.robots import load_robot
@@ -299,3 +307,32 @@ def test_regularised_operational_space_bounded_at_singularity():
     reg = operational_space(kin.M, kin.J, min_eig=1e-6)
     assert not reg.regularised
     np.testing.assert_allclose(reg.Mx, exact.Mx, rtol=1e-12)
+
+
+@pytest.mark.parametrize("full", [False, True])
+def test_fused_law_equals_the_equations_term_by_term(planar, full):
+    """ncic_torque fuses (4), (5), (7), (13)–(15) into one task-space force; it must equal the sum
+    of the reference implementations of each equation, at a measured θ̈ and with F_ext ≠ 0."""
+    q, v = random_state(4, 0.5)
+    kin = planar.update(q, v)
+    os = operational_space(kin.M, kin.J)
+    l, m = 2, 4
+    g = Gains(Me=np.diag([1.0, 2.0]), Be=np.diag([20.0, 25.0]), Ke=np.diag([100.0, 80.0]), Mj=np.eye(m) * 0.01,
+              Bj=np.eye(m) * 0.2, Kj=np.eye(m), alpha=0.3, full_compensation=full)
+    s = _sphere_set(planar.n_points, l, np.eye(l) * 0.5, np.eye(l) * 10.0, np.eye(l) * 50.0, 0.3)
+    pos = kin.C + 0.1 * RNG.normal(size=kin.C.shape) / np.sqrt(l)
+    vel, acc = RNG.normal(size=pos.shape), RNG.normal(size=pos.shape)
+    sf = virtual_forces(s, kin.C, kin.Cdot, kin.Jcdv, pos, vel, acc, np.ones(len(pos), dtype=bool))
+    ref = Reference(kin.X + [0.01, -0.02], np.array([0.1, 0.0]), np.array([0.0, 0.3]), q + 0.05)
+    qdd, F_ext, ee = RNG.normal(size=m), np.array([2.0, -1.0]), planar.n_points - 1
+    res = ncic_torque(kin, os, g, ref, sf, ee, F_ext, qdd, scale=0.8)
+    F = 0.8 * sf.force(kin.Jc @ qdd)
+    expected = (tau_effector(kin.J, os.Mx, g.Me_inv, g.Be, g.Ke, kin.X - ref.Xd, kin.Xdot - ref.Xd_dot, kin.Jdv,
+                             ref.Xd_ddot, F_ext)
+                + tau_comp(kin.J, os.Jbar, kin.h, full)
+                + tau_joint(os.Gamma, g.Mj, g.Bj, g.Kj, qdd, kin.v, kin.q - ref.theta_d)
+                + ee_sphere_gain(kin.J, os.Mx, g.Me_inv) @ F[ee]
+                + sphere_mixer(os.Gamma, g.alpha) @ sum(kin.Jc[i].T @ F[i] for i in range(ee)))
+    assert sf.active.all()
+    np.testing.assert_allclose(res.tau, expected, rtol=1e-12, atol=1e-10)
+    np.testing.assert_allclose(res.F, F, atol=1e-12)
