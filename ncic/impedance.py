@@ -7,6 +7,10 @@ Pure functions over numpy arrays; m joints, l task dimensions.
 * ``null_projector``: Γ = I_m − J̄ J̄⁺ = I_m − A (AᵀA)⁻¹ Aᵀ (eq. 8; cheap form, PAPER_NOTES §1.2).
 * ``tau_effector``: eq. (4).  ``tau_comp``: eq. (5) or full compensation ĥ.
 * ``tau_joint``: eq. (7).  ``sphere_mixer``: the {(1−α)I + αΓ} of eq. (15).
+
+These are the reference forms, one per equation. The control tick (``ncic.law.ncic_torque``)
+evaluates the same sum in a fused form with fewer operations; a test holds the two equal term
+by term.
 """
 
 from __future__ import annotations
