@@ -20,6 +20,7 @@ import serial
 
 from hal.base import HalError
 from hal.can.config import SerialPortConfig, Timing
+from hal.can.pty_lines import pty_lines
 from hal.can.units import JointUnits
 
 AXIS_STATE_IDLE, AXIS_STATE_CLOSED_LOOP = 1, 8
@@ -204,25 +205,15 @@ class SimOdrive:
                 pass
 
     def _run(self) -> None:
-        import select
-
-        buf = b""
-        while not self._stop.is_set():
-            r, _, _ = select.select([self.master_fd], [], [], 0.002)
+        def watchdogs() -> None:
             now = time.monotonic()
             for ax in self.axes.values():
                 ax.check_watchdog(now)
-            if not r:
-                continue
-            try:
-                buf += os.read(self.master_fd, 4096)
-            except OSError:
-                return
-            while b"\n" in buf:
-                line, buf = buf.split(b"\n", 1)
-                reply = self.handle(line.decode(errors="replace").strip())
-                if reply is not None:
-                    os.write(self.master_fd, reply.encode() + b"\n")
+
+        for line in pty_lines(self.master_fd, b"\n", self._stop, 0.002, watchdogs):
+            reply = self.handle(line.strip())
+            if reply is not None:
+                os.write(self.master_fd, reply.encode() + b"\n")
 
     def _prop(self, name: str):
         head, _, rest = name.partition(".")

@@ -11,11 +11,12 @@ while the channel is open.
 from __future__ import annotations
 
 import os
-import select
 import threading
 import tty
 
 import can
+
+from hal.can.pty_lines import pty_lines
 
 BITRATES = {"S0": 10_000, "S1": 20_000, "S2": 50_000, "S3": 100_000, "S4": 125_000, "S5": 250_000,
             "S6": 500_000, "S7": 750_000, "S8": 1_000_000}
@@ -92,18 +93,8 @@ class SimSlcanAdapter:
         return "\a"
 
     def _serial_loop(self) -> None:
-        buf = b""
-        while not self._stop.is_set():
-            r, _, _ = select.select([self.master_fd], [], [], 0.01)
-            if not r:
-                continue
-            try:
-                buf += os.read(self.master_fd, 4096)
-            except OSError:
-                return
-            while b"\r" in buf:
-                line, buf = buf.split(b"\r", 1)
-                self._out(self.handle(line.decode(errors="replace")))
+        for line in pty_lines(self.master_fd, b"\r", self._stop, 0.01):
+            self._out(self.handle(line))
 
     def _can_loop(self) -> None:
         while not self._stop.is_set():
