@@ -73,6 +73,7 @@ class SimBackend(Backend):
             raise HalError(f"end-effector frame {ee_frame!r} not in the model")
         self.ee = model.getFrameId(ee_frame)
         self.points, self.planes = points, planes
+        self._contact = any(pl.contact for pl in planes)
         self.rng = np.random.default_rng(seed)
         nv = model.nv
         if cfg.torque_limit is None:
@@ -169,9 +170,11 @@ class SimBackend(Backend):
                      and self.cfg.measure_velocity)
             self._stage1 = cmd if exact else None
             self.plant.step_policy(self._ideal_acceleration, self.period)
-        else:
+        elif self._contact:
             held = self._tau
             self.plant.step_policy(lambda t, q, v: self._solve(q, v, held, None, None, None), self.period)
+        else:  # no surface to touch: plain forward dynamics (ABA + friction) with the torque held
+            self.plant.step(self._tau, self.period)
         self._update_contact_reading()
 
     # --- dynamics -------------------------------------------------------------------------
