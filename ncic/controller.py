@@ -296,6 +296,11 @@ class Controller:
         )
         return cmd
 
+    @property
+    def robust_state(self):
+        """The robust law's filter/feedback state (X_v, e, E_V) of the last control tick, or None."""
+        return None if self._robust is None else self._robust.state
+
     def _joint_rates(self, state: JointState) -> tuple[np.ndarray, np.ndarray]:
         q = np.asarray(state.q, dtype=float)
         if self._joint_est is not None:

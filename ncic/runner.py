@@ -307,9 +307,11 @@ class Session:
                          "sphere_names": ",".join(self.controller.sphere_names)}}
         att = [(self.robot.urdf_path.name, "application/xml", self.robot.urdf_text.encode())]
         rec = Recorder(self.log_path, metadata=meta, attachments=att, mode=self.cfg.record.mode)
-        h = {t: rec.add_topic(t, TOPIC_SCHEMAS[t]) for t in
-             ("/joint_state", "/end_effector", "/objects", "/virtual_spheres", "/contact", "/loop", "/tf",
-              "/scene")}
+        topics = ["/joint_state", "/end_effector", "/objects", "/virtual_spheres", "/contact", "/loop", "/tf",
+                  "/scene"]
+        if self.cfg.controller.kind == "robust":
+            topics.append("/robust")
+        h = {t: rec.add_topic(t, TOPIC_SCHEMAS[t]) for t in topics}
         return rec, h
 
     # --- the run --------------------------------------------------------------------------
@@ -401,6 +403,11 @@ class Session:
         def record_loop(t: float) -> None:
             rec.push(h["/loop"], t, {"t": t, "period": loop.last_period_s, "compute": loop.last_compute_s,
                                      "overrun": bool(loop.last_overrun)})
+            robust = ctrl.robust_state
+            if robust is not None:
+                w = ctrl.model.to_world
+                rec.push(h["/robust"], t, {"t": t, "ideal": _v(w(robust.Xv)), "error": _v(w(robust.e)),
+                                           "correction": _v(w(robust.E_V))})
 
         def record_scene(t: float, out, link_frames) -> None:
             from ncic.record import frame_transforms, scene_update

@@ -150,7 +150,8 @@ class SimBackend(Backend):
                     noise = self.rng.normal(0.0, cam.noise, (n, 3))
                 noise[:, 2] *= 0.0 if np.allclose(r.positions[:, 2], 0.0) else 1.0
                 r.positions = r.positions + noise
-            valid = r.valid & ~any(a <= t < b for a, b in cam.dropouts)
+            dropped = any(a <= t < b for a, b in cam.dropouts)
+            valid = r.valid & (not dropped)  # stays a bool array (~ on a Python bool is an int)
             self._cam_reading = ObjectReading(stamp, r.positions, valid, None, None, r.planes)
             period = 1.0 / cam.rate_hz if cam.rate_hz else self.period
             self._cam_next = (self._cam_next if self._cam_next > 0 else t) + period

@@ -92,6 +92,9 @@ TOPIC_SCHEMAS: dict[str, dict] = {
         },
     ),
     "/contact": _obj("ncic.Contact", {"t": _T, "force": _vec(3)}),
+    # robust law only (eqs. 29-47): the impedance filter's ideal trajectory X_v, the tracking error
+    # e = X - X_v and the Kuo-Wang correction E_V, as 3-D world vectors
+    "/robust": _obj("ncic.Robust", {"t": _T, "ideal": _vec(3), "error": _vec(3), "correction": _vec(3)}),
     "/loop": _obj(
         "ncic.Loop",
         {
