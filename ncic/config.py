@@ -17,7 +17,6 @@ import numpy as np
 import yaml
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-Number = float
 Vec = list[float]
 Mat = float | list[float] | list[list[float]]
 

@@ -261,9 +261,12 @@ class Controller:
         """One control tick (measured or ideal mode); the result is also in :attr:`out`."""
         q = np.asarray(state.q, dtype=float)
         dq, qdd = self._joint_rates(state)
-        obj = self._objects_task(objects, estimate=True)
+        # an object estimator must see every sample, even on the ticks that only hold the torque
+        obj = self._objects_task(objects, estimate=True) if self._obj_est is not None else None
         if state.t + 1e-12 < self._next_control and self._held is not None:
             return self._held  # multi-rate: torque held between control ticks
+        if obj is None:
+            obj = self._objects_task(objects, estimate=True)
         # absolute control schedule: on average exactly one control period apart
         self._next_control = state.t if not np.isfinite(self._next_control) else self._next_control
         while self._next_control <= state.t + 1e-12:

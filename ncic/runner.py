@@ -384,7 +384,8 @@ class Session:
                 rec.event(t, "fault", f"{kind}: {reason}", {"kind": kind, "flight_recorder": flight.dump()})
             sys.stderr.write(f"\nncic: FAULT ({kind}) at t={t:.4f} s: {reason} — safe stop\n")
 
-        def record(t: float, state: JointState, objects: ObjectReading, tau: np.ndarray, out) -> None:
+        def record(t: float, state: JointState, objects: ObjectReading, tau: np.ndarray, out,
+                   contact: np.ndarray) -> None:
             rec.push(h["/joint_state"], t, {"t": t, "position": _v(state.q),
                                             "velocity": _v(state.dq if state.dq is not None else np.zeros(ctrl.m)),
                                             "acceleration": _v(out.qdd), "torque": _v(tau),
@@ -396,8 +397,7 @@ class Session:
             rec.push(h["/virtual_spheres"], t, {"t": t, "spheres": [
                 {"name": names[i], "center": _v(out.centres3[i]), "radius": float(ctrl.spheres.radius[i]),
                  "force": _v(out.forces3[i]), "active": bool(out.active[i])} for i in range(k)]})
-            fc = be.contact_force()
-            rec.push(h["/contact"], t, {"t": t, "force": _v(fc if fc is not None else state.f_ext)})
+            rec.push(h["/contact"], t, {"t": t, "force": _v(contact)})
             record_loop(t)
 
         def record_loop(t: float) -> None:
@@ -509,14 +509,15 @@ class Session:
             if k:
                 dmin = float(np.min(out.distance + ctrl.spheres.radius))
                 summary.min_object_distance = min(summary.min_object_distance, dmin)
-            fc = be.contact_force()
+            fc = be.contact_force()  # simulators: the true environment force; else the force sensor
+            contact = fc if fc is not None else np.asarray(state.f_ext, dtype=float)
             if fc is not None:
                 summary.peak_contact_force = max(summary.peak_contact_force, float(np.linalg.norm(fc)))
             summary.max_ee_deviation = max(summary.max_ee_deviation, float(np.linalg.norm(out.X3 - out.Xd3)))
             summary.max_joint_deviation = max(summary.max_joint_deviation,
                                               float(np.max(np.abs(q - ctrl.ref.theta_d))))
             if rec is not None and tk.k % decimate == 0:
-                record(t, state, objects, tau, out)
+                record(t, state, objects, tau, out, contact)
                 if scene_tick:
                     record_scene(t, out, link_frames)
             if self.observer is not None:

@@ -532,6 +532,45 @@ def _verdict(value: float | None, rule: str) -> str:
     return "pass" if ok else "MISS"
 
 
+def _fmt_startup(st: dict) -> str:
+    return (f"first tick {st['first_tick_s']:.3f} s after spawn (interpreter {st['interpreter_s']:.3f} s, imports "
+            f"{st['import_s']:.3f} s); `ncic run --duration 0.001` wall {st['cli_wall_s']:.3f} s")
+
+
+def _fmt_soak(sk: dict) -> str:
+    ex = (f" (stopped at the {sk['max_wall_s']:g} s wall budget, extrapolated to "
+          f"{sk['t2_requested_s'] - sk['t1_requested_s']:g} s: "
+          + (f"{sk['growth_mb']:+.2f} MB" if sk["reached_t1"] else
+             f"none: t1 = {sk['t1_requested_s']:g} s NOT reached, the samples include the warm-up")
+          + ")") if sk["extrapolated"] else ""
+    return (f"RSS {sk['rss1_mb']:.1f} MB at {sk['t1_s']:.1f} s -> {sk['rss2_mb']:.1f} MB at "
+            f"{sk['t2_s']:.1f} s sim: {sk['growth_measured_mb']:+.2f} MB "
+            f"({sk['growth_mb_per_min']:+.2f} MB/min; loop timing ring {sk['loop_stats_ring_mb']:.2f} MB "
+            f"of it by design, {sk['growth_excl_ring_mb_per_min']:+.2f} MB/min without it){ex}; "
+            f"{sk['wall_s']:.0f} s wall")
+
+
+def _fmt_loop(lp: dict) -> str:
+    return "; ".join(f"{k} p99 {v['error_us']['p99']:.1f} µs, max {v['error_us']['max']:.0f}, missed {v['missed']}"
+                     for k, v in lp["results"].items())
+
+
+def _fmt_record(rc: dict) -> str:
+    lps = "; ".join(f"{x['mode']} late p99 {x['lateness_us']['p99']:.1f} µs push p99 "
+                    f"{x['push_us']['p99']:.1f} µs dropped {x.get('dropped', 0)}" for x in rc["loops"])
+    return f"{rc['throughput']['messages_per_s']:.0f} msg/s inline; {lps}"
+
+
+def _fmt_can(cn: dict) -> str:
+    return "; ".join(f"{r['drives']} drives {r['path']} p50 {r['p50_us']:.0f} µs p99 {r['p99_us']:.0f} µs"
+                     for r in cn["rows"])
+
+
+#: the one-line sections of the table after the tick and sim rows, in print order
+_SECTION_FORMATS = (("startup", _fmt_startup), ("soak", _fmt_soak), ("loop", _fmt_loop), ("record", _fmt_record),
+                    ("can", _fmt_can))
+
+
 def targets(res: dict) -> list[dict]:
     rows = []
     for case, r in res.get("tick", {}).items():
@@ -577,53 +616,10 @@ def table(res: dict) -> str:
         if "rtf" in r:
             L.append(f"sim.{case:<10} rtf {r['rtf']:7.1f} x (record, {r['recorder']}), {r['rtf_no_record']:7.1f} x "
                      f"(no record)  [{r['sim_s']:g} s sim, {r['config']}]")
-    st = res.get("startup")
-    if st:
-        if "error" in st:
-            L.append(f"startup      ERROR {st['error'][-200:]}")
-        else:
-            L.append(f"startup      first tick {st['first_tick_s']:.3f} s after spawn (interpreter "
-                     f"{st['interpreter_s']:.3f} s, imports {st['import_s']:.3f} s); `ncic run --duration 0.001` "
-                     f"wall {st['cli_wall_s']:.3f} s")
-    sk = res.get("soak")
-    if sk:
-        if "error" in sk:
-            L.append(f"soak         ERROR {sk['error'][-200:]}")
-        else:
-            ex = (f" (stopped at the {sk['max_wall_s']:g} s wall budget, extrapolated to "
-                  f"{sk['t2_requested_s'] - sk['t1_requested_s']:g} s: "
-                  + (f"{sk['growth_mb']:+.2f} MB" if sk["reached_t1"] else
-                     f"none: t1 = {sk['t1_requested_s']:g} s NOT reached, the samples include the warm-up")
-                  + ")") if sk["extrapolated"] else ""
-            L.append(f"soak         RSS {sk['rss1_mb']:.1f} MB at {sk['t1_s']:.1f} s -> {sk['rss2_mb']:.1f} MB at "
-                     f"{sk['t2_s']:.1f} s sim: {sk['growth_measured_mb']:+.2f} MB "
-                     f"({sk['growth_mb_per_min']:+.2f} MB/min; loop timing ring {sk['loop_stats_ring_mb']:.2f} MB "
-                     f"of it by design, {sk['growth_excl_ring_mb_per_min']:+.2f} MB/min without it){ex}; "
-                     f"{sk['wall_s']:.0f} s wall")
-    lp = res.get("loop")
-    if lp:
-        if "error" in lp:
-            L.append(f"loop         ERROR {lp['error'][-200:]}")
-        else:
-            parts = [f"{k} p99 {v['error_us']['p99']:.1f} µs, max {v['error_us']['max']:.0f}, missed {v['missed']}"
-                     for k, v in lp["results"].items()]
-            L.append("loop         " + "; ".join(parts))
-    rc = res.get("record")
-    if rc:
-        if "error" in rc:
-            L.append(f"record       ERROR {rc['error'][-200:]}")
-        else:
-            tp = rc["throughput"]
-            lps = "; ".join(f"{x['mode']} late p99 {x['lateness_us']['p99']:.1f} µs push p99 "
-                            f"{x['push_us']['p99']:.1f} µs dropped {x.get('dropped', 0)}" for x in rc["loops"])
-            L.append(f"record       {tp['messages_per_s']:.0f} msg/s inline; {lps}")
-    cn = res.get("can")
-    if cn:
-        if "error" in cn:
-            L.append(f"can          ERROR {cn['error'][-200:]}")
-        else:
-            L.append("can          " + "; ".join(f"{r['drives']} drives {r['path']} p50 {r['p50_us']:.0f} µs "
-                                                  f"p99 {r['p99_us']:.0f} µs" for r in cn["rows"]))
+    for name, fmt in _SECTION_FORMATS:
+        r = res.get(name)
+        if r:
+            L.append(f"{name:<12} " + (f"ERROR {r['error'][-200:]}" if "error" in r else fmt(r)))
     tg = res.get("targets", [])
     if tg:
         L.append("")

@@ -228,6 +228,8 @@ class SimBackend(Backend):
         return self._solve(q, v, tau, cmd.d_tau_d_qdd, cmd.d_tau_d_fext, cmd.f_used, M, h, J, X, Xdot, Jdv)
 
     def _update_contact_reading(self) -> None:
+        if not self._contact:  # nothing to touch: the force sensor reads zero, no model pass needed
+            return
         q, v = self.plant.q, self.plant.v
         _, _, J, X, Xdot, Jdv = self._ee_terms(q, v)
         f = np.zeros(3)

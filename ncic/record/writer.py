@@ -226,6 +226,13 @@ def process_main(ring_name: str, ctrl, result, path: str, metadata, attachments,
                 n += len(recs)
 
         closing = False
+
+        def handle(msg) -> bool:
+            """Apply one control message; True when it is the close request."""
+            if msg[0] == "event":
+                sink.event(*msg[1:])
+            return msg[0] == "close"
+
         while True:
             n = drain()
             while True:
@@ -233,10 +240,7 @@ def process_main(ring_name: str, ctrl, result, path: str, metadata, attachments,
                     msg = ctrl.get_nowait()
                 except queue.Empty:
                     break
-                if msg[0] == "event":
-                    sink.event(*msg[1:])
-                elif msg[0] == "close":
-                    closing = True
+                closing = handle(msg) or closing
             sink.report_drops(int(ring.hdr[DROPPED]), ring.hdr_d[LAST_DROP_T])
             if closing or ring.hdr[CLOSING]:
                 # CLOSING is set before ("close",) is queued, and a multiprocessing.Queue put is
@@ -245,13 +249,9 @@ def process_main(ring_name: str, ctrl, result, path: str, metadata, attachments,
                 deadline = time.monotonic() + 5.0
                 while not closing and time.monotonic() < deadline:
                     try:
-                        msg = ctrl.get(timeout=0.05)
+                        closing = handle(ctrl.get(timeout=0.05))
                     except queue.Empty:
                         continue
-                    if msg[0] == "event":
-                        sink.event(*msg[1:])
-                    elif msg[0] == "close":
-                        closing = True
                 drain()
                 sink.report_drops(int(ring.hdr[DROPPED]), ring.hdr_d[LAST_DROP_T])
                 break
