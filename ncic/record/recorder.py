@@ -218,6 +218,31 @@ class Recorder:
             self._sink.write(handle, t, msg)
             self._pushed += 1
 
+    def add_tick_layout(self, layout, sphere_names: list[str], radii) -> None:
+        """Register the per-tick row layout (:mod:`ncic.record.layout`) and its topics.
+
+        Contract for the control tick: after this, :meth:`push_tick` takes one row per tick.
+        (This implementation splits the row into the per-topic messages in the control
+        process; the packed-ring recorder replaces it without changing the signature.)
+        """
+        from .schemas import TOPIC_SCHEMAS
+
+        self._layout = layout
+        self._tick_names = list(sphere_names)
+        self._tick_radii = np.asarray(radii, dtype=float).copy()
+        topics = ["/joint_state", "/end_effector", "/objects", "/virtual_spheres", "/contact", "/loop"]
+        if layout.robust:
+            topics.append("/robust")
+        self._tick_handles = {tp: self.add_topic(tp, TOPIC_SCHEMAS[tp]) for tp in topics}
+
+    def push_tick(self, row: np.ndarray) -> None:
+        """Queue one per-tick row (copied; the caller may reuse it at once). Never blocks."""
+        from .layout import tick_messages
+
+        t = float(row[0])
+        for topic, msg in tick_messages(self._layout, row, self._tick_names, self._tick_radii):
+            self.push(self._tick_handles[topic], t, msg)
+
     def _drop(self, t: float) -> None:
         self._dropped += 1
         self._last_drop_t = t
