@@ -73,20 +73,13 @@ class ObjectReading:
 
 @dataclass
 class TorqueCommand:
-    """Joint torque command, affine in the current joint acceleration and contact force.
+    """Joint torque command [N m], one value per joint: what every backend applies.
 
-    The applied torque is ``tau + d_tau_d_qdd @ qdd + d_tau_d_fext @ (f - f_used)``. Real
-    drives apply ``tau`` only (both matrices are ``None``). The simulator in ``ideal``
-    acceleration mode uses the matrices to solve the algebraic loop of PAPER_NOTES §7.1
-    exactly (``f_used`` is the force the law was evaluated with; ``t`` the state time the
-    command was computed for).
+    (The ``ideal`` acceleration mode's torque, affine in the joint acceleration and the
+    contact force, never crosses the HAL: :mod:`ncic.closed_loop` integrates it.)
     """
 
     tau: np.ndarray
-    d_tau_d_qdd: np.ndarray | None = None
-    d_tau_d_fext: np.ndarray | None = None
-    f_used: np.ndarray | None = None
-    t: float | None = None
 
 
 class Lifecycle(enum.Enum):
@@ -137,11 +130,17 @@ class Backend(ABC):
         return self._on_read_objects()
 
     def write(self, cmd: TorqueCommand) -> None:
+        self.check_writable()
+        self._on_write(cmd)
+
+    def check_writable(self) -> None:
+        """Raise what :meth:`write` would raise now: after an emergency stop :class:`HalError`,
+        outside the active state :class:`LifecycleError` (also used by the closed-loop
+        simulator, which steps a simulated plant in place of a write)."""
         if self.estop_reason is not None:
             raise HalError(f"emergency stop: {self.estop_reason}")
         if self.lifecycle is not Lifecycle.ACTIVE:
             raise LifecycleError(f"write() in state {self.lifecycle.value}: activate first")
-        self._on_write(cmd)
 
     def emergency_stop(self, reason: str) -> None:
         """Disable torque now, from any thread (the watchdog's path when the loop stalls).
@@ -208,7 +207,7 @@ class Backend(ABC):
     # --- optional capabilities ----------------------------------------------------------
     @property
     def supports_ideal_mode(self) -> bool:
-        """True for simulators that can evaluate the law inside their integrator."""
+        """True for simulators whose plant the closed-loop simulator can drive (``sim_world()``)."""
         return False
 
     def contact_force(self) -> np.ndarray | None:

@@ -4,8 +4,9 @@ It owns no I/O and no clock (DESIGN.md): it gets a :class:`hal.base.JointState` 
 :class:`hal.base.ObjectReading` and returns a :class:`hal.base.TorqueCommand`. What it
 computed on the last tick is kept in :attr:`Controller.out` for the recorder.
 
-Acceleration modes (PAPER_NOTES §7.1): ``ideal`` — the simulator calls :meth:`policy`
-inside its integrator and solves the algebraic loop in θ̈ exactly; ``measured`` — θ̈ comes
+Acceleration modes (PAPER_NOTES §7.1): ``ideal`` — the closed-loop simulator
+(:mod:`ncic.closed_loop`) calls :meth:`policy` inside its integrator and solves the algebraic
+loop in θ̈ exactly; ``measured`` — θ̈ comes
 from the estimator (Usui–Amidror 3f3 cascade) or, with exact joint velocities, from the
 previous tick (a one-sample-delayed acceleration).
 """
@@ -18,6 +19,7 @@ import numpy as np
 import pinocchio as pin
 
 from hal.base import JointState, ObjectReading, TorqueCommand
+from ncic.closed_loop import AffineTorque
 from ncic.config import ConfigError, RunConfig, SphereCfg, as_matrix, as_vector
 from ncic.design import DesignError, common_modes, rotation
 from ncic.impedance import OperationalSpace, operational_space
@@ -85,6 +87,11 @@ class Controller:
                                     cfg.robot.task_space, damping)
         except ModelError as e:
             raise ConfigError(f"controller.spheres: {e}") from None
+        # the ideal-mode policy's own model and buffers: evaluating it inside the integrator
+        # must not overwrite what this tick computed
+        self._policy_model_args = (controller_model(robot, cfg), ee, [point_spec(s) for s in c.spheres],
+                                   cfg.robot.task_space, damping)
+        self._policy_model: RobotModel | None = None
         m, l = self.model.m, self.model.l
         self.m, self.l, self.lp = m, l, self.model.lp
         if c.kind == "robust" and l != self.lp:
@@ -117,9 +124,12 @@ class Controller:
         self._next_control = -np.inf
         self._held: TorqueCommand | None = None
         self.out: TickOutput | None = None
+        #: ideal mode: the last control tick's torque, affine in θ̈ and F_ext (else None)
+        self.affine: AffineTorque | None = None
         self.min_eig = 0.0
+        #: the object fade factor the last :meth:`step` was given (an input of each step)
         self.fade = 1.0
-        #: object sample period [s]: the camera's frame period (set by the runner), else the loop's
+        #: object sample period [s] the estimators were started with (an input of :meth:`start`)
         self.object_dt = self.dt
 
     # --- construction ---------------------------------------------------------------------
@@ -156,9 +166,13 @@ class Controller:
                          Ke_modes=Ke_m, T=T, exact_direction=self.cfg.controller.direction == "exact")
 
     # --- lifecycle ------------------------------------------------------------------------
-    def start(self, state: JointState, objects: ObjectReading) -> None:
-        """Bumpless start: θ_d and X_d(0) are the measured posture and end-effector position."""
+    def start(self, state: JointState, objects: ObjectReading, object_dt: float | None = None) -> None:
+        """Bumpless start: θ_d and X_d(0) are the measured posture and end-effector position.
+
+        ``object_dt``: the object sample period [s] (the camera's frame period), which the
+        object estimators assume; default the loop period."""
         c = self.cfg.controller
+        self.object_dt = self.dt if object_dt is None else float(object_dt)
         q = np.asarray(state.q, dtype=float)
         v = np.zeros(self.m) if state.dq is None else np.asarray(state.dq, dtype=float)
         self.q_start = q.copy()
@@ -199,6 +213,7 @@ class Controller:
         self._prev_dq = v.copy()
         self._next_control = -np.inf
         self._held = None
+        self.affine = None
 
     # --- the tick -------------------------------------------------------------------------
     def _reference(self, t: float, theta_d: np.ndarray) -> Reference:
@@ -232,33 +247,40 @@ class Controller:
                 planes.append((model.to_task(point), n / norm))
         return tuple(planes)
 
-    def _forces(self, kin: Kinematics, obj) -> SphereForces:
+    def _forces(self, kin: Kinematics, obj, model: RobotModel | None = None) -> SphereForces:
         pos, vel, acc, valid, planes = obj
         return virtual_forces(self.spheres, kin.C, kin.Cdot, kin.Jcdv, pos, vel, acc, valid, planes,
-                              rates=self.model.point_rates)
+                              rates=(model or self.model).point_rates)
 
     def _os(self, kin: Kinematics) -> OperationalSpace:
         return operational_space(kin.M, kin.J, self.min_eig)
 
     def policy(self, t: float, q: np.ndarray, v: np.ndarray, objects: ObjectReading,
-               f_ext3: np.ndarray) -> TorqueCommand:
-        """Ideal mode: the law at (t, q, v) with exact object kinematics, affine in θ̈ and F_ext.
+               f_ext3: np.ndarray, fade: float = 1.0) -> AffineTorque:
+        """Ideal mode: the law at (t, q, v) with exact object kinematics, affine in θ̈ and F_ext,
+        the virtual forces scaled by ``fade``.
 
-        Pure in its arguments (no estimator or filter state advances); the simulator calls it
-        at every integrator stage.
+        Pure in its arguments (no estimator or filter state advances, its own model buffers);
+        the closed-loop simulator calls it at every integrator stage.
         """
-        kin = self.model.update(q, v, rates=False)
+        if self._policy_model is None:
+            self._policy_model = RobotModel(*self._policy_model_args)
+        model = self._policy_model
+        kin = model.update(q, v, rates=False)
         os = self._os(kin)
-        sf = self._forces(kin, self._objects_task(objects, estimate=False))
-        f = self.model.to_task(f_ext3)
+        sf = self._forces(kin, self._objects_task(objects, estimate=False), model)
+        f = model.to_task(f_ext3)
         res = ncic_torque(kin, os, self.gains, self._reference(t, self.ref.theta_d), sf, self.ee_index, f,
-                          np.zeros(self.m), scale=self.fade, sensitivities=True)
+                          np.zeros(self.m), scale=fade, sensitivities=True)
         S3 = np.zeros((self.m, 3))
         S3[:, : self.lp] = res.S
-        return TorqueCommand(res.tau, res.T, S3, np.asarray(f_ext3, dtype=float).copy())
+        return AffineTorque(res.tau.copy(), res.T.copy(), S3, np.asarray(f_ext3, dtype=float).copy(), t)
 
-    def step(self, state: JointState, objects: ObjectReading) -> TorqueCommand:
-        """One control tick (measured or ideal mode); the result is also in :attr:`out`."""
+    def step(self, state: JointState, objects: ObjectReading, fade: float = 1.0) -> TorqueCommand:
+        """One control tick (measured or ideal mode), the virtual forces scaled by ``fade`` (the
+        object data's freshness, :class:`ncic.safety.ObjectFade`); the result is also in
+        :attr:`out`, and in ideal mode the torque affine in θ̈ and F_ext in :attr:`affine`."""
+        self.fade = fade
         q = np.asarray(state.q, dtype=float)
         dq, qdd = self._joint_rates(state)
         # an object estimator must see every sample, even on the ticks that only hold the torque
@@ -279,15 +301,16 @@ class Controller:
         ideal = self.cfg.controller.acceleration == "ideal"
         qdd_used = np.zeros(self.m) if ideal else qdd
         if self._robust is not None:
-            res = self._robust.torque(kin, os, self.gains, ref, sf, self.ee_index, f, qdd_used, self.fade)
+            res = self._robust.torque(kin, os, self.gains, ref, sf, self.ee_index, f, qdd_used, fade)
         else:
-            res = ncic_torque(kin, os, self.gains, ref, sf, self.ee_index, f, qdd_used, scale=self.fade,
+            res = ncic_torque(kin, os, self.gains, ref, sf, self.ee_index, f, qdd_used, scale=fade,
                               sensitivities=ideal)
         cmd = TorqueCommand(res.tau)
         if ideal and res.T is not None:
             S3 = np.zeros((self.m, 3))
             S3[:, : self.lp] = res.S
-            cmd = TorqueCommand(res.tau, res.T, S3, np.asarray(state.f_ext, dtype=float).copy(), state.t)
+            self.affine = AffineTorque(res.tau.copy(), res.T.copy(), S3,
+                                       np.asarray(state.f_ext, dtype=float).copy(), state.t)
         self._held = cmd
         model = self.model
         self.out = TickOutput(

@@ -134,7 +134,7 @@ class ReplayBackend(Backend):
 
     Everything but the objects is the wrapped :class:`hal.sim.backend.SimBackend` (plant, contact
     planes, torque limits, lockstep time). In ``ideal`` acceleration mode the policy evaluated
-    at every integrator stage sees the recorded objects too.
+    at every integrator stage (:mod:`ncic.closed_loop`) sees the recorded objects too.
     """
 
     def __init__(self, inner: Backend, objects: RecordedObjects) -> None:
@@ -177,16 +177,12 @@ class ReplayBackend(Backend):
     def supports_ideal_mode(self) -> bool:
         return self.inner.supports_ideal_mode
 
-    def attach_policy(self, policy, tau_max=None) -> None:
-        if policy is None:
-            self.inner.attach_policy(None)
-            return
+    def sim_world(self):
+        """The wrapped simulator's plant, with the recorded object readings for the policy."""
+        import dataclasses
+
         planes = self._planes
-
-        def with_recorded(t, q, v, _objects, f_ext):
-            return policy(t, q, v, self.recorded.at(t, planes), f_ext)
-
-        self.inner.attach_policy(with_recorded, tau_max=tau_max)
+        return dataclasses.replace(self.inner.sim_world(), objects_at=lambda t: self.recorded.at(t, planes))
 
     def contact_force(self) -> np.ndarray | None:
         return self.inner.contact_force()
@@ -272,10 +268,11 @@ def replay_config(path: str | Path, sets: list[str] | tuple[str, ...] = (), obje
 
 
 def replay(path: str | Path, sets: list[str] | tuple[str, ...] = (), out: str | Path | None = None, *,
-           fast: bool | None = True, objects: str = "auto", progress: bool = False, observer=None,
+           fast: bool = True, objects: str = "auto", progress: bool = False, observer=None,
            duration: float | None = None):
     """Re-run the recording at ``path`` with ``sets`` applied, writing a new log to ``out``
-    (default ``<path stem>.replay.mcap``). Returns the run's :class:`ncic.runner.RunSummary`;
+    (default ``<path stem>.replay.mcap``), as fast as possible (``fast=False``: paced in wall-clock
+    time at the recorded loop rate, as ``ncic replay --paced``). Returns the run's :class:`ncic.runner.RunSummary`;
     a URDF that differs from the recorded one (hash) is a warning in ``summary.warnings``."""
     from ncic.runner import Session
 
@@ -312,7 +309,7 @@ def _cmd_replay(args) -> int:
         print(f"ncic replay: {args.file}: no such file", file=sys.stderr)
         return 2
     try:
-        summary = replay(args.file, args.set or [], args.out, fast=True if args.fast else None, objects=args.objects,
+        summary = replay(args.file, args.set or [], args.out, fast=not args.paced, objects=args.objects,
                          progress=not args.quiet, duration=args.duration)
     except LogError as e:
         print(f"ncic replay: {e}", file=sys.stderr)
@@ -330,13 +327,15 @@ def _cmd_replay(args) -> int:
 
 
 def register_replay_command(subparsers) -> argparse.ArgumentParser:
-    """Add ``ncic replay FILE [--set K=V ...] [--out NEW.mcap] [--fast] [--objects MODE]``."""
+    """Add ``ncic replay FILE [--set K=V ...] [--out NEW.mcap] [--paced] [--objects MODE]``."""
     p = subparsers.add_parser("replay", help="re-run a recording's inputs with changed parameters, to a new log")
     p.add_argument("file", help="recording (.mcap) of an ncic run")
     p.add_argument("--set", action="append", metavar="KEY.PATH=VALUE",
                    help="change a config value (YAML-parsed), e.g. controller.spheres[0].Ko=300")
     p.add_argument("--out", "-o", help="new MCAP file (default <file>.replay.mcap)")
-    p.add_argument("--fast", action="store_true", help="run as fast as possible (otherwise paced in real time)")
+    p.add_argument("--paced", action="store_true",
+                   help="pace the replay in wall-clock time at the recorded loop rate (default: as fast as possible)")
+    p.add_argument("--fast", action="store_true", help=argparse.SUPPRESS)  # the default now; kept for old scripts
     p.add_argument("--objects", choices=["auto", "scenario", "recorded"], default="auto",
                    help="object source: the sim scenario (sim runs' default) or the recorded /objects")
     p.add_argument("--duration", type=float, help="seconds of controller time (default: as recorded)")

@@ -1,8 +1,10 @@
 """Run a scenario: HAL lifecycle, fixed-rate loop, safety, recording, summary.
 
-One tick (DESIGN.md): ``backend.read`` → safety check → ``controller.step`` → safety filter →
-``backend.write`` → ``recorder.push`` (never blocks). The loop owns the clock, the
-controller owns no I/O, the backend owns no control. A fault (a value from the safety layer,
+One tick is :class:`ncic.tick.TickPipeline` (read → estimate → control → safety → write →
+record; the recorder never blocks); this module is the thin runner around it: signals, the
+watchdog, the loop and its overrun stop, the progress line and the summary. The loop owns the
+clock, the controller owns no I/O, the backend owns no control (the ``ideal`` mode's
+closed-loop simulator, :mod:`ncic.closed_loop`, stands in for the write). A fault (a value from the safety layer,
 a :class:`hal.base.HalError`, a law that fails) starts the safe stop: zero task torque plus
 joint damping for ``safety.safe_stop_s``, then the drives are disabled; the reason is printed
 and recorded on ``/events`` with the last ticks of state (the flight recorder).
@@ -24,7 +26,7 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
-from hal.base import Backend, HalError, JointState, ObjectReading, TorqueCommand
+from hal.base import Backend, HalError, JointState, ObjectReading
 from hal.registry import BackendContext, available_backends, create_backend
 from ncic import __version__
 from ncic.config import ConfigError, RunConfig, as_vector, dump_yaml, validation_to_config_error
@@ -32,7 +34,8 @@ from ncic.controller import Controller, point_spec
 from ncic.loop import FixedRateLoop, LoopConfig, MonotonicClock, SteppedClock, apply_realtime
 from ncic.model import ModelError, RobotModel
 from ncic.robots import LoadedRobot, RobotLoadError, load_robot
-from ncic.safety import FaultError, FlightRecorder, SafeStop, SafetyLayer, SafetyLimits
+from ncic.safety import FlightRecorder, SafeStop, SafetyLayer, SafetyLimits
+from ncic.tick import RunStatus, TickFrame, TickPipeline
 from ncic.watchdog import Watchdog
 
 
@@ -98,7 +101,7 @@ class _Progress:
         bar = "#" * int(30 * frac)
         return f"[{bar:<30}] {100 * frac:5.1f}%  t={t:7.3f} s  {t / max(now - self.t_wall, 1e-9):6.1f}x"
 
-    def update(self, t: float, loop: FixedRateLoop, active: int, nearest: float) -> None:
+    def update(self, t: float, loop: FixedRateLoop, out) -> None:
         if not self.enabled:
             return
         self.last_t = t
@@ -109,6 +112,8 @@ class _Progress:
         if self.fast:
             msg = self._bar(t, now)
         else:
+            active = int(out.active.sum())
+            nearest = float(np.min(out.distance)) if out.distance.size else np.inf
             msg = (f"t={t:8.3f} s  rate {1.0 / max(loop.last_period_s, 1e-9):7.1f} Hz  lateness "
                    f"{loop.last_lateness_s * 1e6:7.1f} us  active spheres {active}  nearest "
                    f"{nearest if np.isfinite(nearest) else float('nan'):.3f} m")
@@ -235,10 +240,6 @@ def _validate_after_controller(cfg: RunConfig, ctrl: Controller, limits: SafetyL
         _positive(tl, "backend.torque_limit")
 
 
-def _v(x: np.ndarray) -> list[float]:
-    return x.tolist()
-
-
 class Session:
     """Everything one run needs, built and validated before anything moves."""
 
@@ -278,27 +279,26 @@ class Session:
         cam = getattr(getattr(self.backend, "cfg", None), "camera", None)
         if cam is not None and not cam.ideal and cfg.controller.estimator.objects == "exact" and cfg.objects:
             raise ConfigError("controller.estimator.objects: 'exact' needs an ideal camera; use 'fir' or 'kalman'")
-        if cam is not None and cam.rate_hz:
-            self.controller.object_dt = 1.0 / cam.rate_hz
+        #: the object sample period [s]: the camera's frame period, else the loop's
+        self.object_dt = 1.0 / cam.rate_hz if cam is not None and cam.rate_hz else self.period
         est_rate = cfg.controller.estimator.rate_hz
         fir = cfg.controller.estimator.objects == "fir"
-        if est_rate and fir and abs(1.0 / est_rate - self.controller.object_dt) > 1e-9:
+        if est_rate and fir and abs(1.0 / est_rate - self.object_dt) > 1e-9:
             raise ConfigError(f"controller.estimator.rate_hz: {est_rate:g} Hz differs from the object sample rate "
-                              f"{1.0 / self.controller.object_dt:g} Hz (camera frames); leave it unset")
+                              f"{1.0 / self.object_dt:g} Hz (camera frames); leave it unset")
         do_record = (cfg.record.enabled or out is not None) if record is None else record
         self.log_path = None
         if do_record:
             self.log_path = Path(out or cfg.record.path or f"runs/{cfg.name}.mcap")
         self.config_text = config_text or dump_yaml(cfg)
-        self._signals = 0
-        #: the signal number of a second signal (immediate stop, exit code 128 + signum)
-        self._immediate: int | None = None
-        self._fault: str | None = None
-        self._stop_reason = "duration"
+        #: stop requests and faults (signal handlers, the tick and the runner write it)
+        self.status = RunStatus()
+        #: called after the safety stage of every control tick, before the write (tools/section5.py)
+        self.on_compute: Callable[[TickFrame], None] | None = None
 
     # --- recording ----------------------------------------------------------------------
     def _open_recorder(self):
-        from ncic.record import TOPIC_SCHEMAS, Recorder
+        from ncic.record import Recorder
 
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         meta = {"ncic": {"version": __version__, "config": self.config_text,
@@ -306,13 +306,7 @@ class Session:
                          "backend": self.backend_kind, "joint_names": ",".join(self.robot.joint_names),
                          "sphere_names": ",".join(self.controller.sphere_names)}}
         att = [(self.robot.urdf_path.name, "application/xml", self.robot.urdf_text.encode())]
-        rec = Recorder(self.log_path, metadata=meta, attachments=att, mode=self.cfg.record.mode)
-        topics = ["/joint_state", "/end_effector", "/objects", "/virtual_spheres", "/contact", "/loop", "/tf",
-                  "/scene"]
-        if self.cfg.controller.kind == "robust":
-            topics.append("/robust")
-        h = {t: rec.add_topic(t, TOPIC_SCHEMAS[t]) for t in topics}
-        return rec, h
+        return Recorder(self.log_path, metadata=meta, attachments=att, mode=self.cfg.record.mode)
 
     # --- the run --------------------------------------------------------------------------
     def run(self) -> RunSummary:
@@ -332,219 +326,76 @@ class Session:
         * a second signal — the HAL is emergency-stopped at once, exit 128 + signal number
           (130 for SIGINT, 143 for SIGTERM) unless a fault came first (exit 1).
         """
-        cfg, ctrl, be = self.cfg, self.controller, self.backend
+        cfg, ctrl, be, status = self.cfg, self.controller, self.backend, self.status
         summary = RunSummary(log_path=str(self.log_path) if self.log_path else None)
-        rec = h = None
+        rec = None
         names = self.controller.sphere_names
-        k = len(names)
-        peak_F = np.zeros(k)
-        state_box: dict[str, Any] = {}
         safety = SafetyLayer(self.limits, self.period, self.robot.joint_names)
         stop = SafeStop(cfg.safety.safe_stop_damping, self.limits.tau_max, cfg.safety.safe_stop_s,
                         m=self.robot.model.nv)
-        flight = FlightRecorder(200, {"q": ctrl.m, "dq": ctrl.m, "tau": ctrl.m})
         loop_cfg = LoopConfig(rate_hz=cfg.loop.rate_hz, spin_ns=int(cfg.loop.spin_us * 1e3),
                               max_consecutive_overruns=None if self.fast else cfg.loop.max_consecutive_overruns,
                               sched_fifo_priority=None if self.fast else cfg.loop.sched_fifo_priority,
                               cpu_affinity=cfg.loop.cpu_affinity, mlockall=cfg.loop.mlockall, gc=cfg.loop.gc,
                               stats_capacity=max(1, min(600_000, int(self.duration * cfg.loop.rate_hz) + 10)))
         loop = FixedRateLoop(loop_cfg, SteppedClock() if self.fast else MonotonicClock(loop_cfg.spin_ns))
-        ideal = cfg.controller.acceleration == "ideal"
         n_ticks = max(1, int(round(self.duration * cfg.loop.rate_hz)))
         stop_ticks = int(np.ceil(cfg.safety.safe_stop_s * cfg.loop.rate_hz)) + 2
         progress = _Progress(self.duration, self.fast, self.progress)
-        watchdog = None
-        last_valid: dict[str, Any] = {"stamp": None, "reading": None}
-        prev_dq = {"dq": None}
+        watchdog: Watchdog | None = None
+        closed_loop = None
+        if cfg.controller.acceleration == "ideal":
+            from ncic.closed_loop import ClosedLoopSim
+
+            closed_loop = ClosedLoopSim(be.sim_world(), ctrl.policy, self.limits, self.period)
+        observer = self.observer
+
+        def on_tick(fr: TickFrame) -> None:
+            if observer is not None:
+                observer(fr.state, fr.objects, fr.out)
+            progress.update(fr.t, loop, fr.out)
+
+        def on_read(_t: float) -> None:
+            if watchdog is not None:
+                watchdog.kick()
+
+        pipe = TickPipeline(ctrl, safety, stop, be, period=self.period, closed_loop=closed_loop,
+                            flight=FlightRecorder(200, {"q": ctrl.m, "dq": ctrl.m, "tau": ctrl.m}), status=status,
+                            decimate=cfg.record.decimate, scene_every=max(1, int(cfg.loop.rate_hz / 30)),
+                            max_ticks=n_ticks, safe_stop_s=cfg.safety.safe_stop_s, on_compute=self.on_compute,
+                            on_tick=on_tick, on_read=on_read)
+        pipe.timing = loop
+        self.pipeline = pipe
+        stats = pipe.stats
         t_wall0 = time.monotonic()
 
         def on_signal(signum, _frame):
-            self._signals += 1
-            if self._signals >= 2:
-                self._immediate = signum
+            status.signals += 1
+            if status.signals >= 2:
+                status.immediate = signum
                 loop.stop()  # a second signal: stop at once
                 be.emergency_stop(f"second signal ({signal.Signals(signum).name}): immediate stop")
             else:
-                self._stop_reason = f"stopped by {signal.Signals(signum).name}"
-
-        def begin_stop(t: float, reason: str) -> None:
-            stop.trigger(t, reason)
-            if ideal:
-                # the simulator would otherwise keep evaluating the law inside its integrator
-                # and ignore the safe-stop torque
-                be.attach_policy(None)
-
-        def fault(t: float, kind: str, reason: str) -> None:
-            if stop.triggered and self._fault:
-                return
-            self._fault = f"{kind}: {reason}"
-            self._stop_reason = "safe stop after fault"
-            begin_stop(t, reason)
-            if rec is not None:
-                rec.event(t, "fault", f"{kind}: {reason}", {"kind": kind, "flight_recorder": flight.dump()})
-            sys.stderr.write(f"\nncic: FAULT ({kind}) at t={t:.4f} s: {reason} — safe stop\n")
-
-        def record(t: float, state: JointState, objects: ObjectReading, tau: np.ndarray, out,
-                   contact: np.ndarray) -> None:
-            rec.push(h["/joint_state"], t, {"t": t, "position": _v(state.q),
-                                            "velocity": _v(state.dq if state.dq is not None else np.zeros(ctrl.m)),
-                                            "acceleration": _v(out.qdd), "torque": _v(tau),
-                                            "saturated": safety.saturated.tolist()})
-            rec.push(h["/end_effector"], t, {"t": t, "position": _v(out.X3), "desired": _v(out.Xd3),
-                                             "velocity": _v(out.Xdot3)})
-            rec.push(h["/objects"], t, {"t": t, "positions": objects.positions.tolist(),
-                                        "valid": objects.valid.tolist(), "stamp": float(objects.stamp)})
-            rec.push(h["/virtual_spheres"], t, {"t": t, "spheres": [
-                {"name": names[i], "center": _v(out.centres3[i]), "radius": float(ctrl.spheres.radius[i]),
-                 "force": _v(out.forces3[i]), "active": bool(out.active[i])} for i in range(k)]})
-            rec.push(h["/contact"], t, {"t": t, "force": _v(contact)})
-            record_loop(t)
-
-        def record_loop(t: float) -> None:
-            rec.push(h["/loop"], t, {"t": t, "period": loop.last_period_s, "compute": loop.last_compute_s,
-                                     "overrun": bool(loop.last_overrun)})
-            robust = ctrl.robust_state
-            if robust is not None:
-                w = ctrl.model.to_world
-                rec.push(h["/robust"], t, {"t": t, "ideal": _v(w(robust.Xv)), "error": _v(w(robust.e)),
-                                           "correction": _v(w(robust.E_V))})
-
-        def record_scene(t: float, out, link_frames) -> None:
-            from ncic.record import frame_transforms, scene_update
-
-            frames = [("world", name, p, qt) for name, p, qt in link_frames]
-            rec.push(h["/tf"], t, frame_transforms(t, frames))
-            spheres = [(names[i], out.centres3[i], float(ctrl.spheres.radius[i]), bool(out.active[i]))
-                       for i in range(k)]
-            objs = [p for p, ok in zip(state_box["objects"].positions, state_box["objects"].valid) if ok]
-            forces = [(out.centres3[i], out.forces3[i]) for i in range(k) if out.active[i]]  # 1 cm per N
-            rec.push(h["/scene"], t, scene_update(t, spheres, objs, forces))
-
-        scene_every = max(1, int(cfg.loop.rate_hz / 30))
-        decimate = cfg.record.decimate
-
-        def held_objects(objects: ObjectReading) -> ObjectReading:
-            """Camera dropout (no point valid): hold the last valid frame, its points at rest, so
-            that the virtual forces fade out over ``safety.fade_s`` (ObjectFade) instead of
-            jumping to zero; the fade factor reaches 0 ``object_timeout_s + fade_s`` after it."""
-            if objects.valid.any():
-                last_valid["stamp"] = objects.stamp
-                last_valid["reading"] = objects
-                return objects
-            held = last_valid["reading"]
-            if held is None or held.positions.shape != objects.positions.shape:
-                return objects
-            z = np.zeros_like(held.positions)
-            return ObjectReading(held.stamp, held.positions, held.valid,
-                                 None if held.velocities is None else z,
-                                 None if held.accelerations is None else z, objects.planes)
-
-        def stopping_tick(tk, t: float, q: np.ndarray, dq: np.ndarray) -> bool:
-            """Safe stop: zero task torque, joint damping only; then disable the drives."""
-            tau = stop.torque(dq).copy()
-            be.write(TorqueCommand(tau))
-            flight.push(t, q=q, dq=dq, tau=tau)
-            if rec is not None and tk.k % decimate == 0:
-                pd = prev_dq["dq"]
-                qdd = (dq - pd) / self.period if pd is not None else np.zeros(ctrl.m)
-                rec.push(h["/joint_state"], t, {"t": t, "position": _v(q), "velocity": _v(dq),
-                                                "acceleration": _v(qdd), "torque": _v(tau),
-                                                "saturated": (np.abs(tau) >= self.limits.tau_max).tolist()})
-                record_loop(t)
-            prev_dq["dq"] = dq
-            summary.ticks += 1
-            summary.sim_time = t + self.period
-            if stop.done(t):
-                be.deactivate()
-                if rec is not None:
-                    rec.event(t, "disabled", f"safe stop complete after {cfg.safety.safe_stop_s:g} s: "
-                                             "drives disabled", {"reason": stop.reason})
-                return False
-            return True
-
-        def tick(tk) -> bool:
-            state = be.read()
-            objects = be.read_objects()
-            t = state.t
-            if watchdog is not None:
-                watchdog.kick()
-            q = np.asarray(state.q, dtype=float)
-            dq = np.zeros(ctrl.m) if state.dq is None else np.asarray(state.dq, dtype=float)
-            if self._signals and not stop.triggered:
-                begin_stop(t, self._stop_reason)
-                sys.stderr.write(f"\nncic: {self._stop_reason} at t={t:.4f} s — safe stop\n")
-                if rec is not None:
-                    rec.event(t, "stop", self._stop_reason)
-            if not stop.triggered:
-                f = safety.check_state(q, dq, None, t)
-                if f is not None:
-                    fault(t, f.kind, f.reason)
-            if not stop.triggered:
-                objects = held_objects(objects)
-                ctrl.fade = safety.object_fade(t, last_valid["stamp"]) if objects.positions.shape[0] else 1.0
-                try:
-                    cmd = ctrl.step(state, objects)
-                    tau = safety.filter_torque(cmd.tau, q, dq, t).copy()
-                except FaultError as e:
-                    fault(t, e.fault.kind, e.fault.reason)
-                except (np.linalg.LinAlgError, FloatingPointError, ValueError) as e:
-                    fault(t, "law", f"control law failed: {e}")
-            if stop.triggered:
-                return stopping_tick(tk, t, q, dq)
-            state_box["objects"] = objects
-            out = ctrl.out
-            if ctrl.out.regularised and rec is not None and not state_box.get("regularised"):
-                rec.event(t, "singularity", "operational-space inverse regularised near a singularity")
-            state_box["regularised"] = out.regularised
-            scene_tick = rec is not None and tk.k % decimate == 0 and tk.k % scene_every == 0
-            # the link frames of this tick's posture: in ideal mode the simulator's integrator
-            # evaluates the law (and so the model) at later states inside write()
-            link_frames = ctrl.model.link_frames() if scene_tick else None
-            be.write(cmd if ideal else TorqueCommand(tau))
-            flight.push(t, q=q, dq=dq, tau=tau)
-            prev_dq["dq"] = dq
-            # summary bookkeeping
-            nF = np.linalg.norm(out.forces3, axis=1) if k else np.zeros(0)
-            np.maximum(peak_F, nF, out=peak_F)
-            if k:
-                dmin = float(np.min(out.distance + ctrl.spheres.radius))
-                summary.min_object_distance = min(summary.min_object_distance, dmin)
-            fc = be.contact_force()  # simulators: the true environment force; else the force sensor
-            contact = fc if fc is not None else np.asarray(state.f_ext, dtype=float)
-            if fc is not None:
-                summary.peak_contact_force = max(summary.peak_contact_force, float(np.linalg.norm(fc)))
-            summary.max_ee_deviation = max(summary.max_ee_deviation, float(np.linalg.norm(out.X3 - out.Xd3)))
-            summary.max_joint_deviation = max(summary.max_joint_deviation,
-                                              float(np.max(np.abs(q - ctrl.ref.theta_d))))
-            if rec is not None and tk.k % decimate == 0:
-                record(t, state, objects, tau, out, contact)
-                if scene_tick:
-                    record_scene(t, out, link_frames)
-            if self.observer is not None:
-                self.observer(state, objects, out)
-            progress.update(t, loop, int(out.active.sum()), float(np.min(out.distance)) if k else np.inf)
-            summary.ticks += 1
-            summary.sim_time = t + self.period
-            return summary.ticks < n_ticks
+                status.stop_reason = f"stopped by {signal.Signals(signum).name}"
 
         def hal_failed(e: HalError) -> None:
-            if self._immediate is not None and not self._fault:
-                self._stop_reason = f"immediate stop by a second {signal.Signals(self._immediate).name}"
+            if status.immediate is not None and not status.fault:
+                status.stop_reason = f"immediate stop by a second {signal.Signals(status.immediate).name}"
                 return
-            if self._fault:
+            if status.fault:
                 return
             if watchdog is not None and watchdog.fired:
-                kind, reason, self._stop_reason = "stall", str(watchdog.reason), "watchdog"
+                kind, reason, status.stop_reason = "stall", str(watchdog.reason), "watchdog"
             else:
-                kind, reason, self._stop_reason = "hal", e.reason, "hardware fault"
-            self._fault = f"{kind}: {reason}"
+                kind, reason, status.stop_reason = "hal", e.reason, "hardware fault"
+            status.fault = f"{kind}: {reason}"
             sys.stderr.write(f"\nncic: FAULT ({kind}): {reason} — HAL emergency-stopped\n")
             if rec is not None:
-                rec.event(summary.sim_time, "fault", self._fault, {"kind": kind, "flight_recorder": flight.dump()})
+                rec.event(stats.sim_time, "fault", status.fault, {"kind": kind, "flight_recorder": pipe.flight.dump()})
 
         def run_loop(max_ticks: int):
             try:
-                return loop.run(tick, max_ticks=max_ticks)
+                return loop.run(pipe.tick, max_ticks=max_ticks)
             except HalError as e:
                 hal_failed(e)
                 return loop.stats
@@ -557,7 +408,7 @@ class Session:
                     old_handlers[s] = signal.signal(s, on_signal)
             if self.log_path is not None:
                 try:
-                    rec, h = self._open_recorder()
+                    rec = self._open_recorder()
                 except OSError as e:  # before anything is enabled: a bad --out / record.path
                     raise ConfigError(f"record.path: cannot write {self.log_path}: {e.strerror or e}") from None
             if cfg.loop.gc == "freeze":  # the loop's full gc pass holds the GIL for tens of ms: do it
@@ -566,11 +417,9 @@ class Session:
             be.configure()
             first = be.activate()  # nothing moves before this returns: drives enabled
             objects0 = be.read_objects()
-            ctrl.start(first, objects0)
-            safety.reset(first.tau if first.tau is not None else None)
-            if ideal:
-                be.attach_policy(ctrl.policy, tau_max=self.limits.tau_max)
+            pipe.start(first, objects0, object_dt=self.object_dt)
             if rec is not None:
+                pipe.attach_recorder(rec, objects0.positions.shape[0])
                 rec.event(first.t, "start", f"scenario {cfg.name!r} started", {"backend": self.backend_kind,
                                                                                "fast": self.fast})
             if not self.fast:
@@ -579,23 +428,24 @@ class Session:
                     sys.stderr.write(f"ncic: warning: {w}\n")
                 watchdog = Watchdog(self.period, cfg.loop.watchdog_periods, be.emergency_stop)
                 watchdog.start()
-            stats = run_loop(n_ticks + stop_ticks)
-            if stats is not None and stats.stop_reason == "overruns" and not self._fault:
+            lstats = run_loop(n_ticks + stop_ticks)
+            if lstats is not None and lstats.stop_reason == "overruns" and not status.fault:
                 # the loop cannot keep its period: stop safely (the stop ticks are cheap)
-                t = summary.sim_time
-                fault(t, "overrun", f"{stats.stop_detail} (loop.max_consecutive_overruns = "
-                                    f"{cfg.loop.max_consecutive_overruns})")
+                pipe.fault(stats.sim_time, "overrun", f"{lstats.stop_detail} (loop.max_consecutive_overruns = "
+                                                      f"{cfg.loop.max_consecutive_overruns})")
                 run_loop(stop_ticks)
-            if watchdog is not None and watchdog.fired and not self._fault:
-                self._fault = f"stall: {watchdog.reason}"
-                self._stop_reason = "watchdog"
+            if status.immediate is not None and not status.fault:  # the loop saw the stop request first
+                status.stop_reason = f"immediate stop by a second {signal.Signals(status.immediate).name}"
+            if watchdog is not None and watchdog.fired and not status.fault:
+                status.fault = f"stall: {watchdog.reason}"
+                status.stop_reason = "watchdog"
                 if rec is not None:
-                    rec.event(summary.sim_time, "fault", self._fault, {"kind": "stall",
-                                                                       "flight_recorder": flight.dump()})
-            if stats is not None:
-                la, co = stats.lateness.us(), stats.compute.us()
-                summary.loop = {"fast": self.fast, "ticks": stats.ticks, "overruns": stats.overruns,
-                                "missed_deadlines": stats.missed_deadlines,
+                    rec.event(stats.sim_time, "fault", status.fault, {"kind": "stall",
+                                                                      "flight_recorder": pipe.flight.dump()})
+            if lstats is not None:
+                la, co = lstats.lateness.us(), lstats.compute.us()
+                summary.loop = {"fast": self.fast, "ticks": lstats.ticks, "overruns": lstats.overruns,
+                                "missed_deadlines": lstats.missed_deadlines,
                                 **{f"lateness_{k}_us": v for k, v in la.items()},
                                 **{f"compute_{k}_us": v for k, v in co.items()}}
         except HalError as e:  # configure/activate: a bus that does not open, a drive that does not enable
@@ -603,24 +453,28 @@ class Session:
         finally:
             if watchdog is not None:
                 watchdog.stop()
-            progress.close(summary.sim_time if summary.ticks else None)
+            progress.close(stats.sim_time if stats.ticks else None)
             try:
                 be.close()
             finally:
                 if rec is not None:
-                    rec.event(summary.sim_time, "stop", self._stop_reason, {"fault": self._fault,
-                                                                            "ticks": summary.ticks})
+                    rec.event(stats.sim_time, "stop", status.stop_reason, {"fault": status.fault,
+                                                                           "ticks": stats.ticks})
                     rstats = rec.close()
                     summary.recorder_dropped = int(getattr(rstats, "dropped", 0))
                 for s, old in old_handlers.items():
                     signal.signal(s, old)
-        summary.peak_virtual_force = {names[i]: float(peak_F[i]) for i in range(k)}
-        summary.fault = self._fault
-        summary.stop_reason = self._stop_reason if self._signals or self._fault else "duration"
-        if self._fault:
+        summary.ticks, summary.sim_time = stats.ticks, stats.sim_time
+        summary.min_object_distance = stats.min_object_distance
+        summary.peak_contact_force = stats.peak_contact_force
+        summary.max_ee_deviation, summary.max_joint_deviation = stats.max_ee_deviation, stats.max_joint_deviation
+        summary.peak_virtual_force = {names[i]: float(stats.peak_F[i]) for i in range(len(names))}
+        summary.fault = status.fault
+        summary.stop_reason = status.stop_reason if status.signals or status.fault else "duration"
+        if status.fault:
             summary.exit_code = 1
-        elif self._immediate is not None:
-            summary.exit_code = 128 + int(self._immediate)
+        elif status.immediate is not None:
+            summary.exit_code = 128 + int(status.immediate)
         else:
             summary.exit_code = 0
         summary.wall_time = time.monotonic() - t_wall0

@@ -118,10 +118,10 @@ def _step_patch(monkeypatch, fn):
     real = Controller.step
     count = {"n": 0}
 
-    def step(self, state, objects):
+    def step(self, state, objects, fade=1.0):  # the fade is an input of each step (issue 10)
         n = count["n"]
         count["n"] += 1
-        return fn(n, real(self, state, objects))
+        return fn(n, real(self, state, objects, fade))
 
     monkeypatch.setattr(Controller, "step", step)
     return count

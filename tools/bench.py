@@ -5,9 +5,10 @@
 
 Measured side by side in one process (medians and p99 over per-call samples, µs):
 
-* ``tick.<case>``: ``tick_us`` — one full control tick without I/O, as the runner does it:
-  ``safety.check_state`` → ``safety.object_fade`` → ``controller.step`` (estimators, model
-  pass, law) → ``safety.filter_torque``; ``floor_us`` — the bare Pinocchio calls that tick
+* ``tick.<case>``: ``tick_us`` — one full control tick without I/O, the runner's own
+  :meth:`ncic.tick.TickPipeline.compute`: ``safety.check_state`` → estimate (held objects,
+  ``safety.object_fade``) → ``controller.step`` (estimators, model pass, law) →
+  ``safety.filter_torque``; ``floor_us`` — the bare Pinocchio calls that tick
   needs (``computeAllTerms`` + ``forwardKinematics(q, v, 0)`` + ``updateFramePlacements`` +
   one ``getFrameJacobian`` and one ``getFrameClassicalAcceleration`` per distinct point frame,
   end-effector included), timed call-by-call interleaved with the tick on the same (q, v);
@@ -17,9 +18,10 @@ Measured side by side in one process (medians and p99 over per-call samples, µs
   call advances ``state.t`` by the control period so :meth:`Controller.step` really recomputes
   (checked: ``recomputed`` must be 1.0), and the object stamp by the estimator period so the
   object filters see uniform samples.
-* ``sim.<case>``: closed-loop simulation (law + ABA plant + default MCAP recorder) through
-  :class:`ncic.runner.Session` with ``fast=True``: ``rtf`` = simulated s per wall s, recording
-  on (``rtf``) and off (``rtf_no_record``).
+* ``sim.<case>``: closed-loop simulation through :class:`ncic.runner.Session` with
+  ``fast=True``, see ``tools/bench_sim.py`` (``rtf`` with recording, ``rtf_no_record``,
+  ``step_us`` / ``floor_us`` / ``ratio``, a profile per step; ``sim.fig11`` also runs
+  ``sim.fig11_fast``, the cheaper integrator, with its Fig. 9 error).
 * ``startup``: ``ncic run config/demo.yaml`` in a subprocess: process spawn → first control
   tick (``startup_s``), the import time, and the total wall time of a 1 ms run.
 * ``soak``: resident memory (VmRSS) of a ``--fast`` recorded run of ``config/demo.yaml`` at
@@ -55,12 +57,13 @@ import yaml
 
 ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # tools/bench_sim.py
 
 TICK_CASES = ("planar4_1sphere", "planar4_8spheres", "dd3_robust_2spheres", "panda_translation_8spheres",
               "panda_pose_8spheres")
 SIM_CASES = {"fig11": "config/paper/fig11a_alpha1.yaml", "panda": "config/panda_demo.yaml"}
 # name -> (description, comparison, threshold); value looked up by _target_values
-TARGETS = {"tick_ratio": "<= 3", "sim.fig11.rtf": ">= 50", "startup_s": "<= 1.5", "soak.growth_mb": "<= 1"}
+TARGETS = {"tick_ratio": "<= 3", "startup_s": "<= 1.5", "soak.growth_mb": "<= 1"}  # sim.*: tools/bench_sim.py
 
 # the three extra Panda spheres that make the demo's five into eight (upper arm, lower arm, wrist)
 PANDA_EXTRA_SPHERES = [
@@ -188,12 +191,17 @@ class TickBench:
         import pinocchio as pin
 
         from hal.base import JointState, ObjectReading
-        from ncic.safety import SafetyLayer
+        from ncic.safety import SafeStop, SafetyLayer
+        from ncic.tick import TickFrame, TickPipeline
 
         self.pin = pin
         self.session = session
         self.ctrl = ctrl = session.controller
         self.safety = SafetyLayer(session.limits, session.period, session.robot.joint_names)
+        # the runner's own tick, without a backend: only its I/O-free stages are called
+        self.pipe = TickPipeline(ctrl, self.safety, SafeStop(0.0, session.limits.tau_max, 0.0, m=ctrl.m),
+                                 period=session.period)
+        self.TickFrame = TickFrame
         # the samples with the most active spheres (the costlier branch of the law)
         amax = max(s.active for s in samples)
         self.samples = [s for s in samples if s.active == amax] or samples
@@ -230,14 +238,11 @@ class TickBench:
         return self.JointState(self.t, s.q, s.dq, s.tau, s.f_ext), obj, s.q, dq
 
     def tick(self, state, obj, q, dq):
-        """One control tick as in ncic.runner.Session.run, without backend I/O or recording."""
-        safety, ctrl = self.safety, self.ctrl
-        f = safety.check_state(q, dq, None, state.t)
-        if f is not None:
-            raise RuntimeError(f"benchmark state faults: {f.reason}")
-        ctrl.fade = safety.object_fade(state.t, obj.stamp) if obj.positions.shape[0] else 1.0
-        cmd = ctrl.step(state, obj)
-        return safety.filter_torque(cmd.tau, q, dq, state.t)
+        """One control tick of the runner's pipeline, without backend I/O or recording."""
+        fr = self.TickFrame(0, state.t, state, obj, q, dq)
+        if not self.pipe.compute(fr):
+            raise RuntimeError(f"benchmark state faults: {self.pipe.status.fault}")
+        return fr.tau
 
     def floor(self, q, dq):
         pin, m, d, lwa = self.pin, self.model, self.data, self.lwa
@@ -338,20 +343,10 @@ def bench_tick(name: str, quick: bool) -> dict:
 # closed-loop simulation
 # ------------------------------------------------------------------------------------------
 def bench_sim(name: str, quick: bool) -> dict:
-    raw = _load_raw(SIM_CASES[name])
-    duration = 0.5 if quick else float(raw.get("loop", {}).get("duration", 3.0))
-    out: dict = {"config": SIM_CASES[name], "sim_s": duration}
-    with tempfile.TemporaryDirectory() as d:
-        path = str(Path(d) / f"{name}.mcap")
-        gc.collect()
-        s = _session(raw, duration, record=True, out=path)
-        r = s.run()
-        out.update(rtf=r.sim_time / r.wall_time, wall_s=r.wall_time, mcap_mb=os.path.getsize(path) / 1e6,
-                   recorder=s.cfg.record.mode, dropped=r.recorder_dropped, fault=r.fault)
-    gc.collect()
-    r = _session(raw, duration, record=False).run()
-    out.update(rtf_no_record=r.sim_time / r.wall_time, wall_s_no_record=r.wall_time)
-    return out
+    """``tools/bench_sim.py``: the case (and for fig11 also fig11_fast) -> {case: result}."""
+    import bench_sim as bs
+
+    return {c: bs.bench_sim(c, quick) for c in ((name, f"{name}_fast") if f"{name}_fast" in bs.CASES else (name,))}
 
 
 # ------------------------------------------------------------------------------------------
@@ -576,9 +571,9 @@ def targets(res: dict) -> list[dict]:
     for case, r in res.get("tick", {}).items():
         if "ratio" in r:
             rows.append({"name": f"tick.{case}.ratio", "value": r["ratio"], "target": TARGETS["tick_ratio"]})
-    fig11 = res.get("sim", {}).get("fig11")
-    if fig11 and "rtf" in fig11:
-        rows.append({"name": "sim.fig11.rtf", "value": fig11["rtf"], "target": TARGETS["sim.fig11.rtf"]})
+    import bench_sim as bs
+
+    rows += bs.target_rows(res.get("sim", {}))
     if "startup_s" in res:
         rows.append({"name": "startup_s", "value": res["startup_s"], "target": TARGETS["startup_s"]})
     soak = res.get("soak")
@@ -609,13 +604,9 @@ def table(res: dict) -> str:
                      f"{r['ratio']:>6.2f} {pol}  {r['active_spheres']}/{r['spheres']}")
         L.append("(µs per call; ratio = median tick / median Pinocchio floor)")
         L.append("")
-    sims = res.get("sim", {})
-    for case, r in sims.items():
-        if "error" in r:
-            L.append(f"sim.{case:<10} ERROR {r['error']}")
-        if "rtf" in r:
-            L.append(f"sim.{case:<10} rtf {r['rtf']:7.1f} x (record, {r['recorder']}), {r['rtf_no_record']:7.1f} x "
-                     f"(no record)  [{r['sim_s']:g} s sim, {r['config']}]")
+    import bench_sim as bs
+
+    L += bs.lines(res.get("sim", {}))
     for name, fmt in _SECTION_FORMATS:
         r = res.get(name)
         if r:
@@ -698,7 +689,7 @@ def main(argv: list[str] | None = None) -> int:
             if kind == "tick":
                 res.setdefault("tick", {})[case] = bench_tick(case, a.quick)
             elif kind == "sim":
-                res.setdefault("sim", {})[case] = bench_sim(case, a.quick)
+                res.setdefault("sim", {}).update(bench_sim(case, a.quick))
             elif n == "startup":
                 res["startup"] = bench_startup(a.quick)
                 if "startup_s" in res["startup"]:

@@ -67,16 +67,16 @@ def simulate(config: str | Path, sets: list[str] = (), duration: float | None = 
     s = Session(cfg, progress=False, record=False, fast=True, duration=duration)
     ctrl, be = s.controller, s.backend
     rows: dict[str, list] = {k: [] for k in ("t", "X", "Xd", "Xv", "e", "E_V", "F", "q", "q_true", "obj")}
-    inner = ctrl.step
+    loop_rows: dict[str, list] = {"t_loop": [], "tau_loop": []}
     l = ctrl.l
 
-    def step(state, objects):
-        law = ctrl._robust
-        before = law.state.calls if law is not None else None
-        cmd = inner(state, objects)
-        if law is not None and law.state.calls == before:
-            return cmd  # held torque between control ticks: nothing new computed
-        out = ctrl.out
+    def on_compute(fr):
+        """Every loop tick, after the safety stage, before the write (the plant still at fr.t)."""
+        loop_rows["t_loop"].append(be.plant.t)
+        loop_rows["tau_loop"].append(fr.tau.copy())
+        if not fr.recomputed:
+            return  # held torque between control ticks: nothing new computed
+        out, law = fr.out, ctrl._robust
         rows["t"].append(out.t)
         rows["X"].append(out.X3[:l].copy())
         rows["Xd"].append(out.Xd3[:l].copy())
@@ -85,21 +85,12 @@ def simulate(config: str | Path, sets: list[str] = (), duration: float | None = 
             rows["e"].append(law.state.e.copy())
             rows["E_V"].append(law.state.E_V.copy())
         rows["F"].append(out.forces3[:, :l].copy())
-        rows["q"].append(np.asarray(state.q, dtype=float).copy())
+        rows["q"].append(fr.q.copy())
         rows["q_true"].append(be.plant.q.copy())
-        rows["obj"].append(np.where(objects.valid[:, None], objects.positions[:, :l], np.nan))
-        return cmd
+        o = fr.objects
+        rows["obj"].append(np.where(o.valid[:, None], o.positions[:, :l], np.nan))
 
-    loop_rows: dict[str, list] = {"t_loop": [], "tau_loop": []}
-    write = be.write
-
-    def write_capture(cmd):
-        loop_rows["t_loop"].append(be.plant.t)
-        loop_rows["tau_loop"].append(np.asarray(cmd.tau, dtype=float).copy())
-        return write(cmd)
-
-    ctrl.step = step
-    be.write = write_capture
+    s.on_compute = on_compute
     summary = s.run()
     if summary.fault:
         raise RuntimeError(f"{config} {sets}: run faulted: {summary.fault}")

@@ -2,12 +2,13 @@
 
 The plant is the *true* arm (URDF masses, inertias and viscous friction — the controller's
 model may differ, ``robot.model_error``). Time advances by one loop period per
-:meth:`SimBackend.write` (lockstep), integrated by RK4 with ``substeps`` sub-steps and the
-torque held (zero-order hold) — or, in the controller's ``ideal`` acceleration mode, with
-the law evaluated at every RK4 stage and the algebraic loop in θ̈ solved exactly
-(PAPER_NOTES §7.1):
-
-    (M − T + (S + Jᵀ) n Mw nᵀ J) θ̈ = τ0 − h − D θ̇ + (S + Jᵀ) n Fn0 − S f_used
+:meth:`SimBackend.write` (lockstep): the commanded torque is held (zero-order hold) and the
+plant integrated by ``integrator`` (``rk4``, default, or ``euler``: semi-implicit, one
+dynamics evaluation per step) with ``substeps`` sub-steps. Contact with surfaces follows
+:mod:`hal.sim.dynamics`. This backend only steps its plant from torques: the ``ideal``
+acceleration mode, where the law is evaluated inside the integrator, is the closed-loop
+simulator :class:`ncic.closed_loop.ClosedLoopSim`, which drives the same plant
+(:meth:`SimBackend.sim_world`).
 
 Sensors: encoders with optional quantisation (counts per revolution), exact joint
 velocities (as a drive reports them) unless ``measure_velocity: false``, a camera for the
@@ -18,6 +19,7 @@ force as a force sensor would read it. Actuators saturate at ``torque_limit``.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -26,12 +28,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from hal.base import Backend, HalError, JointState, ObjectReading, TorqueCommand
 from hal.registry import BackendContext, register_backend
+from hal.sim.dynamics import PlantDynamics
 from hal.sim.environment import Plane, PointObject, build_environment, observe
 from hal.sim.plant import ArmPlant
-from ncic.linalg import solve
-
-Policy = Callable[[float, np.ndarray, np.ndarray, ObjectReading, np.ndarray], TorqueCommand]
-_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
 
 class CameraCfg(BaseModel):
@@ -56,7 +55,26 @@ class SimCfg(BaseModel):
     encoder_cpr: int | None = Field(None, ge=4)
     measure_velocity: bool = True
     torque_limit: list[float] | float | None = None
+    #: rk4 (default; closed forms exact), euler (semi-implicit) or ab2 (Adams–Bashforth 2): the
+    #: last two evaluate the dynamics (and in ideal mode the law) once per step
+    integrator: Literal["rk4", "euler", "ab2"] = "rk4"
     camera: CameraCfg = CameraCfg()
+
+
+@dataclass
+class SimWorld:
+    """What the closed-loop simulator of the ``ideal`` mode drives (:mod:`ncic.closed_loop`):
+    the plant the backend senses, its dynamics with the environment, the exact object
+    kinematics at a time, the actuator limit, whether :meth:`Backend.read` returns the plant
+    state exactly (no encoder quantisation, measured velocities), and the callback that
+    updates the backend's sensors after the plant was stepped with torque ``tau``."""
+
+    plant: ArmPlant
+    dynamics: PlantDynamics
+    objects_at: Callable[[float], ObjectReading]
+    tau_limit: np.ndarray
+    exact_state: bool
+    stepped: Callable[[np.ndarray], None]
 
 
 class SimBackend(Backend):
@@ -67,13 +85,14 @@ class SimBackend(Backend):
         self.cfg = cfg
         self.period = period
         self.joint_names = joint_names
-        self.plant = ArmPlant(model, q0, damping=damping, substeps=cfg.substeps)
-        self.model, self.data = model, model.createData()
+        self.plant = ArmPlant(model, q0, damping=damping, substeps=cfg.substeps, integrator=cfg.integrator)
+        self.model = model
         if not model.existFrame(ee_frame):
             raise HalError(f"end-effector frame {ee_frame!r} not in the model")
         self.ee = model.getFrameId(ee_frame)
         self.points, self.planes = points, planes
-        self._contact = any(pl.contact for pl in planes)
+        self.dynamics = PlantDynamics(model, self.plant.damping, self.ee, planes)
+        self._contact = self.dynamics.contact
         self.rng = np.random.default_rng(seed)
         nv = model.nv
         if cfg.torque_limit is None:
@@ -81,9 +100,6 @@ class SimBackend(Backend):
         else:
             self.tau_limit = np.broadcast_to(np.asarray(cfg.torque_limit, dtype=float), (nv,)).copy()
         self._tau = np.zeros(nv)
-        self._policy: Policy | None = None
-        self._stage1: TorqueCommand | None = None
-        self._stage_limit = self.tau_limit
         self._f_contact = np.zeros(3)
         self._cam_next = 0.0
         self._cam_reading = ObjectReading.empty()
@@ -94,18 +110,10 @@ class SimBackend(Backend):
     def supports_ideal_mode(self) -> bool:
         return True
 
-    def attach_policy(self, policy: Policy | None, tau_max: np.ndarray | None = None) -> None:
-        """Ideal mode: evaluate ``policy(t, q, v, objects_exact, f_ext)`` at every RK4 stage.
-
-        The torque evaluated inside the integrator bypasses the controller's stateful safety
-        filter; ``tau_max`` (the safety layer's saturation) is applied to it at every stage, and
-        a non-finite torque raises :class:`HalError` (the daemon's safe stop).
-        """
-        self._policy = policy
-        if tau_max is not None:
-            self._stage_limit = np.minimum(self.tau_limit, np.asarray(tau_max, dtype=float))
-        else:
-            self._stage_limit = self.tau_limit
+    def sim_world(self) -> SimWorld:
+        """The plant and environment, for the closed-loop simulator (``ideal`` mode)."""
+        return SimWorld(self.plant, self.dynamics, self.exact_objects, self.tau_limit,
+                        not self.cfg.encoder_cpr and self.cfg.measure_velocity, self._stepped)
 
     def contact_force(self) -> np.ndarray:
         return self._f_contact.copy()
@@ -163,82 +171,23 @@ class SimBackend(Backend):
         tau = np.asarray(cmd.tau, dtype=float)
         if tau.shape != (self.model.nv,) or not np.all(np.isfinite(tau)):
             raise HalError(f"sim: torque command must be {self.model.nv} finite values")
-        self._tau = np.clip(tau, -self.tau_limit, self.tau_limit)
-        if self._policy is not None:
-            # The tick's own command was computed at exactly this state (lockstep, no encoder
-            # quantisation): reuse it for the first RK4 stage instead of evaluating the law again.
-            exact = (cmd.d_tau_d_qdd is not None and cmd.t == self.plant.t and not self.cfg.encoder_cpr
-                     and self.cfg.measure_velocity)
-            self._stage1 = cmd if exact else None
-            self.plant.step_policy(self._ideal_acceleration, self.period)
-        elif self._contact:
-            held = self._tau
-            self.plant.step_policy(lambda t, q, v: self._solve(q, v, held, None, None, None), self.period)
-        else:  # no surface to touch: plain forward dynamics (ABA + friction) with the torque held
-            self.plant.step(self._tau, self.period)
-        self._update_contact_reading()
+        held = np.clip(tau, -self.tau_limit, self.tau_limit)
+        acc = self.dynamics.acceleration
+        self.plant.step_policy(lambda t, q, v: acc(q, v, held), self.period)
+        self._stepped(held)
 
-    # --- dynamics -------------------------------------------------------------------------
+    def _stepped(self, tau: np.ndarray) -> None:
+        """After one period of the plant with ``tau`` applied at its start: the sensors."""
+        self._tau = tau
+        if self._contact:  # nothing to touch: the force sensor reads zero, no model pass needed
+            p = self.plant
+            self._f_contact = self.dynamics.contact_force(p.q, p.v, p.last_qdd)
+
+    # --- dynamics (kept for tools and tests) -----------------------------------------------
     def _ee_terms(self, q: np.ndarray, v: np.ndarray):
-        m, d = self.model, self.data
-        pin.computeAllTerms(m, d, q, v)
-        pin.forwardKinematics(m, d, q, v, np.zeros(m.nv))
-        pin.updateFramePlacements(m, d)
-        J = pin.getFrameJacobian(m, d, self.ee, _LWA)[:3]
-        X = d.oMf[self.ee].translation.copy()
-        Jdv = pin.getFrameClassicalAcceleration(m, d, self.ee, _LWA).linear.copy()
-        return d.M.copy(), d.nle + self.plant.damping * v, J, X, J @ v, Jdv
-
-    def _solve(self, q, v, tau, T, S, f_used, M=None, h=None, J=None, X=None, Xdot=None, Jdv=None):
-        if M is None:
-            M, h, J, X, Xdot, Jdv = self._ee_terms(q, v)
-        A = M.copy()
-        rhs = tau - h
-        if T is not None:
-            A -= T
-        if S is not None:
-            rhs = rhs - S @ f_used
-        SJ = J.T if S is None else S + J.T
-        for pl in self.planes:
-            terms = pl.contact_terms(X, Xdot, Jdv)
-            if terms is None:
-                continue
-            Fn0, Mw = terms
-            n = pl.normal
-            A_c = A + Mw * np.outer(SJ @ n, n @ J)
-            qdd = solve(A_c, rhs + SJ @ n * Fn0)
-            if Fn0 - Mw * float(n @ (J @ qdd)) >= 0.0:  # still pushing: contact holds
-                A, rhs = A_c, rhs + SJ @ n * Fn0
-        return solve(A, rhs)
-
-    def _ideal_acceleration(self, t: float, q: np.ndarray, v: np.ndarray) -> np.ndarray:
-        M, h, J, X, Xdot, Jdv = self._ee_terms(q, v)
-        f0 = np.zeros(3)
-        for pl in self.planes:
-            terms = pl.contact_terms(X, Xdot, Jdv)
-            if terms is not None:
-                f0 += pl.normal * max(terms[0], 0.0)
-        if self._stage1 is not None and t == self._stage1.t:
-            cmd, self._stage1 = self._stage1, None
-        else:
-            cmd = self._policy(t, q, v, self.exact_objects(t), f0)
-        tau = np.clip(cmd.tau, -self._stage_limit, self._stage_limit)
-        if not np.all(np.isfinite(tau)):
-            raise HalError("sim: the law returned a non-finite torque inside the integrator")
-        return self._solve(q, v, tau, cmd.d_tau_d_qdd, cmd.d_tau_d_fext, cmd.f_used, M, h, J, X, Xdot, Jdv)
-
-    def _update_contact_reading(self) -> None:
-        if not self._contact:  # nothing to touch: the force sensor reads zero, no model pass needed
-            return
-        q, v = self.plant.q, self.plant.v
-        _, _, J, X, Xdot, Jdv = self._ee_terms(q, v)
-        f = np.zeros(3)
-        acc = J @ self.plant.last_qdd + Jdv
-        for pl in self.planes:
-            terms = pl.contact_terms(X, Xdot, Jdv)
-            if terms is not None:
-                f += pl.normal * max(0.0, terms[0] - pl.Mw * float(pl.normal @ (acc - Jdv)))
-        self._f_contact = f
+        """(M, h, J, X, Ẋ, J̇θ̇) of the true arm at (q, v)."""
+        pt = self.dynamics.terms(q, v, ee=True)
+        return pt.M, pt.h, pt.J, pt.X, pt.Xdot, pt.Jdv
 
 
 @register_backend("sim")

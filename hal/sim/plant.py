@@ -3,8 +3,15 @@
     M(q) q̈ + C(q, q̇) q̇ + g(q) + D q̇ = τ + τ_ext                         (paper eq. 1)
 
 Pinocchio's ``aba`` ignores ``model.damping``, so friction D q̇ is subtracted here by hand.
-Integration is classical RK4 with ``substeps`` equal sub-steps per call, the torque held
-(zero-order hold) over the call: what a real drive does between two commands.
+Integrators, with ``substeps`` equal sub-steps per call and the torque held (zero-order hold)
+over the call, what a real drive does between two commands:
+
+* ``rk4`` (default): classical Runge–Kutta, four acceleration evaluations per sub-step;
+* ``euler``: semi-implicit (symplectic) Euler, one evaluation: v ← v + h q̈(t, q, v), q ← q + h v
+  (first order);
+* ``ab2``: two-step Adams–Bashforth on x = (q, v), one evaluation per sub-step and second order:
+  x ← x + h (3/2 f(xₙ) − 1/2 f(xₙ₋₁)); the first step (and any step not following the previous
+  one in time) is an explicit Euler step.
 """
 
 from __future__ import annotations
@@ -16,6 +23,8 @@ import pinocchio as pin
 
 #: optional extra joint torque as a function of (t, q, v), e.g. contact forces mapped by Jᵀ
 ExternalTorque = Callable[[float, np.ndarray, np.ndarray], np.ndarray]
+#: the integrators of :class:`ArmPlant` (``backend.integrator``)
+INTEGRATORS = ("rk4", "euler", "ab2")
 
 
 class ArmPlant:
@@ -28,6 +37,7 @@ class ArmPlant:
         v0: np.ndarray | None = None,
         damping: np.ndarray | None = None,
         substeps: int = 1,
+        integrator: str = "rk4",
     ) -> None:
         self.model = model
         self.data = model.createData()
@@ -38,6 +48,10 @@ class ArmPlant:
         if substeps < 1:
             raise ValueError("substeps must be >= 1")
         self.substeps = int(substeps)
+        if integrator not in INTEGRATORS:
+            raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
+        self.integrator = integrator
+        self._ab2_prev: tuple[float, np.ndarray, np.ndarray] | None = None  # (t, v, q̈) one step back
         self.last_qdd = np.zeros(model.nv)
 
     def acceleration(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray) -> np.ndarray:
@@ -46,24 +60,43 @@ class ArmPlant:
 
     def step(self, tau: np.ndarray, dt: float, external: ExternalTorque | None = None) -> None:
         """Advance by ``dt`` with ``tau`` held; RK4 on (q, v) in ``substeps`` sub-steps."""
-        h = dt / self.substeps
         tau = np.asarray(tau, dtype=float)
-        for _ in range(self.substeps):
-            self._rk4(h, lambda t, q, v: tau + (external(t, q, v) if external is not None else 0.0))
+        if external is None:
+            self.step_policy(lambda t, q, v: self.acceleration(q, v, tau), dt)
+        else:
+            self.step_policy(lambda t, q, v: self.acceleration(q, v, tau + external(t, q, v)), dt)
 
     def step_policy(self, policy: Callable[[float, np.ndarray, np.ndarray], np.ndarray], dt: float) -> None:
-        """Advance by ``dt`` with a *continuous* policy: q̈ = policy(t, q, v) at every RK4 stage.
-
-        Used by the ``ideal`` acceleration mode, where the control law is evaluated inside
-        the integrator and the algebraic loop is solved by the caller (PAPER_NOTES §7.1).
-        """
+        """Advance by ``dt`` with an acceleration field q̈ = policy(t, q, v), evaluated at every
+        integrator stage (the closed-loop simulator of the ``ideal`` mode solves the algebraic
+        loop inside it, docs/paper.md §7.1)."""
         h = dt / self.substeps
+        stepper = {"rk4": self._rk4_acc, "euler": self._euler_acc, "ab2": self._ab2_acc}[self.integrator]
         for _ in range(self.substeps):
-            self._rk4_acc(h, policy)
+            stepper(h, policy)
 
-    # RK4 on x = (q, v); revolute/prismatic joints only (nq == nv), which the loader checks.
-    def _rk4(self, h: float, torque: Callable[[float, np.ndarray, np.ndarray], np.ndarray]) -> None:
-        self._rk4_acc(h, lambda t, q, v: self.acceleration(q, v, torque(t, q, v)))
+    # x = (q, v); revolute/prismatic joints only (nq == nv), which the loader checks.
+    def _euler_acc(self, h: float, acc: Callable[[float, np.ndarray, np.ndarray], np.ndarray]) -> None:
+        a = acc(self.t, self.q, self.v)
+        self.last_qdd = a
+        self.v = self.v + h * a
+        self.q = self.q + h * self.v
+        self.t = self.t + h
+
+    def _ab2_acc(self, h: float, acc: Callable[[float, np.ndarray, np.ndarray], np.ndarray]) -> None:
+        t, q, v = self.t, self.q, self.v
+        a = acc(t, q, v)
+        self.last_qdd = a
+        prev = self._ab2_prev
+        if prev is not None and abs(t - h - prev[0]) <= 1e-12 * max(1.0, abs(t)):
+            _, v_old, a_old = prev
+            self.q = q + h * (1.5 * v - 0.5 * v_old)
+            self.v = v + h * (1.5 * a - 0.5 * a_old)
+        else:
+            self.q = q + h * v
+            self.v = v + h * a
+        self._ab2_prev = (t, v, a)
+        self.t = t + h
 
     def _rk4_acc(self, h: float, acc: Callable[[float, np.ndarray, np.ndarray], np.ndarray]) -> None:
         t, q, v = self.t, self.q, self.v

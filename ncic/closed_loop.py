@@ -1,0 +1,156 @@
+"""The ``ideal`` acceleration mode as its own component: a closed-loop simulator that owns the
+policy and drives the simulated plant (docs/paper.md §7.1).
+
+In ideal mode the law is a function of the *current* joint acceleration and contact force,
+affine in both (eq. 15 with θ̈ and F_ext left symbolic)::
+
+    τ(θ̈, F) = τ0 + T θ̈ + S (F − f_used)                      (AffineTorque: tau, d_tau_d_qdd,
+                                                                 d_tau_d_fext, f_used, t)
+
+Integrating the plant with that torque means solving, at every integrator stage, the
+algebraic loop of :mod:`hal.sim.dynamics`
+
+    (M − T + (S + Jᵀ) n Mw nᵀ J) θ̈ = τ0 − h − D θ̇ + (S + Jᵀ) n Fn0 − S f_used
+
+exactly. Neither the HAL nor the controller's per-tick buffers take part: the sim backend only
+steps a plant from torques, and :class:`ClosedLoopSim` steps that same plant
+(:class:`hal.sim.backend.SimWorld`) with the policy evaluated at every stage.
+
+The safety filter applies here too: the tick's own torque is filtered by the loop's
+:class:`ncic.safety.SafetyLayer` (soft-zone damping, rate limit, saturation), and every later
+stage's by a stateless copy of it relative to the same previous command. A joint whose torque
+was clamped (rate limit, ``tau_max``, the actuator's ``torque_limit``) has a constant torque, so
+its rows of T and S are zeroed and the loop stays exact; the soft-zone damping is a function of
+(θ, θ̇) and adds to τ0.
+
+Integrators (``backend.integrator``): ``rk4`` (default; four law evaluations per step, the
+closed forms of the paper hold to 1e-10 m) or ``euler`` (semi-implicit Euler: one law
+evaluation per step, the loop still solved exactly; Fig. 9 within 0.1 mm at 1 kHz).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from hal.base import HalError, ObjectReading
+from ncic.safety import FaultError, SafetyLayer, SafetyLimits
+
+
+@dataclass
+class AffineTorque:
+    """τ(θ̈, F) = tau + d_tau_d_qdd θ̈ + d_tau_d_fext (F − f_used), evaluated at state time ``t``.
+
+    (The kernel's ``ncic.law.AffineTorque`` has the same field names; this module reads them
+    by name only.)"""
+
+    tau: np.ndarray
+    d_tau_d_qdd: np.ndarray
+    d_tau_d_fext: np.ndarray
+    f_used: np.ndarray
+    t: float
+
+
+#: policy(t, q, v, exact objects, contact force at θ̈ = 0 (3,), fade) -> AffineTorque
+Policy = Callable[[float, np.ndarray, np.ndarray, ObjectReading, np.ndarray, float], AffineTorque]
+
+
+class StageFilter:
+    """The safety layer's torque filter at an integrator stage, stateless between stages: every
+    stage is filtered relative to the same previous command (the last tick's).
+
+    Fast path: without a rate limit and outside every soft band the filter is the saturation
+    alone (one comparison); otherwise a private :class:`ncic.safety.SafetyLayer` does the work.
+    """
+
+    def __init__(self, limits: SafetyLimits, dt: float, tau_limit: np.ndarray) -> None:
+        self._layer = SafetyLayer(limits, dt)
+        self.tau_limit = np.asarray(tau_limit, dtype=float)
+        self._lim = np.minimum(limits.tau_max, self.tau_limit)
+        self._prev = np.zeros(limits.m)
+        self._rate = limits.tau_rate_max is not None
+        damp = (limits.soft_zone > 0) & (limits.soft_damping > 0)
+        self._damp = bool(damp.any())
+        self._lo = np.where(damp, limits.q_lower + limits.soft_zone, -np.inf)
+        self._hi = np.where(damp, limits.q_upper - limits.soft_zone, np.inf)
+
+    def set_previous(self, tau: np.ndarray) -> None:
+        np.copyto(self._prev, tau)
+
+    def __call__(self, tau: np.ndarray, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(filtered τ0, clamped mask); :class:`ncic.safety.FaultError` if τ0 is not finite."""
+        if not self._rate and not (self._damp and ((q > self._hi).any() or (q < self._lo).any())):
+            over = ~(np.abs(tau) <= self._lim)  # NaN compares False: it lands here
+            if not over.any():
+                return tau, over
+            if np.isfinite(tau).all():
+                return np.clip(tau, -self._lim, self._lim), over
+        layer = self._layer
+        layer.reset(self._prev)
+        out = layer.filter_torque(tau, q, v)
+        return clamp_actuator(out, layer.saturated | layer.rate_limited, self.tau_limit)
+
+
+def clamp_actuator(tau: np.ndarray, clamped: np.ndarray, tau_limit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The actuator's own saturation after the safety filter: (τ clipped, clamped | clipped)."""
+    over = np.abs(tau) > tau_limit
+    if over.any():
+        return np.clip(tau, -tau_limit, tau_limit), clamped | over
+    return tau.copy(), clamped.copy()
+
+
+class ClosedLoopSim:
+    """Steps a :class:`hal.sim.backend.SimWorld` by one loop period with the policy inside.
+
+    ``step(first, tau_first, clamped_first, fade, dt)``: ``first`` is the tick's own affine
+    torque, computed at the measured state; when that state is the plant's exactly (lockstep,
+    no encoder quantisation, measured velocities) it is the first stage's torque, filtered by
+    the tick (``tau_first``, ``clamped_first``), and the law is not evaluated again.
+    """
+
+    def __init__(self, world, policy: Policy, limits: SafetyLimits, dt: float) -> None:
+        self.world = world
+        self.policy = policy
+        self.dt = dt
+        self.filter = StageFilter(limits, dt, world.tau_limit)
+        self.evaluations = 0  # law evaluations inside the integrator (the tick's own excluded)
+
+    def reset(self, tau_prev: np.ndarray) -> None:
+        """The previous command the stage filter's rate limit refers to (the safety layer's)."""
+        self.filter.set_previous(tau_prev)
+
+    def step(self, first: AffineTorque | None, tau_first: np.ndarray, clamped_first: np.ndarray,
+             fade: float, dt: float) -> None:
+        w = self.world
+        plant, dyn = w.plant, w.dynamics
+        ee = dyn.contact
+        reuse = first is not None and w.exact_state and first.t == plant.t
+        stage1 = [reuse]
+        tau_lim = w.tau_limit
+
+        def acc(t: float, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+            pt = dyn.terms(q, v, ee=ee)
+            if stage1[0]:
+                stage1[0] = False
+                a = first
+                tau, clamped = clamp_actuator(tau_first, clamped_first, tau_lim)
+            else:
+                self.evaluations += 1
+                a = self.policy(t, q, v, w.objects_at(t), dyn.normal_force0(pt), fade)
+                try:
+                    tau, clamped = self.filter(np.asarray(a.tau, dtype=float), q, v)
+                except FaultError:
+                    raise HalError("sim: the law returned a non-finite torque inside the integrator") from None
+            T, S = a.d_tau_d_qdd, a.d_tau_d_fext
+            if clamped.any():  # a clamped joint's torque is constant: no θ̈ or F in its row
+                T = T.copy()
+                S = S.copy()
+                T[clamped] = 0.0
+                S[clamped] = 0.0
+            return dyn.solve(pt, tau, T, S, a.f_used)
+
+        plant.step_policy(acc, dt)
+        self.filter.set_previous(tau_first)
+        w.stepped(np.clip(tau_first, -tau_lim, tau_lim))

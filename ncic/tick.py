@@ -1,0 +1,393 @@
+"""One control tick as an explicit pipeline: read → estimate → control → safety → write → record.
+
+:class:`TickPipeline` is the tick that every caller runs: the paced loop and ``--fast``
+(:class:`ncic.runner.Session`), ``ncic replay`` (a Session too), ``tools/bench.py`` (the
+stages without I/O, :meth:`TickPipeline.compute`) and ``tools/section5.py`` (the
+``on_compute`` hook). Its stages, each a method:
+
+* **read** — ``backend.read()`` and ``backend.read_objects()``; a pending stop request (first
+  SIGINT/SIGTERM) starts the safe stop here; the state is checked (NaN, limits).
+* **estimate** — the object reading the law sees: a camera dropout holds the last valid frame
+  with its points at rest, and the fade factor of the virtual forces
+  (:class:`ncic.safety.ObjectFade`) follows the age of the last valid frame.
+* **control** — ``controller.step(state, objects, fade)``: the law (and the estimators).
+* **safety** — ``safety.filter_torque``: soft-zone damping, rate limit, saturation; a fault
+  (NaN, a law that fails) starts the safe stop, whose torque replaces the law's from then on.
+* **write** — ``backend.write(TorqueCommand(τ))``; in the ``ideal`` acceleration mode the
+  closed-loop simulator (:mod:`ncic.closed_loop`) steps the simulated plant instead, with the
+  law inside its integrator and the same safety filter.
+* **record** — the flight recorder, the run's statistics, and every ``record.decimate``-th tick
+  one per-tick row (:mod:`ncic.record.layout`) to the recorder, plus ``/tf`` and ``/scene`` at
+  30 Hz.
+
+Inputs are explicit: the fade is an argument of the control stage, the object sample period an
+argument of :meth:`start`. State that lives from tick to tick is in :class:`TickState`, what the
+run has seen in :class:`RunStats`, the stop/fault status shared with the runner in
+:class:`RunStatus`.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from hal.base import Backend, JointState, ObjectReading, TorqueCommand
+from ncic.controller import Controller
+from ncic.safety import FaultError, FlightRecorder, SafeStop, SafetyLayer
+
+
+@dataclass
+class RunStatus:
+    """Stop requests and faults, shared by the tick and the runner (signal handlers write it)."""
+
+    signals: int = 0
+    #: the signal number of a second signal (immediate stop, exit code 128 + signum)
+    immediate: int | None = None
+    fault: str | None = None
+    stop_reason: str = "duration"
+
+
+@dataclass
+class RunStats:
+    """What the run has seen so far (the summary's figures)."""
+
+    k: int
+    ticks: int = 0
+    sim_time: float = 0.0
+    peak_F: np.ndarray = field(default=None)  # type: ignore[assignment]
+    min_object_distance: float = float("inf")
+    peak_contact_force: float = 0.0
+    max_ee_deviation: float = 0.0
+    max_joint_deviation: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.peak_F is None:
+            self.peak_F = np.zeros(self.k)
+
+
+@dataclass
+class TickState:
+    """Carried from one tick to the next."""
+
+    last_valid_stamp: float | None = None
+    last_valid_reading: ObjectReading | None = None
+    prev_dq: np.ndarray | None = None
+    regularised: bool = False
+    objects: ObjectReading | None = None  # the reading the law saw last (for /scene)
+
+
+@dataclass
+class TickFrame:
+    """One tick's data, for the hooks (valid during the hook call only)."""
+
+    k: int
+    t: float
+    state: JointState
+    objects: ObjectReading
+    q: np.ndarray
+    dq: np.ndarray
+    fade: float = 1.0
+    cmd: TorqueCommand | None = None
+    tau: np.ndarray | None = None
+    out: Any = None
+    #: the controller computed a new torque this tick (False: multi-rate hold)
+    recomputed: bool = True
+
+
+class _Timing:
+    """Stand-in for the loop's last-tick timing when no loop runs the pipeline."""
+
+    last_period_s = 0.0
+    last_compute_s = 0.0
+    last_overrun = False
+
+
+def fill_row_from_out(v: dict[str, np.ndarray], t: float, q: np.ndarray, dq: np.ndarray, out, tau: np.ndarray,
+                      saturated: np.ndarray, objects: ObjectReading, contact: np.ndarray, fade: float,
+                      robust, to_world) -> None:
+    """Adapter until the compiled tick writes the row itself (``ctrl.row``): the per-tick record
+    row's fields (views ``v`` of :meth:`ncic.record.layout.TickLayout.views`) from ``ctrl.out``."""
+    v["t"][0] = t
+    v["q"][:] = q
+    v["dq"][:] = dq
+    v["qdd"][:] = out.qdd
+    v["tau"][:] = tau
+    v["saturated"][:] = saturated
+    v["X"][:] = out.X3
+    v["Xd"][:] = out.Xd3
+    v["Xdot"][:] = out.Xdot3
+    if v["obj_pos"].shape == objects.positions.shape:
+        v["obj_pos"][:] = objects.positions
+        v["obj_valid"][:] = objects.valid
+    v["obj_stamp"][0] = objects.stamp
+    v["centres"][:] = out.centres3
+    v["forces"][:] = out.forces3
+    v["active"][:] = out.active
+    v["distance"][:] = out.distance
+    v["contact"][:] = contact
+    v["fade"][0] = fade
+    v["regularised"][0] = out.regularised
+    if robust is not None and "Xv" in v:
+        v["Xv"][:] = to_world(robust.Xv)
+        v["e"][:] = to_world(robust.e)
+        v["EV"][:] = to_world(robust.E_V)
+
+
+class TickPipeline:
+    """The control tick of one run (see the module docstring).
+
+    ``closed_loop``: the ideal mode's :class:`ncic.closed_loop.ClosedLoopSim` (``None``: the
+    torque is written to the backend). A recorder is attached with :meth:`attach_recorder`.
+    ``on_compute(frame)`` runs after the safety stage, before the write; ``on_tick(frame)``
+    after the record stage (normal ticks only, not the safe-stop ones).
+    """
+
+    def __init__(self, ctrl: Controller, safety: SafetyLayer, stop: SafeStop, backend: Backend | None = None, *,
+                 period: float, closed_loop=None, flight: FlightRecorder | None = None,
+                 status: RunStatus | None = None, decimate: int = 1, scene_every: int = 1,
+                 max_ticks: int | None = None, safe_stop_s: float = 0.0,
+                 on_compute: Callable[[TickFrame], None] | None = None,
+                 on_tick: Callable[[TickFrame], None] | None = None,
+                 on_read: Callable[[float], None] | None = None) -> None:
+        self.ctrl, self.safety, self.stop, self.backend = ctrl, safety, stop, backend
+        self.period = period
+        self.closed_loop = closed_loop
+        m = ctrl.m
+        self.m = m
+        self.flight = flight if flight is not None else FlightRecorder(200, {"q": m, "dq": m, "tau": m})
+        self.status = status if status is not None else RunStatus()
+        self.names = list(ctrl.sphere_names)
+        self.k = len(self.names)
+        self.radii = np.asarray(ctrl.spheres.radius, dtype=float)
+        self.stats = RunStats(self.k)
+        self.state = TickState()
+        self.decimate = max(1, int(decimate))
+        self.scene_every = max(1, int(scene_every))
+        self.max_ticks = max_ticks
+        self.safe_stop_s = safe_stop_s
+        self.on_compute, self.on_tick, self.on_read = on_compute, on_tick, on_read
+        self.timing = _Timing()
+        self._zero = np.zeros(m)
+        self.rec = None
+        self._h: dict[str, int] = {}
+        self._row = self._views = None
+
+    # --- set-up -------------------------------------------------------------------------
+    def attach_recorder(self, rec, n_objects: int) -> None:
+        """Register the per-tick row layout (one ``push_tick`` per recorded tick; ``n_objects``
+        object points) and the topics with their own push path (``/tf``, ``/scene``)."""
+        from ncic.record import TOPIC_SCHEMAS
+        from ncic.record.layout import TickLayout
+
+        self.rec = rec
+        n_obj = int(n_objects)
+        layout = TickLayout(m=self.m, k=self.k, p=n_obj, robust=self.ctrl.cfg.controller.kind == "robust")
+        rec.add_tick_layout(layout, self.names, self.radii)
+        self._layout = layout
+        self._row = layout.new_row()
+        self._views = layout.views(self._row)
+        self._h = {t: rec.add_topic(t, TOPIC_SCHEMAS[t]) for t in ("/tf", "/scene")}
+
+    def start(self, first: JointState, objects: ObjectReading, object_dt: float | None = None) -> None:
+        """Bumpless start of the controller (``object_dt``: the object sample period, the
+        camera's frame period) and of the safety layer's rate limiter."""
+        self.ctrl.start(first, objects, object_dt=object_dt)
+        tau0 = first.tau if first.tau is not None else None
+        self.safety.reset(tau0)
+        if self.closed_loop is not None:
+            self.closed_loop.reset(self._zero if tau0 is None else np.asarray(tau0, dtype=float))
+
+    # --- stages -------------------------------------------------------------------------
+    def read(self, k: int | None = None) -> TickFrame:
+        be = self.backend
+        state = be.read()
+        objects = be.read_objects()
+        t = state.t
+        if self.on_read is not None:
+            self.on_read(t)
+        q = np.asarray(state.q, dtype=float)
+        dq = self._zero if state.dq is None else np.asarray(state.dq, dtype=float)
+        return TickFrame(self.stats.ticks if k is None else k, t, state, objects, q, dq)
+
+    def estimate(self, fr: TickFrame) -> None:
+        """Camera dropout (no point valid): hold the last valid frame, its points at rest, so
+        that the virtual forces fade out over ``safety.fade_s`` (ObjectFade) instead of jumping
+        to zero; the fade factor reaches 0 ``object_timeout_s + fade_s`` after it."""
+        objects, st = fr.objects, self.state
+        if objects.valid.any():
+            st.last_valid_stamp = objects.stamp
+            st.last_valid_reading = objects
+        else:
+            held = st.last_valid_reading
+            if held is not None and held.positions.shape == objects.positions.shape:
+                z = np.zeros_like(held.positions)
+                objects = ObjectReading(held.stamp, held.positions, held.valid,
+                                        None if held.velocities is None else z,
+                                        None if held.accelerations is None else z, objects.planes)
+        fr.objects = objects
+        fr.fade = self.safety.object_fade(fr.t, st.last_valid_stamp) if objects.positions.shape[0] else 1.0
+
+    def control(self, fr: TickFrame) -> None:
+        ctrl = self.ctrl
+        fr.cmd = ctrl.step(fr.state, fr.objects, fr.fade)
+        fr.out = ctrl.out
+        fr.recomputed = ctrl.out is not None and ctrl.out.t == fr.t
+
+    def safety_stage(self, fr: TickFrame) -> None:
+        fr.tau = self.safety.filter_torque(fr.cmd.tau, fr.q, fr.dq, fr.t).copy()
+
+    def write(self, fr: TickFrame) -> None:
+        cl = self.closed_loop
+        if cl is None:
+            self.backend.write(TorqueCommand(fr.tau))
+            return
+        self.backend.check_writable()
+        s = self.safety
+        cl.step(self.ctrl.affine, fr.tau, s.saturated | s.rate_limited, fr.fade, self.period)
+
+    def record(self, fr: TickFrame) -> None:
+        st, stats, out, k = self.state, self.stats, fr.out, self.k
+        self.flight.push(fr.t, q=fr.q, dq=fr.dq, tau=fr.tau)
+        st.prev_dq = fr.dq
+        st.objects = fr.objects
+        if k:
+            F = out.forces3
+            nF = np.sqrt(np.einsum("ij,ij->i", F, F))
+            np.maximum(stats.peak_F, nF, out=stats.peak_F)
+            dmin = float(np.min(out.distance + self.radii))
+            if dmin < stats.min_object_distance:
+                stats.min_object_distance = dmin
+        fc = self.backend.contact_force()  # simulators: the true environment force; else the force sensor
+        contact = fc if fc is not None else np.asarray(fr.state.f_ext, dtype=float)
+        if fc is not None:
+            stats.peak_contact_force = max(stats.peak_contact_force, float(np.linalg.norm(fc)))
+        d = out.X3 - out.Xd3
+        stats.max_ee_deviation = max(stats.max_ee_deviation, float(np.sqrt(d @ d)))
+        stats.max_joint_deviation = max(stats.max_joint_deviation,
+                                        float(np.max(np.abs(fr.q - self.ctrl.ref.theta_d))))
+        rec = self.rec
+        if rec is not None:
+            if out.regularised and not st.regularised:
+                rec.event(fr.t, "singularity", "operational-space inverse regularised near a singularity")
+            if fr.k % self.decimate == 0:
+                self._push_row(fr, contact)
+                if fr.k % self.scene_every == 0:
+                    self._record_scene(fr.t, out)
+        st.regularised = out.regularised
+
+    def _push_row(self, fr: TickFrame, contact: np.ndarray) -> None:
+        v, tm = self._views, self.timing
+        fill_row_from_out(v, fr.t, fr.q, fr.dq, fr.out, fr.tau, self.safety.saturated, fr.objects, contact,
+                          fr.fade, self.ctrl.robust_state, self.ctrl.model.to_world)
+        v["period"][0] = tm.last_period_s
+        v["compute"][0] = tm.last_compute_s
+        v["overrun"][0] = tm.last_overrun
+        self.rec.push_tick(self._row)
+
+    def _record_scene(self, t: float, out) -> None:
+        from ncic.record import frame_transforms, scene_update
+
+        ctrl, k, names, rec = self.ctrl, self.k, self.names, self.rec
+        frames = [("world", name, p, qt) for name, p, qt in ctrl.model.link_frames()]
+        rec.push(self._h["/tf"], t, frame_transforms(t, frames))
+        spheres = [(names[i], out.centres3[i], float(self.radii[i]), bool(out.active[i])) for i in range(k)]
+        o = self.state.objects
+        objs = [p for p, ok in zip(o.positions, o.valid) if ok]
+        forces = [(out.centres3[i], out.forces3[i]) for i in range(k) if out.active[i]]  # 1 cm per N
+        rec.push(self._h["/scene"], t, scene_update(t, spheres, objs, forces))
+
+    # --- faults and the safe stop --------------------------------------------------------
+    def begin_stop(self, t: float, reason: str) -> None:
+        self.stop.trigger(t, reason)
+
+    def fault(self, t: float, kind: str, reason: str) -> None:
+        """Start the safe stop after a fault: recorded on /events with the flight recorder."""
+        st = self.status
+        if self.stop.triggered and st.fault:
+            return
+        st.fault = f"{kind}: {reason}"
+        st.stop_reason = "safe stop after fault"
+        self.begin_stop(t, reason)
+        if self.rec is not None:
+            self.rec.event(t, "fault", f"{kind}: {reason}", {"kind": kind, "flight_recorder": self.flight.dump()})
+        sys.stderr.write(f"\nncic: FAULT ({kind}) at t={t:.4f} s: {reason} — safe stop\n")
+
+    def _stopping_tick(self, fr: TickFrame) -> bool:
+        """Safe stop: zero task torque, joint damping only; then disable the drives."""
+        t, q, dq = fr.t, fr.q, fr.dq
+        tau = self.stop.torque(dq).copy()
+        self.backend.write(TorqueCommand(tau))
+        self.flight.push(t, q=q, dq=dq, tau=tau)
+        if self.rec is not None and fr.k % self.decimate == 0:
+            pd = self.state.prev_dq
+            v, tm = self._views, self.timing
+            v["t"][0] = t
+            v["q"][:] = q
+            v["dq"][:] = dq
+            v["qdd"][:] = (dq - pd) / self.period if pd is not None else 0.0
+            v["tau"][:] = tau
+            v["saturated"][:] = np.abs(tau) >= self.safety.limits.tau_max
+            v["period"][0] = tm.last_period_s
+            v["compute"][0] = tm.last_compute_s
+            v["overrun"][0] = tm.last_overrun
+            self.rec.push_tick(self._row)
+        self.state.prev_dq = dq
+        self.stats.ticks += 1
+        self.stats.sim_time = t + self.period
+        if self.stop.done(t):
+            self.backend.deactivate()
+            if self.rec is not None:
+                self.rec.event(t, "disabled", f"safe stop complete after {self.safe_stop_s:g} s: "
+                                              "drives disabled", {"reason": self.stop.reason})
+            return False
+        return True
+
+    # --- without I/O --------------------------------------------------------------------
+    def compute(self, fr: TickFrame) -> bool:
+        """check → estimate → control → safety on a read frame; False after a fault (the safe
+        stop has begun; :meth:`fault` reported it)."""
+        t = fr.t
+        f = self.safety.check_state(fr.q, fr.dq, None, t)
+        if f is not None:
+            self.fault(t, f.kind, f.reason)
+            return False
+        self.estimate(fr)
+        try:
+            self.control(fr)
+            self.safety_stage(fr)
+        except FaultError as e:
+            self.fault(t, e.fault.kind, e.fault.reason)
+            return False
+        except (np.linalg.LinAlgError, FloatingPointError, ValueError) as e:
+            self.fault(t, "law", f"control law failed: {e}")
+            return False
+        return True
+
+    # --- one tick -----------------------------------------------------------------------
+    def tick(self, loop_tick=None) -> bool:
+        """read → estimate → control → safety → write → record; False: the run is over.
+
+        ``loop_tick``: the loop's :class:`ncic.loop.Tick` (its ``k`` phases the decimation)."""
+        fr = self.read(None if loop_tick is None else loop_tick.k)
+        st, stop = self.status, self.stop
+        if st.signals and not stop.triggered:
+            self.begin_stop(fr.t, st.stop_reason)
+            sys.stderr.write(f"\nncic: {st.stop_reason} at t={fr.t:.4f} s — safe stop\n")
+            if self.rec is not None:
+                self.rec.event(fr.t, "stop", st.stop_reason)
+        if stop.triggered or not self.compute(fr):
+            return self._stopping_tick(fr)
+        if self.on_compute is not None:
+            self.on_compute(fr)
+        self.write(fr)
+        self.record(fr)
+        if self.on_tick is not None:
+            self.on_tick(fr)
+        stats = self.stats
+        stats.ticks += 1
+        stats.sim_time = fr.t + self.period
+        return self.max_ticks is None or stats.ticks < self.max_ticks
