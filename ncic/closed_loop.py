@@ -115,7 +115,17 @@ class ClosedLoopSim:
         self.policy = policy
         self.dt = dt
         self.filter = StageFilter(limits, dt, world.tau_limit)
+        #: the actuators saturate somewhere below infinity (else the actuator clamp is skipped)
+        self._actuator_limit = bool(np.isfinite(world.tau_limit).any())
         self.evaluations = 0  # law evaluations inside the integrator (the tick's own excluded)
+        self._obj_t: float | None = None
+        self._obj: ObjectReading | None = None
+
+    def _objects(self, t: float) -> ObjectReading:
+        """The exact objects at t (RK4's two midpoint stages share one time: one reading)."""
+        if t != self._obj_t:
+            self._obj, self._obj_t = self.world.objects_at(t), t
+        return self._obj
 
     def reset(self, tau_prev: np.ndarray) -> None:
         """The previous command the stage filter's rate limit refers to (the safety layer's)."""
@@ -129,16 +139,17 @@ class ClosedLoopSim:
         reuse = first is not None and w.exact_state and first.t == plant.t
         stage1 = [reuse]
         tau_lim = w.tau_limit
+        if self._actuator_limit:
+            tau_first, clamped_first = clamp_actuator(tau_first, clamped_first, tau_lim)
 
         def acc(t: float, q: np.ndarray, v: np.ndarray) -> np.ndarray:
             pt = dyn.terms(q, v, ee=ee)
             if stage1[0]:
                 stage1[0] = False
-                a = first
-                tau, clamped = clamp_actuator(tau_first, clamped_first, tau_lim)
+                a, tau, clamped = first, tau_first, clamped_first
             else:
                 self.evaluations += 1
-                a = self.policy(t, q, v, w.objects_at(t), dyn.normal_force0(pt), fade)
+                a = self.policy(t, q, v, self._objects(t), dyn.normal_force0(pt), fade)
                 try:
                     tau, clamped = self.filter(np.asarray(a.tau, dtype=float), q, v)
                 except FaultError:
@@ -153,4 +164,4 @@ class ClosedLoopSim:
 
         plant.step_policy(acc, dt)
         self.filter.set_previous(tau_first)
-        w.stepped(np.clip(tau_first, -tau_lim, tau_lim))
+        w.stepped(tau_first)

@@ -88,10 +88,10 @@ class Controller:
         except ModelError as e:
             raise ConfigError(f"controller.spheres: {e}") from None
         # the ideal-mode policy's own model and buffers: evaluating it inside the integrator
-        # must not overwrite what this tick computed
+        # must not overwrite what this tick computed (built now: not on the first paced tick)
         self._policy_model_args = (controller_model(robot, cfg), ee, [point_spec(s) for s in c.spheres],
                                    cfg.robot.task_space, damping)
-        self._policy_model: RobotModel | None = None
+        self._policy_model = RobotModel(*self._policy_model_args) if c.acceleration == "ideal" else None
         m, l = self.model.m, self.model.l
         self.m, self.l, self.lp = m, l, self.model.lp
         if c.kind == "robust" and l != self.lp:

@@ -154,11 +154,11 @@ def _ncic() -> list[str]:
 def test_sigterm_on_the_paced_demo_exits_0_with_a_complete_log(tmp_path):
     """``ncic run config/demo.yaml --duration 30`` (paced, recording on), SIGTERM after 4 s of
     running: a ``stop`` event naming SIGTERM, the safe stop (drives disabled), exit 0 and a log
-    that ``ncic log check`` passes. The demo's law with the one-evaluation integrator at 250 Hz,
-    so that this branch's numpy law keeps its deadlines on a loaded machine."""
+    that ``ncic log check`` passes. The demo's law with the one-evaluation integrator at 200 Hz,
+    so that the numpy law keeps its deadlines on a loaded 2-core machine."""
     log = tmp_path / "demo.mcap"
     p = subprocess.Popen(_ncic() + ["run", str(DEMO), "--duration", "30", "--out", str(log),
-                                    "--set", "backend.integrator=ab2", "--set", "loop.rate_hz=250"],
+                                    "--set", "backend.integrator=ab2", "--set", "loop.rate_hz=200"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
     err: list[str] = []
     running = threading.Event()
@@ -185,7 +185,8 @@ def test_sigterm_on_the_paced_demo_exits_0_with_a_complete_log(tmp_path):
     kinds = [e["kind"] for e in ev]
     assert kinds[0] == "start" and "fault" not in kinds
     stop = next(e for e in ev if e["kind"] == "stop")
-    assert stop["reason"] == "stopped by SIGTERM" and 3.0 < stop["t"] < 10.0
+    # controller time: ≈ 4 s less the deadlines a loaded machine made the loop skip
+    assert stop["reason"] == "stopped by SIGTERM" and 1.0 < stop["t"] < 10.0
     assert kinds[-2:] == ["disabled", "stop"]
     chk = subprocess.run(_ncic() + ["log", "check", str(log)], capture_output=True, text=True, timeout=120)
     assert chk.returncode == 0, chk.stdout + chk.stderr

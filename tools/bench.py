@@ -13,7 +13,7 @@ Measured side by side in one process (medians and p99 over per-call samples, µs
   one ``getFrameJacobian`` and one ``getFrameClassicalAcceleration`` per distinct point frame,
   end-effector included), timed call-by-call interleaved with the tick on the same (q, v);
   ``ratio`` = median tick / median floor. ``policy_us``: the ideal-mode law with
-  sensitivities (:meth:`Controller.policy`, what the simulator calls per RK4 stage).
+  sensitivities (:meth:`Controller.policy`, what the closed-loop simulator calls per RK4 stage).
   States come from a short real run of the case with its object inside a sphere; every timed
   call advances ``state.t`` by the control period so :meth:`Controller.step` really recomputes
   (checked: ``recomputed`` must be 1.0), and the object stamp by the estimator period so the

@@ -52,12 +52,13 @@ class PlantDynamics:
         self.planes = list(planes)
         self.contact = any(pl.contact for pl in self.planes)
         self._zero = np.zeros(model.nv)
+        self._damped = bool(np.any(self.damping))
 
     def terms(self, q: np.ndarray, v: np.ndarray, ee: bool | None = None) -> PlantTerms:
         """One model pass; the end-effector terms when there is a contact surface (or ``ee``)."""
         m, d = self.model, self.data
         pin.computeAllTerms(m, d, q, v)
-        h = d.nle + self.damping * v
+        h = d.nle + self.damping * v if self._damped else d.nle.copy()
         if not (self.contact if ee is None else ee):
             return PlantTerms(d.M.copy(), h)
         # the frame placements and the classical J̇θ̇ (zero joint acceleration)
@@ -71,7 +72,7 @@ class PlantDynamics:
     def normal_force0(self, pt: PlantTerms) -> np.ndarray:
         """Σ n max(Fn0, 0): the contact force at θ̈ = 0 (what the law is evaluated with)."""
         f0 = np.zeros(3)
-        if pt.J is None:
+        if pt.J is None:  # no contact surface
             return f0
         for pl in self.planes:
             terms = pl.contact_terms(pt.X, pt.Xdot, pt.Jdv)
