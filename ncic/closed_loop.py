@@ -18,7 +18,8 @@ steps a plant from torques, and :class:`ClosedLoopSim` steps that same plant
 
 The safety filter applies here too: the tick's own torque is filtered by the loop's
 :class:`ncic.safety.SafetyLayer` (soft-zone damping, rate limit, saturation), and every later
-stage's by a stateless copy of it relative to the same previous command. A joint whose torque
+stage's by a stateless copy of it (:class:`StageFilter`), its rate limit a slew bound from the
+tick's command (tau_rate_max times the time since the tick). A joint whose torque
 was clamped (rate limit, ``tau_max``, the actuator's ``torque_limit``) has a constant torque, so
 its rows of T and S are zeroed and the loop stays exact; the soft-zone damping is a function of
 (θ, θ̇) and adds to τ0.
@@ -58,28 +59,28 @@ Policy = Callable[[float, np.ndarray, np.ndarray, ObjectReading, np.ndarray, flo
 
 
 class StageFilter:
-    """The safety layer's torque filter at an integrator stage, stateless between stages: every
-    stage is filtered relative to the same previous command (the last tick's).
+    """The safety layer's torque filter at an integrator stage, stateless between stages.
 
-    Fast path: without a rate limit and outside every soft band the filter is the saturation
-    alone (one comparison); otherwise a private :class:`ncic.safety.SafetyLayer` does the work.
+    A stage at time t_s is filtered relative to a previous command τ_p issued ``elapsed`` =
+    t_s − t_p earlier: soft-zone damping at (θ, θ̇), the slew bound |τ − τ_p| ≤
+    tau_rate_max·elapsed (the rate limit as a continuous-time bound), saturation. Fast path:
+    without a rate limit and outside every soft band the filter is the saturation alone (one
+    comparison); otherwise a private :class:`ncic.safety.SafetyLayer` per elapsed time does it.
     """
 
     def __init__(self, limits: SafetyLimits, dt: float, tau_limit: np.ndarray) -> None:
-        self._layer = SafetyLayer(limits, dt)
+        self.limits = limits
+        self._layers: dict[float, SafetyLayer] = {}
         self.tau_limit = np.asarray(tau_limit, dtype=float)
         self._lim = np.minimum(limits.tau_max, self.tau_limit)
-        self._prev = np.zeros(limits.m)
         self._rate = limits.tau_rate_max is not None
         damp = (limits.soft_zone > 0) & (limits.soft_damping > 0)
         self._damp = bool(damp.any())
         self._lo = np.where(damp, limits.q_lower + limits.soft_zone, -np.inf)
         self._hi = np.where(damp, limits.q_upper - limits.soft_zone, np.inf)
 
-    def set_previous(self, tau: np.ndarray) -> None:
-        np.copyto(self._prev, tau)
-
-    def __call__(self, tau: np.ndarray, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def __call__(self, tau: np.ndarray, q: np.ndarray, v: np.ndarray, prev: np.ndarray,
+                 elapsed: float) -> tuple[np.ndarray, np.ndarray]:
         """(filtered τ0, clamped mask); :class:`ncic.safety.FaultError` if τ0 is not finite."""
         if not self._rate and not (self._damp and ((q > self._hi).any() or (q < self._lo).any())):
             over = ~(np.abs(tau) <= self._lim)  # NaN compares False: it lands here
@@ -87,8 +88,11 @@ class StageFilter:
                 return tau, over
             if np.isfinite(tau).all():
                 return np.clip(tau, -self._lim, self._lim), over
-        layer = self._layer
-        layer.reset(self._prev)
+        key = round(float(elapsed), 12)
+        layer = self._layers.get(key)
+        if layer is None:
+            layer = self._layers[key] = SafetyLayer(self.limits, key)
+        layer.reset(prev)
         out = layer.filter_torque(tau, q, v)
         return clamp_actuator(out, layer.saturated | layer.rate_limited, self.tau_limit)
 
@@ -118,6 +122,7 @@ class ClosedLoopSim:
         #: the actuators saturate somewhere below infinity (else the actuator clamp is skipped)
         self._actuator_limit = bool(np.isfinite(world.tau_limit).any())
         self.evaluations = 0  # law evaluations inside the integrator (the tick's own excluded)
+        self._prev = np.zeros(limits.m)  # the last tick's filtered command
         self._obj_t: float | None = None
         self._obj: ObjectReading | None = None
 
@@ -128,15 +133,16 @@ class ClosedLoopSim:
         return self._obj
 
     def reset(self, tau_prev: np.ndarray) -> None:
-        """The previous command the stage filter's rate limit refers to (the safety layer's)."""
-        self.filter.set_previous(tau_prev)
+        """The command before the first tick (the safety layer's rate-limiter start)."""
+        np.copyto(self._prev, tau_prev)
 
     def step(self, first: AffineTorque | None, tau_first: np.ndarray, clamped_first: np.ndarray,
              fade: float, dt: float) -> None:
         w = self.world
         plant, dyn = w.plant, w.dynamics
         ee = dyn.contact
-        reuse = first is not None and w.exact_state and first.t == plant.t
+        t_k = plant.t
+        reuse = first is not None and w.exact_state and first.t == t_k
         stage1 = [reuse]
         tau_lim = w.tau_limit
         if self._actuator_limit:
@@ -150,8 +156,13 @@ class ClosedLoopSim:
             else:
                 self.evaluations += 1
                 a = self.policy(t, q, v, self._objects(t), dyn.normal_force0(pt), fade)
+                # the slew bound from the tick's command, or (a stage at the tick's own time) from
+                # the previous tick's, as the tick's filter does
+                elapsed = t - t_k
+                prev = tau_first if elapsed > 0.0 else self._prev
                 try:
-                    tau, clamped = self.filter(np.asarray(a.tau, dtype=float), q, v)
+                    tau, clamped = self.filter(np.asarray(a.tau, dtype=float), q, v, prev,
+                                               elapsed if elapsed > 0.0 else self.dt)
                 except FaultError:
                     raise HalError("sim: the law returned a non-finite torque inside the integrator") from None
             T, S = a.d_tau_d_qdd, a.d_tau_d_fext
@@ -163,5 +174,5 @@ class ClosedLoopSim:
             return dyn.solve(pt, tau, T, S, a.f_used)
 
         plant.step_policy(acc, dt)
-        self.filter.set_previous(tau_first)
+        np.copyto(self._prev, tau_first)
         w.stepped(tau_first)

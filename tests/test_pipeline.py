@@ -190,3 +190,33 @@ def test_sigterm_on_the_paced_demo_exits_0_with_a_complete_log(tmp_path):
     assert kinds[-2:] == ["disabled", "stop"]
     chk = subprocess.run(_ncic() + ["log", "check", str(log)], capture_output=True, text=True, timeout=120)
     assert chk.returncode == 0, chk.stdout + chk.stderr
+
+
+@pytest.mark.parametrize("rate, elapsed", [(None, 1e-3), (50.0, 1e-3), (50.0, 5e-4)])
+def test_stage_filter_is_the_safety_filter_relative_to_a_previous_command(rate, elapsed):
+    """The integrator-stage filter (fast path: saturation alone outside every soft band) equals
+    SafetyLayer.filter_torque at period ``elapsed`` started from the same previous command, on
+    random states inside and outside the soft bands, and marks exactly the rate-limited or
+    saturated joints."""
+    from ncic.closed_loop import StageFilter
+    from ncic.safety import SafetyLayer, SafetyLimits
+
+    m = 4
+    lim = SafetyLimits(tau_max=np.full(m, 2.0), q_lower=np.full(m, -1.0), q_upper=np.full(m, 1.0),
+                       dq_max=np.full(m, 10.0), tau_rate_max=None if rate is None else np.full(m, rate),
+                       soft_zone=0.2, soft_damping=3.0)
+    sf = StageFilter(lim, 1e-3, np.full(m, np.inf))
+    ref = SafetyLayer(lim, elapsed)
+    rng = np.random.default_rng(1)
+    seen_band = seen_clamp = 0
+    for _ in range(200):
+        prev = rng.uniform(-2, 2, m)
+        tau, q, v = rng.uniform(-3, 3, m), rng.uniform(-0.99, 0.99, m), rng.uniform(-2, 2, m)
+        got, clamped = sf(tau, q, v, prev, elapsed)
+        ref.reset(prev)
+        want = ref.filter_torque(tau, q, v)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(clamped, ref.saturated | ref.rate_limited)
+        seen_band += bool(np.any(np.abs(q) > 0.8))
+        seen_clamp += bool(clamped.any())
+    assert seen_band > 10 and seen_clamp > 10
