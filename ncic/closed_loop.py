@@ -81,13 +81,13 @@ class StageFilter:
 
     def __call__(self, tau: np.ndarray, q: np.ndarray, v: np.ndarray, prev: np.ndarray,
                  elapsed: float) -> tuple[np.ndarray, np.ndarray]:
-        """(filtered τ0, clamped mask); :class:`ncic.safety.FaultError` if τ0 is not finite."""
+        """(filtered τ0, clamped mask or None when no joint is clamped);
+        :class:`ncic.safety.FaultError` if τ0 is not finite."""
         if not self._rate and not (self._damp and ((q > self._hi).any() or (q < self._lo).any())):
-            over = ~(np.abs(tau) <= self._lim)  # NaN compares False: it lands here
-            if not over.any():
-                return tau, over
+            if (np.abs(tau) <= self._lim).all():  # NaN compares False: not here
+                return tau, None
             if np.isfinite(tau).all():
-                return np.clip(tau, -self._lim, self._lim), over
+                return np.clip(tau, -self._lim, self._lim), np.abs(tau) > self._lim
         key = round(float(elapsed), 12)
         layer = self._layers.get(key)
         if layer is None:
@@ -166,7 +166,7 @@ class ClosedLoopSim:
                 except FaultError:
                     raise HalError("sim: the law returned a non-finite torque inside the integrator") from None
             T, S = a.d_tau_d_qdd, a.d_tau_d_fext
-            if clamped.any():  # a clamped joint's torque is constant: no θ̈ or F in its row
+            if clamped is not None and clamped.any():  # a clamped joint's torque is constant: no θ̈ or F in its row
                 T = T.copy()
                 S = S.copy()
                 T[clamped] = 0.0

@@ -28,6 +28,7 @@ run has seen in :class:`RunStats`, the stop/fault status shared with the runner 
 
 from __future__ import annotations
 
+import math
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -58,15 +59,20 @@ class RunStats:
     k: int
     ticks: int = 0
     sim_time: float = 0.0
-    peak_F: np.ndarray = field(default=None)  # type: ignore[assignment]
+    peak_F2: np.ndarray = field(default=None)  # type: ignore[assignment]  # peak |F_o|² per sphere
     min_object_distance: float = float("inf")
     peak_contact_force: float = 0.0
     max_ee_deviation: float = 0.0
     max_joint_deviation: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.peak_F is None:
-            self.peak_F = np.zeros(self.k)
+        if self.peak_F2 is None:
+            self.peak_F2 = np.zeros(self.k)
+
+    @property
+    def peak_F(self) -> np.ndarray:
+        """Peak |F_o| per sphere [N]."""
+        return np.sqrt(self.peak_F2)
 
 
 @dataclass
@@ -254,21 +260,21 @@ class TickPipeline:
         self.flight.push(fr.t, q=fr.q, dq=fr.dq, tau=fr.tau)
         st.prev_dq = fr.dq
         st.objects = fr.objects
+        # (ndarray methods and math on floats: the numpy module functions cost a wrapper each)
         if k:
             F = out.forces3
-            nF = np.sqrt(np.einsum("ij,ij->i", F, F))
-            np.maximum(stats.peak_F, nF, out=stats.peak_F)
-            dmin = float(np.min(out.distance + self.radii))
+            np.maximum(stats.peak_F2, np.einsum("ij,ij->i", F, F), out=stats.peak_F2)  # |F|², sqrt at the end
+            dmin = float((out.distance + self.radii).min())
             if dmin < stats.min_object_distance:
                 stats.min_object_distance = dmin
         fc = self.backend.contact_force()  # simulators: the true environment force; else the force sensor
         contact = fc if fc is not None else np.asarray(fr.state.f_ext, dtype=float)
         if fc is not None:
-            stats.peak_contact_force = max(stats.peak_contact_force, float(np.linalg.norm(fc)))
+            stats.peak_contact_force = max(stats.peak_contact_force, math.sqrt(float(fc @ fc)))
         d = out.X3 - out.Xd3
-        stats.max_ee_deviation = max(stats.max_ee_deviation, float(np.sqrt(d @ d)))
+        stats.max_ee_deviation = max(stats.max_ee_deviation, math.sqrt(float(d @ d)))
         stats.max_joint_deviation = max(stats.max_joint_deviation,
-                                        float(np.max(np.abs(fr.q - self.ctrl.ref.theta_d))))
+                                        float(abs(fr.q - self.ctrl.ref.theta_d).max()))
         rec = self.rec
         if rec is not None:
             if out.regularised and not st.regularised:

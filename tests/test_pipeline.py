@@ -216,7 +216,8 @@ def test_stage_filter_is_the_safety_filter_relative_to_a_previous_command(rate, 
         ref.reset(prev)
         want = ref.filter_torque(tau, q, v)
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
-        np.testing.assert_array_equal(clamped, ref.saturated | ref.rate_limited)
+        np.testing.assert_array_equal(np.zeros(m, bool) if clamped is None else clamped,
+                                      ref.saturated | ref.rate_limited)
         seen_band += bool(np.any(np.abs(q) > 0.8))
-        seen_clamp += bool(clamped.any())
+        seen_clamp += clamped is not None and bool(clamped.any())
     assert seen_band > 10 and seen_clamp > 10
