@@ -202,10 +202,10 @@ class TickPipeline:
         """Bumpless start of the controller (``object_dt``: the object sample period, the
         camera's frame period) and of the safety layer's rate limiter."""
         self.ctrl.start(first, objects, object_dt=object_dt)
-        tau0 = first.tau if first.tau is not None else None
-        self.safety.reset(tau0)
+        self.safety.reset(first.tau)
         if self.closed_loop is not None:
-            self.closed_loop.reset(self._zero if tau0 is None else np.asarray(tau0, dtype=float))
+            tm = self.safety.limits.tau_max
+            self.closed_loop.reset(self._zero if first.tau is None else np.clip(first.tau, -tm, tm))
 
     # --- stages -------------------------------------------------------------------------
     def read(self, k: int | None = None) -> TickFrame:

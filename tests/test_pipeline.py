@@ -79,7 +79,8 @@ def test_saturation_applies_in_ideal_mode():
     """tau_max below what the Fig. 9 step asks for: the torque the plant receives (inside the
     integrator, where the law is affine in θ̈) never exceeds tau_max, and a clamped joint gets
     exactly ±tau_max (its θ̈ and F_ext sensitivities zeroed). Before, only the θ̈ = 0 part was
-    clipped and the plant got more than tau_max."""
+    clipped and the sensitivity terms added to it inside the integrator: a saturated joint got
+    0.044 N m here, not the saturation's 0.05."""
     tau_max = 0.05
     applied, unfiltered = _applied_torques([f"safety.tau_max=[{tau_max}, {tau_max}, {tau_max}, {tau_max}]"], 0.2)
     assert np.max(np.abs(unfiltered)) > 2 * tau_max  # the law asks for more

@@ -616,7 +616,9 @@ def table(res: dict) -> str:
         L.append("")
         L.append(f"{'target':<36} {'value':>10} {'goal':>8}  verdict")
         for r in tg:
-            L.append(f"{r['name']:<36} {r['value']:>10.3f} {r['target']:>8}  {r['verdict']}")
+            v = r["value"]
+            L.append(f"{r['name']:<36} {v:>10.3f} {r['target']:>8}  {r['verdict']}" if abs(v) >= 0.01 else
+                     f"{r['name']:<36} {v:>10.2e} {r['target']:>8}  {r['verdict']}")
     return "\n".join(L)
 
 
