@@ -1,4 +1,4 @@
-"""``ncic`` command line: run, check, log, replay.
+"""``ncic`` command line: run, check, log, replay, sweep.
 
 Exit codes (DESIGN.md contracts): 0 success (also a run stopped by one SIGINT/SIGTERM: safe
 stop, then exit); 2 bad input (config, file, arguments) with one line naming the key path or
@@ -136,6 +136,9 @@ def build_parser() -> argparse.ArgumentParser:
         register_replay_command = None
     if register_replay_command is not None:
         register_replay_command(sub)
+    from ncic.sweep.cli import register_sweep_command  # `ncic sweep` (Dask is imported only when it runs)
+
+    register_sweep_command(sub)
     return p
 
 

@@ -1,12 +1,18 @@
 #!/usr/bin/env python3
 """Reproduce the paper's simulations (Section IV) and experiments (Section V, simulated).
 
-    python tools/reproduce_paper.py [--out results/] [--quick] [--jobs 2] [--section 4|5|all]
+    python tools/reproduce_paper.py [--out results/] [--quick] [--workers N] [--scheduler tcp://HOST:PORT]
+                                    [--section 4|5|all]
 
 Runs every scenario in ``config/paper/`` with the ``--set`` sweeps of its figure, writes PNG
 figures laid out like the paper's, and ``results.md`` + ``results.json``: each figure's
 metrics and, where PAPER_NOTES §6 gives a closed form, the measured deviation from it with
 its tolerance and a pass/fail verdict.
+
+The simulations run on the engine of ``ncic sweep`` (:mod:`ncic.sweep.engine`, Dask
+distributed): an embedded LocalCluster of ``--workers`` processes (default one per core), or
+the cluster at ``--scheduler`` (its workers need this repository at the same path: they read
+the configs from it). Section V's three figures are three tasks among Section IV's runs.
 """
 
 from __future__ import annotations
@@ -15,7 +21,6 @@ import argparse
 import json
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -67,15 +72,50 @@ def _run(key: str) -> tuple[str, dict, float]:
     return key, keep, time.monotonic() - t0
 
 
-def run_all(keys: list[str], jobs: int) -> dict[str, dict]:
+def _run_section5_figure(name: str, quick: bool):
+    """One of Section V's figures (tools/section5.py) as one task: ``(metrics, traces)``."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    import section5
+
+    return {"fig17": section5.run_fig17, "fig19_20": section5.run_fig19_20, "fig21": section5.run_fig21}[name](quick)
+
+
+def run_all(keys: list[str], workers: int | None = None, scheduler: str | None = None,
+            section5: tuple[str, ...] = (), quick: bool = False) -> tuple[dict[str, dict], dict[str, tuple]]:
+    """Section IV's runs ``keys`` and Section V's figures ``section5`` on the sweep engine."""
+    from ncic.sweep.engine import open_client, run_tasks
+
+    if __name__ != "__main__":  # imported (not run as a script): ship this module's functions by value
+        import cloudpickle
+
+        cloudpickle.register_pickle_by_value(sys.modules[__name__])
     out: dict[str, dict] = {}
+    s5: dict[str, tuple] = {}
+    # Section V's figures first: each is several runs, the longest tasks
+    jobs = [(f"section5-{name}", (_run_section5_figure, name, quick)) for name in section5]
+    jobs += [(f"section4-{key}", (_run, key)) for key in keys]
+    n = len(jobs)
     t0 = time.monotonic()
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
-        for i, (key, tr, wall) in enumerate(pool.map(_run, keys), 1):
+    with open_client(workers, scheduler) as client:
+        print(f"  on {scheduler or 'a LocalCluster'} with {len(client.scheduler_info()['workers'])} workers",
+              file=sys.stderr)
+        for i, (job, res, err) in enumerate(run_tasks(client, _call, jobs), 1):
+            if err is not None:
+                raise RuntimeError(f"{job}: {type(err).__name__}: {err}") from err
+            if job.startswith("section5-"):
+                s5[job.removeprefix("section5-")] = res
+                print(f"[{i:2d}/{n}] Section V {job.removeprefix('section5-'):<8} "
+                      f"(elapsed {time.monotonic() - t0:5.1f} s)", file=sys.stderr, flush=True)
+                continue
+            key, tr, wall = res
             out[key] = tr
-            print(f"[{i:2d}/{len(keys)}] {key:<18} {tr['t'][-1] + 1e-3:5.2f} s simulated in {wall:5.1f} s "
+            print(f"[{i:2d}/{n}] {key:<18} {tr['t'][-1] + 1e-3:5.2f} s simulated in {wall:5.1f} s "
                   f"(elapsed {time.monotonic() - t0:5.1f} s)", file=sys.stderr, flush=True)
-    return out
+    return {k: out[k] for k in keys}, s5
+
+
+def _call(fn, *args):
+    return fn(*args)
 
 
 # --- metrics ---------------------------------------------------------------------------------
@@ -380,31 +420,40 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="results", help="output folder (default results/)")
     ap.add_argument("--quick", action="store_true", help="one run per figure")
-    ap.add_argument("--jobs", type=int, default=2, help="parallel simulations (default 2)")
+    ap.add_argument("--workers", type=int, help="local Dask worker processes (default: one per core)")
+    ap.add_argument("--jobs", type=int, dest="workers", help=argparse.SUPPRESS)  # the old name of --workers
+    ap.add_argument("--scheduler", help="an existing Dask scheduler, tcp://HOST:PORT")
     ap.add_argument("--section", choices=["4", "5", "all"], default="all")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     M, checks, files, extra = {}, [], [], {}
-    if args.section in ("4", "all"):
-        keys = [k for k in SWEEPS if not args.quick or k in QUICK]
-        print(f"Section IV: {len(keys)} simulations on {args.jobs} workers", file=sys.stderr)
-        runs = run_all(keys, args.jobs)
-        M, checks = metrics(runs)
-        files = figures(runs, out)
+    keys = [k for k in SWEEPS if not args.quick or k in QUICK] if args.section in ("4", "all") else []
+    s5_figs: tuple[str, ...] = ()
     if args.section in ("5", "all"):
         try:
             sys.path.insert(0, str(ROOT / "tools"))
-            from section5 import run_section5
+            import section5
         except ImportError as e:
             print(f"Section V: not available ({e})", file=sys.stderr)
         else:
-            print("Section V: simulated direct-drive robot", file=sys.stderr)
-            s5 = run_section5(out, quick=args.quick)
-            extra["section5"] = s5
-            checks += s5.get("checks", []) or section5_checks(s5)
-            files += s5.get("figures", [])
+            s5_figs = ("fig17", "fig19_20", "fig21")
+    print(f"Section IV: {len(keys)} simulations; Section V: {len(s5_figs)} figures (simulated DD robot)",
+          file=sys.stderr)
+    runs, s5_runs = run_all(keys, args.workers, args.scheduler, s5_figs, args.quick)
+    if keys:
+        M, checks = metrics(runs)
+        files = figures(runs, out)
+    if s5_figs:  # as section5.run_section5, with the runs done on the engine
+        (m17, tr17), (m1920, tr1920), (m21, tr21) = (s5_runs[f] for f in s5_figs)
+        section5.plot_fig17(tr17, out / "fig17.png")
+        section5.plot_fig19_20(tr1920, out / "fig19_20.png")
+        section5.plot_fig21(tr21, out / "fig21.png")
+        s5 = {"fig17": m17, "fig19_20": m1920, "fig21": m21, "figures": ["fig17.png", "fig19_20.png", "fig21.png"]}
+        extra["section5"] = s5
+        checks += s5.get("checks", []) or section5_checks(s5)
+        files += s5.get("figures", [])
     extra["wall_s"] = time.monotonic() - t0
     write_results(out, M, checks, files, extra)
     n_pass = sum(c["pass"] for c in checks)
