@@ -13,6 +13,11 @@ from pathlib import Path
 
 from ncic.config import ConfigError
 
+#: units of the metrics (``ncic.sweep.task``), for the axis label
+UNITS = {"max_ee_deviation": "m", "max_joint_deviation": "rad", "min_distance": "m", "peak_virtual_force": "N",
+         "peak_contact_force": "N", "overshoot": "m", "settling_time": "s", "saturation": "fraction of ticks",
+         "sim_time": "s", "wall_time": "s"}
+
 
 def _num(v) -> float | None:
     if isinstance(v, bool) or v is None:
@@ -68,7 +73,8 @@ def plot_sweep(folder: str | Path, x: str, y: str, *, hue: str | None = None, ou
         if bad:
             ax.plot([p[0] for p in bad], [p[1] for p in bad], "x", color="k", ms=8)
     ax.set_xlabel(x)
-    ax.set_ylabel(y)
+    unit = UNITS.get(y.split(".")[0])
+    ax.set_ylabel(f"{y} [{unit}]" if unit else y)
     if logy:
         ax.set_yscale("log")
     ax.grid(True, alpha=0.3)
