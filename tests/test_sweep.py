@@ -35,7 +35,8 @@ SHORT = "0.2"  # s of controller time: 200 ticks per run keeps the sweeps short
 
 @pytest.fixture(scope="module")
 def cluster():
-    distributed = pytest.importorskip("distributed")
+    import distributed  # a dependency of ncic
+
     cl = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                                   dashboard_address="127.0.0.1:0", silence_logs=40)
     client = distributed.Client(cl)

@@ -134,6 +134,9 @@ def cmd_sweep(args) -> int:
     print(f"# {len(table)} runs: " + ", ".join(f"{n} {s}" for s, n in counts.items() if n) +
           f"; {len(points) - len(todo)} resumed; {time.monotonic() - t0:.1f} s; results in {csv_path} and "
           f"{out / 'results.json'}")
+    plot = _default_plot(out, params, metrics, args.sort)
+    if plot is not None:
+        print(f"# plot {plot}  (others: ncic sweep plot {out} --x KEY --y METRIC [--hue KEY])")
     for r in table:
         if r["status"] not in ("ok", "pending"):
             why = r.get("fault") or r.get("error") or ""
@@ -141,6 +144,21 @@ def cmd_sweep(args) -> int:
     if interrupted:
         return 130
     return 0 if all(r["status"] in FINISHED for r in table) else 1
+
+
+def _default_plot(out: Path, params: list[str], metrics: list[str], sort: str | None) -> Path | None:
+    """The sorted-by metric (else the first one) against the first parameter, one curve per
+    value of the second; None when there is nothing numeric to draw."""
+    from ncic.sweep.plot import plot_sweep
+
+    ys = [m for m in metrics if m != "fault"]
+    y = sort if sort in ys else (ys[0] if ys else None)
+    if not params or y is None:
+        return None
+    try:
+        return plot_sweep(out, params[0], y, hue=params[1] if len(params) > 1 else None)
+    except ConfigError:  # e.g. list-valued parameters, or no run finished
+        return None
 
 
 def cmd_plot(args) -> int:
