@@ -253,3 +253,39 @@ def test_killed_worker_run_is_retried_once_in_the_table(cluster, tmp_path):
     (again,) = [r for r in rows if r["run"] == run]
     assert again["worker"] != victim
     assert_same_run(again, serial_summary(FIG5, [f"{KO}={again[KO]}", f"loop.duration={dur}"]))
+
+
+@pytest.mark.slow
+def test_ctrl_c_cancels_and_keeps_what_is_done(cluster, tmp_path):
+    """SIGINT after the first run finished: exit 130, the finished runs in the table and stored,
+    the others ``pending``; the re-run runs only those."""
+    cl, client = cluster
+    out = tmp_path / "interrupted"
+    argv = [sys.executable, "-m", "ncic.cli", "sweep", str(FIG5), "--grid", f"{KO}=100,150,200,250,300",
+            "--duration", "1.0", "--out", str(out), "--scheduler", cl.scheduler_address, "--quiet"]
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not list((out / "runs").glob("*.json")) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, stderr
+    assert "interrupted" in stderr and "Traceback" not in stderr
+    rows = results(out)["rows"]
+    done = {r["run"] for r in rows if r["status"] == "ok"}
+    assert len(rows) == 5 and 1 <= len(done) < 5
+    assert {r["status"] for r in rows} == {"ok", "pending"}
+    assert done == {p.stem for p in (out / "runs").glob("*.json")}
+    # nothing of the cancelled sweep is left on the cluster
+    deadline = time.monotonic() + 60
+    while any(client.processing().values()) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(client.processing().values())
+    rerun = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr
+    assert f"{len(done)} already in" in rerun.stderr and f"{5 - len(done)} to run" in rerun.stderr
+    assert all(r["status"] == "ok" for r in results(out)["rows"])
