@@ -245,8 +245,11 @@ class Session:
     def __init__(self, cfg: RunConfig, *, config_text: str = "", base_dir: Path | None = None,
                  out: str | Path | None = None, fast: bool | None = None, duration: float | None = None,
                  progress: bool = True, record: bool | None = None,
-                 observer: Callable[[JointState, ObjectReading, Any], None] | None = None) -> None:
+                 observer: Callable[[JointState, ObjectReading, Any], None] | None = None,
+                 live: Any = None) -> None:
         self.cfg = cfg
+        #: an :class:`ncic.live.LiveStream` (already listening) that the run also streams to
+        self.live = live
         #: called after every control tick with the measured state and ``controller.out``
         self.observer = observer
         self.fast = cfg.loop.fast if fast is None else fast
@@ -560,6 +563,8 @@ class Session:
                     rec, h = self._open_recorder()
                 except OSError as e:  # before anything is enabled: a bad --out / record.path
                     raise ConfigError(f"record.path: cannot write {self.log_path}: {e.strerror or e}") from None
+            if self.live is not None:  # fan out to the live stream; waits for a viewer (--live-wait) here
+                rec, h = self.live.attach(self, rec, h)
             if cfg.loop.gc == "freeze":  # the loop's full gc pass holds the GIL for tens of ms: do it
                 gc.collect()  # before the drives are enabled, whose watchdogs (e.g. a 20 ms CiA 402
                 gc.freeze()   # RPDO timeout) run from then on; the loop's own pass is then short
