@@ -86,6 +86,32 @@ def cmd_check(args) -> int:
     return 0
 
 
+def add_live_arguments(sp) -> None:
+    """``--live [HOST:]PORT`` and its options (``ncic run`` and ``ncic replay``)."""
+    g = sp.add_argument_group("live stream (Foxglove WebSocket; see README 'Watch it live')")
+    g.add_argument("--live", nargs="?", const="127.0.0.1:8765", metavar="[HOST:]PORT",
+                   help="stream to Foxglove while running (default 127.0.0.1:8765; port 0 = any free port)")
+    g.add_argument("--live-rate-3d", type=float, default=30.0, metavar="HZ",
+                   help="rate of /tf and /scene per wall-clock second (default 30)")
+    g.add_argument("--live-rate-plot", type=float, default=100.0, metavar="HZ",
+                   help="rate of the plotted topics per wall-clock second (default 100)")
+    g.add_argument("--live-wait", type=float, default=0.0, metavar="S",
+                   help="before the drives are enabled, wait up to S s for a client to subscribe (default 0)")
+    g.add_argument("--live-linger", type=float, default=1.0, metavar="S",
+                   help="after the run, keep serving S s while a client is subscribed (default 1)")
+
+
+def open_live(args):
+    """The live stream of ``--live``, listening (a port in use: exit 2 here, before anything moves)."""
+    if getattr(args, "live", None) is None:
+        return None
+    from ncic.live import LiveStream, parse_address
+
+    host, port = parse_address(args.live)
+    return LiveStream(host, port, rate_3d_hz=args.live_rate_3d, rate_plot_hz=args.live_rate_plot,
+                      wait_s=args.live_wait, linger_s=args.live_linger)
+
+
 def cmd_run(args) -> int:
     s = _session(args, out=args.out, fast=True if args.fast else None, duration=args.duration,
                  progress=not args.quiet, record=False if args.no_record else None)
@@ -95,7 +121,12 @@ def cmd_run(args) -> int:
             print(line)
         print(f"ncic: {error}", file=sys.stderr)
         return 2
-    summary = s.run()
+    s.live = open_live(args)
+    try:
+        summary = s.run()
+    finally:
+        if s.live is not None:
+            s.live.close()
     for line in summary.lines():
         print(line)
     return summary.exit_code
@@ -118,6 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--fast", action="store_true", help="run as fast as possible (simulation), with a progress bar")
     r.add_argument("--no-record", action="store_true", help="do not write an MCAP log")
     r.add_argument("--quiet", action="store_true", help="no progress output")
+    add_live_arguments(r)
     r.set_defaults(func=cmd_run)
 
     c = sub.add_parser("check", help="validate a config; print it resolved, the limits and stability verdicts")

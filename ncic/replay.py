@@ -273,7 +273,7 @@ def replay_config(path: str | Path, sets: list[str] | tuple[str, ...] = (), obje
 
 def replay(path: str | Path, sets: list[str] | tuple[str, ...] = (), out: str | Path | None = None, *,
            fast: bool | None = True, objects: str = "auto", progress: bool = False, observer=None,
-           duration: float | None = None):
+           duration: float | None = None, live=None):
     """Re-run the recording at ``path`` with ``sets`` applied, writing a new log to ``out``
     (default ``<path stem>.replay.mcap``). Returns the run's :class:`ncic.runner.RunSummary`;
     a URDF that differs from the recorded one (hash) is a warning in ``summary.warnings``."""
@@ -288,7 +288,7 @@ def replay(path: str | Path, sets: list[str] | tuple[str, ...] = (), out: str | 
     want_sha = meta.get("urdf_sha256", "")
     dur = info["duration"] if duration is None else duration
     with tempfile.TemporaryDirectory(prefix="ncic-replay-") as tmp:
-        kw = dict(out=out, fast=fast, duration=dur, progress=progress, record=True, observer=observer)
+        kw = dict(out=out, fast=fast, duration=dur, progress=progress, record=True, observer=observer, live=live)
         session = Session(cfg, config_text=dump_yaml(cfg), base_dir=path.resolve().parent, **kw)
         warnings = []
         if want_sha and session.robot.urdf_sha256 != want_sha and cfg.robot.urdf and s.attachments:
@@ -311,12 +311,19 @@ def _cmd_replay(args) -> int:
     if not Path(args.file).is_file():
         print(f"ncic replay: {args.file}: no such file", file=sys.stderr)
         return 2
+    from ncic.cli import open_live
+
+    live = None
     try:
+        live = open_live(args)
         summary = replay(args.file, args.set or [], args.out, fast=True if args.fast else None, objects=args.objects,
-                         progress=not args.quiet, duration=args.duration)
+                         progress=not args.quiet, duration=args.duration, live=live)
     except LogError as e:
         print(f"ncic replay: {e}", file=sys.stderr)
         return 2
+    finally:
+        if live is not None:
+            live.close()
     for w in summary.warnings:
         print(f"ncic replay: warning: {w}", file=sys.stderr)
     for line in summary.lines():
@@ -341,5 +348,8 @@ def register_replay_command(subparsers) -> argparse.ArgumentParser:
                    help="object source: the sim scenario (sim runs' default) or the recorded /objects")
     p.add_argument("--duration", type=float, help="seconds of controller time (default: as recorded)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    from ncic.cli import add_live_arguments
+
+    add_live_arguments(p)
     p.set_defaults(func=_cmd_replay)
     return p
