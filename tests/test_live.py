@@ -318,3 +318,53 @@ def test_package_resolver_serves_only_inside_the_package(tmp_path):
     assert get("package://mypkg/../secret.txt") is None
     assert get("package://otherpkg/meshes/a.stl") is None
     assert get("file:///etc/hostname") is None
+
+
+def test_fanout_row_path_reaches_log_and_client_alike(tmp_path):
+    """The pipeline's path: a recorder that already has its tick layout, wrapped by ``attach``;
+    rows and /tf dicts pushed through the fan-out (recorder handles) reach the MCAP and the
+    client as the same messages at the same log times."""
+    from types import SimpleNamespace
+
+    from ncic.record import Recorder, frame_transforms
+
+    now = [0.0]
+    lay = TickLayout(m=3, k=2, p=1)
+    names, radii = ["a", "b"], np.array([0.1, 0.2])
+    rec = Recorder(tmp_path / "rows.mcap", mode="inline")
+    rec.add_tick_layout(lay, names, radii)
+    h = {"/tf": rec.add_topic("/tf", TOPIC_SCHEMAS["/tf"])}
+    urdf = (ROOT / "urdf" / "planar4.urdf").read_text()
+    session = SimpleNamespace(robot=SimpleNamespace(urdf_text=urdf, urdf_path=ROOT / "urdf" / "planar4.urdf"),
+                              cfg=None, _signals=0)
+    live = LiveStream("127.0.0.1", 0, clock=lambda: now[0], linger_s=0.5, announce=False)
+    fan, h2 = live.attach(session, rec, h)
+    assert h2 is h
+    with _connect(live.port) as ws:
+        _info, chans = _handshake(ws, {"/end_effector", "/virtual_spheres", "/joint_state", "/tf", "/events"})
+        subs = _subscribe(ws, chans)
+        deadline = time.monotonic() + 30
+        while not live.subscribed:
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        fan.event(0.0, "start", "test")
+        row = lay.new_row()
+        v = lay.views(row)
+        for k in range(200):
+            now[0] = (k + 0.5) * 1e-3
+            row[0] = t = k * 1e-3
+            v["q"][:] = [np.sin(k), np.cos(k), 0.1 * k]
+            v["X"][:] = [k, 1.0, 2.0]
+            v["centres"][0] = [0.5 * k, 0.0, 0.0]
+            v["active"][0] = float(k % 3 == 0)
+            fan.push_tick(row)
+            if k % 5 == 0:
+                fan.push(h["/tf"], t, frame_transforms(t, [("world", "link1", v["X"], (0.0, 0.0, 0.0, 1.0))]))
+        threading.Thread(target=fan.close, daemon=True).start()
+        got = _collect(ws, subs)
+    fan.close()
+    counts = _check_stream_equals_log(got, _logged(tmp_path / "rows.mcap"), urdf)
+    assert counts["/end_effector"] == counts["/joint_state"] == 20  # 200 ticks at 1 kHz, 100 Hz
+    # pushed every 5 ms, throttled to 30 Hz (next due = last due + 33.3 ms): t = 0, 35, 70, 100, 135, 170 ms
+    assert counts["/tf"] == 6
+    assert counts["/events"] == 1 and counts["/robot_description"] == 1

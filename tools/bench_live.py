@@ -36,13 +36,13 @@ SETS = ["controller.acceleration=measured",
 CLIENT = r"""
 import json, sys, time
 from websockets.sync.client import connect
-port, delay, lifetime = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
+port, delay, lifetime, n_channels = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
 end = time.monotonic() + lifetime
 with connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.websocket.v1", "foxglove.sdk.v1"],
              open_timeout=30, max_size=None, max_queue=4) as ws:
     ws.recv(timeout=30)
     chans = {}
-    while len(chans) < 9:
+    while len(chans) < n_channels:
         m = ws.recv(timeout=30)
         if isinstance(m, str) and json.loads(m)["op"] == "advertise":
             chans.update({c["id"]: c for c in json.loads(m)["channels"]})
@@ -77,7 +77,7 @@ def one_run(variant: str, seconds: float, rate: float, out: Path) -> dict:
         live = LiveStream("127.0.0.1", 0, wait_s=60.0 if wants_client else 0.0, linger_s=0.0, announce=False)
         if wants_client:
             delay = "0.05" if variant == "live, slow client" else "0"
-            client = subprocess.Popen([sys.executable, "-c", CLIENT, str(live.port), delay, str(seconds + 3)],
+            client = subprocess.Popen([sys.executable, "-c", CLIENT, str(live.port), delay, str(seconds + 3), "10"],
                                       stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         s.live = live
     try:
@@ -97,7 +97,56 @@ def one_run(variant: str, seconds: float, rate: float, out: Path) -> dict:
             "recorder_dropped": summary.recorder_dropped,
             "live_sent": None if stats is None else stats.sent,
             "live_dropped": None if stats is None else stats.dropped,
-            "client_received": received}
+            "client_received": received,
+            "burst_p99_us": None if stats is None or not stats.sent else stats.burst_p99_us,
+            "burst_max_us": None if stats is None or not stats.sent else stats.burst_max_us}
+
+
+def hot_path(n: int = 20000, reps: int = 5) -> dict[str, float]:
+    """µs per call of what the loop pays: a push that is not due, and one that is (copy + queue)."""
+    import numpy as np
+
+    from ncic.live import LiveStream
+    from ncic.record import scene_update
+    from ncic.record.layout import TickLayout
+
+    now = [0.0]
+    live = LiveStream("127.0.0.1", 0, clock=lambda: now[0], linger_s=0.0, announce=False, queue_len=1 << 30)
+    lay = TickLayout(m=7, k=8, p=3)
+    live.add_tick_layout(lay, [f"s{i}" for i in range(8)], np.full(8, 0.1))
+    live.add_topic("/scene")
+    client = subprocess.Popen([sys.executable, "-c", CLIENT, str(live.port), "0", "60", "7"], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    out: dict[str, float] = {}
+    try:
+        deadline = time.monotonic() + 60
+        while not live.subscribed and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        row = lay.new_row()
+        scene = scene_update(0.0, [(f"s{i}", np.zeros(3), 0.1, i % 2 == 0) for i in range(8)], [np.ones(3)] * 3,
+                             [(np.zeros(3), np.ones(3))] * 4)
+
+        def timed(fn, advance: float) -> float:
+            ts = []
+            for _ in range(reps):
+                t0 = time.perf_counter()
+                for _ in range(n):
+                    now[0] += advance
+                    fn()
+                ts.append((time.perf_counter() - t0) / n * 1e6)
+                live._q.clear()
+            return statistics.median(ts)
+
+        out["push_tick, not due"] = timed(lambda: live.push_tick(row), 0.0)
+        out["push_tick, due (row copy into the queue)"] = timed(lambda: live.push_tick(row), 1.0)
+        out["push /scene dict, not due"] = timed(lambda: live.push("/scene", 0.0, scene), 0.0)
+        out["push /scene dict, due (snapshot into the queue)"] = timed(lambda: live.push("/scene", 0.0, scene), 1.0)
+    finally:
+        live.close()
+        client.kill()
+        client.wait(5)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -120,7 +169,8 @@ def main(argv: list[str] | None = None) -> int:
     ref = {r["round"]: r["p99_us"] for r in rows if r["variant"] == "off"}
     print(f"\nloop lateness, paced {a.rate:g} Hz, {a.seconds:g} s per run, medians of {a.rounds} rounds")
     print(f"{'variant':20s} {'p50 us':>9s} {'p99 us':>9s} {'max us':>9s} {'overruns':>9s} {'p99/off':>8s} "
-          f"{'sent':>7s} {'dropped':>8s} {'received':>9s}")
+          f"{'sent':>7s} {'dropped':>8s} {'received':>9s} {'burst':>6s} {'burst':>6s}")
+    print(f"{'':106s}{'p99 us':>6s} {'max us':>6s}")
     table = {}
     for v in VARIANTS:
         rs = [r for r in rows if r["variant"] == v]
@@ -131,14 +181,20 @@ def main(argv: list[str] | None = None) -> int:
 
         ratio = statistics.median(r["p99_us"] / max(ref[r["round"]], 1e-9) for r in rs)
         table[v] = {k: med(k) for k in ("p50_us", "p99_us", "max_us", "overruns", "live_sent", "live_dropped",
-                                        "client_received")} | {"p99_ratio_to_off": ratio}
+                                        "client_received", "burst_p99_us", "burst_max_us")}
+        table[v]["p99_ratio_to_off"] = ratio
         t = table[v]
         f = lambda x, w=9: f"{x:{w}.0f}" if x is not None else f"{'-':>{w}s}"  # noqa: E731
         print(f"{v:20s} {t['p50_us']:9.1f} {t['p99_us']:9.1f} {t['max_us']:9.1f} {t['overruns']:9.0f} "
-              f"{ratio:8.2f} {f(t['live_sent'], 7)} {f(t['live_dropped'], 8)} {f(t['client_received'])}")
+              f"{ratio:8.2f} {f(t['live_sent'], 7)} {f(t['live_dropped'], 8)} {f(t['client_received'])} "
+              f"{f(t['burst_p99_us'], 6)} {f(t['burst_max_us'], 6)}")
+    hot = hot_path()
+    print("\nhot path (control thread), client subscribed, 7 joints / 8 spheres / 3 objects; median of 5 x 20000 calls")
+    for k, v in hot.items():
+        print(f"  {k:44s} {v:7.2f} us")
     if a.json:
         Path(a.json).write_text(json.dumps({"rate_hz": a.rate, "seconds": a.seconds, "rounds": a.rounds,
-                                            "table": table, "runs": rows}, indent=1))
+                                            "table": table, "hot_path_us": hot, "runs": rows}, indent=1))
     return 0
 
 

@@ -96,16 +96,20 @@ def package_resolver(urdf_path: Path | str | None, extra: list[str] | None = Non
 @dataclass
 class LiveStats:
     """What the stream did: messages handed to the server, samples dropped on the control
-    thread (queue full), items skipped because no client was subscribed."""
+    thread (queue full), and how long the stream's thread held the GIL at a stretch."""
 
     url: str
     sent: int = 0
     dropped: int = 0
     clients_seen: int = 0
+    burst_p99_us: float = 0.0
+    burst_max_us: float = 0.0
     error: str | None = None
 
     def line(self) -> str:
         s = f"ncic: live: {self.sent} messages sent, {self.dropped} dropped (queue full)"
+        if self.sent:
+            s += f"; encode bursts p99 {self.burst_p99_us:.0f} us, max {self.burst_max_us:.0f} us"
         return s + (f"; error: {self.error}" if self.error else "")
 
 
@@ -142,7 +146,10 @@ class LiveStream:
                  rate_plot_hz: float = 100.0, wait_s: float = 0.0, linger_s: float = 1.0, queue_len: int = 256,
                  encoder: LiveEncoder | None = None, name: str = "ncic", clock: Callable[[], float] = time.monotonic,
                  burst_s: float = 1e-4, yield_s: float = 2e-4, idle_s: float = 2e-3, announce: bool = True) -> None:
-        import foxglove
+        try:
+            import foxglove
+        except ImportError:
+            raise LiveError("--live: needs the foxglove-sdk package (pip install 'ncic[live]')") from None
 
         for key, v in (("--live-rate-3d", rate_3d_hz), ("--live-rate-plot", rate_plot_hz)):
             if not v > 0:
@@ -158,6 +165,8 @@ class LiveStream:
         self._cap = int(queue_len)
         self._q: collections.deque = collections.deque()
         self._ev: collections.deque = collections.deque(maxlen=4096)
+        #: durations [s] of the stream thread's bursts: how long it holds the GIL at a stretch
+        self._bursts: collections.deque = collections.deque(maxlen=100_000)
         self._channels: dict[str, Any] = {}
         self._period: dict[str, float] = {}
         self._next: dict[str, float] = {}
@@ -227,13 +236,14 @@ class LiveStream:
         self._assets = package_resolver(urdf_path)
         self._resend_description = True
 
-    def wait_for_client(self, timeout: float, settle: float = 0.3) -> bool:
-        """Block until a client has subscribed and sent no new subscription for ``settle`` s, or
-        ``timeout`` s passed. Returns whether a client subscribed."""
+    def wait_for_client(self, timeout: float, settle: float = 0.3,
+                        cancelled: Callable[[], bool] = lambda: False) -> bool:
+        """Block until a client has subscribed and sent no new subscription for ``settle`` s,
+        ``timeout`` s passed or ``cancelled()`` (a signal). Returns whether a client subscribed."""
         sys.stderr.write(f"ncic: live: waiting up to {timeout:g} s for a client to subscribe\n")
         sys.stderr.flush()
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
+        while time.monotonic() < deadline and not cancelled():
             if self._subs > 0 and time.monotonic() - self._last_sub >= settle:
                 return True
             time.sleep(0.01)
@@ -253,16 +263,19 @@ class LiveStream:
             + (["/robust"] if session.cfg.controller.kind == "robust" else []))
         for tp in topics + [EVENTS_TOPIC]:
             self.add_topic(tp, TOPIC_SCHEMAS[tp])
+        lay = getattr(rec, "_layout", None)
+        if lay is not None:  # the recorder already has its tick layout: stream those topics too
+            self.add_tick_layout(lay, rec._tick_names, rec._tick_radii)
         robot = session.robot
         self.set_robot_description(robot.urdf_text, getattr(robot, "urdf_path", None))
-        if self.wait_s > 0:
-            self.wait_for_client(self.wait_s)
+        if self.wait_s > 0:  # a first SIGINT/SIGTERM (the runner counts them) ends the wait
+            self.wait_for_client(self.wait_s, cancelled=lambda: getattr(session, "_signals", 0) > 0)
         return Fanout(rec, self), (handles if handles is not None else {tp: tp for tp in topics})
 
     # ------------------------------------------------------------------ hot path
     def push_tick(self, row: np.ndarray) -> None:
         """Queue one per-tick row when the plot rate is due and a client listens (copied). Never blocks."""
-        if not self._subs:
+        if not self._subs or self._layout is None:
             return
         now = self._clock()
         nxt = self._next_tick
@@ -332,11 +345,13 @@ class LiveStream:
                     # a burst of at most burst_s, then hand the GIL back (a real sleep): the
                     # control thread, waking 200 us before its deadline to spin, then finds the
                     # GIL free within one burst
-                    end = time.perf_counter() + self._burst_s
+                    t0 = time.perf_counter()
+                    end = t0 + self._burst_s
                     while self._q:
                         self._one(self._q.popleft())
                         if time.perf_counter() >= end and not self._closing:
                             break
+                    self._bursts.append(time.perf_counter() - t0)
                     if not self._closing:
                         time.sleep(self._yield_s)
                     continue
@@ -363,6 +378,9 @@ class LiveStream:
         if self._subs > 0 and self.linger_s > 0:
             time.sleep(self.linger_s)
         self.stats.clients_seen = len(self._clients)
+        if self._bursts:
+            b = np.asarray(self._bursts) * 1e6
+            self.stats.burst_p99_us, self.stats.burst_max_us = float(np.percentile(b, 99)), float(b.max())
         self.server.stop()
         self._stats_out = self.stats
         sys.stderr.write(self.stats.line() + "\n")
