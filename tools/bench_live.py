@@ -141,7 +141,7 @@ def hot_path(n: int = 20000, reps: int = 5) -> dict[str, float]:
         out["push_tick, not due"] = timed(lambda: live.push_tick(row), 0.0)
         out["push_tick, due (row copy into the queue)"] = timed(lambda: live.push_tick(row), 1.0)
         out["push /scene dict, not due"] = timed(lambda: live.push("/scene", 0.0, scene), 0.0)
-        out["push /scene dict, due (snapshot into the queue)"] = timed(lambda: live.push("/scene", 0.0, scene), 1.0)
+        out["push /scene dict, due (by reference into the queue)"] = timed(lambda: live.push("/scene", 0.0, scene), 1.0)
     finally:
         live.close()
         client.kill()

@@ -6,12 +6,15 @@ out to the recorder and the live stream with :class:`Fanout` (one line), and str
 log's topics with the log's schemas (:mod:`ncic.live.encoding`).
 
 **The loop never waits for a viewer.** On the control thread ``push_tick`` / ``push`` cost a
-throttle check (one clock read, one compare) and, when the topic is due, a copy into a bounded
-deque (full ⇒ the sample is dropped and counted, never waited for). Nothing is queued while no
-client is subscribed. Encoding and sending run on the stream's own thread in bursts of at most
-``burst_s`` (100 µs), each followed by a real sleep that hands the GIL back, so a burst fits in
-the loop's sleep-then-spin margin and never reaches into a tick; the SDK's per-client queues
-(Rust threads, no GIL) absorb a slow client by dropping its oldest messages.
+throttle check (one clock read, one compare) and, when the topic is due, an append to a bounded
+deque (full ⇒ the sample is dropped and counted, never waited for). A row is copied (0.2 µs); a
+dict message is kept by reference, so ``push`` takes messages that the caller does not mutate
+afterwards — which ``frame_transforms``, ``scene_update`` and the runner's per-topic dicts are
+(freshly built lists and floats); copying a ``/scene`` here would cost 15–40 µs. Nothing is
+queued while no client is subscribed. Encoding and sending run on the stream's own thread in
+bursts of about ``burst_s`` (100 µs), each followed by a real sleep that hands the GIL back, so
+a burst fits in the loop's sleep-then-spin margin instead of delaying a tick; the SDK's
+per-client queues (Rust threads, no GIL) absorb a slow client by dropping its oldest messages.
 
 Rates are per wall-clock second, so a ``--fast`` run is shown fast-forwarded at the same frame
 rate; each message carries its controller time as log time (``round(t·1e9)`` ns, as in the log).
@@ -290,7 +293,9 @@ class LiveStream:
         self._q.append((None, float(row[0]), row.copy()))
 
     def push(self, topic: str, t: float, msg: dict) -> None:
-        """Queue one message when its topic's rate is due and a client listens. Never blocks."""
+        """Queue one message when its topic's rate is due and a client listens. Never blocks.
+
+        The message is kept by reference until encoded: do not mutate it (or arrays in it) after."""
         if not self._subs:
             return
         now = self._clock()
@@ -302,7 +307,9 @@ class LiveStream:
         if len(self._q) >= self._cap:
             self.stats.dropped += 1
             return
-        self._q.append((topic, t, snapshot(msg)))
+        # by reference: a copy on this thread would cost 15-40 us for a /tf or /scene (C pickler;
+        # a Python deep copy ~200 us), one tick in 33 late by that much
+        self._q.append((topic, t, msg))
 
     def event(self, t: float, kind: str, reason: str, data: dict | None = None) -> None:
         """An ``/events`` message; not throttled (events are rare)."""
