@@ -168,7 +168,7 @@ class LiveStream:
         self._cap = int(queue_len)
         self._q: collections.deque = collections.deque()
         self._ev: collections.deque = collections.deque(maxlen=4096)
-        #: durations [s] of the stream thread's bursts: how long it holds the GIL at a stretch
+        #: CPU time [s] of the stream thread's bursts: about how long it holds the GIL at a stretch
         self._bursts: collections.deque = collections.deque(maxlen=100_000)
         self._channels: dict[str, Any] = {}
         self._period: dict[str, float] = {}
@@ -352,13 +352,15 @@ class LiveStream:
                     # a burst of at most burst_s, then hand the GIL back (a real sleep): the
                     # control thread, waking 200 us before its deadline to spin, then finds the
                     # GIL free within one burst
-                    t0 = time.perf_counter()
+                    # measured in this thread's CPU time: the time it holds the GIL (waiting
+                    # for the GIL or being preempted does not count against the budget)
+                    t0 = time.thread_time()
                     end = t0 + self._burst_s
                     while self._q:
                         self._one(self._q.popleft())
-                        if time.perf_counter() >= end and not self._closing:
+                        if time.thread_time() >= end and not self._closing:
                             break
-                    self._bursts.append(time.perf_counter() - t0)
+                    self._bursts.append(time.thread_time() - t0)
                     if not self._closing:
                         time.sleep(self._yield_s)
                     continue
