@@ -7,6 +7,7 @@ from __future__ import annotations
 import glob
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -341,8 +342,15 @@ def test_foxglove_layout_names_the_recorded_topics(demo_log):
         used |= set(panel.get("topics", {}))
         for p in panel.get("paths", []):
             used.add(p["value"].split(".")[0])
-    assert used and used <= recorded, used - recorded
-    assert {"/tf", "/scene", "/end_effector", "/virtual_spheres"} <= used
+    # besides the recorded topics: the live stream's /robot_description and the layout's user
+    # scripts' outputs (computed from recorded topics; tests/test_foxglove_layout.py)
+    scripts = {re.search(r'export const output = "([^"]+)"', n["sourceCode"]).group(1)
+               for n in layout.get("userNodes", {}).values()}
+    assert used and used <= recorded | {"/robot_description"} | scripts, used - recorded - scripts
+    inputs = {t for n in layout.get("userNodes", {}).values()
+              for t in json.loads(re.search(r"export const inputs = (\[.*?\]);", n["sourceCode"]).group(1))}
+    assert inputs <= recorded
+    assert {"/tf", "/scene", "/end_effector", "/virtual_spheres"} <= used | inputs
     assert "/move_base_simple" not in text  # no ROS-only leftovers
 
 
