@@ -3,8 +3,8 @@
     python tools/bench_live.py [--seconds 5] [--rounds 3] [--rate 1000] [--json FILE]
 
 One paced run (the demo arm, measured accelerations, two spheres; recording on, as ``ncic run``
-does) per variant and round, variants interleaved so that slow drifts of the machine's load
-hit every variant alike:
+does) per variant and round, variants interleaved (in reverse order every other round) so that
+slow drifts of the machine's load hit every variant alike:
 
 * ``off``           no live stream;
 * ``live, no client`` the server listening, nobody connected;
@@ -159,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict] = []
     with tempfile.TemporaryDirectory(prefix="ncic-bench-live-") as tmp:
         for r in range(a.rounds):
-            for v in VARIANTS:
+            for v in (VARIANTS if r % 2 == 0 else VARIANTS[::-1]):  # order alternates per round
                 res = one_run(v, a.seconds, a.rate, Path(tmp) / f"{r}-{VARIANTS.index(v)}.mcap")
                 res["round"] = r
                 rows.append(res)

@@ -12,7 +12,7 @@ dict message is kept by reference, so ``push`` takes messages that the caller do
 afterwards — which ``frame_transforms``, ``scene_update`` and the runner's per-topic dicts are
 (freshly built lists and floats); copying a ``/scene`` here would cost 15–40 µs. Nothing is
 queued while no client is subscribed. Encoding and sending run on the stream's own thread in
-bursts of about ``burst_s`` (100 µs), each followed by a real sleep that hands the GIL back, so
+bursts of about ``burst_s`` (50 µs CPU), each followed by a real sleep that hands the GIL back, so
 a burst fits in the loop's sleep-then-spin margin instead of delaying a tick; the SDK's
 per-client queues (Rust threads, no GIL) absorb a slow client by dropping its oldest messages.
 
@@ -148,7 +148,7 @@ class LiveStream:
     def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, rate_3d_hz: float = 30.0,
                  rate_plot_hz: float = 100.0, wait_s: float = 0.0, linger_s: float = 1.0, queue_len: int = 256,
                  encoder: LiveEncoder | None = None, name: str = "ncic", clock: Callable[[], float] = time.monotonic,
-                 burst_s: float = 1e-4, yield_s: float = 2e-4, idle_s: float = 2e-3, announce: bool = True) -> None:
+                 burst_s: float = 5e-5, yield_s: float = 2e-4, idle_s: float = 2e-3, announce: bool = True) -> None:
         try:
             import foxglove
         except ImportError:
