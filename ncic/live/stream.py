@@ -250,7 +250,7 @@ class LiveStream:
             if self._subs > 0 and time.monotonic() - self._last_sub >= settle:
                 return True
             time.sleep(0.01)
-        if self._subs == 0:
+        if self._subs == 0 and not cancelled():
             sys.stderr.write("ncic: live: no client subscribed; running anyway\n")
         return self._subs > 0
 
