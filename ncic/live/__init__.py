@@ -6,6 +6,18 @@
 >>> rec.close()                                     # closes the recorder, then the stream
 
 The encoding is pluggable (:mod:`ncic.live.encoding`): JSON with the log's JSON Schemas today.
+
+Contract for the tick pipeline and a binary log encoding:
+
+* the runner calls ``rec, h = session.live.attach(session, rec, h)`` once, after opening the
+  recorder and before the drives are enabled (``rec`` may be None, ``h`` the recorder's
+  ``{topic: handle}`` or None); the returned :class:`Fanout` has the recorder's interface
+  (``add_topic``, ``push(handle, t, msg)``, ``add_tick_layout``, ``push_tick(row)``, ``event``,
+  ``close``, ``dropped``, ``topics``) and maps the recorder's int handles back to topics; a tick
+  layout already registered on the recorder is picked up;
+* a binary encoder is any object with ``channels(topics)``, ``encode(topic, t, msg)`` and
+  ``encode_tick(layout, row, names, radii)`` (:class:`LiveEncoder`), passed as
+  ``LiveStream(encoder=...)``; it runs on the stream's thread.
 """
 
 from .encoding import ChannelSpec, JsonEncoder, LiveEncoder
