@@ -15,7 +15,7 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 import yaml
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Tag, ValidationError, model_validator
 
 Vec = list[float]
 Mat = float | list[float] | list[list[float]]
@@ -245,6 +245,18 @@ class PlaneObjectCfg(Strict):
 ObjectCfg = Annotated[PointObjectCfg | PlaneObjectCfg, Field(discriminator="kind")]
 
 
+class ObjectsCfg(Strict):
+    """``objects:`` as a mapping: where the object points come from (``source``, validated by
+    ``hal/objects/config.py``) and the simulated ``world``. The list form is the world alone."""
+
+    source: dict[str, Any] = {"kind": "simulated"}
+    world: list[ObjectCfg] = []
+
+
+def _objects_form(v: Any) -> str:
+    return "mapping" if isinstance(v, (dict, ObjectsCfg)) else "list"
+
+
 # --- loop, recording ------------------------------------------------------------------------
 class LoopCfg(Strict):
     rate_hz: float = Field(1000.0, gt=0)
@@ -287,7 +299,8 @@ class RunConfig(Strict):
     seed: int = 0
     robot: RobotCfg
     controller: ControllerCfg = ControllerCfg()
-    objects: list[ObjectCfg] = []
+    objects: Annotated[Annotated[list[ObjectCfg], Tag("list")] | Annotated[ObjectsCfg, Tag("mapping")],
+                       Discriminator(_objects_form)] = []
     backend: dict[str, Any] = {"kind": "sim"}
     loop: LoopCfg = LoopCfg()
     record: RecordCfg = RecordCfg()
@@ -309,7 +322,8 @@ def format_loc(loc: tuple[Any, ...]) -> str:
         if isinstance(part, int):
             out += f"[{part}]"
         elif part in ("FrameAt", "LinkAt") or str(part).startswith(("literal[", "function-")) or \
-                (part in _OBJECT_TAGS and isinstance(prev, int)) or (part in _MOTION_TAGS and prev == "motion"):
+                (part in _OBJECT_TAGS and isinstance(prev, int)) or (part in _MOTION_TAGS and prev == "motion") or \
+                (part in ("list", "mapping") and prev == "objects"):
             pass  # union branch tags, not keys
         else:
             out += ("." if out else "") + str(part)
@@ -435,9 +449,13 @@ def parse(raw: dict[str, Any]) -> RunConfig:
     raw = dict(raw)
     raw.pop("_source", None)
     try:
-        return RunConfig.model_validate(raw)
+        cfg = RunConfig.model_validate(raw)
     except ValidationError as e:
         raise validation_to_config_error(e) from None
+    from hal.objects.config import source_config
+
+    source_config(cfg)  # objects.source: its own schema (ConfigError with the key path)
+    return cfg
 
 
 def load_config(path: str | Path, sets: list[str] = ()) -> tuple[RunConfig, dict[str, Any]]:

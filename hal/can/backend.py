@@ -363,11 +363,14 @@ def _plant_factory(ctx: BackendContext) -> Callable[[], Any]:
 
 def _world(ctx: BackendContext, cfg: CanBackendConfig):
     """Objects and contact surfaces of the run config, for the simulated arm (None if there are none)."""
+    from hal.objects.config import source_config, world_objects
     from ncic.config import ConfigError
 
-    objects = list(getattr(ctx.config, "objects", []) or [])
+    objects = world_objects(ctx.config)
     if not objects:
         return None
+    if not cfg.simulate and source_config(ctx.config).kind != "simulated":
+        return None  # a live sensor sees the objects; world planes are geometry for the virtual force only
     if not cfg.simulate:
         raise ConfigError("objects: the CAN/serial backend has no camera; objects are only seen by the "
                           "simulated arm (backend.simulate: true) — remove them to run on hardware")

@@ -25,6 +25,7 @@ import pinocchio as pin
 from pydantic import BaseModel, ConfigDict, Field
 
 from hal.base import Backend, HalError, JointState, ObjectReading, TorqueCommand
+from hal.objects.config import world_objects
 from hal.registry import BackendContext, register_backend
 from hal.sim.environment import Plane, PointObject, build_environment, observe
 from hal.sim.plant import ArmPlant
@@ -250,6 +251,6 @@ def _make_sim(ctx: BackendContext) -> SimBackend:
     if cfg.robot.gravity is not None:
         model.gravity = pin.Motion(np.asarray(cfg.robot.gravity, dtype=float), np.zeros(3))
     q0 = np.asarray(cfg.robot.q0, dtype=float) if cfg.robot.q0 is not None else robot.q_neutral.copy()
-    points, planes = build_environment(cfg.objects)
+    points, planes = build_environment(world_objects(cfg))
     return SimBackend(model, robot.damping, cfg.robot.end_effector or robot.end_effector, q0, ctx.period,
                       sim_cfg, points, planes, seed=cfg.seed, joint_names=tuple(robot.joint_names))

@@ -1,0 +1,100 @@
+"""Object sources chosen by ``objects.source.kind`` (after :mod:`hal.registry`'s backends).
+
+A source module registers a factory::
+
+    @register_source("udp")
+    def _make(ctx: SourceContext) -> ObjectSource: ...
+
+and :func:`create_source` builds the configured one. Modules are imported lazily: a run
+without a camera never imports OpenCV.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from hal.objects.base import ObjectSource
+
+_BUILTIN: dict[str, str] = {"simulated": "hal.objects.simulated", "udp": "hal.objects.udp",
+                            "camera": "hal.objects.camera"}
+_FACTORIES: dict[str, Callable[[SourceContext], ObjectSource]] = {}
+
+
+@dataclass
+class SourceContext:
+    """What a source factory gets: the validated source section (``cfg``), the run config,
+    the backend (the simulated source reads its camera) and whether the run is lockstep."""
+
+    cfg: Any
+    run_config: Any
+    backend: Any = None
+    fast: bool = False
+    base_dir: Any = None  # relative file paths (a video, an image folder) resolve here too
+
+
+def register_source(name: str) -> Callable:
+    def deco(factory: Callable[[SourceContext], ObjectSource]) -> Callable[[SourceContext], ObjectSource]:
+        _FACTORIES[name] = factory
+        return factory
+
+    return deco
+
+
+def available_sources() -> list[str]:
+    return sorted(set(_BUILTIN) | set(_FACTORIES))
+
+
+def create_source(name: str, ctx: SourceContext) -> ObjectSource:
+    if name not in _FACTORIES and name in _BUILTIN:
+        importlib.import_module(_BUILTIN[name])
+    try:
+        factory = _FACTORIES[name]
+    except KeyError:
+        raise ValueError(f"unknown object source {name!r}; available: {', '.join(available_sources())}") from None
+    return factory(ctx)
+
+
+def world_planes(run_config: Any) -> tuple:
+    """The (point, unit normal) surfaces of ``objects.world``: static geometry every source reports."""
+    import numpy as np
+
+    from hal.objects.config import world_objects
+
+    out = []
+    for o in world_objects(run_config):
+        if o.kind == "plane":
+            p, n = np.zeros(3), np.zeros(3)
+            p[: len(o.point)], n[: len(o.normal)] = o.point, o.normal
+            out.append((p, n / np.linalg.norm(n)))
+    return tuple(out)
+
+
+def open_source(run_config: Any, backend: Any = None, fast: bool = False, base_dir: Any = None) -> ObjectSource:
+    """The run's object source, configured (socket bound, device or file opened, calibration
+    checked): every problem is a :class:`ncic.config.ConfigError` with its key path, before
+    anything moves. Also checks what the source implies for the controller."""
+    from hal.objects.config import source_config
+    from ncic.config import ConfigError
+
+    cfg = source_config(run_config)
+    c = run_config.controller
+    if cfg.kind != "simulated":
+        if c.acceleration == "ideal":
+            raise ConfigError(f"controller.acceleration: 'ideal' evaluates the law inside the simulator with "
+                              f"the simulated world's objects; objects.source.kind {cfg.kind!r} needs 'measured'")
+        if c.estimator.objects == "exact":
+            raise ConfigError(f"controller.estimator.objects: 'exact' needs the simulator's exact derivatives; "
+                              f"objects.source.kind {cfg.kind!r} measures positions only: use 'kalman' or 'fir'")
+    src = create_source(cfg.kind, SourceContext(cfg, run_config, backend, fast, base_dir))
+    if cfg.kind != "simulated" and c.estimator.objects == "fir" and not src.rate_hz and not c.estimator.rate_hz:
+        raise ConfigError("objects.source.rate_hz: the FIR object estimator needs the sensor's frame rate "
+                          "(or use controller.estimator.objects: kalman)")
+    try:
+        src.configure()
+    except ConfigError:
+        src.close()
+        raise
+    return src
