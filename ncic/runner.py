@@ -25,6 +25,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from hal.base import Backend, HalError, JointState, ObjectReading, TorqueCommand
+from hal.objects import open_source
 from hal.registry import BackendContext, available_backends, create_backend
 from ncic import __version__
 from ncic.config import ConfigError, RunConfig, as_vector, dump_yaml, validation_to_config_error
@@ -280,6 +281,9 @@ class Session:
             raise ConfigError("controller.estimator.objects: 'exact' needs an ideal camera; use 'fir' or 'kalman'")
         if cam is not None and cam.rate_hz:
             self.controller.object_dt = 1.0 / cam.rate_hz
+        self.source = open_source(cfg, self.backend, self.fast, base_dir)  # objects.source: socket/device opened
+        if self.source.kind != "simulated" and self.source.rate_hz:
+            self.controller.object_dt = 1.0 / self.source.rate_hz
         est_rate = cfg.controller.estimator.rate_hz
         fir = cfg.controller.estimator.objects == "fir"
         if est_rate and fir and abs(1.0 / est_rate - self.controller.object_dt) > 1e-9:
@@ -332,7 +336,7 @@ class Session:
         * a second signal — the HAL is emergency-stopped at once, exit 128 + signal number
           (130 for SIGINT, 143 for SIGTERM) unless a fault came first (exit 1).
         """
-        cfg, ctrl, be = self.cfg, self.controller, self.backend
+        cfg, ctrl, be, src = self.cfg, self.controller, self.backend, self.source
         summary = RunSummary(log_path=str(self.log_path) if self.log_path else None)
         rec = h = None
         names = self.controller.sphere_names
@@ -464,7 +468,11 @@ class Session:
 
         def tick(tk) -> bool:
             state = be.read()
-            objects = be.read_objects()
+            objects = src.read(state.t)
+            for kind, msg, data in src.pop_events():  # a stale or dead sensor: on /events; the fade acts
+                sys.stderr.write(f"\nncic: {msg}\n")
+                if rec is not None:
+                    rec.event(state.t, kind, msg, data)
             t = state.t
             if watchdog is not None:
                 watchdog.kick()
@@ -565,14 +573,16 @@ class Session:
                 gc.freeze()   # RPDO timeout) run from then on; the loop's own pass is then short
             be.configure()
             first = be.activate()  # nothing moves before this returns: drives enabled
-            objects0 = be.read_objects()
+            src.activate()
+            objects0 = src.read(first.t)
             ctrl.start(first, objects0)
             safety.reset(first.tau if first.tau is not None else None)
             if ideal:
                 be.attach_policy(ctrl.policy, tau_max=self.limits.tau_max)
             if rec is not None:
                 rec.event(first.t, "start", f"scenario {cfg.name!r} started", {"backend": self.backend_kind,
-                                                                               "fast": self.fast})
+                                                                               "fast": self.fast,
+                                                                               "objects_source": src.describe()})
             if not self.fast:
                 summary.warnings = apply_realtime(loop_cfg)
                 for w in summary.warnings:
@@ -607,9 +617,11 @@ class Session:
             try:
                 be.close()
             finally:
+                src.close()
                 if rec is not None:
                     rec.event(summary.sim_time, "stop", self._stop_reason, {"fault": self._fault,
-                                                                            "ticks": summary.ticks})
+                                                                            "ticks": summary.ticks,
+                                                                            "objects_source": src.stats()})
                     rstats = rec.close()
                     summary.recorder_dropped = int(getattr(rstats, "dropped", 0))
                 for s, old in old_handlers.items():
