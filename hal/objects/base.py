@@ -105,6 +105,11 @@ class ObjectSource(ABC):
         #: the receiver's clock [s]: the wall clock; a lockstep test may run sender and source on the
         #: controller's clock instead (both sides then agree on what "now" is)
         self.clock: Callable[[], float] = time.time
+        #: controller-paced files only: the longest a read waits for the frame due at its time
+        #: (0: never; an offline lockstep replay that must see every frame sets it)
+        self.sync_wait_s = 0.0
+        #: the controller stamp of the frame the worker publishes next (None: no more frames)
+        self.expected_next: float | None = None
 
     # --- lifecycle ------------------------------------------------------------------------
     def configure(self) -> None:
@@ -171,6 +176,8 @@ class ObjectSource(ABC):
         return ObjectReading(self._seen[1], f.positions, f.valid, None, None, self.planes)
 
     def _newest(self, t: float) -> Frame | None:
+        if self.sync_wait_s > 0.0:
+            self._sync(t)
         if not self._pending:
             return self._latest
         with self._cond:  # controller-paced: the newest frame whose stamp is not in the future
@@ -180,6 +187,14 @@ class ObjectSource(ABC):
                 self._latest = self._pending[0]
             self._cond.notify_all()
         return self._latest
+
+    def _sync(self, t: float) -> None:
+        deadline = time.monotonic() + self.sync_wait_s
+        with self._cond:
+            self._cond.notify_all()
+            while (self.expected_next is not None and self.expected_next <= t and not self._stop.is_set()
+                   and self.state == "active" and time.monotonic() < deadline):
+                self._cond.wait(0.005)
 
     def pop_events(self) -> list[tuple[str, str, dict]]:
         """(kind, message, data) queued by the source since the last call (for ``/events``)."""
@@ -209,6 +224,7 @@ class ObjectSource(ABC):
         if stamp is not None:
             with self._cond:
                 self._pending.append(f)
+                self._cond.notify_all()
         else:
             self._latest = f  # one reference swap: the tick sees the old frame or the new one
         self.latency.push(now - capture)
@@ -233,6 +249,10 @@ class ObjectSource(ABC):
         except Exception as e:  # noqa: BLE001 - a dead sensor is reported, not raised in the tick
             self.error = f"{type(e).__name__}: {e}"
             self.event("sensor", f"stopped: {self.error}", error=self.error)
+        finally:
+            with self._cond:
+                self.expected_next = None
+                self._cond.notify_all()
 
     def _check_stale(self) -> None:
         f = self._latest

@@ -4,8 +4,9 @@ Capture from a device index (``cv2.VideoCapture(i)``; the frame is stamped with 
 right after ``grab()``, minus the configured ``latency_s``), a video file or an image folder
 (sorted). A file is played either in real time (``pace: realtime``: frame i is due at
 activation + i/fps, stamped then) or on the controller's timeline (``pace: controller``: frame
-i *is* controller time t₀ + i/fps; the worker runs at most ``lookahead`` ahead of the
-controller, so a lockstep ``--fast`` run sees every frame at its time and the tick never waits).
+i *is* controller time t₀ + i/fps; the worker runs at most 50 ms ahead of the controller
+and the tick takes the newest frame processed so far — or, with ``wait_s`` > 0, waits up to that
+long for the frame due at its time, so that a lockstep ``--fast`` replay sees every frame).
 The tracker (``led_plane`` or ``aruco``, :mod:`hal.objects.vision`) turns each image into
 world positions; the newest complete frame is what :meth:`read` returns.
 """
@@ -40,6 +41,7 @@ class CameraSource(ObjectSource):
         self.fps: float | None = cfg.capture.fps
         self.read_failures = 0
         self.lookahead_s = 0.05
+        self.sync_wait_s = cfg.capture.wait_s
         self._t_ctrl0: float | None = None
 
     def _path(self, p: str) -> Path:
@@ -158,6 +160,7 @@ class CameraSource(ObjectSource):
             rel = i / self.fps
             if c_.pace == "controller":
                 stamp = self._t_ctrl0 + rel
+                self.expected_next = stamp
                 if not self.wait_for_controller(stamp, self.lookahead_s):
                     return
                 pos, valid = self.tracker(img)

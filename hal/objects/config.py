@@ -177,6 +177,7 @@ class CaptureCfg(Strict):
     fps: float | None = Field(None, gt=0, le=1e4)
     pace: Literal["realtime", "controller"] = "realtime"
     loop: bool = False
+    wait_s: float = Field(0.0, ge=0, le=10)  # pace controller: a tick waits up to this for its frame
     width: int | None = Field(None, ge=1)
     height: int | None = Field(None, ge=1)
 
@@ -187,6 +188,8 @@ class CaptureCfg(Strict):
             raise ValueError("give exactly one of device, video or images")
         if self.device is not None and self.pace == "controller":
             raise ValueError("pace: 'controller' replays a file or folder; a device runs in real time")
+        if self.wait_s > 0 and self.pace != "controller":
+            raise ValueError("wait_s: only with pace 'controller' (a live or real-time source never blocks the tick)")
         if self.images is not None and self.fps is None:
             raise ValueError("fps: required for an image folder (the frames' capture rate)")
         return self

@@ -10,7 +10,8 @@
   component (sub-pixel: a symmetric spot thresholded symmetrically has its intensity centroid
   at its centre); mapped through H to ``(x, y, plane_z)``.
 * :class:`ArucoTracker` — ``cv2.aruco.ArucoDetector`` (OpenCV ≥ 4.7; sub-pixel corner
-  refinement); each configured marker's centre in the camera frame from ``cv2.solvePnP``
+  refinement, then the corners as intersections of sub-pixel edge lines, :func:`refine_quad_edges`);
+  each configured marker's centre in the camera frame from ``cv2.solvePnP``
   (``SOLVEPNP_IPPE_SQUARE``, corners in OpenCV's order), then ``x_w = T_cam→world x_c``.
 
 OpenCV is the optional extra ``ncic[camera]``; :func:`cv2` imports it with a clear error.
@@ -147,6 +148,51 @@ class LedPlaneTracker:
         return np.array([[xy[0], xy[1], self.cfg.plane_z]]), np.ones(1, dtype=bool)
 
 
+def refine_quad_edges(gray: np.ndarray, quad: np.ndarray, half_width: float = 3.0, samples: int = 24
+                      ) -> np.ndarray:
+    """Corners of a dark quadrilateral on a bright surround, as intersections of its four sides,
+    each side a total-least-squares line through sub-pixel edge points.
+
+    Along each side (its middle 70 %, away from the corners) the image is sampled on normals of
+    ±``half_width`` px; the edge is the centroid of the (falling) gradient along the normal, which
+    is the edge itself for any symmetric blur (optics, pixel area, interpolation). A side is
+    straight under perspective, so the fitted lines meet at the true corners; ``cv2.cornerSubPix``
+    on an area-sampled marker corner instead settles about 0.1 px inside it (a 2 mm depth bias
+    for a 0.12 m marker at 1 m, f = 900 px).
+    """
+    c = cv2()
+    q = np.asarray(quad, dtype=np.float64).reshape(4, 2)
+    g = gray.astype(np.float32)
+    steps = np.arange(-half_width, half_width + 1e-9, 0.25)
+    lines = []
+    for i in range(4):
+        a, b = q[i], q[(i + 1) % 4]
+        d = (b - a) / np.linalg.norm(b - a)
+        n = np.array([-d[1], d[0]])
+        if np.dot(q.mean(axis=0) - a, n) < 0:
+            n = -n  # the normal points into the quad (bright -> dark along +n)
+        f = np.linspace(0.15, 0.85, samples)
+        base = a[None, :] + f[:, None] * (b - a)[None, :]
+        pts = base[:, None, :] + steps[None, :, None] * n[None, None, :]
+        mx, my = pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32)
+        prof = c.remap(g, mx, my, c.INTER_LINEAR, borderMode=c.BORDER_REPLICATE).astype(np.float64)
+        grad = np.clip(-np.gradient(prof, axis=1), 0.0, None)  # dark inside: intensity falls along +n
+        s_edge = (grad @ steps) / np.maximum(grad.sum(axis=1), 1e-12)  # the gradient's centroid
+        edge = base + s_edge[:, None] * n[None, :]
+        m = edge.mean(axis=0)
+        _, _, vt = np.linalg.svd(edge - m)
+        lines.append((m, vt[0]))
+    out = np.zeros((4, 2))
+    for i in range(4):  # corner i is where side i-1 meets side i
+        (p1, d1), (p2, d2) = lines[i - 1], lines[i]
+        A = np.column_stack([d1, -d2])
+        if abs(np.linalg.det(A)) < 1e-9:
+            return q
+        s_, _ = np.linalg.solve(A, p2 - p1)
+        out[i] = p1 + s_ * d1
+    return out if np.all(np.abs(out - q) < 2.0) else q  # a refinement that moves a corner 2 px is not one
+
+
 def aruco_dictionary(name: str):
     a = cv2().aruco
     code = getattr(a, name, None) if name.startswith("DICT_") else None
@@ -180,14 +226,16 @@ class ArucoTracker:
     def camera_positions(self, img: np.ndarray) -> dict[int, np.ndarray]:
         """Marker id → its centre in the camera frame [m]."""
         c = cv2()
-        corners, ids, _ = self.detector.detectMarkers(_gray(img))
+        gray = _gray(img)
+        corners, ids, _ = self.detector.detectMarkers(gray)
         out: dict[int, np.ndarray] = {}
         if ids is None:
             return out
         for cr, i in zip(corners, ids.ravel()):
             if int(i) not in self.slot:
                 continue
-            ok, _rvec, tvec = c.solvePnP(self.corners3, cr.reshape(4, 2).astype(np.float64), self.K, self.dist,
+            quad = refine_quad_edges(gray, cr.reshape(4, 2))
+            ok, _rvec, tvec = c.solvePnP(self.corners3, quad, self.K, self.dist,
                                          flags=c.SOLVEPNP_IPPE_SQUARE)
             if ok:
                 out[int(i)] = tvec.ravel()
