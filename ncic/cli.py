@@ -73,6 +73,7 @@ def cmd_check(args) -> int:
         print("# backend")
         for line in extra():
             print(line)
+    print(f"# objects source\n  {s.source.describe()}")
     lines, ok, error = _verdicts(s)
     print("# stability verdicts (eq. 19 at worst-case inertia; measured-acceleration guard; discrete time)")
     for line in lines:
@@ -130,6 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
         register_log_commands = None
     if register_log_commands is not None:
         register_log_commands(sub)
+    from ncic.sensors_cli import register_sensors_commands
+
+    register_sensors_commands(sub)
     try:
         from ncic.replay import register_replay_command
     except ImportError:

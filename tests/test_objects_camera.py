@@ -266,3 +266,34 @@ def test_live_source_needs_measured_mode_and_an_estimator(tmp_path, capsys):
     raw["objects"]["world"] = [{"kind": "point", "name": "x", "position": [0, 0]}]
     with pytest.raises(Exception, match=r"^objects\.world\[0\]: a point object is simulated"):
         parse(raw)
+
+
+@pytest.mark.slow
+def test_camera_that_dies_mid_run_fades_and_is_on_events(tmp_path):
+    """An image folder whose 51st file is corrupt: the worker dies at t = 0.5 s, the run goes on,
+    the LED's force (it rests inside the sphere) fades out over object_timeout_s + fade_s and the
+    failure is on /events — no fault, exit 0."""
+    from ncic.logs.reader import scan
+
+    rng = np.random.default_rng(4)
+    d = tmp_path / "frames"
+    d.mkdir()
+    xy = CENTER  # 0.12 m from the end-effector: inside the 0.2 m sphere
+    for i in range(50):
+        cv2.imwrite(str(d / f"f{i:04d}.png"), render_led(to_pixel(xy, 0.5)[0], rng, size=(W // 2, H // 2)))
+    (d / "f0050.png").write_bytes(b"not an image")
+    raw = fig21_raw(1.5)
+    raw["backend"].pop("camera")
+    raw["objects"] = {"source": {"kind": "camera", "capture": {"images": "frames", "fps": 100, "pace": "controller",
+                                                               "wait_s": 2.0}, "tracker": led_tracker_cfg(0.5)}}
+    tr = []
+    s = Session(parse(raw), fast=True, progress=False, record=True, out=tmp_path / "run.mcap", base_dir=tmp_path,
+                observer=lambda st, ob, out: tr.append((st.t, float(np.linalg.norm(out.forces3[0])))))
+    summary = s.run()
+    assert summary.exit_code == 0 and summary.fault is None
+    t, F = np.array(tr).T
+    assert F[(t > 0.3) & (t < 0.5)].min() > 5.0
+    assert np.all(F[t > 0.5 + 0.2 + 0.2 + 0.01] == 0.0)
+    assert "cannot read" in (s.source.error or "")
+    ev = [m for _, _, m in scan(tmp_path / "run.mcap").decoded("/events") if m["kind"] == "sensor"]
+    assert any("stopped: OSError" in e["reason"] for e in ev)

@@ -1,0 +1,147 @@
+"""``ncic sensors``: check an object source, calibrate a camera's task plane.
+
+* ``ncic sensors check CONFIG [--seconds S] [--set K=V]`` opens ``objects.source`` of a run
+  config (the same checks as ``ncic run``: bad config → exit 2 with the key path), reads it for S
+  seconds and prints the positions, the frame rate, the latency and the dropouts; exit 1 if no
+  frame arrived.
+* ``ncic sensors calibrate-plane YAML`` fits the pixel → plane homography of the ``led_plane``
+  tracker to the correspondences in YAML (a file with ``correspondences:``, or a run config with
+  ``objects.source.tracker.correspondences``) and prints H and the reprojection errors.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from ncic.config import ConfigError, load_config
+
+
+def _fmt_ms(st: dict, key: str) -> str:
+    v = st.get(key)
+    return "-" if v is None else f"{v * 1e3:.1f} ms"
+
+
+def cmd_sensors_check(args) -> int:
+    from hal.objects import open_source
+    from hal.objects.config import source_config
+
+    cfg, _ = load_config(args.config, args.set or [])
+    sc = source_config(cfg)
+    if sc.kind == "simulated":
+        print("# objects.source.kind simulated: the backend's simulated camera sees objects.world "
+              "(backend.camera); nothing to open — `ncic check` validates it")
+        return 0
+    if not args.seconds > 0:
+        raise ConfigError("--seconds: must be > 0")
+    src = open_source(cfg, None, False, Path(args.config).resolve().parent)
+    print(f"# ncic sensors check: {src.describe()} — {args.seconds:g} s")
+    t0 = time.monotonic()
+    try:
+        src.activate()
+        next_print = 0.5
+        while True:
+            t = time.monotonic() - t0
+            if t >= args.seconds:
+                break
+            r = src.read(t)
+            for kind, msg, _ in src.pop_events():
+                print(f"  event ({kind}): {msg}")
+            if t >= next_print:
+                next_print += 0.5
+                pts = ", ".join(f"{n} ({p[0]:.4f}, {p[1]:.4f}, {p[2]:.4f})" if v else f"{n} —"
+                                for n, p, v in zip(src.names, r.positions, r.valid))
+                age = f"age {1e3 * (t - r.stamp):6.1f} ms" if src.frames else "no frame yet"
+                print(f"  t={t:6.2f} s  {pts}  {age}")
+            time.sleep(0.01)
+        st = src.stats()
+    finally:
+        src.close()
+    print("# stats")
+    print(f"  frames      {st['frames']} ({st['frames'] / args.seconds:.1f} Hz)")
+    print(f"  latency     p50 {_fmt_ms(st, 'latency_p50_s')}, p95 {_fmt_ms(st, 'latency_p95_s')}, "
+          f"max {_fmt_ms(st, 'latency_max_s')}  (receive − capture)")
+    if src.kind == "udp":
+        print(f"  dropouts    lost {st['lost']}, out of order {st['out_of_order']}, duplicates {st['duplicate']}, "
+              f"malformed {st['malformed']}, wrong frame {st['wrong_frame']}, unknown objects {st['unknown_objects']}")
+        if st["malformed"] and getattr(src, "last_error", None):
+            print(f"  last error  {src.last_error}")
+    else:
+        print(f"  dropouts    failed grabs {st.get('read_failures', 0)}")
+    if st.get("error"):
+        print(f"  worker      stopped: {st['error']}")
+    if not st["frames"]:
+        print("ncic: sensors check: no frame received", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _correspondences(path: str) -> tuple[list, str]:
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{p}: file not found")
+    try:
+        raw = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{p}: not valid YAML ({e})") from None
+    if isinstance(raw, dict) and "correspondences" in raw:
+        return raw["correspondences"], "correspondences"
+    try:
+        return raw["objects"]["source"]["tracker"]["correspondences"], "objects.source.tracker.correspondences"
+    except (KeyError, TypeError):
+        raise ConfigError(f"{p}: no 'correspondences:' (nor objects.source.tracker.correspondences)") from None
+
+
+def cmd_calibrate_plane(args) -> int:
+    from pydantic import TypeAdapter, ValidationError
+
+    from hal.objects.config import Correspondence
+    from hal.objects.vision import HomographyError, PlaneHomography
+    from ncic.config import validation_to_config_error
+
+    items, key = _correspondences(args.yaml)
+    try:
+        cs = TypeAdapter(list[Correspondence]).validate_python(items)
+    except ValidationError as e:
+        raise validation_to_config_error(e, prefix=key) from None
+    try:
+        Hm = PlaneHomography([c.pixel for c in cs], [c.world for c in cs])
+    except HomographyError as e:
+        raise ConfigError(f"{key}: {e}") from None
+    err = Hm.reprojection()
+    np.set_printoptions(precision=6, suppress=False)
+    print(f"# plane homography from {len(cs)} correspondences (pixel -> world x, y); DLT conditioning "
+          f"{Hm.conditioning:.3g}")
+    print("H:")
+    for row in Hm.H:
+        print("  [" + ", ".join(f"{x: .9g}" for x in row) + "]")
+    print("# residuals per correspondence")
+    w = Hm.to_plane(Hm.pixels)
+    px = Hm.to_pixel(Hm.world)
+    for i, c in enumerate(cs):
+        print(f"  [{i}] pixel ({c.pixel[0]:.2f}, {c.pixel[1]:.2f}) -> world ({w[i, 0]:.5f}, {w[i, 1]:.5f}); "
+              f"error {1e3 * np.linalg.norm(w[i] - Hm.world[i]):.3f} mm, "
+              f"{np.linalg.norm(px[i] - Hm.pixels[i]):.3f} px")
+    print(f"# reprojection error  RMS {1e3 * err['rms_m']:.3f} mm (max {1e3 * err['max_m']:.3f} mm); "
+          f"RMS {err['rms_px']:.3f} px (max {err['max_px']:.3f} px)")
+    if len(cs) == 4:
+        print("# 4 correspondences fit exactly (zero residual): add more to see the calibration's error")
+    return 0
+
+
+def register_sensors_commands(sub) -> None:
+    """Add ``ncic sensors check`` and ``ncic sensors calibrate-plane``."""
+    p = sub.add_parser("sensors", help="object sources: check a sensor, calibrate a camera's plane")
+    ss = p.add_subparsers(dest="sensors_command", required=True, parser_class=type(p))
+    c = ss.add_parser("check", help="open objects.source, print rate, latency, dropouts and positions")
+    c.add_argument("config", help="YAML run configuration")
+    c.add_argument("--seconds", type=float, default=5.0, help="how long to read (default 5)")
+    c.add_argument("--set", action="append", metavar="KEY.PATH=VALUE", help="override a config value")
+    c.set_defaults(func=cmd_sensors_check)
+    k = ss.add_parser("calibrate-plane", help="homography from pixel-world correspondences + reprojection error")
+    k.add_argument("yaml", help="YAML with correspondences: [{pixel: [u, v], world: [x, y]}, ...] (or a run config)")
+    k.set_defaults(func=cmd_calibrate_plane)
