@@ -72,3 +72,18 @@ def test_calibrate_plane_prints_the_homography_and_its_error(tmp_path, capsys):
     f.write_text(yaml.safe_dump({"correspondences": corr[:3]}))
     assert main(["sensors", "calibrate-plane", str(f)]) == 2
     assert "correspondences: need at least 4" in capsys.readouterr().err
+
+
+def test_hardware_templates_validate(capsys):
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "config/hardware"
+    udp = str(root / "mit_dd3_udp.yaml")
+    sets = ["--set", "backend.simulate=true", "--set", "backend.buses[0].interface=virtual",
+            "--set", "backend.buses[1].interface=virtual", "--set", f"objects.source.port={_port()}",
+            "--set", "objects.source.host=127.0.0.1"]
+    assert main(["check", udp, *sets]) == 0
+    assert "# objects source\n  udp 127.0.0.1:" in capsys.readouterr().out
+    assert main(["sensors", "calibrate-plane", str(root / "mit_dd3_camera.yaml")]) == 0
+    rms_mm = float(capsys.readouterr().out.split("reprojection error  RMS ")[1].split()[0])
+    assert rms_mm < 1.0
