@@ -242,11 +242,18 @@ def replay_config(path: str | Path, sets: list[str] | tuple[str, ...] = (), obje
     else:  # hardware: the plant becomes the simulated model of the recorded robot
         sim = {"kind": "sim"}
     mode = objects
+    objs = raw.get("objects")
+    live = isinstance(objs, dict) and str((objs.get("source") or {}).get("kind", "simulated")) != "simulated"
+    if live:  # a sensor's objects exist only as recorded; the replay reads them, not the sensor
+        raw["objects"] = {"world": objs.get("world") or []}
     if mode == "auto":
-        mode = "scenario" if kind == "sim" else "recorded"
+        mode = "scenario" if kind == "sim" and not live else "recorded"
     if mode not in ("scenario", "recorded"):
         raise ReplayError(f"--objects: expected auto, scenario or recorded, not {objects!r}")
     if mode == "scenario":
+        if live:
+            raise ReplayError("--objects scenario: the run's objects came from a sensor (objects.source); "
+                              "they exist only as recorded (use --objects recorded)")
         if kind != "sim":
             raise ReplayError(f"--objects scenario: the recording is of a {kind!r} run; its objects "
                               "exist only as recorded (use --objects recorded)")

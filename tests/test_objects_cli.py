@@ -84,6 +84,9 @@ def test_hardware_templates_validate(capsys):
             "--set", "objects.source.host=127.0.0.1"]
     assert main(["check", udp, *sets]) == 0
     assert "# objects source\n  udp 127.0.0.1:" in capsys.readouterr().out
+    # real drives (simulate: false): a live source is accepted without simulated objects
+    assert main(["check", udp, *sets[6:]]) == 0
+    assert "# objects source\n  udp 127.0.0.1:" in capsys.readouterr().out
     assert main(["sensors", "calibrate-plane", str(root / "mit_dd3_camera.yaml")]) == 0
     rms_mm = float(capsys.readouterr().out.split("reprojection error  RMS ")[1].split()[0])
     assert rms_mm < 1.0

@@ -319,3 +319,18 @@ def test_udp_stream_into_the_can_backend():
     push = np.max(np.linalg.norm(ref[:n, 1:3] - ref[0, 1:3], axis=1))
     dev = np.max(np.linalg.norm(tr[:n, 1:3] - ref[:n, 1:3], axis=1))
     assert push > 0.02 and dev < 0.003, (push, dev)
+
+
+@pytest.mark.slow
+def test_replay_of_a_udp_run_reads_the_recorded_objects(tmp_path):
+    """A run fed by the udp source replays from its log: the recorded /objects drive the replay
+    (no socket is opened) and it reproduces the recorded torques."""
+    from ncic.replay import compare_torques, replay
+
+    raw = fig21_raw(duration=1.5)
+    summary, _, _, _ = run_udp_lockstep(raw, out=tmp_path / "run.mcap")
+    assert summary.exit_code == 0
+    rs = replay(tmp_path / "run.mcap", out=tmp_path / "replay.mcap")
+    assert rs.exit_code == 0
+    cmp = compare_torques(tmp_path / "run.mcap", tmp_path / "replay.mcap")
+    assert cmp["max_abs_diff"] < 1e-6, cmp
