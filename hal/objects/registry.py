@@ -89,18 +89,18 @@ def open_source(run_config: Any, backend: Any = None, fast: bool = False, base_d
             raise ConfigError(f"controller.estimator.objects: 'exact' needs the simulator's exact derivatives; "
                               f"objects.source.kind {cfg.kind!r} measures positions only: use 'kalman' or 'fir'")
     src = create_source(cfg.kind, SourceContext(cfg, run_config, backend, fast, base_dir))
+    try:
+        src.configure()  # a video's frame rate is known from here on
+        if cfg.kind != "simulated" and c.estimator.objects == "fir" and not src.rate_hz and not c.estimator.rate_hz:
+            raise ConfigError("objects.source.rate_hz: the FIR object estimator needs the sensor's frame rate "
+                              "(or use controller.estimator.objects: kalman)")
+    except ConfigError:
+        src.close()
+        raise
     paced_file = cfg.kind == "camera" and cfg.capture.pace == "controller"
     if fast and cfg.kind != "simulated" and not paced_file:
         import sys
 
         sys.stderr.write(f"ncic: warning: objects.source.kind {cfg.kind!r} runs on the wall clock; under --fast the "
                          "simulated arm runs faster (frames are stamped by their real age)\n")
-    if cfg.kind != "simulated" and c.estimator.objects == "fir" and not src.rate_hz and not c.estimator.rate_hz:
-        raise ConfigError("objects.source.rate_hz: the FIR object estimator needs the sensor's frame rate "
-                          "(or use controller.estimator.objects: kalman)")
-    try:
-        src.configure()
-    except ConfigError:
-        src.close()
-        raise
     return src

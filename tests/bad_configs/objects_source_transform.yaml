@@ -1,0 +1,19 @@
+# expect: objects.source.transform.rpy_deg: expected 3 elements
+# why: a transform with two angles
+name: bad
+robot:
+  name: planar4
+  q0: [1.5707963267948966, -0.7853981633974483, -0.7853981633974483, -0.7853981633974483]
+controller:
+  acceleration: measured
+  Me: [1, 1]
+  Be: [20, 20]
+  Ke: [100, 100]
+  joint: {Mj: 0.01, Bj: 0.2, Kj: 1.0}
+  spheres:
+  - {name: ee, at: end_effector, radius: 0.3, Mo: 0.5, Bo: 10, Ko: 50}
+  estimator: {objects: kalman}
+loop: {rate_hz: 1000, duration: 0.05}
+backend: {kind: sim}
+objects:
+  source: {kind: udp, port: 9870, points: [led], transform: {rpy_deg: [0, 90]}}
