@@ -90,3 +90,32 @@ def test_hardware_templates_validate(capsys):
     assert main(["sensors", "calibrate-plane", str(root / "mit_dd3_camera.yaml")]) == 0
     rms_mm = float(capsys.readouterr().out.split("reprojection error  RMS ")[1].split()[0])
     assert rms_mm < 1.0
+
+
+def test_object_sender_tool_as_a_process():
+    """tools/object_sender.py in its own process, JSON at 100 Hz for 0.5 s, into a udp source."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from hal.objects.config import UdpSourceCfg
+    from hal.objects.udp import UdpSource
+
+    src = UdpSource(UdpSourceCfg.model_validate({"kind": "udp", "port": _port(), "points": ["led"]}))
+    src.configure()
+    src.activate()
+    try:
+        tool = Path(__file__).resolve().parents[1] / "tools/object_sender.py"
+        r = subprocess.run([sys.executable, str(tool), "--port", str(src.address[1]), "--format", "json",
+                            "--duration", "0.5", "--names", "led", "--start-in", "0.2"],
+                           capture_output=True, text=True, timeout=30)
+        assert r.returncode == 0, r.stderr
+        assert "sent 50" in r.stderr
+        t_end = time.monotonic() + 2.0
+        while src.counts["received"] < 50 and time.monotonic() < t_end:
+            time.sleep(0.01)
+        assert src.counts["accepted"] == 50 and src.counts["lost"] == 0
+        p = src.read(0.0).positions[0]
+        assert abs(p[1] - 0.11720439) < 1e-9 and 0.17 < p[0] < 0.78  # the Fig. 21 sweep
+    finally:
+        src.close()

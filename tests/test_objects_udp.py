@@ -228,8 +228,8 @@ def run_udp_lockstep(raw: dict, stop_at: float = np.inf, out=None, **sender_kw):
 @pytest.mark.slow
 def test_udp_stream_matches_the_simulated_camera():
     """100 Hz, 10 ms, ±3 mm, 5 % loss, 5 % reordering: the end-effector path stays within 3 mm of
-    the simulated camera's run (same rate, latency and noise level) while the object pushes it
-    ~40 mm away; the peak virtual force within 15 %."""
+    the simulated camera's run (same rate, latency and noise level; measured 1.5 mm) while the
+    object pushes it 72 mm away; the peak virtual force within 15 % (measured 1 %)."""
     raw = fig21_raw()
     ref = run_reference(raw)
     summary, tr, s, sender = run_udp_lockstep(raw)
@@ -294,8 +294,9 @@ def test_udp_paced_run_on_the_wall_clock():
 
 @pytest.mark.slow
 def test_udp_stream_into_the_can_backend():
-    """The same stream into the CAN backend with simulated CiA 402 drives (no simulated objects):
-    the arm avoids the streamed object as on the sim backend."""
+    """The same stream (as JSON) into the CAN backend with simulated CiA 402 drives (no simulated
+    objects): the arm avoids the streamed object as on the sim backend with the simulated camera,
+    within 3 mm (measured 0.8 mm of a 137 mm push)."""
     raw = load_raw(ROOT / "config/demo_can.yaml")
     raw.pop("_source")
     raw["controller"]["estimator"]["objects"] = "kalman"
@@ -311,7 +312,7 @@ def test_udp_stream_into_the_can_backend():
     s_ref = Session(parse(sim), fast=True, progress=False, record=False,
                     observer=lambda st, ob, out: ref.append((st.t, *out.X3[:2])))
     assert s_ref.run().exit_code == 0
-    summary, tr, s, sender = run_udp_lockstep(raw)
+    summary, tr, s, sender = run_udp_lockstep(raw, fmt="json")  # the JSON form this time
     assert type(s.backend).__name__ == "CanBackend" and s.backend.world is None
     assert summary.exit_code == 0 and summary.fault is None
     ref = np.array(ref)
