@@ -27,6 +27,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from hal.base import Backend, HalError, JointState, ObjectReading
+from hal.objects import open_source
 from hal.registry import BackendContext, available_backends, create_backend
 from ncic import __version__
 from ncic.config import ConfigError, RunConfig, as_vector, dump_yaml, validation_to_config_error
@@ -284,6 +285,9 @@ class Session:
             raise ConfigError("controller.estimator.objects: 'exact' needs an ideal camera; use 'fir' or 'kalman'")
         #: the object sample period [s]: the camera's frame period, else the loop's
         self.object_dt = 1.0 / cam.rate_hz if cam is not None and cam.rate_hz else self.period
+        self.source = open_source(cfg, self.backend, self.fast, base_dir)  # objects.source: socket/device opened
+        if self.source.kind != "simulated" and self.source.rate_hz:
+            self.object_dt = 1.0 / self.source.rate_hz
         est_rate = cfg.controller.estimator.rate_hz
         fir = cfg.controller.estimator.objects == "fir"
         if est_rate and fir and abs(1.0 / est_rate - self.object_dt) > 1e-9:
@@ -329,7 +333,7 @@ class Session:
         * a second signal — the HAL is emergency-stopped at once, exit 128 + signal number
           (130 for SIGINT, 143 for SIGTERM) unless a fault came first (exit 1).
         """
-        cfg, ctrl, be, status = self.cfg, self.controller, self.backend, self.status
+        cfg, ctrl, be, status, src = self.cfg, self.controller, self.backend, self.status, self.source
         summary = RunSummary(log_path=str(self.log_path) if self.log_path else None)
         rec = None
         names = self.controller.sphere_names
@@ -366,7 +370,7 @@ class Session:
                             flight=FlightRecorder(200, {"q": ctrl.m, "dq": ctrl.m, "tau": ctrl.m}), status=status,
                             decimate=cfg.record.decimate, scene_every=max(1, int(cfg.loop.rate_hz / 30)),
                             max_ticks=n_ticks, safe_stop_s=cfg.safety.safe_stop_s, on_compute=self.on_compute,
-                            on_tick=on_tick, on_read=on_read)
+                            on_tick=on_tick, on_read=on_read, source=self.source)
         pipe.timing = loop
         self.pipeline = pipe
         stats = pipe.stats
@@ -421,12 +425,14 @@ class Session:
                 gc.freeze()   # RPDO timeout) run from then on; the loop's own pass is then short
             be.configure()
             first = be.activate()  # nothing moves before this returns: drives enabled
-            objects0 = be.read_objects()
+            src.activate()
+            objects0 = src.read(first.t)
             pipe.start(first, objects0, object_dt=self.object_dt)
             if rec is not None:
                 pipe.attach_recorder(rec, objects0.positions.shape[0])
                 rec.event(first.t, "start", f"scenario {cfg.name!r} started", {"backend": self.backend_kind,
-                                                                               "fast": self.fast})
+                                                                               "fast": self.fast,
+                                                                               "objects_source": src.describe()})
             if not self.fast:
                 summary.warnings = apply_realtime(loop_cfg)
                 for w in summary.warnings:
@@ -462,9 +468,11 @@ class Session:
             try:
                 be.close()
             finally:
+                src.close()
                 if rec is not None:
                     rec.event(stats.sim_time, "stop", status.stop_reason, {"fault": status.fault,
-                                                                           "ticks": stats.ticks})
+                                                                           "ticks": stats.ticks,
+                                                                           "objects_source": src.stats()})
                     rstats = rec.close()
                     summary.recorder_dropped = int(getattr(rstats, "dropped", 0))
                 for s, old in old_handlers.items():

@@ -5,7 +5,8 @@
 stages without I/O, :meth:`TickPipeline.compute`) and ``tools/section5.py`` (the
 ``on_compute`` hook). Its stages, each a method:
 
-* **read** — ``backend.read()`` and ``backend.read_objects()``; a pending stop request (first
+* **read** — ``backend.read()`` and the object source's ``read(t)`` (:mod:`hal.objects`; else
+  ``backend.read_objects()``); a pending stop request (first
   SIGINT/SIGTERM) starts the safe stop here; the state is checked (NaN, limits).
 * **estimate** — the object reading the law sees: a camera dropout holds the last valid frame
   with its points at rest, and the fade factor of the virtual forces
@@ -158,8 +159,10 @@ class TickPipeline:
                  max_ticks: int | None = None, safe_stop_s: float = 0.0,
                  on_compute: Callable[[TickFrame], None] | None = None,
                  on_tick: Callable[[TickFrame], None] | None = None,
-                 on_read: Callable[[float], None] | None = None) -> None:
+                 on_read: Callable[[float], None] | None = None, source=None) -> None:
         self.ctrl, self.safety, self.stop, self.backend = ctrl, safety, stop, backend
+        #: the object source (:mod:`hal.objects`); ``None``: the backend's own ``read_objects``
+        self.source = source
         self.period = period
         self.closed_loop = closed_loop
         m = ctrl.m
@@ -211,8 +214,16 @@ class TickPipeline:
     def read(self, k: int | None = None) -> TickFrame:
         be = self.backend
         state = be.read()
-        objects = be.read_objects()
         t = state.t
+        src = self.source
+        if src is None:
+            objects = be.read_objects()
+        else:
+            objects = src.read(t)
+            for kind, msg, data in src.pop_events():  # a stale or dead sensor: on /events; the fade acts
+                sys.stderr.write(f"\nncic: {msg}\n")
+                if self.rec is not None:
+                    self.rec.event(t, kind, msg, data)
         if self.on_read is not None:
             self.on_read(t)
         q = np.asarray(state.q, dtype=float)
