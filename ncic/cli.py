@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ncic import __version__
-from ncic.config import ConfigError, dump_yaml, load_config
+from ncic.config import TIME_MAX, ConfigError, dump_yaml, load_config
 
 
 class _Parser(argparse.ArgumentParser):
@@ -142,8 +142,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.command == "run" and args.duration is not None and not args.duration > 0:
-        print("ncic: --duration: must be > 0", file=sys.stderr)
+    if args.command == "run" and args.duration is not None and not 0 < args.duration <= TIME_MAX:
+        why = "must be > 0" if not args.duration > 0 else f"must be a finite number <= {TIME_MAX:g} s"
+        print(f"ncic: --duration: {why}", file=sys.stderr)
+        return 2
+    if args.command == "run" and args.out is not None and not args.out.strip():
+        print("ncic: --out: empty path", file=sys.stderr)
         return 2
     try:
         return int(args.func(args) or 0)

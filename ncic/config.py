@@ -15,31 +15,111 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 import yaml
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, PlainValidator, ValidationError, model_validator
 
-Vec = list[float]
-Mat = float | list[float] | list[list[float]]
+# --- physically sensible ranges (SI; config/README.md "Ranges") -----------------------------
+# Non-finite numbers are refused everywhere (``allow_inf_nan=False`` on every section); these
+# bounds refuse the absurd finite ones (a typo such as 1e30, not a robot) before they overflow
+# a period, a filter length or a matrix inverse somewhere downstream.
+LENGTH_MAX = 1e3  # m: any position, offset, amplitude or radius
+SPEED_MAX = 1e2  # m/s: object velocities
+GAIN_MAX = 1e9  # any entry of an impedance matrix (kg, N s/m, N/m; kg m², N m s/rad, N m/rad)
+RATE_MIN, RATE_MAX = 1.0, 1e5  # Hz: loop, control, camera and estimator rates
+TIME_MAX = 1e7  # s (~116 days): durations and times of day of a run
+PERIOD_MIN = 1e-3  # s: the shortest motion period / trajectory duration
+ANGLE_MAX = 1e3  # rad: joint angles and limits (~160 turns)
+DEG_MAX = 3600.0  # deg: rotations and phases
+TAU_MAX = 1e6  # N m: torque limits
+DQ_MAX = 1e4  # rad/s: velocity limits
+NAME_MAX = 100  # characters of a name
+
+
+def _finite_vec(v: list[float], bound: float, what: str = "elements") -> list[float]:
+    if not all(math.isfinite(x) for x in v):
+        raise ValueError("must be finite")
+    if any(abs(x) > bound for x in v):
+        raise ValueError(f"{what} must be within ±{bound:g}")
+    return v
 
 
 def _len_2_or_3(v: list[float]) -> list[float]:
     if len(v) not in (2, 3):
         raise ValueError(f"expected 2 (x, y) or 3 (x, y, z) elements, got {len(v)}")
-    if not all(math.isfinite(x) for x in v):
-        raise ValueError("must be finite")
-    return v
+    return _finite_vec(v, LENGTH_MAX)
 
 
 def _len_3(v: list[float]) -> list[float]:
     if len(v) != 3:
         raise ValueError(f"expected 3 elements, got {len(v)}")
-    if not all(math.isfinite(x) for x in v):
-        raise ValueError("must be finite")
-    return v
+    return _finite_vec(v, LENGTH_MAX)
 
+
+def _speed_2_or_3(v: list[float]) -> list[float]:
+    if len(v) not in (2, 3):
+        raise ValueError(f"expected 2 (x, y) or 3 (x, y, z) elements, got {len(v)}")
+    return _finite_vec(v, SPEED_MAX)
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _matrix(v: Any) -> float | list[float] | list[list[float]]:
+    """An impedance matrix: a number s, a list of numbers, or a rectangular nested list, every
+    entry finite and within ±GAIN_MAX. One clear message instead of a union's three."""
+    if _is_number(v):
+        flat, out = [v], float(v)
+    elif isinstance(v, list) and v and all(_is_number(x) for x in v):
+        flat, out = v, [float(x) for x in v]
+    elif isinstance(v, list) and v and all(isinstance(r, list) and r and all(_is_number(x) for x in r) for r in v):
+        widths = sorted({len(r) for r in v})
+        if len(widths) != 1:
+            raise ValueError(f"ragged matrix: rows of lengths {widths}")
+        flat, out = [x for r in v for x in r], [[float(x) for x in r] for r in v]
+    else:
+        raise ValueError("expected a number, a list of numbers (diagonal) or a rectangular nested list (matrix)")
+    try:
+        vals = [float(x) for x in flat]
+    except OverflowError:
+        raise ValueError(f"entries must be within ±{GAIN_MAX:g}") from None
+    if not all(math.isfinite(x) for x in vals):
+        raise ValueError("must be finite")
+    if any(abs(x) > GAIN_MAX for x in vals):
+        raise ValueError(f"entries must be within ±{GAIN_MAX:g}")
+    return out
+
+
+def _not_nan(x: float) -> float:
+    if math.isnan(x):
+        raise ValueError("must be a number (not NaN)")
+    return x
+
+
+def _no_nul(x: str | None) -> str | None:
+    if x is not None and "\x00" in x:
+        raise ValueError("must not contain a NUL character")
+    return x
+
+
+Gain = Annotated[float, Field(ge=-GAIN_MAX, le=GAIN_MAX)]
+Length = Annotated[float, Field(ge=-LENGTH_MAX, le=LENGTH_MAX)]
+Angle = Annotated[float, Field(ge=-ANGLE_MAX, le=ANGLE_MAX)]
+Time = Annotated[float, Field(ge=-TIME_MAX, le=TIME_MAX)]
+#: a time that may be +∞ ("never"): the one place a non-finite number is allowed
+TimeOrInf = Annotated[float, Field(ge=-TIME_MAX, allow_inf_nan=True), AfterValidator(_not_nan)]
+Rate = Annotated[float, Field(ge=RATE_MIN, le=RATE_MAX)]
+Name = Annotated[str, Field(min_length=1, max_length=NAME_MAX), AfterValidator(_no_nul)]
+Text = Annotated[str, AfterValidator(_no_nul)]
+
+Vec = list[float]
+AngleVec = list[Angle]
+#: an impedance matrix: s (⇒ s·I), a diagonal list, or a full nested list; entries within ±GAIN_MAX
+Mat = Annotated[Any, PlainValidator(_matrix)]
 
 #: a point or vector in the world: [x, y] (z = 0) or [x, y, z] [m, m/s]
 Vec23 = Annotated[list[float], AfterValidator(_len_2_or_3)]
 Vec3 = Annotated[list[float], AfterValidator(_len_3)]
+Vel23 = Annotated[list[float], AfterValidator(_speed_2_or_3)]
 
 
 class ConfigError(ValueError):
@@ -47,25 +127,25 @@ class ConfigError(ValueError):
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 # --- robot ----------------------------------------------------------------------------------
 class ModelErrorCfg(Strict):
     """Parameter errors of the controller's model against the true (simulated) arm."""
 
-    mass_scale: float = Field(1.0, gt=0)
-    inertia_scale: float = Field(1.0, gt=0)
+    mass_scale: float = Field(1.0, gt=0, le=100)
+    inertia_scale: float = Field(1.0, gt=0, le=100)
     friction: Literal["known", "unmodelled"] = "known"
 
 
 class RobotCfg(Strict):
-    name: str | None = None
-    urdf: str | None = None
-    end_effector: str | None = None
+    name: Name | None = None
+    urdf: Text | None = None
+    end_effector: Name | None = None
     task_space: Literal["planar_xy", "translation", "pose"] = "planar_xy"
-    locked_joints: list[str] = []
-    q0: Vec | None = None
+    locked_joints: list[Name] = []
+    q0: AngleVec | None = None
     gravity: Vec3 | None = None
     model_error: ModelErrorCfg = ModelErrorCfg()
 
@@ -78,32 +158,32 @@ class RobotCfg(Strict):
 
 # --- controller -----------------------------------------------------------------------------
 class FrameAt(Strict):
-    frame: str
-    offset: Vec = [0.0, 0.0, 0.0]
+    frame: Name
+    offset: Vec3 = [0.0, 0.0, 0.0]
 
 
 class LinkAt(Strict):
-    link: str
+    link: Name
     fraction: float = Field(0.5, ge=0.0, le=1.0)
-    to: str | None = None
+    to: Name | None = None
 
 
 class DesignCfg(Strict):
     """Eqs. (26)–(28): per-mode damping ratio, natural frequency and maximum virtual inertia."""
 
-    zeta: float | Vec = 1.0
-    omega: float | Vec = 10.0
-    M_max: float | Vec = 1.0
+    zeta: Annotated[float, Field(gt=0, le=100)] | list[Annotated[float, Field(gt=0, le=100)]] = 1.0
+    omega: Annotated[float, Field(gt=0, le=1e4)] | list[Annotated[float, Field(gt=0, le=1e4)]] = 10.0
+    M_max: Annotated[float, Field(ge=0, le=GAIN_MAX)] | list[Annotated[float, Field(ge=0, le=GAIN_MAX)]] = 1.0
 
 
 class SphereCfg(Strict):
-    name: str
+    name: Name
     at: Literal["end_effector"] | FrameAt | LinkAt
-    radius: float = Field(gt=0)
+    radius: float = Field(gt=0, le=LENGTH_MAX)
     Mo: Mat = 0.0
     Bo: Mat = 0.0
     Ko: Mat = 0.0
-    rotation_deg: float = 0.0
+    rotation_deg: float = Field(0.0, ge=-DEG_MAX, le=DEG_MAX)
     design: DesignCfg | None = None
 
 
@@ -118,10 +198,10 @@ class TrajectoryCfg(Strict):
     """X_d(t): ``hold`` the initial end-effector position, or a ``quintic`` (PAPER_NOTES §1.5)."""
 
     kind: Literal["hold", "quintic"] = "hold"
-    start: Vec | None = None
-    goal: Vec | None = None
-    t0: float = Field(0.0, ge=0)
-    duration: float = Field(2.0, gt=0)
+    start: list[Length] | None = None
+    goal: list[Length] | None = None
+    t0: float = Field(0.0, ge=0, le=TIME_MAX)
+    duration: float = Field(2.0, ge=PERIOD_MIN, le=TIME_MAX)
 
     @model_validator(mode="after")
     def _goal(self) -> TrajectoryCfg:
@@ -133,7 +213,7 @@ class TrajectoryCfg(Strict):
 class RobustCfg(Strict):
     """Kuo–Wang feedback (44)–(47): desired closed-loop poles per axis (s-plane, < 0)."""
 
-    poles: Vec = [-6.0, -6.0, -6.0]
+    poles: list[Annotated[float, Field(ge=-1e4, le=1e4)]] = [-6.0, -6.0, -6.0]
     enabled: bool = True
 
 
@@ -142,11 +222,11 @@ class EstimatorCfg(Strict):
 
     joints: Literal["exact", "fir"] = "exact"
     objects: Literal["exact", "fir", "kalman"] = "exact"
-    n: int = Field(3, ge=1)
-    m: int = Field(3, ge=1)
-    rate_hz: float | None = Field(None, gt=0)  # object estimator rate; None: the camera's frame rate
-    kalman_jerk_psd: float = Field(50.0, gt=0)
-    kalman_noise_std: float = Field(0.002, gt=0)
+    n: int = Field(3, ge=1, le=100)
+    m: int = Field(3, ge=1, le=101)
+    rate_hz: Rate | None = None  # object estimator rate; None: the camera's frame rate
+    kalman_jerk_psd: float = Field(50.0, gt=0, le=1e12)
+    kalman_noise_std: float = Field(0.002, gt=0, le=LENGTH_MAX)
 
 
 class ControllerCfg(Strict):
@@ -163,7 +243,7 @@ class ControllerCfg(Strict):
     trajectory: TrajectoryCfg = TrajectoryCfg()
     robust: RobustCfg = RobustCfg()
     estimator: EstimatorCfg = EstimatorCfg()
-    rate_hz: float | None = Field(None, gt=0)
+    rate_hz: Rate | None = None
     allow_unstable: bool = False
 
     @model_validator(mode="after")
@@ -182,21 +262,21 @@ class CosineMotion(Strict):
     kind: Literal["cosine"]
     center: Vec23
     amplitude: Vec23
-    period: float = Field(gt=0)
-    phase_deg: float = 0.0
-    until: float = math.inf  # the object stops (holds its position) from this time on
+    period: float = Field(ge=PERIOD_MIN, le=TIME_MAX)
+    phase_deg: float = Field(0.0, ge=-DEG_MAX, le=DEG_MAX)
+    until: TimeOrInf = math.inf  # the object stops (holds its position) from this time on
 
 
 class LinearMotion(Strict):
     kind: Literal["linear"]
     start: Vec23
-    velocity: Vec23
+    velocity: Vel23
 
 
 class WaypointMotion(Strict):
     kind: Literal["waypoints"]
     points: list[Vec23]
-    times: Vec
+    times: list[Time]
 
     @model_validator(mode="after")
     def _shape(self) -> WaypointMotion:
@@ -209,11 +289,11 @@ class WaypointMotion(Strict):
 
 class PointObjectCfg(Strict):
     kind: Literal["point"]
-    name: str = "object"
+    name: Name = "object"
     position: Vec23 | None = None
     motion: Annotated[CosineMotion | LinearMotion | WaypointMotion, Field(discriminator="kind")] | None = None
-    appear: float = 0.0
-    disappear: float = math.inf
+    appear: Time = 0.0
+    disappear: TimeOrInf = math.inf
 
     @model_validator(mode="after")
     def _where(self) -> PointObjectCfg:
@@ -227,13 +307,13 @@ class PlaneObjectCfg(Strict):
     environment of eq. (16) in its physically consistent form (PAPER_NOTES I9)."""
 
     kind: Literal["plane"]
-    name: str = "surface"
+    name: Name = "surface"
     point: Vec3
     normal: Vec3
     contact: bool = True
-    Mw: float = Field(0.0, ge=0)
-    Bw: float = Field(0.0, ge=0)
-    Kw: float = Field(1.0e4, ge=0)
+    Mw: float = Field(0.0, ge=0, le=GAIN_MAX)
+    Bw: float = Field(0.0, ge=0, le=GAIN_MAX)
+    Kw: float = Field(1.0e4, ge=0, le=GAIN_MAX)
 
     @model_validator(mode="after")
     def _normal(self) -> PlaneObjectCfg:
@@ -247,44 +327,44 @@ ObjectCfg = Annotated[PointObjectCfg | PlaneObjectCfg, Field(discriminator="kind
 
 # --- loop, recording ------------------------------------------------------------------------
 class LoopCfg(Strict):
-    rate_hz: float = Field(1000.0, gt=0)
-    duration: float = Field(5.0, gt=0)
+    rate_hz: Rate = 1000.0
+    duration: float = Field(5.0, gt=0, le=TIME_MAX)
     fast: bool = False
-    spin_us: float = Field(200.0, ge=0)
-    max_consecutive_overruns: int = Field(50, ge=1)
+    spin_us: float = Field(200.0, ge=0, le=1e6)
+    max_consecutive_overruns: int = Field(50, ge=1, le=10**9)
     sched_fifo_priority: int | None = Field(None, ge=1, le=99)
-    cpu_affinity: list[int] | None = None
+    cpu_affinity: list[Annotated[int, Field(ge=0, le=65535)]] | None = None
     mlockall: bool = False
     gc: Literal["default", "disable", "freeze"] = "freeze"
-    watchdog_periods: int = Field(100, ge=2)
+    watchdog_periods: int = Field(100, ge=2, le=10**6)
 
 
 class RecordCfg(Strict):
     enabled: bool = True
-    path: str | None = None
+    path: Text | None = None
     mode: Literal["process", "thread", "inline"] = "process"
-    decimate: int = Field(1, ge=1)
+    decimate: int = Field(1, ge=1, le=10**6)
 
 
 class SafetyCfg(Strict):
-    tau_max: Vec | None = None
-    tau_rate_max: float | Vec | None = None
-    soft_zone: float = Field(0.1, ge=0)
-    soft_damping: float = Field(5.0, ge=0)
-    dq_max: Vec | None = None
-    q_lower: Vec | None = None  # overrides the URDF's lower joint limits [rad]
-    q_upper: Vec | None = None  # overrides the URDF's upper joint limits [rad]
-    object_timeout_s: float = Field(0.2, gt=0)
-    fade_s: float = Field(0.2, gt=0)
-    manipulability_min: float = Field(1e-4, ge=0)
-    safe_stop_s: float = Field(0.5, ge=0)
-    safe_stop_damping: float = Field(2.0, ge=0)
+    tau_max: list[Annotated[float, Field(le=TAU_MAX)]] | None = None
+    tau_rate_max: Annotated[float, Field(le=1e9)] | list[Annotated[float, Field(le=1e9)]] | None = None
+    soft_zone: float = Field(0.1, ge=0, le=ANGLE_MAX)
+    soft_damping: float = Field(5.0, ge=0, le=GAIN_MAX)
+    dq_max: list[Annotated[float, Field(le=DQ_MAX)]] | None = None
+    q_lower: AngleVec | None = None  # overrides the URDF's lower joint limits [rad]
+    q_upper: AngleVec | None = None  # overrides the URDF's upper joint limits [rad]
+    object_timeout_s: float = Field(0.2, gt=0, le=TIME_MAX)
+    fade_s: float = Field(0.2, gt=0, le=TIME_MAX)
+    manipulability_min: float = Field(1e-4, ge=0, le=1e3)
+    safe_stop_s: float = Field(0.5, ge=0, le=60)
+    safe_stop_damping: float = Field(2.0, ge=0, le=GAIN_MAX)
 
 
 class RunConfig(Strict):
-    name: str = "run"
-    description: str = ""
-    seed: int = 0
+    name: Annotated[str, Field(pattern=r"^\w[\w .+-]*$", max_length=NAME_MAX)] = "run"
+    description: Text = ""
+    seed: int = Field(0, ge=0, lt=2**63)
     robot: RobotCfg
     controller: ControllerCfg = ControllerCfg()
     objects: list[ObjectCfg] = []
@@ -308,7 +388,8 @@ def format_loc(loc: tuple[Any, ...]) -> str:
     for part in loc:
         if isinstance(part, int):
             out += f"[{part}]"
-        elif part in ("FrameAt", "LinkAt") or str(part).startswith(("literal[", "function-")) or \
+        elif part in ("FrameAt", "LinkAt") or str(part).startswith(("literal[", "function-", "constrained-")) or \
+                "[" in str(part) or part in ("float", "int", "str", "bool") or \
                 (part in _OBJECT_TAGS and isinstance(prev, int)) or (part in _MOTION_TAGS and prev == "motion"):
             pass  # union branch tags, not keys
         else:
@@ -329,6 +410,12 @@ def _message(err: dict[str, Any]) -> str:
         return f"must be >= {err['ctx']['ge']}"
     if t == "less_than_equal":
         return f"must be <= {err['ctx']['le']}"
+    if t == "less_than":
+        return f"must be < {err['ctx']['lt']}"
+    if t == "finite_number":
+        return "must be a finite number"
+    if t == "string_pattern_mismatch":
+        return "must be a plain name (letters, digits, '_', ' ', '.', '+', '-')"
     return msg.removeprefix("Value error, ")
 
 
@@ -379,9 +466,9 @@ def apply_set(raw: dict[str, Any], assignment: str) -> None:
         raise ConfigError(f"--set {assignment!r}: expected KEY.PATH[INDEX]=VALUE")
     path, text = m.group(1), m.group(2)
     try:
-        value = yaml.safe_load(text) if text.strip() else None
-    except yaml.YAMLError as e:
-        raise ConfigError(f"--set {path}: value is not valid YAML ({e.problem})") from None
+        value = safe_load_text(text, f"--set {path}") if text.strip() else None
+    except ConfigError as e:
+        raise ConfigError(str(e).replace(": not valid YAML", ": value is not valid YAML", 1)) from None
     steps: list[str | int] = []
     for part in path.split("."):
         pm = _PART_RE.fullmatch(part)
@@ -415,18 +502,99 @@ def apply_set(raw: dict[str, Any], assignment: str) -> None:
         node[last] = value
 
 
+#: a config is a few kB; anything this large is the wrong file (and would be slow to parse)
+CONFIG_MAX_BYTES = 1 << 20
+#: YAML nodes after alias expansion / nesting depth: refuses "billion laughs" alias bombs and
+#: pathological nesting before anything walks the document
+YAML_MAX_NODES = 100_000
+YAML_MAX_DEPTH = 64
+
+_Loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
+def _check_node_graph(root: yaml.Node, where: str) -> None:
+    """Expanded size and depth of a composed YAML document (aliases count every time they are
+    used), computed on the node graph without expanding it."""
+    size: dict[int, int] = {}
+    depth: dict[int, int] = {}
+    stack: list[tuple[yaml.Node, bool]] = [(root, False)]
+    on_path: set[int] = set()
+    while stack:
+        node, done = stack.pop()
+        key = id(node)
+        if done:
+            on_path.discard(key)
+            kids = _children(node)
+            size[key] = 1 + sum(size[id(k)] for k in kids)
+            depth[key] = 1 + max((depth[id(k)] for k in kids), default=0)
+            if size[key] > YAML_MAX_NODES:
+                raise ConfigError(f"{where}: YAML document too large (more than {YAML_MAX_NODES} values "
+                                  "after expanding aliases)")
+            if depth[key] > YAML_MAX_DEPTH:
+                raise ConfigError(f"{where}: YAML nested deeper than {YAML_MAX_DEPTH} levels")
+            continue
+        if key in size:
+            continue
+        if key in on_path:
+            raise ConfigError(f"{where}: recursive YAML alias")
+        on_path.add(key)
+        stack.append((node, True))
+        stack.extend((k, False) for k in _children(node) if id(k) not in size)
+
+
+def _children(node: yaml.Node) -> list[yaml.Node]:
+    if isinstance(node, yaml.SequenceNode):
+        return list(node.value)
+    if isinstance(node, yaml.MappingNode):
+        return [x for kv in node.value for x in kv]
+    return []
+
+
+def safe_load_text(text: str, where: str) -> Any:
+    """``yaml.safe_load`` (libyaml when available) with the document's size and depth bounded
+    first; errors are a one-line :class:`ConfigError` naming ``where``."""
+    loader = _Loader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        _check_node_graph(node, where)
+        return loader.construct_document(node)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        raise ConfigError(f"{where}: not valid YAML{at} ({getattr(e, 'problem', None) or e})") from None
+    except RecursionError:
+        raise ConfigError(f"{where}: YAML nested too deeply") from None
+    finally:
+        loader.dispose()
+
+
 def load_raw(path: str | Path) -> dict[str, Any]:
     p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"{p}: is a directory, not a config file")
     if not p.is_file():
         raise ConfigError(f"{p}: config file not found")
     try:
-        raw = yaml.safe_load(p.read_text())
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-        raise ConfigError(f"{p}: not valid YAML{where} ({getattr(e, 'problem', None) or e})") from None
+        size = p.stat().st_size
+        if size > CONFIG_MAX_BYTES:
+            raise ConfigError(f"{p}: {size} bytes is too large for a config file (limit {CONFIG_MAX_BYTES} bytes)")
+        data = p.read_bytes()
+    except OSError as e:
+        raise ConfigError(f"{p}: cannot read ({e.strerror or e})") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{p}: not a text file (invalid UTF-8 at byte {e.start})") from None
+    if "\x00" in text:
+        raise ConfigError(f"{p}: not a text file (contains NUL bytes)")
+    raw = safe_load_text(text, str(p))
     if not isinstance(raw, dict):
         raise ConfigError(f"{p}: the top level must be a mapping")
+    if not all(isinstance(k, str) for k in raw):
+        bad = next(k for k in raw if not isinstance(k, str))
+        raise ConfigError(f"{p}: top-level key {bad!r} is not a name")
     raw.setdefault("_source", str(p.resolve()))
     return raw
 
@@ -453,8 +621,16 @@ def dump_yaml(cfg: RunConfig) -> str:
 
 
 # --- matrices -------------------------------------------------------------------------------
+def _array(value: Any, path: str) -> np.ndarray:
+    """``np.asarray(value, float)`` with a ragged or non-numeric value as a :class:`ConfigError`."""
+    try:
+        return np.asarray(value, dtype=float)
+    except (TypeError, ValueError, OverflowError):
+        raise ConfigError(f"{path}: expected a number, a list of numbers or a rectangular nested list") from None
+
+
 def as_vector(value: float | Vec, n: int, path: str) -> np.ndarray:
-    a = np.asarray(value, dtype=float)
+    a = _array(value, path)
     if a.ndim == 0:
         return np.full(n, float(a))
     if a.shape != (n,):
@@ -466,7 +642,7 @@ def as_vector(value: float | Vec, n: int, path: str) -> np.ndarray:
 
 def as_matrix(value: Mat, n: int, path: str, kind: Literal["spd", "psd", "any"] = "psd") -> np.ndarray:
     """Scalar ⇒ s·I, list of n ⇒ diag, n×n ⇒ full. ``spd``/``psd``: symmetric and (semi)definite."""
-    a = np.asarray(value, dtype=float)
+    a = _array(value, path)
     if a.ndim == 0:
         A = np.where(np.eye(n, dtype=bool), float(a), 0.0)  # s·I without inf·0 = NaN off the diagonal
     elif a.ndim == 1:

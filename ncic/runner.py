@@ -558,8 +558,9 @@ class Session:
             if self.log_path is not None:
                 try:
                     rec, h = self._open_recorder()
-                except OSError as e:  # before anything is enabled: a bad --out / record.path
-                    raise ConfigError(f"record.path: cannot write {self.log_path}: {e.strerror or e}") from None
+                except (OSError, RuntimeError) as e:  # before anything is enabled: a bad --out / record.path
+                    why = e.strerror if isinstance(e, OSError) and e.strerror else str(e).split(": ", 1)[-1]
+                    raise ConfigError(f"record.path: cannot write {self.log_path}: {why}") from None
             if cfg.loop.gc == "freeze":  # the loop's full gc pass holds the GIL for tens of ms: do it
                 gc.collect()  # before the drives are enabled, whose watchdogs (e.g. a 20 ms CiA 402
                 gc.freeze()   # RPDO timeout) run from then on; the loop's own pass is then short

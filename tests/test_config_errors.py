@@ -155,6 +155,6 @@ def test_apply_set_errors(assignment, expect):
 def test_load_config_with_sets_validates_the_result(tmp_path):
     cfg, _ = load_config(GOOD, ["controller.spheres[0].radius=0.25", "loop.rate_hz=200"])
     assert cfg.controller.spheres[0].radius == 0.25 and cfg.loop.rate_hz == 200
-    with pytest.raises(ConfigError, match=r"^loop\.rate_hz: must be > 0"):
+    with pytest.raises(ConfigError, match=r"^loop\.rate_hz: must be >= 1"):
         load_config(GOOD, ["loop.rate_hz=0"])
 

@@ -22,7 +22,7 @@ Profile = Literal["cia402", "mit", "odrive"]
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class MitLimits(_Strict):
@@ -32,11 +32,11 @@ class MitLimits(_Strict):
     symmetric ranges ``[-X_MAX, X_MAX]``; kp in ``[0, kp_max]``, kd in ``[0, kd_max]``.
     """
 
-    p_max: float = Field(12.5, gt=0, description="rad, output side")
-    v_max: float = Field(50.0, gt=0, description="rad/s, output side")
-    t_max: float = Field(18.0, gt=0, description="N·m, output side")
-    kp_max: float = Field(500.0, gt=0)
-    kd_max: float = Field(5.0, gt=0)
+    p_max: float = Field(12.5, gt=0, le=1e4, description="rad, output side")
+    v_max: float = Field(50.0, gt=0, le=1e4, description="rad/s, output side")
+    t_max: float = Field(18.0, gt=0, le=1e6, description="N·m, output side")
+    kp_max: float = Field(500.0, gt=0, le=1e6)
+    kd_max: float = Field(5.0, gt=0, le=1e6)
 
 
 class DriveConfig(_Strict):
@@ -44,16 +44,16 @@ class DriveConfig(_Strict):
 
     joint: str = Field(description="joint name in the robot model")
     node_id: int = Field(ge=0, le=127, description="CANopen node id / MIT motor CAN id / ODrive axis")
-    gear_ratio: float = Field(1.0, gt=0, description="motor turns per joint turn")
+    gear_ratio: float = Field(1.0, ge=1e-3, le=1e4, description="motor turns per joint turn")
     direction: Literal[1, -1] = 1
-    zero_offset: float = Field(0.0, description="joint angle [rad] where the motor reads zero")
+    zero_offset: float = Field(0.0, ge=-1e3, le=1e3, description="joint angle [rad] where the motor reads zero")
     # CiA 402 units
-    counts_per_rad: float | None = Field(None, gt=0, description="encoder counts per motor radian")
-    counts_per_rev: float | None = Field(None, gt=0, description="encoder counts per motor revolution")
+    counts_per_rad: float | None = Field(None, gt=0, le=2**32, description="encoder counts per motor radian")
+    counts_per_rev: float | None = Field(None, gt=0, le=2**34, description="encoder counts per motor revolution")
     velocity_counts_per_rad_s: float | None = Field(
-        None, gt=0, description="0x606C units per motor rad/s (default: counts_per_rad, i.e. counts/s)"
+        None, gt=0, le=2**32, description="0x606C units per motor rad/s (default: counts_per_rad, i.e. counts/s)"
     )
-    rated_torque: float | None = Field(None, gt=0, description="motor rated torque [N·m] (0x6076)")
+    rated_torque: float | None = Field(None, gt=0, le=1e6, description="motor rated torque [N·m] (0x6076)")
     # MIT actuator ranges
     mit: MitLimits | None = None
 
@@ -72,9 +72,9 @@ class BusConfig(_Strict):
     name: str = "can0"
     interface: str = Field(description="any python-can interface: socketcan, slcan, pcan, virtual, ...")
     channel: str | int
-    bitrate: int = Field(1_000_000, gt=0)
+    bitrate: int = Field(1_000_000, gt=0, le=10_000_000)
     fd: bool = False
-    data_bitrate: int | None = Field(None, gt=0, description="CAN FD data phase bit rate")
+    data_bitrate: int | None = Field(None, gt=0, le=20_000_000, description="CAN FD data phase bit rate")
     options: dict[str, Any] = Field(default_factory=dict, description="extra can.Bus keyword arguments")
     drives: list[DriveConfig] = Field(min_length=1)
 
@@ -83,21 +83,21 @@ class SerialPortConfig(_Strict):
     """One ODrive board on a serial port (pyserial URL or device)."""
 
     port: str = Field(description="/dev/ttyACM0, or 'sim' for a simulated ODrive on a pty")
-    baudrate: int = Field(115200, gt=0)
+    baudrate: int = Field(115200, gt=0, le=100_000_000)
     drives: list[DriveConfig] = Field(min_length=1, description="node_id is the ODrive axis number")
 
 
 class Timing(_Strict):
     """Timeouts of the master and of the drives' own watchdogs (seconds)."""
 
-    reply_timeout: float = Field(0.02, gt=0, description="wait per cycle for TPDOs / replies")
-    missed_cycles: int = Field(3, ge=1, description="consecutive missing replies that make a fault")
-    enable_timeout: float = Field(1.0, gt=0, description="activate(): all drives operation enabled by then")
-    sdo_timeout: float = Field(0.3, gt=0)
-    heartbeat_period: float = Field(0.05, gt=0, description="drive heartbeat producer time (0x1017)")
-    heartbeat_timeout: float = Field(0.5, gt=0, description="master: a drive's heartbeat lost after this")
-    watchdog: float = Field(0.1, gt=0, description="drive: no command for this long -> torque off")
-    status_every: int = Field(10, ge=1, description="odrive: poll axis error every N cycles")
+    reply_timeout: float = Field(0.02, gt=0, le=10, description="wait per cycle for TPDOs / replies")
+    missed_cycles: int = Field(3, ge=1, le=10**6, description="consecutive missing replies that make a fault")
+    enable_timeout: float = Field(1.0, gt=0, le=60, description="activate(): all drives operation enabled by then")
+    sdo_timeout: float = Field(0.3, gt=0, le=60)
+    heartbeat_period: float = Field(0.05, ge=1e-3, le=60, description="drive heartbeat producer time (0x1017)")
+    heartbeat_timeout: float = Field(0.5, gt=0, le=60, description="master: a drive's heartbeat lost after this")
+    watchdog: float = Field(0.1, gt=0, le=60, description="drive: no command for this long -> torque off")
+    status_every: int = Field(10, ge=1, le=10**6, description="odrive: poll axis error every N cycles")
 
 
 FaultKind = Literal["mute", "fault", "bus_error", "bus_off", "refuse_enable", "heartbeat_lost"]
@@ -125,7 +125,7 @@ class FaultInjection(_Strict):
     kind: FaultKind
     joint: str | None = Field(None, description="the drive, by joint name (drive faults)")
     bus: str | None = Field(None, description="the bus, by name (bus faults; default: the first bus)")
-    at: float = Field(0.0, ge=0, description="controller time [s] the fault starts")
+    at: float = Field(0.0, ge=0, le=1e7, description="controller time [s] the fault starts")
     code: int = Field(0x2310, ge=0, le=0xFFFF, description="fault: EMCY / axis error code")
 
 

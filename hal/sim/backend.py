@@ -18,7 +18,7 @@ force as a force sensor would read it. Actuators saturate at ``torque_limit``.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 import pinocchio as pin
@@ -37,12 +37,12 @@ _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 class CameraCfg(BaseModel):
     """Simulated camera for object points (the paper's PSD camera: error within ±3 mm)."""
 
-    model_config = ConfigDict(extra="forbid")
-    rate_hz: float | None = Field(None, gt=0)
-    latency_s: float = Field(0.0, ge=0)
-    noise: float = Field(0.0, ge=0)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # ranges: config/README.md
+    rate_hz: float | None = Field(None, ge=1.0, le=1e5)
+    latency_s: float = Field(0.0, ge=0, le=10.0)
+    noise: float = Field(0.0, ge=0, le=1.0)
     noise_kind: Literal["uniform", "gaussian"] = "uniform"
-    dropouts: list[tuple[float, float]] = []
+    dropouts: list[tuple[Annotated[float, Field(ge=0, le=1e7)], Annotated[float, Field(ge=0, le=1e7)]]] = []
 
     @property
     def ideal(self) -> bool:
@@ -50,12 +50,12 @@ class CameraCfg(BaseModel):
 
 
 class SimCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     kind: Literal["sim"] = "sim"
-    substeps: int = Field(1, ge=1)
-    encoder_cpr: int | None = Field(None, ge=4)
+    substeps: int = Field(1, ge=1, le=1000)
+    encoder_cpr: int | None = Field(None, ge=4, le=2**32)
     measure_velocity: bool = True
-    torque_limit: list[float] | float | None = None
+    torque_limit: list[Annotated[float, Field(gt=0, le=1e6)]] | Annotated[float, Field(gt=0, le=1e6)] | None = None
     camera: CameraCfg = CameraCfg()
 
 

@@ -1,4 +1,4 @@
-# expect: loop.rate_hz: must be > 0
+# expect: loop.rate_hz: must be >= 1
 # why: a zero loop rate
 name: bad
 robot:
