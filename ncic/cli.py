@@ -9,6 +9,7 @@ file, before anything moves; 1 a runtime fault, its reason printed and recorded 
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 from pathlib import Path
 
@@ -139,8 +140,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+@functools.lru_cache(maxsize=1)
+def _parser() -> argparse.ArgumentParser:
+    return build_parser()  # built once per process (tens of ms): main() may be called many times
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    parser = _parser()
     args = parser.parse_args(argv)
     if args.command == "run" and args.duration is not None and not 0 < args.duration <= TIME_MAX:
         why = "must be > 0" if not args.duration > 0 else f"must be a finite number <= {TIME_MAX:g} s"

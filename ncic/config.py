@@ -64,29 +64,48 @@ def _is_number(x: Any) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
+def _numeric(x: Any) -> Any:
+    if isinstance(x, str):
+        try:
+            return float(x.strip())
+        except ValueError:
+            return x
+    return x
+
+
 def _matrix(v: Any) -> float | list[float] | list[list[float]]:
     """An impedance matrix: a number s, a list of numbers, or a rectangular nested list, every
-    entry finite and within ±GAIN_MAX. One clear message instead of a union's three."""
+    entry finite and within ±GAIN_MAX. One clear message instead of a union's three. Numbers
+    written as YAML strings (PyYAML reads ``1e3`` without a dot as a string) are accepted, as
+    pydantic accepts them for plain float keys."""
+    v = _numeric(v)
+    if isinstance(v, list):
+        v = [[_numeric(x) for x in r] if isinstance(r, list) else _numeric(r) for r in v]
     if _is_number(v):
-        flat, out = [v], float(v)
+        flat: list[Any] = [v]
     elif isinstance(v, list) and v and all(_is_number(x) for x in v):
-        flat, out = v, [float(x) for x in v]
+        flat = v
     elif isinstance(v, list) and v and all(isinstance(r, list) and r and all(_is_number(x) for x in r) for r in v):
         widths = sorted({len(r) for r in v})
         if len(widths) != 1:
             raise ValueError(f"ragged matrix: rows of lengths {widths}")
-        flat, out = [x for r in v for x in r], [[float(x) for x in r] for r in v]
+        flat = [x for r in v for x in r]
     else:
         raise ValueError("expected a number, a list of numbers (diagonal) or a rectangular nested list (matrix)")
-    try:
-        vals = [float(x) for x in flat]
-    except OverflowError:
-        raise ValueError(f"entries must be within ±{GAIN_MAX:g}") from None
-    if not all(math.isfinite(x) for x in vals):
-        raise ValueError("must be finite")
-    if any(abs(x) > GAIN_MAX for x in vals):
-        raise ValueError(f"entries must be within ±{GAIN_MAX:g}")
-    return out
+    for x in flat:
+        if isinstance(x, float) and not math.isfinite(x):
+            raise ValueError("must be finite")
+        if abs(x) > GAIN_MAX:
+            raise ValueError(f"entries must be within ±{GAIN_MAX:g}")
+    if _is_number(v):
+        return float(v)
+    return [float(x) for x in v] if _is_number(v[0]) else [[float(x) for x in r] for r in v]
+
+
+def _odd(x: int) -> int:
+    if x % 2 != 1:
+        raise ValueError(f"must be odd (a centred moving-average window), got {x}")
+    return x
 
 
 def _not_nan(x: float) -> float:
@@ -223,7 +242,7 @@ class EstimatorCfg(Strict):
     joints: Literal["exact", "fir"] = "exact"
     objects: Literal["exact", "fir", "kalman"] = "exact"
     n: int = Field(3, ge=1, le=100)
-    m: int = Field(3, ge=1, le=101)
+    m: Annotated[int, Field(ge=1, le=101), AfterValidator(_odd)] = 3
     rate_hz: Rate | None = None  # object estimator rate; None: the camera's frame rate
     kalman_jerk_psd: float = Field(50.0, gt=0, le=1e12)
     kalman_noise_std: float = Field(0.002, gt=0, le=LENGTH_MAX)
@@ -506,7 +525,7 @@ def apply_set(raw: dict[str, Any], assignment: str) -> None:
 CONFIG_MAX_BYTES = 1 << 20
 #: YAML nodes after alias expansion / nesting depth: refuses "billion laughs" alias bombs and
 #: pathological nesting before anything walks the document
-YAML_MAX_NODES = 100_000
+YAML_MAX_NODES = 20_000
 YAML_MAX_DEPTH = 64
 
 _Loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
@@ -515,6 +534,26 @@ _Loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 def _check_node_graph(root: yaml.Node, where: str) -> None:
     """Expanded size and depth of a composed YAML document (aliases count every time they are
     used), computed on the node graph without expanding it."""
+    too_large = ConfigError(f"{where}: YAML document too large (more than {YAML_MAX_NODES} values "
+                            "after expanding aliases)")
+    too_deep = ConfigError(f"{where}: YAML nested deeper than {YAML_MAX_DEPTH} levels")
+    # pass 1: distinct nodes and depth (cheap; stops a huge flat file early); sharing = aliases
+    seen, todo, shared = {id(root)}, [(root, 1)], False
+    while todo:
+        node, d = todo.pop()
+        if d > YAML_MAX_DEPTH:
+            raise too_deep
+        for k in _children(node):
+            if id(k) in seen:
+                shared = True
+            else:
+                seen.add(id(k))
+                todo.append((k, d + 1))
+        if len(seen) > YAML_MAX_NODES:
+            raise too_large
+    if not shared:
+        return
+    # pass 2 (aliases only): expanded size and depth by a post-order walk of the DAG
     size: dict[int, int] = {}
     depth: dict[int, int] = {}
     stack: list[tuple[yaml.Node, bool]] = [(root, False)]
@@ -528,10 +567,9 @@ def _check_node_graph(root: yaml.Node, where: str) -> None:
             size[key] = 1 + sum(size[id(k)] for k in kids)
             depth[key] = 1 + max((depth[id(k)] for k in kids), default=0)
             if size[key] > YAML_MAX_NODES:
-                raise ConfigError(f"{where}: YAML document too large (more than {YAML_MAX_NODES} values "
-                                  "after expanding aliases)")
+                raise too_large
             if depth[key] > YAML_MAX_DEPTH:
-                raise ConfigError(f"{where}: YAML nested deeper than {YAML_MAX_DEPTH} levels")
+                raise too_deep
             continue
         if key in size:
             continue
@@ -659,7 +697,7 @@ def as_matrix(value: Mat, n: int, path: str, kind: Literal["spd", "psd", "any"] 
         if not np.allclose(A, A.T, atol=1e-12, rtol=1e-9):
             raise ConfigError(f"{path}: must be symmetric")
         w = np.linalg.eigvalsh(A)
-        if kind == "spd" and w[0] <= 0:
+        if kind == "spd" and w[0] <= 1e-12 * max(1.0, abs(w[-1])):  # 0 within rounding: not invertible
             raise ConfigError(f"{path}: must be positive definite (smallest eigenvalue {w[0]:.3g})")
         if kind == "psd" and w[0] < -1e-12 * max(1.0, abs(w[-1])):
             raise ConfigError(f"{path}: must be positive semi-definite (smallest eigenvalue {w[0]:.3g})")

@@ -53,7 +53,7 @@ class DriveConfig(_Strict):
     velocity_counts_per_rad_s: float | None = Field(
         None, gt=0, le=2**32, description="0x606C units per motor rad/s (default: counts_per_rad, i.e. counts/s)"
     )
-    rated_torque: float | None = Field(None, gt=0, le=1e6, description="motor rated torque [N·m] (0x6076)")
+    rated_torque: float | None = Field(None, ge=1e-3, le=1e6, description="motor rated torque [N·m] (0x6076)")
     # MIT actuator ranges
     mit: MitLimits | None = None
 
