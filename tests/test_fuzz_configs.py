@@ -76,7 +76,7 @@ def cached_robots():
 
     real = runner.load_robot
 
-    @functools.lru_cache(maxsize=None)
+    @functools.cache
     def cached(urdf=None, name=None, locked_joints=None, search_dirs=()):
         return real(urdf=urdf, name=name, locked_joints=locked_joints, search_dirs=search_dirs)
 
