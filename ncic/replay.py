@@ -35,11 +35,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from hal.base import Backend, JointState, ObjectReading, TorqueCommand
 from hal.registry import BackendContext, create_backend, register_backend
-from ncic.config import ConfigError, RunConfig, apply_set, dump_yaml, parse
+from ncic.config import TIME_MAX, ConfigError, RunConfig, apply_set, dump_yaml, parse, safe_load_text
 from ncic.logs.reader import LogError, LogScan, scan
 
 
@@ -227,9 +226,9 @@ def replay_config(path: str | Path, sets: list[str] | tuple[str, ...] = (), obje
     if not text:
         raise ReplayError(f"{path}: metadata ncic.config is empty: cannot replay")
     try:
-        raw = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        raise ReplayError(f"{path}: recorded config is not valid YAML ({e})") from None
+        raw = safe_load_text(text, f"{path}: recorded config")
+    except ConfigError as e:
+        raise ReplayError(str(e)) from None
     if not isinstance(raw, dict):
         raise ReplayError(f"{path}: recorded config is not a mapping")
     raw.pop("_source", None)
@@ -263,7 +262,10 @@ def replay_config(path: str | Path, sets: list[str] | tuple[str, ...] = (), obje
     raw.setdefault("record", {})
     if isinstance(raw["record"], dict):
         raw["record"].pop("path", None)
-    base_rate = parse(copy.deepcopy(raw)).loop.rate_hz
+    try:
+        base_rate = parse(copy.deepcopy(raw)).loop.rate_hz
+    except ConfigError as e:  # the recording's own config (not a --set of the user's) is bad
+        raise ReplayError(f"{path}: recorded config: {e}") from None
     duration = _duration(s, base_rate)
     for a in sets:
         apply_set(raw, a)
@@ -311,18 +313,32 @@ def _cmd_replay(args) -> int:
     if not Path(args.file).is_file():
         print(f"ncic replay: {args.file}: no such file", file=sys.stderr)
         return 2
+    if args.duration is not None and not 0 < args.duration <= TIME_MAX:
+        print(f"ncic replay: --duration: must be a finite number in (0, {TIME_MAX:g}] s", file=sys.stderr)
+        return 2
     try:
         summary = replay(args.file, args.set or [], args.out, fast=True if args.fast else None, objects=args.objects,
                          progress=not args.quiet, duration=args.duration)
+    except ConfigError:
+        raise  # ncic.cli: exit 2 with its one line
     except LogError as e:
         print(f"ncic replay: {e}", file=sys.stderr)
+        return 2
+    except (ValueError, KeyError, TypeError, IndexError, AttributeError, UnicodeDecodeError) as e:
+        # a damaged message in the recording (the config, objects or joint states it replays)
+        msg = " ".join(str(e).split())[:300]
+        print(f"ncic replay: {args.file}: cannot replay this recording ({type(e).__name__}: {msg})", file=sys.stderr)
         return 2
     for w in summary.warnings:
         print(f"ncic replay: warning: {w}", file=sys.stderr)
     for line in summary.lines():
         print(line)
     if summary.log_path:
-        c = compare_torques(args.file, summary.log_path)
+        try:
+            c = compare_torques(args.file, summary.log_path)
+        except (ValueError, KeyError, TypeError, IndexError, LogError) as e:
+            print(f"  vs source        cannot compare: a /joint_state message is damaged ({type(e).__name__})")
+            return summary.exit_code
         verdict = ("identical" if c["ticks_differing"] == 0 else
                    f"{c['ticks_differing']} tick(s) differ, first at t = {c['first_difference_t']:.4f} s")
         print(f"  vs source        {c['ticks']} common ticks; max |Δτ| {c['max_abs_diff']:.3e} N m; {verdict}")

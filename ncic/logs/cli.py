@@ -1,13 +1,15 @@
 """``ncic log info|check|recover|plot|export|stats FILE.mcap``.
 
-Exit codes: 0 ok; 1 problems found (check) or a runtime fault; 2 bad input (missing or
-non-MCAP file, bad arguments) with one clear line on stderr.
+Exit codes: 0 ok; 1 problems found (check); 2 bad input (missing, non-MCAP, damaged or
+foreign file that cannot be read, bad arguments, an unwritable output) with one clear line on
+stderr, never a traceback.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -26,8 +28,15 @@ def _guard(cmd: str, fn, args) -> int:
         return fn(args)
     except LogError as e:
         return _fail(cmd, str(e), 2)
-    except (ValueError, OSError) as e:
-        return _fail(cmd, f"{type(e).__name__}: {e}", 1)
+    except OSError as e:
+        return _fail(cmd, f"{getattr(e, 'filename', None) or args.file}: {e.strerror or e}", 2)
+    except MemoryError:
+        return _fail(cmd, f"{args.file}: a record is too large to read", 2)
+    except Exception as e:  # a damaged or foreign file: one line, never a traceback (NCIC_DEBUG=1 shows it)
+        if os.environ.get("NCIC_DEBUG"):
+            raise
+        msg = " ".join(str(e).split())[:300]
+        return _fail(cmd, f"{args.file}: cannot read this recording ({type(e).__name__}: {msg})", 2)
 
 
 def _info(a) -> int:
