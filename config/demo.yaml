@@ -3,12 +3,12 @@
 # Run: ncic run config/demo.yaml --fast   (recorded to runs/demo.mcap)
 name: demo
 robot:
-  name: planar4            # urdf/planar4.urdf: link length 0.2 m (PAPER_NOTES I1), 3.75 kg, I 0.8 kg m^2
+  name: planar4            # urdf/planar4.urdf: link length 0.2 m (docs/paper.md I1), 3.75 kg, I 0.8 kg m^2
   task_space: planar_xy
   q0: [1.5707963267948966, -0.7853981633974483, -0.7853981633974483, -0.7853981633974483]
 controller:
   kind: ncic
-  acceleration: ideal      # algebraic loop solved exactly (PAPER_NOTES 7.1)
+  acceleration: ideal      # algebraic loop solved exactly (docs/paper.md §7.1)
   Me: [1, 1]               # kg
   Be: [20, 20]             # N s/m
   Ke: [100, 100]           # N/m

@@ -55,7 +55,7 @@ class ObjectReading:
     ``velocities`` / ``accelerations`` (p, 3) when the source knows them exactly (the
     simulator's ground truth in ``ideal`` mode); ``None`` asks the controller's estimator.
     ``planes`` are surfaces as (point (3,), outward unit normal (3,)) pairs: the virtual
-    sphere then uses the signed distance to the plane (PAPER_NOTES I10). ``stamp`` is the
+    sphere then uses the signed distance to the plane (docs/paper.md I10). ``stamp`` is the
     time the reading refers to (camera latency makes it older than the tick).
     """
 
@@ -77,7 +77,7 @@ class TorqueCommand:
 
     The applied torque is ``tau + d_tau_d_qdd @ qdd + d_tau_d_fext @ (f - f_used)``. Real
     drives apply ``tau`` only (both matrices are ``None``). The simulator in ``ideal``
-    acceleration mode uses the matrices to solve the algebraic loop of PAPER_NOTES §7.1
+    acceleration mode uses the matrices to solve the algebraic loop of docs/paper.md §7.1
     exactly (``f_used`` is the force the law was evaluated with; ``t`` the state time the
     command was computed for).
     """

@@ -214,7 +214,7 @@ class JointImpedanceCfg(Strict):
 
 
 class TrajectoryCfg(Strict):
-    """X_d(t): ``hold`` the initial end-effector position, or a ``quintic`` (PAPER_NOTES §1.5)."""
+    """X_d(t): ``hold`` the initial end-effector position, or a ``quintic`` (docs/paper.md §1.5)."""
 
     kind: Literal["hold", "quintic"] = "hold"
     start: list[Length] | None = None
@@ -237,7 +237,7 @@ class RobustCfg(Strict):
 
 
 class EstimatorCfg(Strict):
-    """Velocity/acceleration estimation (PAPER_NOTES §3): Usui–Amidror ₙfₘ or a Kalman tracker."""
+    """Velocity/acceleration estimation (docs/paper.md §3): Usui–Amidror ₙfₘ or a Kalman tracker."""
 
     joints: Literal["exact", "fir"] = "exact"
     objects: Literal["exact", "fir", "kalman"] = "exact"
@@ -323,7 +323,7 @@ class PointObjectCfg(Strict):
 
 class PlaneObjectCfg(Strict):
     """A surface: signed-distance virtual force (I10) and, when ``contact``, the one-sided
-    environment of eq. (16) in its physically consistent form (PAPER_NOTES I9)."""
+    environment of eq. (16) in its physically consistent form (docs/paper.md I9)."""
 
     kind: Literal["plane"]
     name: Name = "surface"

@@ -4,7 +4,7 @@ It owns no I/O and no clock (DESIGN.md): it gets a :class:`hal.base.JointState` 
 :class:`hal.base.ObjectReading` and returns a :class:`hal.base.TorqueCommand`. What it
 computed on the last tick is kept in :attr:`Controller.out` for the recorder.
 
-Acceleration modes (PAPER_NOTES §7.1): ``ideal`` — the simulator calls :meth:`policy`
+Acceleration modes (docs/paper.md §7.1): ``ideal`` — the simulator calls :meth:`policy`
 inside its integrator and solves the algebraic loop in θ̈ exactly; ``measured`` — θ̈ comes
 from the estimator (Usui–Amidror 3f3 cascade) or, with exact joint velocities, from the
 previous tick (a one-sample-delayed acceleration).

@@ -1,6 +1,6 @@
 """Choosing the virtual impedance from a damping ratio and natural frequency (eqs. 20–28).
 
-PAPER_NOTES §1.7. The end-effector impedance shares eigenvectors T (rows; I13):
+docs/paper.md §1.7. The end-effector impedance shares eigenvectors T (rows; I13):
 Me = Tᵀ M̃e T, Be = Tᵀ B̃e T, Ke = Tᵀ K̃e T (20)–(22), and the virtual impedance is built in
 the same basis (23)–(25) with per-mode values
 
@@ -25,7 +25,7 @@ def common_modes(Me: np.ndarray, Be: np.ndarray, Ke: np.ndarray, tol: float = 1e
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Eqs. (20)–(22): (M̃e, B̃e, K̃e, T) with T orthogonal, eigenvectors as rows.
 
-    Exists only when Me, Be, Ke commute (PAPER_NOTES §1.7); raises DesignError otherwise.
+    Exists only when Me, Be, Ke commute (docs/paper.md §1.7); raises DesignError otherwise.
     """
     for name, X in (("Be", Be), ("Ke", Ke)):
         if np.linalg.norm(Me @ X - X @ Me) > tol * max(1.0, np.linalg.norm(Me) * np.linalg.norm(X)):

@@ -3,14 +3,14 @@
 The paper (Tsuji, Kaneko et al. 1999, Sec. V) measures the joint and object accelerations needed
 by (7) and (12) with the low-pass first-order differentiator "3f3" of Usui & Amidror (1982),
 applied twice in cascade for the second derivative, with a 1 ms differentiation period.
-PAPER_NOTES §3 reconstructs the family ``_n f_m``; §3.3 gives the causal real-time form, whose
+docs/paper.md §3 reconstructs the family ``_n f_m``; §3.3 gives the causal real-time form, whose
 pure delay (4 ms for the velocity, 8 ms for the acceleration at 1 kHz) is what limits the
-stability of the acceleration feedback (PAPER_NOTES §7.1).
+stability of the acceleration feedback (docs/paper.md §7.1).
 
 Contents
 --------
 * :func:`usui_amidror_taps`, :func:`cascade_taps`, :func:`usui_amidror_delay`,
-  :func:`frequency_response` — the filter design (PAPER_NOTES §3.2, §3.3).
+  :func:`frequency_response` — the filter design (docs/paper.md §3.2, §3.3).
 * :class:`LowPassDifferentiator` — causal FIR over a vector of channels, ring buffer,
   warm start.
 * :class:`JointEstimator` — q̇ (3f3) and q̈ (3f3 cascade) from sampled joint positions.
@@ -47,7 +47,7 @@ __all__ = [
 
 
 # --------------------------------------------------------------------------------------------
-# Filter design (PAPER_NOTES §3.2, §3.3)
+# Filter design (docs/paper.md §3.2, §3.3)
 # --------------------------------------------------------------------------------------------
 def _check_nm(n: int, m: int) -> None:
     if int(n) != n or n < 1:
@@ -70,7 +70,7 @@ def usui_amidror_delay(n: int, m: int, order: int = 1) -> int:
 def _integer_pattern(n: int, m: int) -> np.ndarray:
     """Integer bracket of ``_n f_m`` (newest first), before the 1/(2nmT) scale.
 
-    PAPER_NOTES §3.2: the difference of two m-point moving averages centred n samples after
+    docs/paper.md §3.2: the difference of two m-point moving averages centred n samples after
     and n samples before the output sample. Centred weight at offset i (on x(k+i)) is +1 for
     i ∈ n ± (m−1)/2 and −1 for i ∈ −n ± (m−1)/2; overlapping samples cancel (1f3, 2f5).
     The causal tap for x(k−j) is the centred weight at i = D − j.
@@ -87,7 +87,7 @@ def _integer_pattern(n: int, m: int) -> np.ndarray:
 def usui_amidror_taps(n: int, m: int, dt: float) -> np.ndarray:
     """Causal FIR taps of the Usui–Amidror low-pass differentiator ``_n f_m``, newest first.
 
-    PAPER_NOTES §3.2 (reconstructed definition) with the unit-slope scale 1/(2nmT)::
+    docs/paper.md §3.2 (reconstructed definition) with the unit-slope scale 1/(2nmT)::
 
         y(k − D) = 1/(2nmT) [ Σ_{i=−h}^{h} x(k−D+n+i) − Σ_{i=−h}^{h} x(k−D−n+i) ],  h = (m−1)/2
 
@@ -104,7 +104,7 @@ def usui_amidror_taps(n: int, m: int, dt: float) -> np.ndarray:
 def cascade_taps(n: int, m: int, dt: float) -> np.ndarray:
     """Taps of ``_n f_m`` applied twice (the paper's second derivative), newest first.
 
-    PAPER_NOTES §3.3: ``b2 = b * b``; for 3f3 ``[1, 2, 3, 2, 1, 0, −2, −4, −6, −4, −2, 0, 1, 2,
+    docs/paper.md §3.3: ``b2 = b * b``; for 3f3 ``[1, 2, 3, 2, 1, 0, −2, −4, −6, −4, −2, 0, 1, 2,
     3, 2, 1] / (324 T²)``, 17 taps, delay 2D = 8 samples, unit curvature
     (``T² Σ_j b2[j]·j² = 2``: a parabola t² gives exactly 2).
     """
@@ -128,7 +128,7 @@ def _dirichlet(x: np.ndarray, m: int) -> np.ndarray:
 def frequency_response(n: int, m: int, dt: float, f_hz, order: int = 1) -> np.ndarray:
     """Complex frequency response of the *causal* ``_n f_m`` (order 1) or its cascade (order 2).
 
-    PAPER_NOTES §3.2: the centred (non-causal, antisymmetric) filter has
+    docs/paper.md §3.2: the centred (non-causal, antisymmetric) filter has
     ``H₀(ω) = j sin(nωT) sin(mωT/2) / (n m T sin(ωT/2))`` ≈ jω[1 − (n²/6 + (m²−1)/24)(ωT)²];
     the causal filter adds the linear-phase delay: ``H(ω) = e^{−jωDT} H₀(ω)``; order 2 is H².
     Equals the DTFT ``Σ_j b[j] e^{−jωjT}`` of :func:`usui_amidror_taps` / :func:`cascade_taps`.
@@ -150,7 +150,7 @@ def frequency_response(n: int, m: int, dt: float, f_hz, order: int = 1) -> np.nd
 class LowPassDifferentiator:
     """Causal Usui–Amidror differentiator ``_n f_m`` (default the paper's 3f3) over c channels.
 
-    PAPER_NOTES §3.3. ``order=1`` estimates ẋ, ``order=2`` ẍ (3f3 cascade, taps
+    docs/paper.md §3.3. ``order=1`` estimates ẋ, ``order=2`` ẍ (3f3 cascade, taps
     :func:`cascade_taps`). The estimate returned by :meth:`update` refers to time
     ``t − delay_s`` (3f3 at 1 kHz: 4 ms for ẋ, 8 ms for ẍ).
 
@@ -252,7 +252,7 @@ class JointEstimator:
 
     Paper Sec. V: "the low-pass first-order differentiation filter 3f3 ... For second-order
     differentiation, the first-order filter was applied twice in cascade. The sampling time
-    for differentiation was 1 ms". PAPER_NOTES §3.3: ``dq`` refers to ``t − 4 ms`` and
+    for differentiation was 1 ms". docs/paper.md §3.3: ``dq`` refers to ``t − 4 ms`` and
     ``ddq`` to ``t − 8 ms`` at 1 kHz (:attr:`velocity_delay_s`, :attr:`acceleration_delay_s`).
     Call :meth:`update` once per differentiation period with the newest q.
     """
@@ -440,7 +440,7 @@ class ObjectEstimator(Protocol):
     ``update(stamp, positions (p, 3), valid (p,)) -> (pos, vel, acc)`` each (p, 3), float64.
     Rows of objects never seen are NaN (see ``has_estimate``). ``velocity_delay_s`` and
     ``acceleration_delay_s`` state the pure delay of the estimates relative to ``stamp``
-    (0 for the Kalman tracker, D·dt and 2D·dt for the FIR, PAPER_NOTES §3.3).
+    (0 for the Kalman tracker, D·dt and 2D·dt for the FIR, docs/paper.md §3.3).
     """
 
     n_objects: int
@@ -472,7 +472,7 @@ def _check_readings(n_objects: int, positions, valid) -> tuple[np.ndarray, np.nd
 class FirObjectEstimator:
     """3f3 (``_n f_m``) velocity and 3f3-cascade acceleration of p object points at the sensor rate.
 
-    PAPER_NOTES §3.3, as the paper does for the LED ("3f3 ... applied twice in cascade").
+    docs/paper.md §3.3, as the paper does for the LED ("3f3 ... applied twice in cascade").
     The FIR assumes uniform sampling with period ``dt``: each reading with a new stamp is one
     sample; a repeated stamp returns the held estimate; a gap longer than 1.5·dt (dropped
     frames) restarts every track. ``pos`` is the latest measured position (undelayed);

@@ -1,10 +1,10 @@
 """End-effector impedance without a Jacobian inverse and the Γ-filtered joint impedance.
 
-Paper eqs. (2)–(9) and the NCIC law (14)–(15), as corrected in PAPER_NOTES §1.1–§1.4.
+Paper eqs. (2)–(9) and the NCIC law (14)–(15), as corrected in docs/paper.md §1.1–§1.4.
 Pure functions over numpy arrays; m joints, l task dimensions.
 
 * ``operational_space``: Mx = (J M̂⁻¹ Jᵀ)⁻¹, J̄ = M̂⁻¹ Jᵀ Mx, A = M̂⁻¹ Jᵀ.
-* ``null_projector``: Γ = I_m − J̄ J̄⁺ = I_m − A (AᵀA)⁻¹ Aᵀ (eq. 8; cheap form, PAPER_NOTES §1.2).
+* ``null_projector``: Γ = I_m − J̄ J̄⁺ = I_m − A (AᵀA)⁻¹ Aᵀ (eq. 8; cheap form, docs/paper.md §1.2).
 * ``tau_effector``: eq. (4).  ``tau_comp``: eq. (5) or full compensation ĥ.
 * ``tau_joint``: eq. (7).  ``sphere_mixer``: the {(1−α)I + αΓ} of eq. (15).
 
@@ -24,7 +24,7 @@ from ncic.linalg import spd_inv, spd_solve
 
 @dataclass
 class OperationalSpace:
-    """Operational-space quantities of one configuration (PAPER_NOTES §0).
+    """Operational-space quantities of one configuration (docs/paper.md §0).
 
     ``regularised`` is True when J M̂⁻¹ Jᵀ was near singular and damped (see ``damping``).
     """
@@ -88,7 +88,7 @@ def tau_effector(
     """Eq. (4): τ_eff = −Jᵀ[ Mx{Me⁻¹(Ke dX + Be dẊ) + J̇θ̇ − Ẍ_d} + (I_l − Mx Me⁻¹) F ].
 
     With τ = τ_eff + τ_comp the closed loop obeys eq. (2) Me dẌ + Be dẊ + Ke dX = F exactly
-    (F = F_ext; PAPER_NOTES §1.1).
+    (F = F_ext; docs/paper.md §1.1).
     """
     inner = Mx @ (Me_inv @ (Ke @ dX + Be @ dXdot) + Jdv - Xdd_d)
     return -J.T @ (inner + F - Mx @ (Me_inv @ F))
@@ -127,7 +127,7 @@ def sphere_mixer(Gamma: np.ndarray, alpha: float) -> np.ndarray:
 
 
 def ee_sphere_gain(J: np.ndarray, Mx: np.ndarray, Me_inv: np.ndarray) -> np.ndarray:
-    """How F_o⁽ⁿ⁾ enters the torque so that eq. (14) holds exactly (PAPER_NOTES §1.4, I5).
+    """How F_o⁽ⁿ⁾ enters the torque so that eq. (14) holds exactly (docs/paper.md §1.4, I5).
 
     τ_eff[F_ext → F_ext + F_o⁽ⁿ⁾] + Jᵀ F_o⁽ⁿ⁾ = τ_eff[F_ext] + Jᵀ Mx Me⁻¹ F_o⁽ⁿ⁾; returns the
     m×l matrix Jᵀ Mx Me⁻¹.

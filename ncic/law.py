@@ -2,12 +2,12 @@
 
     τ = τ_eff(F_ext) + τ_comp + τ_joint + Jᵀ Mx Me⁻¹ F_o⁽ⁿ⁾ + {(1−α)I + αΓ} Σ_{i<n} J⁽ⁱ⁾ᵀ F_o⁽ⁱ⁾
 
-(F_o⁽ⁿ⁾ entering as in PAPER_NOTES §1.4, so that the closed loop obeys eq. (14) exactly.)
+(F_o⁽ⁿ⁾ entering as in docs/paper.md §1.4, so that the closed loop obeys eq. (14) exactly.)
 
 θ̈ appears through Mj dθ̈ (7) and Mo dẌ_o (12); F_ext through (4). :func:`ncic_torque`
 returns ``tau0`` evaluated at a given θ̈ and F_ext, plus the exact sensitivities
 ``T = ∂τ/∂θ̈`` and ``S = ∂τ/∂F_ext`` when asked: the simulator's ``ideal`` mode solves
-(M − T) θ̈ = τ0 − T θ̈0 − h + … exactly (PAPER_NOTES §7.1); on hardware θ̈ is measured.
+(M − T) θ̈ = τ0 − T θ̈0 − h + … exactly (docs/paper.md §7.1); on hardware θ̈ is measured.
 """
 
 from __future__ import annotations

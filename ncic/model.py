@@ -6,7 +6,7 @@
   Pinocchio's RNEA ignores ``damping``, so the viscous friction D q̇ is added here),
   ``g`` (m,) the gravity part alone (the robust law's ĝ, eq. 50);
 * the end-effector position ``X``, velocity ``Xdot = J q̇``, Jacobian ``J`` (l×m) and
-  ``Jdv = J̇ q̇`` (the *classical* acceleration at q̈ = 0, PAPER_NOTES §5);
+  ``Jdv = J̇ q̇`` (the *classical* acceleration at q̈ = 0, docs/paper.md §5);
 * for every virtual-sphere centre i its position ``C[i]``, velocity ``Cdot[i]``, Jacobian
   ``Jc[i]`` (l×m, zero columns for joints distal to it, eq. 13) and ``Jcdv[i]``.
 
@@ -105,7 +105,7 @@ class RobotModel:
             raise ModelError(f"end-effector frame {end_effector!r} not in the model")
         self.ee_frame = self.model.getFrameId(end_effector)
         self.point_frames = [self._add_point(i, p) for i, p in enumerate(points)]
-        # Re-create data after adding frames (PAPER_NOTES §7.3).
+        # Re-create data after adding frames (docs/paper.md §7.3).
         self.data = self.model.createData()
         k, l, m, lp = len(points), self.l, self.m, self.lp
         self._zero_v = np.zeros(m)

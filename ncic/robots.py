@@ -17,7 +17,7 @@ coordinates. What the loader does, in order:
    limits, with ``pin.buildReducedModel``.
 
 Joint friction is viscous, ``tau_f = -D dq`` with D from ``<dynamics damping>`` (Pinocchio fills
-``model.damping`` from the URDF; PAPER_NOTES §5: neither ``rnea`` nor ``aba`` applies it, the
+``model.damping`` from the URDF; docs/paper.md §5: neither ``rnea`` nor ``aba`` applies it, the
 controller and the plant add it themselves).
 """
 
@@ -114,9 +114,9 @@ NAMED_ROBOTS: dict[str, NamedRobot] = {
 
 #: Default configurations of the shipped URDFs: the paper's initial postures.
 SHIPPED_ROBOTS: dict[str, np.ndarray] = {
-    # Section IV simulations: theta(0) = [pi/2, -pi/4, -pi/4, -pi/4] (PAPER_NOTES I1, §6)
+    # Section IV simulations: theta(0) = [pi/2, -pi/4, -pi/4, -pi/4] (docs/paper.md I1, §6)
     "planar4": np.array([math.pi / 2, -math.pi / 4, -math.pi / 4, -math.pi / 4]),
-    # Section V experiments: theta(0) = [-0.56, 1.45, -1.43] rad (PAPER_NOTES I15)
+    # Section V experiments: theta(0) = [-0.56, 1.45, -1.43] rad (docs/paper.md I15)
     "dd3": np.array([-0.56, 1.45, -1.43]),
 }
 

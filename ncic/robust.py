@@ -1,6 +1,6 @@
 """Robust impedance control: impedance filter + Kuo–Wang robust position control (Sec. V).
 
-Paper eqs. (29)–(51) as restated in PAPER_NOTES §1.8 and §4. The controller is split in two
+Paper eqs. (29)–(51) as restated in docs/paper.md §1.8 and §4. The controller is split in two
 (the paper's Fig. 16):
 
 1. **Impedance filter** (29)–(30). With ξ = X_v − X_d the ideal end-effector trajectory obeys
@@ -8,7 +8,7 @@ Paper eqs. (29)–(51) as restated in PAPER_NOTES §1.8 and §4. The controller 
        Me ξ̈ + Be ξ̇ + Ke ξ = F_ext + F_o⁽ⁿ⁾,      ξ(0) = ξ̇(0) = 0,
 
    which needs no derivative of X_d. It is integrated by the exact zero-order-hold
-   discretisation (PAPER_NOTES §4.3): with x = [ξ; ξ̇], A = [[0, I], [−Me⁻¹Ke, −Me⁻¹Be]],
+   discretisation (docs/paper.md §4.3): with x = [ξ; ξ̇], A = [[0, I], [−Me⁻¹Ke, −Me⁻¹Be]],
    B = [0; Me⁻¹],  x_{k+1} = Φ x_k + Γ_d u_k,  Φ = e^{A Tc},  Γ_d = ∫₀^{Tc} e^{Aσ} dσ B, both
    read off the block exponential expm([[A, B], [0, 0]] Tc). Unconditionally stable, poles
    mapped exactly (z = e^{sTc}), exact DC gain.
@@ -27,7 +27,7 @@ Paper eqs. (29)–(51) as restated in PAPER_NOTES §1.8 and §4. The controller 
    so poles −p1, −p2, −p3 need  k1 = me p1p2p3,  k2 = me(p1p2 + p1p3 + p2p3) − ke,
    k3 = me(p1 + p2 + p3) − be  (:func:`kuo_wang_gains`). For Me = 25, Be = 200, Ke = 400 and
    a triple pole at −6 rad/s: K = (5400, 2300, 250) per axis, i.e. Ke·(13.5, 5.75, 0.625).
-   **The paper prints K_i = diag[13.5, 5.75, 0.925]: 0.925 is a typo for 0.625** (PAPER_NOTES
+   **The paper prints K_i = diag[13.5, 5.75, 0.925]: 0.925 is a typo for 0.625** (docs/paper.md
    I2; the literal 0.925·Ke = 370 puts the poles at −17.27 and −2.76 ± 2.21j, and 0.925 would
    only be right for Be = 80).
 
@@ -38,10 +38,10 @@ Paper eqs. (29)–(51) as restated in PAPER_NOTES §1.8 and §4. The controller 
        μ̂x = J̄ᵀ ĥ_nograv − M̂x J̇θ̇          (31), (49)–(51)
 
    ĥ from the model already contains ĝ; μ̂x is built from ĥ − ĝ so that (50)'s explicit ĝ
-   does not compensate gravity twice (PAPER_NOTES I14). With E_V ≡ 0 and an exact model this
-   equals the NCIC law (15) (PAPER_NOTES §1.8), which the tests assert.
+   does not compensate gravity twice (docs/paper.md I14). With E_V ≡ 0 and an exact model this
+   equals the NCIC law (15) (docs/paper.md §1.8), which the tests assert.
 
-Per control call (PAPER_NOTES §4.2): ξ_k → X_v, Ẋ_v; e, ė; I_k = I_{k−1} + Tc e_k; E_V; τ;
+Per control call (docs/paper.md §4.2): ξ_k → X_v, Ẋ_v; e, ė; I_k = I_{k−1} + Tc e_k; E_V; τ;
 then ξ_{k+1} = Φ ξ_k + Γ_d (F_ext + F_o⁽ⁿ⁾)_k. The controller calls :meth:`RobustLaw.torque`
 once per control tick (``controller.rate_hz``) and holds the torque in between.
 """
@@ -80,7 +80,7 @@ def _poly_from_poles(poles) -> np.ndarray:
 
 def kuo_wang_gains(Me_modes: np.ndarray, Be_modes: np.ndarray, Ke_modes: np.ndarray, poles
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Eq. (44) gains (k1, k2, k3) per mode by pole placement of L − MK (PAPER_NOTES §1.8).
+    """Eq. (44) gains (k1, k2, k3) per mode by pole placement of L − MK (docs/paper.md §1.8).
 
     ``poles``: the three desired closed-loop poles s_i (< 0), the same for every mode.
     me(s³ + c1 s² + c2 s + c3) = me s³ + (be + k3)s² + (ke + k2)s + k1 gives
@@ -97,7 +97,7 @@ def zoh_filter(Me: np.ndarray, Be: np.ndarray, Ke: np.ndarray, Tc: float) -> tup
     """Exact ZOH discretisation of the impedance filter (29): (Φ (2l×2l), Γ_d (2l×l)).
 
     State x = [ξ; ξ̇]; Φ = e^{A Tc}, Γ_d = ∫₀^{Tc} e^{Aσ}dσ B = A⁻¹(Φ − I)B, from the block
-    exponential expm([[A, B], [0, 0]]·Tc) (PAPER_NOTES §4.3). Works for any SPD Me.
+    exponential expm([[A, B], [0, 0]]·Tc) (docs/paper.md §4.3). Works for any SPD Me.
     """
     l = Me.shape[0]
     Mi = np.linalg.inv(Me)

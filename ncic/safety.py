@@ -14,7 +14,7 @@ Faults are values (:class:`Fault`), never a stack trace for the user; the only e
 raised on the hot path is :class:`FaultError` from :meth:`SafetyLayer.filter_torque`, so a
 torque computed from NaN can never reach the drives by forgetting a check.
 
-Near a singularity the operational-space inverse ``Mx = (J M⁻¹ Jᵀ)⁻¹`` (PAPER_NOTES §0, §5)
+Near a singularity the operational-space inverse ``Mx = (J M⁻¹ Jᵀ)⁻¹`` (docs/paper.md §0, §5)
 blows up; :func:`regularised_inverse` bounds it (damped least squares on the small SPD matrix).
 """
 
@@ -148,7 +148,7 @@ def manipulability(J: np.ndarray) -> float:
 def regularised_inverse(A: np.ndarray, sigma_min: float) -> tuple[np.ndarray, bool]:
     """Inverse of a small SPD matrix, bounded near singularity (damped least squares).
 
-    ``A`` is typically ``J M⁻¹ Jᵀ`` (l×l, the inverse task-space inertia, PAPER_NOTES §0);
+    ``A`` is typically ``J M⁻¹ Jᵀ`` (l×l, the inverse task-space inertia, docs/paper.md §0);
     ``A⁻¹ = Mx``. With the eigen-decomposition ``A = U diag(s) Uᵀ``::
 
         g(s) = 1/s                        if s >= sigma_min     (exact)

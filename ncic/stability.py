@@ -3,7 +3,7 @@
 * Eq. (19): per sphere, the poles of (Me + Mo)s² + (Be + Bo)s + (Ke + Ko) at its worst-case
   virtual inertia (for the variable inertia of eq. 28: M̃o over [0, M_max]); any pole with a
   non-negative real part ⇒ unstable.
-* Measured accelerations (PAPER_NOTES §7.1): with a delayed θ̈ the term Mo dẌ_o is fed back
+* Measured accelerations (docs/paper.md §7.1): with a delayed θ̈ the term Mo dẌ_o is fed back
   one sample (or a filter delay) late, and the loop Me ẍ_k = −Mo ẍ_{k−1} + … diverges when the
   virtual inertia reaches the end-effector inertia in some mode: ratio = λ_max(Me^{-1/2} Mo
   Me^{-1/2}) ≥ 1 ⇒ unstable. (With the low-pass 3f3 cascade the paper's notes saw stability up
@@ -72,7 +72,7 @@ def sphere_verdicts(controller) -> list[SphereVerdict]:
             omega_T = max(omega_T, float(np.sqrt(np.max(np.abs(w)))) * T)
         if measured and worst_ratio >= 1.0:
             reasons.append(f"Mo >= Me in a mode (ratio {worst_ratio:.2f}) with measured accelerations "
-                           "(PAPER_NOTES 7.1)")
+                           "(docs/paper.md §7.1)")
         if omega_T >= 0.5:
             reasons.append(f"omega*T = {omega_T:.2f} >= 0.5: the control period is too long for this impedance")
         out.append(SphereVerdict(name, worst_ratio, worst_poles, omega_T, not reasons, sorted(set(reasons))))

@@ -20,7 +20,7 @@ class Hold:
 
 @dataclass
 class Quintic:
-    """Fifth-order polynomial (PAPER_NOTES §1.5): X_d = X0 + (X1 − X0)(10s³ − 15s⁴ + 6s⁵),
+    """Fifth-order polynomial (docs/paper.md §1.5): X_d = X0 + (X1 − X0)(10s³ − 15s⁴ + 6s⁵),
     s = (t − t0)/T clipped to [0, 1]; zero velocity and acceleration at both ends."""
 
     X0: np.ndarray

@@ -1,6 +1,6 @@
 """Virtual spheres: the noncontact impedance between the arm and nearby objects.
 
-Paper eqs. (10)–(13), PAPER_NOTES §1.3, §7.2, §7.2b and I10. Vectorised over k spheres and
+Paper eqs. (10)–(13), docs/paper.md §1.3, §7.2, §7.2b and I10. Vectorised over k spheres and
 p point objects (plus planes). For sphere i and object j:
 
     X_r = X_o − X⁽ⁱ⁾,  ρ = |X_r|,  a = X_r/ρ                                   (10), (11)
@@ -9,16 +9,16 @@ p point objects (plus planes). For sphere i and object j:
     τ_o = J⁽ⁱ⁾ᵀ F_o                                                              (13)
 
 with Ẋ_r = Ẋ_o − J⁽ⁱ⁾θ̇ and Ẍ_r = Ẍ_o − J⁽ⁱ⁾θ̈ − J̇⁽ⁱ⁾θ̇. By default ``a`` is held constant
-inside the derivatives (dẊ_o = Ẋ_r, dẌ_o = Ẍ_r; PAPER_NOTES §7.2b, as the paper assumes in
+inside the derivatives (dẊ_o = Ẋ_r, dẌ_o = Ẍ_r; docs/paper.md §7.2b, as the paper assumes in
 (17)–(19)); ``exact_direction`` adds −r ȧ and −r ä (ill-posed deep inside a sphere).
 
-Planes use the signed distance d = nᵀ(X⁽ⁱ⁾ − X_s) with fixed a = −n (PAPER_NOTES I10), so
+Planes use the signed distance d = nᵀ(X⁽ⁱ⁾ − X_s) with fixed a = −n (docs/paper.md I10), so
 dX_o = (r − d) n stays continuous through contact.
 
 Because F_o depends on the arm's own acceleration θ̈, the result is returned *affine* in θ̈:
 ``F = F0 − G (J⁽ⁱ⁾ θ̈)`` per sphere, with F0 evaluated at θ̈ = 0 and G = Σ_j Mo⁽ⁱʲ⁾ P_j
 (l×l). The controller either substitutes a measured θ̈ or hands G to the simulator, which
-solves the algebraic loop exactly (PAPER_NOTES §7.1).
+solves the algebraic loop exactly (docs/paper.md §7.1).
 """
 
 from __future__ import annotations
@@ -124,7 +124,7 @@ def virtual_forces(
             Xr_dd0 = obj_acc[Jo] - Jcdv[I]  # without the −J⁽ⁱ⁾θ̈ part
             Mo, Bo, Ko = _impedances(s, I, rho_p - rI)
             if s.exact_direction:
-                # ȧ = P Ẋ_r/ρ, ä = (P Ẍ_r − 2ρ̇ȧ)/ρ − |ȧ|²a, P = I − aaᵀ (PAPER_NOTES §1.3)
+                # ȧ = P Ẋ_r/ρ, ä = (P Ẍ_r − 2ρ̇ȧ)/ρ − |ȧ|²a, P = I − aaᵀ (docs/paper.md §1.3)
                 Pa = np.eye(l)[None] - a[:, :, None] * a[:, None, :]
                 a_d = np.einsum("pij,pj->pi", Pa, Xr_d) / rho_p[:, None]
                 rho_d = np.einsum("pi,pi->p", a, Xr_d)

@@ -1,6 +1,6 @@
-"""Tests of ncic.filters: Usui–Amidror 3f3 differentiators (PAPER_NOTES §3) and the Kalman tracker.
+"""Tests of ncic.filters: Usui–Amidror 3f3 differentiators (docs/paper.md §3) and the Kalman tracker.
 
-Every expected number is a closed form or a figure from PAPER_NOTES §3.2/§3.3: unit slope and
+Every expected number is a closed form or a figure from docs/paper.md §3.2/§3.3: unit slope and
 curvature, the pure delay D = n + (m−1)/2, |H|/ω at 1/5/10 Hz, the white-noise gains 136/s and
 3.3e4/s², the −3 dB frequencies; the Kalman tracker is checked against its own steady-state LTI
 form (discrete algebraic Riccati equation) and against exact constant-acceleration motion.
@@ -46,7 +46,7 @@ def run(filt, x):
 
 # ---------------------------------------------------------------------------------- design
 def test_3f3_taps_match_paper_notes():
-    # PAPER_NOTES §3.3: b = [1,1,1,0,0,0,-1,-1,-1]/(18T); b2 = b*b (17 taps)/(324 T²)
+    # docs/paper.md §3.3: b = [1,1,1,0,0,0,-1,-1,-1]/(18T); b2 = b*b (17 taps)/(324 T²)
     np.testing.assert_allclose(usui_amidror_taps(3, 3, T) * 18 * T, [1, 1, 1, 0, 0, 0, -1, -1, -1], atol=1e-15)
     b2 = [1, 2, 3, 2, 1, 0, -2, -4, -6, -4, -2, 0, 1, 2, 3, 2, 1]
     np.testing.assert_allclose(cascade_taps(3, 3, T) * 324 * T**2, b2, atol=1e-12)
@@ -54,7 +54,7 @@ def test_3f3_taps_match_paper_notes():
 
 @pytest.mark.parametrize(
     "n,m,c",
-    # PAPER_NOTES §3.1 (dbWave transcription of Table I): y ∝ Σ_i C_i [x(k+i) − x(k−i)]
+    # docs/paper.md §3.1 (dbWave transcription of Table I): y ∝ Σ_i C_i [x(k+i) − x(k−i)]
     [(1, 3, [1, 1]), (2, 3, [1, 1, 1]), (2, 5, [1, 1, 1, 1]), (3, 3, [0, 1, 1, 1])],
 )
 def test_family_patterns(n, m, c):
@@ -102,7 +102,7 @@ def test_frequency_response_equals_dtft_of_taps():
 
 
 def test_3f3_closed_form_figures():
-    # PAPER_NOTES §3.2: |H|/ω = 0.9999, 0.9982, 0.9928 at 1, 5, 10 Hz; zeros 166.7, 333.3, 500 Hz;
+    # docs/paper.md §3.2: |H|/ω = 0.9999, 0.9982, 0.9928 at 1, 5, 10 Hz; zeros 166.7, 333.3, 500 Hz;
     # −3 dB vs an ideal differentiator at 67.5 Hz; cascade −3 dB at 48.3 Hz
     f = np.array([1.0, 5.0, 10.0])
     ratio = np.abs(frequency_response(3, 3, T, f)) / (2 * np.pi * f)
@@ -167,7 +167,7 @@ def test_sinusoid_gain_and_delay(freq, ratio):
 
 
 def test_joint_estimator_errors_match_paper_notes_table():
-    # PAPER_NOTES §3.3 table: max error vs truth delayed 4 ms / 8 ms, relative to the amplitude
+    # docs/paper.md §3.3 table: max error vs truth delayed 4 ms / 8 ms, relative to the amplitude
     table = {1.0: (7.2e-5, 1.4e-4, 0.025), 5.0: (1.8e-3, 3.6e-3, 0.125), 10.0: (7.2e-3, 1.4e-2, 0.25)}
     t = np.arange(2000) * T
     for freq, (e1, e2, e_undelayed) in table.items():
@@ -187,7 +187,7 @@ def test_joint_estimator_errors_match_paper_notes_table():
 
 
 def test_white_noise_gain():
-    # PAPER_NOTES §3.3: 136/s for 3f3 at 1 kHz (√6/(18T)); cascade 3.3e4/s²
+    # docs/paper.md §3.3: 136/s for 3f3 at 1 kHz (√6/(18T)); cascade 3.3e4/s²
     x = np.random.default_rng(1).standard_normal((100000, 2))
     for order, gain in ((1, 136.0), (2, 3.3e4)):
         y = run(LowPassDifferentiator(2, order=order), x)[100:]

@@ -251,7 +251,7 @@ def test_foxglove_topics_validate_and_match_the_arm(demo_log):
             for e in m["entities"]:
                 assert all(k in e for k in OFFICIAL_ENTITY_REQUIRED)
     assert n == len(s.messages)
-    # planar4: world -> base -> link1..4 -> ee, link length 0.2 m (PAPER_NOTES I1): a chain
+    # planar4: world -> base -> link1..4 -> ee, link length 0.2 m (docs/paper.md I1): a chain
     err, frames = _fk_check(out, "planar4")
     assert err < 1e-12
     assert frames == ["base", "link1", "link2", "link3", "link4", "ee"]

@@ -1,4 +1,4 @@
-"""Instantaneous identities of the model and the NCIC law (PAPER_NOTES §6.8), random q, v."""
+"""Instantaneous identities of the model and the NCIC law (docs/paper.md §6.8), random q, v."""
 
 from __future__ import annotations
 
@@ -181,7 +181,7 @@ def _sphere_set(k, l, Mo, Bo, Ko, radius):
 
 
 def _closed_loop(model, q, v, alpha, F_ext, obj, gains_kw=None, literal=False, Mo=0.5):
-    """Solve the ideal algebraic loop (PAPER_NOTES §7.1) and return the pieces to check (14)."""
+    """Solve the ideal algebraic loop (docs/paper.md §7.1) and return the pieces to check (14)."""
     kin = model.update(q, v)
     os = operational_space(kin.M, kin.J)
     l, m = model.l, model.m
@@ -196,7 +196,7 @@ def _closed_loop(model, q, v, alpha, F_ext, obj, gains_kw=None, literal=False, M
     res = ncic_torque(kin, os, g, ref, sf, ee, F_ext, np.zeros(m), sensitivities=True)
     qdd = np.linalg.solve(kin.M - res.T, res.tau - kin.h + kin.J.T @ F_ext)
     F = sf.force(kin.Jc @ qdd)
-    if literal:  # the literal reading of (15): τ_eff(F_ext) + Jᵀ F_o⁽ⁿ⁾ (PAPER_NOTES I5)
+    if literal:  # the literal reading of (15): τ_eff(F_ext) + Jᵀ F_o⁽ⁿ⁾ (docs/paper.md I5)
         tau_lit = (tau_effector(kin.J, os.Mx, g.Me_inv, g.Be, g.Ke, kin.X - ref.Xd, kin.Xdot, kin.Jdv,
                                 np.zeros(l), F_ext) + tau_comp(kin.J, os.Jbar, kin.h) + kin.J.T @ F[ee])
         qdd = np.linalg.solve(kin.M, tau_lit - kin.h + kin.J.T @ F_ext)
@@ -222,7 +222,7 @@ def test_eq14_residual_zero_and_literal_reading_is_not(which, planar, panda):
 
 
 def test_alpha_changes_ee_acceleration_by_exact_amount(planar):
-    """ΔẌ = (1 − α) Mx⁻¹ J̄ᵀ Σ_{i<n} τ_o⁽ⁱ⁾ (PAPER_NOTES §1.4), objects only near arm spheres.
+    """ΔẌ = (1 − α) Mx⁻¹ J̄ᵀ Σ_{i<n} τ_o⁽ⁱ⁾ (docs/paper.md §1.4), objects only near arm spheres.
 
     Mo = 0 here so that the sphere forces do not depend on θ̈ and are the same for every α."""
     q, v = random_state(4, 0.5)

@@ -1,4 +1,4 @@
-"""Paper Section IV on the 4-link arm, ideal acceleration mode, closed forms of PAPER_NOTES §6."""
+"""Paper Section IV on the 4-link arm, ideal acceleration mode, closed forms of docs/paper.md §6."""
 
 from __future__ import annotations
 
@@ -126,7 +126,7 @@ def test_contact_ncic_lowers_peak_force_and_impact_speed(conventional):
 
 
 def test_contact_ncic_no_contact_when_static_condition_fails():
-    """Ke(y_s − y_d) = 20 N < Ko r = 30 N ⇒ F_ext ≡ 0 (PAPER_NOTES I11, the paper's r = 0.3)."""
+    """Ke(y_s − y_d) = 20 N < Ko r = 30 N ⇒ F_ext ≡ 0 (docs/paper.md I11, the paper's r = 0.3)."""
     _, fy, _ = _contact(duration=3.5)
     assert np.all(fy == 0.0)
 
@@ -144,7 +144,7 @@ def test_variable_inertia_peak_and_no_overshoot(M_max, peak):
     exit_i = np.flatnonzero(tr.active[:, 0])[-1] + 1
     # outside the sphere the EE obeys its own critically damped impedance (ω = 10):
     # x(t) = (x0 + (ẋ0 + ω x0) τ) e^{−ω τ}, τ = t − t_exit, which crosses zero only if ẋ0 > ω|x0|
-    # and then by at most (c/ω) e^{−1} e^{ω x0/c}, c = ẋ0 + ω x0 (PAPER_NOTES §6.6)
+    # and then by at most (c/ω) e^{−1} e^{ω x0/c}, c = ẋ0 + ω x0 (docs/paper.md §6.6)
     x0, v0, te = x[exit_i], tr.Xdot[exit_i, 0], tr.t[exit_i]
     tau = tr.t[exit_i:] - te
     np.testing.assert_allclose(x[exit_i:], (x0 + (v0 + 10 * x0) * tau) * np.exp(-10 * tau), atol=1e-8)

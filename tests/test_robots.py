@@ -92,7 +92,7 @@ def test_loaded_robot_fields_are_consistent(name):
 
 
 def test_planar4_paper_initial_posture_puts_ee_at_xd0():
-    """PAPER_NOTES I1: θ(0) = [π/2, −π/4, −π/4, −π/4] and l = 0.2 give X_d(0) = ((1+√2)/5, 0.2)."""
+    """docs/paper.md I1: θ(0) = [π/2, −π/4, −π/4, −π/4] and l = 0.2 give X_d(0) = ((1+√2)/5, 0.2)."""
     r = robot("planar4")
     q0 = np.array([math.pi / 2, -math.pi / 4, -math.pi / 4, -math.pi / 4])
     np.testing.assert_array_equal(r.q_neutral, q0)
@@ -127,7 +127,7 @@ def test_planar4_link_parameters():
 
 
 def test_dd3_matches_table_one():
-    """Paper Table I (PAPER_NOTES I16): mass, COM from proximal joint, Izz about the COM, friction."""
+    """Paper Table I (docs/paper.md I16): mass, COM from proximal joint, Izz about the COM, friction."""
     r = robot("dd3")
     m = r.model
     assert r.joint_names == ("j1", "j2", "j3")
@@ -149,7 +149,7 @@ def test_dd3_matches_table_one():
 
 
 def test_dd3_experiment_posture():
-    """PAPER_NOTES I15: θ(0) = [−0.56, 1.45, −1.43] → joint 2 at (0.212, −0.133), EE at (0.476, −0.003)."""
+    """docs/paper.md I15: θ(0) = [−0.56, 1.45, −1.43] → joint 2 at (0.212, −0.133), EE at (0.476, −0.003)."""
     r = robot("dd3")
     q0 = np.array([-0.56, 1.45, -1.43])
     np.testing.assert_array_equal(r.q_neutral, q0)

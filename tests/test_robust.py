@@ -1,7 +1,7 @@
 """Robust impedance control (ncic/robust.py): pole placement, ZOH impedance filter, law (48)–(51).
 
 Numbers come from closed forms (characteristic polynomials, the critically damped step
-response of (29)), from the NCIC law (15) it must reduce to, and from PAPER_NOTES §4.4.
+response of (29)), from the NCIC law (15) it must reduce to, and from docs/paper.md §4.4.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def _axis_poly(k1: float, k2: float, k3: float, me=ME, be=BE, ke=KE) -> np.ndarr
 def test_gains_for_triple_pole_at_minus_6():
     k1, k2, k3 = kuo_wang_gains(np.array([ME]), np.array([BE]), np.array([KE]), [-6, -6, -6])
     assert (k1[0], k2[0], k3[0]) == pytest.approx((5400.0, 2300.0, 250.0), abs=1e-9)
-    # normalised by Ke: (13.5, 5.75, 0.625), the paper's 0.925 is a typo (PAPER_NOTES I2)
+    # normalised by Ke: (13.5, 5.75, 0.625), the paper's 0.925 is a typo (docs/paper.md I2)
     assert np.array([k1[0], k2[0], k3[0]]) / KE == pytest.approx([13.5, 5.75, 0.625])
 
 
@@ -85,7 +85,7 @@ def test_bad_poles_are_refused():
 
 
 def test_discrete_closed_loop_at_2p6_ms_matches_notes():
-    """ZOH error plant + rectangular integral at Tc = 2.6 ms: z = 0.983 +- 0.0026j, 0.987 (PAPER_NOTES §4.4)."""
+    """ZOH error plant + rectangular integral at Tc = 2.6 ms: z = 0.983 +- 0.0026j, 0.987 (docs/paper.md §4.4)."""
     Phi, G = zoh_filter(np.eye(1) * ME, np.eye(1) * BE, np.eye(1) * KE, TC)
     k1, k2, k3 = 5400.0, 2300.0, 250.0
     # state [e, ė, I_{k-1}]; I_k = I_{k-1} + Tc e_k; E_V = -k1 I_k - k2 e_k - k3 ė_k
@@ -102,7 +102,7 @@ def test_discrete_closed_loop_at_2p6_ms_matches_notes():
 
 # --- impedance filter ----------------------------------------------------------------------
 def test_zoh_matrices_closed_form_critically_damped():
-    """25/200/400: ω = 4 rad/s, ζ = 1: Φ = e^{−ωT}[[1+ωT, T], [−ω²T, 1−ωT]] (PAPER_NOTES §4.3)."""
+    """25/200/400: ω = 4 rad/s, ζ = 1: Φ = e^{−ωT}[[1+ωT, T], [−ω²T, 1−ωT]] (docs/paper.md §4.3)."""
     Phi, G = zoh_filter(ME * np.eye(2), BE * np.eye(2), KE * np.eye(2), TC)
     w, T = 4.0, TC
     P1 = np.exp(-w * T) * np.array([[1 + w * T, T], [-w * w * T, 1 - w * T]])

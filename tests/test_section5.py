@@ -1,6 +1,6 @@
 """Section V scenarios on the simulated DD robot (config/paper/fig17_*, fig19_*, fig20_*, fig21_*).
 
-Realistic set-up (PAPER_NOTES §4.4): viscous friction in the plant only, 15 % lighter model,
+Realistic set-up (docs/paper.md §4.4): viscous friction in the plant only, 15 % lighter model,
 3f3 derivatives at 1 ms, control at 2.6 ms with the torque held, quantised encoders. The
 numbers asserted come from the paper's claims made quantitative (errors < 4 mm, the robust term
 reducing them, posture return under the joint impedance, α = 1 keeping the end-effector still)
@@ -91,7 +91,7 @@ def test_fig17_error_with_and_without_robust_term(fig17, Bo):
 
 def test_fig17_overshoot_decreases_with_Bo(fig17):
     os_ = {Bo: fig17[(Bo, True)][1]["overshoot_mm"] for Bo in s5.BO_VALUES}
-    # 29 y'' + (200 + Bo) y' + 800 y = -40: zeta = 0.72 / 0.98 / 1.31 (PAPER_NOTES 6.7);
+    # 29 y'' + (200 + Bo) y' + 800 y = -40: zeta = 0.72 / 0.98 / 1.31 (docs/paper.md §6.7);
     # second-order overshoot 0.05 exp(-pi zeta / sqrt(1 - zeta^2)) = 1.88 mm for Bo = 20, ~0 otherwise
     zeta = 220.0 / (2.0 * np.sqrt(29.0 * 800.0))
     assert os_[20.0] == pytest.approx(50.0 * np.exp(-np.pi * zeta / np.sqrt(1 - zeta**2)), abs=0.6)
@@ -144,7 +144,7 @@ def test_guard_refuses_Mo_at_least_Me_with_measured_acceleration(capsys):
 
 def test_guarded_instability_is_real():
     """Mo = 2 Me fed back through the delayed 3f3 acceleration: the virtual force blows up
-    (PAPER_NOTES §7.1); Mo = 4 keeps the static 40 N (= Ko (r − 0.2))."""
+    (docs/paper.md §7.1); Mo = 4 keeps the static 40 N (= Ko (r − 0.2))."""
     ok = s5.simulate(FIG17, ["loop.duration=1.5"])
     bad = s5.simulate(FIG17, ["controller.spheres[0].Mo=50", "controller.allow_unstable=true", "loop.duration=1.5"])
     assert np.max(np.linalg.norm(ok.F[:, 0], axis=1)) == pytest.approx(40.0, abs=0.5)

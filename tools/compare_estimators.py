@@ -10,7 +10,7 @@ it at ``--rate`` Hz with uniform noise of ±``--noise-mm`` per axis (the paper's
 * noise RMS = RMS of the residual of that fit (what is not the delayed, scaled sinusoid);
 * err RMS = RMS of estimate − undelayed truth (lag and noise together).
 
-Predicted values come from closed forms: FIR lag D·dt and 2D·dt, gain |H(ω)|/ω (PAPER_NOTES
+Predicted values come from closed forms: FIR lag D·dt and 2D·dt, gain |H(ω)|/ω (docs/paper.md
 §3.2/§3.3), noise σ·‖b‖; Kalman from its steady-state LTI form (``ncic.filters.kalman_steady_state``).
 
     python tools/compare_estimators.py [--rate 1000 100] [--json out.json]

@@ -5,7 +5,7 @@
 
 Runs every scenario in ``config/paper/`` with the ``--set`` sweeps of its figure, writes PNG
 figures laid out like the paper's, and ``results.md`` + ``results.json``: each figure's
-metrics and, where PAPER_NOTES §6 gives a closed form, the measured deviation from it with
+metrics and, where docs/paper.md §6 gives a closed form, the measured deviation from it with
 its tolerance and a pass/fail verdict.
 """
 
@@ -93,7 +93,7 @@ def contact_metrics(tr: dict) -> dict:
 
 
 def ncic_steady_force(Ko: float, r: float, Ke: float = 100.0, Kw: float = 1e4) -> float:
-    """Ke(y + 0.2) = Kw(−y) + Ko(r − y) (PAPER_NOTES §6.5)."""
+    """Ke(y + 0.2) = Kw(−y) + Ko(r − y) (docs/paper.md §6.5)."""
     y = (Ko * r - 0.2 * Ke) / (Ke + Kw + Ko)
     return -Kw * y if y < 0 else 0.0
 
@@ -118,7 +118,7 @@ def metrics(runs: dict[str, dict]) -> tuple[dict, list[dict]]:
         m = contact_metrics(runs["fig4"])
         M["fig4"] = m
         checks.append(check("Fig. 4 steady contact force vs Ke(ys-yd)Kw/(Ke+Kw) = 19.80 N (rel.)",
-                            m["steady_force_N"] / (100 * 0.2 * 1e4 / 10100) - 1, 0.01, "PAPER_NOTES 6.5"))
+                            m["steady_force_N"] / (100 * 0.2 * 1e4 / 10100) - 1, 0.01, "docs/paper.md §6.5"))
     for key, tr in runs.items():
         if key.startswith(("fig5", "fig6")):
             m = contact_metrics(tr)
@@ -130,13 +130,13 @@ def metrics(runs: dict[str, dict]) -> tuple[dict, list[dict]]:
                 m["steady_force_formula_N"] = exp
                 if exp > 0:
                     checks.append(check(f"{key} steady force vs static formula (rel.)",
-                                        m["steady_force_N"] / exp - 1, 0.01, "PAPER_NOTES 6.5"))
+                                        m["steady_force_N"] / exp - 1, 0.01, "docs/paper.md §6.5"))
                 else:  # touched on impact only: the static balance leaves the EE off the surface
                     checks.append(check(f"{key} steady force vs static formula (0 N) [N]", m["steady_force_N"],
-                                        0.05, "PAPER_NOTES 6.5"))
+                                        0.05, "docs/paper.md §6.5"))
             else:
                 checks.append(check(f"{key}: no contact iff Ke(ys-yd) <= Ko r", float(m["static_contact_condition"]),
-                                    0.0, "PAPER_NOTES I11"))
+                                    0.0, "docs/paper.md I11"))
             if "fig4" in M and m["contact"]:
                 checks.append(check(f"{key} peak force below conventional (N above)",
                                     max(0.0, m["peak_force_N"] - M["fig4"]["peak_force_N"]), 0.0, "paper Figs. 4-6"))
@@ -154,9 +154,9 @@ def metrics(runs: dict[str, dict]) -> tuple[dict, list[dict]]:
         exact = -0.05 * (1 - (1 + 10 * t) * np.exp(-10 * t))
         M["fig9_phi0"] = {"x_at_0.1s": float(x[np.searchsorted(t, 0.1)]), "steady_m": float(x[-1])}
         checks.append(check("Fig. 9 (phi=0) max |x - x_closed_form| [m]", np.max(np.abs(x - exact)), 1e-6,
-                            "PAPER_NOTES 6.1"))
+                            "docs/paper.md §6.1"))
         checks.append(check("Fig. 9 (phi=0) max |y - y0| [m]", np.max(np.abs(tr["X"][:, 1] - X0[1])), 1e-9,
-                            "PAPER_NOTES 6.1"))
+                            "docs/paper.md §6.1"))
     for phi in (45, 90):
         key = f"fig9_phi{phi}"
         if key in runs:
@@ -164,7 +164,7 @@ def metrics(runs: dict[str, dict]) -> tuple[dict, list[dict]]:
             eq = fig9_equilibrium(phi)
             M[key] = {"final_dX_m": d.tolist(), "equilibrium_dX_m": eq.tolist()}
             checks.append(check(f"Fig. 9 (phi={phi}) final dX vs static equilibrium [m]",
-                                float(np.linalg.norm(d - eq)), 1e-4, "PAPER_NOTES 6.1 table"))
+                                float(np.linalg.norm(d - eq)), 1e-4, "docs/paper.md §6.1 table"))
     if "eq19_sine" in runs:
         tr = runs["eq19_sine"]
         late = tr["t"] > 2.0
@@ -172,13 +172,13 @@ def metrics(runs: dict[str, dict]) -> tuple[dict, list[dict]]:
         xo = tr["objects"][late, 0, 0] - X0[0]
         ratio = np.ptp(x) / np.ptp(xo)
         M["eq19_sine"] = {"amplitude_ratio": float(ratio)}
-        checks.append(check("eq. (19) amplitude ratio - 1/3", ratio - 1 / 3, 1e-3, "PAPER_NOTES 6.2"))
+        checks.append(check("eq. (19) amplitude ratio - 1/3", ratio - 1 / 3, 1e-3, "docs/paper.md §6.2"))
         checks.append(check("eq. (19) max |x - (x_o - r)/3| after transient [m]",
-                            float(np.max(np.abs(x - (xo - 0.3) / 3))), 1e-6, "PAPER_NOTES 6.2"))
+                            float(np.max(np.abs(x - (xo - 0.3) / 3))), 1e-6, "docs/paper.md §6.2"))
     if "outside" in runs:
         tr = runs["outside"]
         checks.append(check("object outside all spheres: max |X - X_d| [m]",
-                            float(np.max(np.linalg.norm(tr["X"] - tr["Xd"], axis=1))), 1e-9, "PAPER_NOTES 6.3"))
+                            float(np.max(np.linalg.norm(tr["X"] - tr["Xd"], axis=1))), 1e-9, "docs/paper.md §6.3"))
     for key, alpha in (("fig11a", 1), ("fig11b", 0)):
         if key in runs:
             tr = runs[key]
@@ -187,10 +187,10 @@ def metrics(runs: dict[str, dict]) -> tuple[dict, list[dict]]:
                       "max_joint_motion_rad": float(np.max(np.abs(tr["q"] - tr["q"][0])))}
     if "fig11a" in M:
         checks.append(check("Fig. 11a (alpha=1) max |X - X_d| [m]", M["fig11a"]["max_ee_deviation_m"], 1e-5,
-                            "PAPER_NOTES 6.4"))
+                            "docs/paper.md §6.4"))
     if "fig11b" in M:
         checks.append(check("Fig. 11b (alpha=0) EE moves > 0.1 mm (margin, m)",
-                            max(0.0, 1e-4 - M["fig11b"]["max_ee_deviation_m"]), 0.0, "PAPER_NOTES 6.4"))
+                            max(0.0, 1e-4 - M["fig11b"]["max_ee_deviation_m"]), 0.0, "docs/paper.md §6.4"))
     for key, tr in runs.items():
         if key.startswith("fig13"):
             x = tr["X"][:, 0] - X0[0]
@@ -204,9 +204,9 @@ def metrics(runs: dict[str, dict]) -> tuple[dict, list[dict]]:
                     tau = tr["t"][e:] - te
                     pred = (x0 + (v0 + 10 * x0) * tau) * np.exp(-10 * tau)
                     checks.append(check(f"{key}: post-exit x vs critically damped closed form [m]",
-                                        float(np.max(np.abs(x[e:] - pred))), 1e-8, "PAPER_NOTES 6.6"))
+                                        float(np.max(np.abs(x[e:] - pred))), 1e-8, "docs/paper.md §6.6"))
                     checks.append(check(f"{key}: no overshoot, max x after exit [m]", m["overshoot_after_exit_m"],
-                                        1e-6, "PAPER_NOTES 6.6"))
+                                        1e-6, "docs/paper.md §6.6"))
             M[key] = m
     return M, checks
 
@@ -324,18 +324,18 @@ def figures(runs: dict[str, dict], out: Path) -> list[str]:
 
 
 def section5_checks(s5: dict) -> list[dict]:
-    """Issue 3's Section V criteria from the simulated DD robot (PAPER_NOTES §4.4, §6.7)."""
+    """Issue 3's Section V criteria from the simulated DD robot (docs/paper.md §4.4, §6.7)."""
     out = []
     f17 = s5.get("fig17", {})
     bos = sorted((int(k[2:]), v) for k, v in f17.items() if k.startswith("Bo"))
     for bo, m in bos:
         out.append(check(f"Fig. 17 Bo={bo}: max |X - X_v| with E_V above 4 mm [mm]",
-                         max(0.0, m["max_err_with_EV_mm"] - 4.0), 0.0, "paper Sec. V, PAPER_NOTES 4.4"))
+                         max(0.0, m["max_err_with_EV_mm"] - 4.0), 0.0, "paper Sec. V, docs/paper.md §4.4"))
         out.append(check(f"Fig. 17 Bo={bo}: E_V shrinks the error by less than 2x (shortfall)",
                          max(0.0, 2.0 - m["max_err_without_EV_mm"] / m["max_err_with_EV_mm"]), 0.0,
-                         "PAPER_NOTES 4.4"))
+                         "docs/paper.md §4.4"))
         out.append(check(f"Fig. 17 Bo={bo}: steady displacement vs -0.050 m [m]", m["steady_m"] + 0.05, 1e-3,
-                         "PAPER_NOTES 6.7"))
+                         "docs/paper.md §6.7"))
     f19 = s5.get("fig19_20", {})
     if {"alpha0", "alpha1", "alpha1_no_joint_impedance"} <= set(f19):
         a0, a1, nj = f19["alpha0"], f19["alpha1"], f19["alpha1_no_joint_impedance"]
@@ -350,7 +350,7 @@ def section5_checks(s5: dict) -> list[dict]:
     if len(bos) > 1:
         over = [m["overshoot_mm"] for _, m in bos]
         out.append(check("Fig. 17: overshoot decreases as Bo grows (increase, mm)",
-                         max(0.0, max(b - a for a, b in zip(over, over[1:]))), 0.0, "PAPER_NOTES 6.7"))
+                         max(0.0, max(b - a for a, b in zip(over, over[1:]))), 0.0, "docs/paper.md §6.7"))
     return out
 
 

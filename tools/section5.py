@@ -1,7 +1,7 @@
 """Section V of the paper reproduced on the simulated DD robot: Figs. 17, 19/20 and 21.
 
 Robust impedance control (eqs. 29–51, ``ncic/robust.py``) on the three-joint direct-drive
-robot of Table I with a realistic set-up (PAPER_NOTES §4.4): viscous friction in the plant but
+robot of Table I with a realistic set-up (docs/paper.md §4.4): viscous friction in the plant but
 not in the model, 15 % lighter masses and inertias in the model, 3f3 differentiation at 1 ms,
 control at 2.6 ms with the torque held, quantised encoders, torque limits.
 
@@ -119,7 +119,7 @@ def _log(msg: str) -> None:
 # --- Fig. 17 ----------------------------------------------------------------------------------
 def fig17_metrics(tr: Trace, steady_analytic: float = -0.05) -> dict:
     """Error max |X − X_v|, steady displacement (mean of the last 0.3 s) and overshoot of the y
-    step beyond the analytic steady value −Ko·0.1/(Ke + Ko) = −0.05 m (Fig. 17, PAPER_NOTES §6.7)."""
+    step beyond the analytic steady value −Ko·0.1/(Ke + Ko) = −0.05 m (Fig. 17, docs/paper.md §6.7)."""
     y = tr.X[:, 1] - tr.Xd[:, 1]
     tail = tr.t >= tr.t[-1] - 0.3
     steady = float(np.mean(y[tail]))

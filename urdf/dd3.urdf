@@ -10,13 +10,13 @@
     inertia (kg m^2)  0.334    0.196    0.0851
     friction (N m s)  2.69     1.88     0.0634
 
-  Interpretation of Table I (PAPER_NOTES I16; ASSUMPTIONS, the paper does not say):
+  Interpretation of Table I (docs/paper.md I16; ASSUMPTIONS, the paper does not say):
   * "Center of mass" is the distance from the link's proximal joint along the link (x axis).
   * "Moment of inertia" is Izz about the link's centre of mass.
   * "Joint friction" is viscous, tau = -damping * dq (URDF <dynamics damping>, N m s/rad).
   * Ixx and Iyy are not given; they are set equal to Izz (a valid rigid-body inertia; they
     have no effect on motion in the plane).
-  * Horizontal plane (x-y), revolute joints about z with RELATIVE angles (PAPER_NOTES I15).
+  * Horizontal plane (x-y), revolute joints about z with RELATIVE angles (docs/paper.md I15).
   * Limits are not in the paper and are ASSUMPTIONS sized for a direct-drive arm:
     effort 200 / 100 / 30 N m, velocity 6 / 8 / 10 rad/s, position +-pi.
   * ee is a massless frame at the tip of link3 (0.125 m along link3's x axis).

@@ -7,13 +7,13 @@
     the absolute angle of link k is theta_1 + ... + theta_k. Joint k+1 sits at (0.2, 0, 0)
     in link k's frame; the fixed joint ee_joint puts the massless link "ee" at the tip of
     link4 (0.2 m along link4's x axis).
-  * LINK LENGTH 0.2 m, NOT the 0.4 m printed in the paper (PAPER_NOTES I1): with
+  * LINK LENGTH 0.2 m, NOT the 0.4 m printed in the paper (docs/paper.md I1): with
     theta(0) = [pi/2, -pi/4, -pi/4, -pi/4] the tip is at l*(1+sqrt2, 1), and only l = 0.2
     reproduces the paper's X_d(0) = ((1+sqrt2)/5, 0.2). With 0.4 the arm would jump at t = 0.
   * Mass 3.75 kg per link, centre of mass at mid-link (0.1 m).
   * Inertia Ixx = Iyy = Izz = 0.8 kg m^2 about the COM: the paper's value, PHYSICALLY
     IMPOSSIBLE for a 3.75 kg body within a 0.2 m link (at most m(L/2)^2 = 0.0375 kg m^2;
-    a uniform rod gives 0.0125) but harmless in simulation (PAPER_NOTES I1b). Only Izz
+    a uniform rod gives 0.0125) but harmless in simulation (docs/paper.md I1b). Only Izz
     matters for motion in the plane.
   * Joint limits are not given by the paper: wide (+-2 pi), effort 200 N m, velocity
     10 rad/s (assumptions). No friction (damping 0), as in the paper's simulations.

@@ -1,14 +1,14 @@
 # Fig. 8: end-effector response to an object oscillating along x (cosine, period 2 s,
-# amplitude 0.3 m). Its centre is not given (PAPER_NOTES I12): here x_o = X0 + 0.4 + 0.3 cos(pi t),
+# amplitude 0.3 m). Its centre is not given (docs/paper.md I12): here x_o = X0 + 0.4 + 0.3 cos(pi t),
 # i.e. from 0.7 m beyond the end-effector to 0.1 m from it. Curves: Ko in {0, 50, 100} N/m.
 name: fig08
 robot:
-  name: planar4            # urdf/planar4.urdf: link length 0.2 m (PAPER_NOTES I1), 3.75 kg, I 0.8 kg m^2
+  name: planar4            # urdf/planar4.urdf: link length 0.2 m (docs/paper.md I1), 3.75 kg, I 0.8 kg m^2
   task_space: planar_xy
   q0: [1.5707963267948966, -0.7853981633974483, -0.7853981633974483, -0.7853981633974483]
 controller:
   kind: ncic
-  acceleration: ideal      # algebraic loop solved exactly (PAPER_NOTES 7.1)
+  acceleration: ideal      # algebraic loop solved exactly (docs/paper.md §7.1)
   Me: [1, 1]               # kg
   Be: [20, 20]             # N s/m
   Ke: [100, 100]           # N/m

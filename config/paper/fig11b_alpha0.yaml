@@ -2,12 +2,12 @@
 # Mo = 2 kg, Bo = 40 N s/m, Ko = 200 N/m). alpha = 0: the arm's spheres also move the end-effector.
 name: fig11b_alpha0
 robot:
-  name: planar4            # urdf/planar4.urdf: link length 0.2 m (PAPER_NOTES I1), 3.75 kg, I 0.8 kg m^2
+  name: planar4            # urdf/planar4.urdf: link length 0.2 m (docs/paper.md I1), 3.75 kg, I 0.8 kg m^2
   task_space: planar_xy
   q0: [1.5707963267948966, -0.7853981633974483, -0.7853981633974483, -0.7853981633974483]
 controller:
   kind: ncic
-  acceleration: ideal      # algebraic loop solved exactly (PAPER_NOTES 7.1)
+  acceleration: ideal      # algebraic loop solved exactly (docs/paper.md §7.1)
   Me: [1, 1]               # kg
   Be: [20, 20]             # N s/m
   Ke: [100, 100]           # N/m

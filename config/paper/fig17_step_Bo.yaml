@@ -1,8 +1,8 @@
 # Fig. 17: step responses of the DD robot's end-effector under NCIC with the robust impedance
-# controller (eqs. 29-51, PAPER_NOTES 4). Virtual circle at the EE, r = 0.3 m, Mo = 4 kg,
+# controller (eqs. 29-51, docs/paper.md §4). Virtual circle at the EE, r = 0.3 m, Mo = 4 kg,
 # Ko = 400 N/m; curves: Bo in {20, 100, 200} N s/m (--set controller.spheres[0].Bo=100).
 # The object sits 0.2 m from the initial EE position along +y (EE at theta(0) = (0.4764, -0.0028)).
-# Analytic: 29 y'' + (200 + Bo) y' + 800 y = -40, steady y = -0.050 m (PAPER_NOTES 6.7).
+# Analytic: 29 y'' + (200 + Bo) y' + 800 y = -40, steady y = -0.050 m (docs/paper.md §6.7).
 # Realistic DD robot (issue 3, item 4): the true plant has Table I's viscous friction, the
 # controller's model 15 % lighter masses/inertias and no friction; 3f3 derivatives at 1 ms,
 # control (and torque hold) at 2.6 ms; 2^20-count encoders; torque limits 200/100/30 N m.
@@ -10,7 +10,7 @@
 # The paper's Fig. 17 posture was theta(0) = [0.8, -1.02, -1.49]; --set robot.q0=[0.8,-1.02,-1.49].
 name: fig17
 robot:
-  name: dd3                # urdf/dd3.urdf: paper Table I (PAPER_NOTES I16)
+  name: dd3                # urdf/dd3.urdf: paper Table I (docs/paper.md I16)
   task_space: planar_xy
   q0: [-0.56, 1.45, -1.43]
   model_error: {mass_scale: 0.85, inertia_scale: 0.85, friction: unmodelled}

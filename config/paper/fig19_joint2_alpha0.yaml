@@ -1,7 +1,7 @@
 # Fig. 19: change of the DD robot's posture for an object close to its second joint (NCIC with
 # the robust impedance controller, eqs. 29-51). alpha = 0: the joint-2 circle's torque acts unfiltered and also moves the end-effector.
 # Circles at joint 2 (r = 0.3 m) and at the end-effector (r = 0.1 m): by the convention that
-# sphere n is the EE, the paper's "r(1) = 0.3, r(2) = 0.1" gives r_joint2 = 0.3 (PAPER_NOTES I15).
+# sphere n is the EE, the paper's "r(1) = 0.3, r(2) = 0.1" gives r_joint2 = 0.3 (docs/paper.md I15).
 # The object is 0.2 m from the initial EE along -y, i.e. at (0.4764, -0.2028): 0.274 m from joint 2
 # (inside its circle) and 0.2 m from the EE (outside); on the +y side it would reach neither.
 # It is removed at t = 2 s; theta_d = theta(0). The EE circle's impedance is not given in the
@@ -10,7 +10,7 @@
 # Realistic DD robot as in fig17_step_Bo.yaml (model error, unmodelled friction, 3f3, 2.6 ms control).
 name: fig19_alpha0
 robot:
-  name: dd3                # urdf/dd3.urdf: paper Table I (PAPER_NOTES I16)
+  name: dd3                # urdf/dd3.urdf: paper Table I (docs/paper.md I16)
   task_space: planar_xy
   q0: [-0.56, 1.45, -1.43]
   model_error: {mass_scale: 0.85, inertia_scale: 0.85, friction: unmodelled}

@@ -9,7 +9,7 @@
 # Realistic DD robot as in fig17_step_Bo.yaml (model error, unmodelled friction, 3f3, 2.6 ms control).
 name: fig21
 robot:
-  name: dd3                # urdf/dd3.urdf: paper Table I (PAPER_NOTES I16)
+  name: dd3                # urdf/dd3.urdf: paper Table I (docs/paper.md I16)
   task_space: planar_xy
   q0: [-0.56, 1.45, -1.43]
   model_error: {mass_scale: 0.85, inertia_scale: 0.85, friction: unmodelled}

@@ -4,7 +4,7 @@ Drives only measure joints; the run config's ``objects:`` are seen here by an *i
 (exact positions, velocities and accelerations at the tick's time, as the sim backend's ideal
 camera gives them), and contact surfaces push on the end-effector as an ideal wrist
 force/torque sensor would measure it. Contact follows eq. (16) in its unilateral form
-(PAPER_NOTES I9) without the surface inertia (Mw = 0, refused otherwise: the drives' plant
+(docs/paper.md I9) without the surface inertia (Mw = 0, refused otherwise: the drives' plant
 integrates a held torque, it cannot solve the Mw algebraic loop):
 
     F_ext = n · max(0, Kw δ − Bw nᵀẊ),   δ = −nᵀ(X − p),   τ_ext = Jᵀ F_ext

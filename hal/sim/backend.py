@@ -5,7 +5,7 @@ model may differ, ``robot.model_error``). Time advances by one loop period per
 :meth:`SimBackend.write` (lockstep), integrated by RK4 with ``substeps`` sub-steps and the
 torque held (zero-order hold) — or, in the controller's ``ideal`` acceleration mode, with
 the law evaluated at every RK4 stage and the algebraic loop in θ̈ solved exactly
-(PAPER_NOTES §7.1):
+(docs/paper.md §7.1):
 
     (M − T + (S + Jᵀ) n Mw nᵀ J) θ̈ = τ0 − h − D θ̇ + (S + Jᵀ) n Fn0 − S f_used
 

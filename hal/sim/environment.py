@@ -8,7 +8,7 @@ Motions are closed-form so that the ``ideal`` mode gets exact Ẋ_o, Ẍ_o:
 * ``waypoints``: piecewise linear, held at the ends.
 
 Contact with a plane (point p, outward normal n) follows eq. (16) in its physically
-consistent, unilateral form (PAPER_NOTES §1.5, I9): with penetration δ = −nᵀ(X − p) > 0,
+consistent, unilateral form (docs/paper.md §1.5, I9): with penetration δ = −nᵀ(X − p) > 0,
 
     F_ext = n · max(0, Kw δ − Bw nᵀẊ − Mw nᵀẌ)
 

@@ -55,7 +55,7 @@ class ArmPlant:
         """Advance by ``dt`` with a *continuous* policy: q̈ = policy(t, q, v) at every RK4 stage.
 
         Used by the ``ideal`` acceleration mode, where the control law is evaluated inside
-        the integrator and the algebraic loop is solved by the caller (PAPER_NOTES §7.1).
+        the integrator and the algebraic loop is solved by the caller (docs/paper.md §7.1).
         """
         h = dt / self.substeps
         for _ in range(self.substeps):

@@ -1,5 +1,5 @@
 # expect: controller.spheres[0]: design of sphere 'ee' is unstable
-# why: Mo > Me with measured accelerations (PAPER_NOTES 7.1)
+# why: Mo > Me with measured accelerations (docs/paper.md §7.1)
 name: bad
 robot:
   name: planar4
