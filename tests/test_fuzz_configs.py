@@ -27,6 +27,7 @@ from __future__ import annotations
 import copy
 import functools
 import math
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -91,6 +92,7 @@ def cached_robots():
     mp.setattr(runner, "load_robot", load)
     yield
     mp.undo()
+    shutil.rmtree(_WORK, ignore_errors=True)
 
 
 # --- mutations ------------------------------------------------------------------------------
