@@ -8,8 +8,9 @@
   virtual inertia reaches the end-effector inertia in some mode: ratio = λ_max(Me^{-1/2} Mo
   Me^{-1/2}) ≥ 1 ⇒ unstable. (With the low-pass 3f3 cascade the paper's notes saw stability up
   to 1.5; the guard keeps the conservative bound.) Ideal mode solves the loop exactly.
-* Discrete time: the fastest impedance mode ω_max = max √eig((Me+Mo)⁻¹(Ke+Ko)) times the
-  control period; ω·T ≥ 0.5 is refused as too coarse a sampling of the designed dynamics.
+* Discrete time: the fastest impedance mode ω_max = max √eig((Me+Mo)⁻¹(Ke+Ko)) — or, when
+  overdamped, the largest |pole| of eq. (19) (≈ (Be+Bo)/(Me+Mo)) — times the control period;
+  ω·T ≥ 0.5 is refused as too coarse a sampling of the designed dynamics.
 """
 
 from __future__ import annotations
@@ -69,7 +70,9 @@ def sphere_verdicts(controller) -> list[SphereVerdict]:
             if np.max(poles.real) >= 0.0:
                 reasons.append(f"eq.(19) pole at {np.max(poles.real):.3g} >= 0")
             w = np.linalg.eigvals(np.linalg.solve(Me + Mo, Ke + Ko))
-            omega_T = max(omega_T, float(np.sqrt(np.max(np.abs(w)))) * T)
+            # the fastest mode: √eig(M⁻¹K), or an overdamped pole ≈ −B/M far beyond it
+            fastest = max(float(np.sqrt(np.max(np.abs(w)))), float(np.max(np.abs(poles))) if poles.size else 0.0)
+            omega_T = max(omega_T, fastest * T)
         if measured and worst_ratio >= 1.0:
             reasons.append(f"Mo >= Me in a mode (ratio {worst_ratio:.2f}) with measured accelerations "
                            "(docs/paper.md §7.1)")
@@ -83,7 +86,9 @@ def end_effector_verdict(controller) -> tuple[bool, str]:
     g = controller.gains
     z = np.zeros_like(g.Me)
     poles = endpoint_poles(g.Me, g.Be, g.Ke, z, z, z)
-    wT = float(np.sqrt(np.max(np.abs(np.linalg.eigvals(np.linalg.solve(g.Me, g.Ke)))))) * controller.control_period
+    fastest = max(float(np.sqrt(np.max(np.abs(np.linalg.eigvals(np.linalg.solve(g.Me, g.Ke)))))),
+                  float(np.max(np.abs(poles))) if poles.size else 0.0)  # incl. an overdamped −B/M
+    wT = fastest * controller.control_period
     ok = bool(np.max(poles.real) < 0) and wT < 0.5
     return ok, (f"  end-effector impedance (2): poles {np.round(np.sort_complex(poles), 3).tolist()}, "
                 f"omega*T {wT:.3f} -> {'stable' if ok else 'UNSTABLE'}")

@@ -1,0 +1,18 @@
+# expect: controller: end-effector impedance (Me, Be, Ke) is unstable
+# why: Be = 1e8 N s/m on 1 kg puts a pole at -1e8 1/s: 1e5 times the 1 kHz sampling (only sqrt(K/M) was checked)
+# set: controller.Be=1e8
+name: bad
+robot:
+  name: planar4
+  q0: [1.5707963267948966, -0.7853981633974483, -0.7853981633974483, -0.7853981633974483]
+controller:
+  acceleration: measured
+  Me: [1, 1]
+  Be: [20, 20]
+  Ke: [100, 100]
+  joint: {Mj: 0.01, Bj: 0.2, Kj: 1.0}
+  spheres:
+    - {name: ee, at: end_effector, radius: 0.3, Mo: 0.5, Bo: 10, Ko: 50}
+objects:
+  - {kind: point, name: object, position: [0.6328427124746190, 0.2, 0]}
+loop: {rate_hz: 1000, duration: 0.05}
