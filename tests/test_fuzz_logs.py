@@ -119,6 +119,15 @@ def test_empty_and_missing(tmp_path):
     assert rc == 2 and "Traceback" not in err
     rc, _, err = call(["log", "info", str(tmp_path)])  # a directory
     assert rc == 2
+    big = tmp_path / "big.mcap"
+    with open(big, "wb") as fh:  # 2 GB (sparse), not MCAP: refused on its first bytes
+        fh.truncate(2 << 30)
+    t0 = time.monotonic()
+    for cmd in READERS + ["recover"]:
+        rc, _, err = call(["log", cmd, str(big)])
+        _assert_contract(cmd, rc, err, big, "big")
+        assert rc == 2
+    assert time.monotonic() - t0 < 10
 
 
 @pytest.mark.slow

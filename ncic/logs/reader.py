@@ -102,9 +102,11 @@ def scan(path: str | Path) -> LogScan:
     p = Path(path)
     if not p.is_file():
         raise LogError(f"{p}: no such file")
-    data = p.read_bytes()
-    if len(data) < len(MAGIC) or data[: len(MAGIC)] != MAGIC:
+    with open(p, "rb") as fh:  # the magic first: a large file that is not MCAP is never read whole
+        head = fh.read(len(MAGIC))
+    if head != MAGIC:
         raise LogError(f"{p}: not an MCAP file (bad or missing magic)")
+    data = p.read_bytes()
     out = LogScan(path=str(p), file_size=len(data))
     pos = len(MAGIC)
     n = len(data)
