@@ -282,8 +282,13 @@ def _finish(
     )
 
 
+URDF_MAX_BYTES = 64 << 20  # a URDF is kB to a few MB; anything larger is the wrong file
+
+
 def _load_file(path: Path, name: str, locked: Sequence[str]) -> LoadedRobot:
     try:
+        if path.stat().st_size > URDF_MAX_BYTES:
+            raise RobotLoadError(f"{path}: {path.stat().st_size} bytes is too large for a URDF")
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as e:
         raise RobotLoadError(f"cannot read URDF {path}: {e}") from None

@@ -215,6 +215,23 @@ def test_subprocess_bounded_time_and_memory(case, tmp_path):
     assert max(before, peak_kb) < 1_500_000, f"peak RSS {peak_kb} kB"
 
 
+def test_hostile_urdf_paths(tmp_path):
+    """robot.urdf naming a device, a directory, a 100 MB file, binary bytes or a config: exit 2
+    naming robot.urdf, without reading a device or a huge file."""
+    big = tmp_path / "big.urdf"
+    with open(big, "wb") as fh:
+        fh.truncate(100 << 20)
+    binary = tmp_path / "binary.urdf"
+    binary.write_bytes(bytes(range(256)) * 10)
+    for urdf in ["/dev/zero", "/dev/urandom", str(tmp_path), str(big), str(binary), str(GOOD), ""]:
+        COUNTS["cli:robot.urdf"] += 1
+        t0 = time.monotonic()
+        rc, _, err = call(["check", str(GOOD), "--set", "robot.name=null", "--set", f"robot.urdf={urdf!s}"])
+        m = assert_refused(rc, err, f"urdf {urdf!r}")
+        assert m.group("where").startswith("robot"), err
+        assert time.monotonic() - t0 < 10
+
+
 def test_fuzz_counts_cli():
     figures = report("cli:")
     if sum(figures.values()) < 400:
