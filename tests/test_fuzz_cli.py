@@ -1,6 +1,7 @@
 """The command line as a door for hostile input (issue 14, item 3): ``--set`` paths and values,
 ``--duration``, ``--out``, and the config file itself (a directory, binary bytes, random text,
-a 50 MB file, a YAML alias bomb, deep nesting).
+a 50 MB file, a YAML alias bomb, deep nesting) and the URDF it names (a device, a directory,
+a 100 MB file, binary bytes).
 
 Property: ``ncic check``/``ncic run`` exit 0, or exit 2 with one stderr line naming where
 (``--set …``, ``--duration``, ``--out``/``record.path``, the file, or a key path); never a
