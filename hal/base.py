@@ -55,7 +55,7 @@ class ObjectReading:
     ``velocities`` / ``accelerations`` (p, 3) when the source knows them exactly (the
     simulator's ground truth in ``ideal`` mode); ``None`` asks the controller's estimator.
     ``planes`` are surfaces as (point (3,), outward unit normal (3,)) pairs: the virtual
-    sphere then uses the signed distance to the plane (PAPER_NOTES I10). ``stamp`` is the
+    sphere then uses the signed distance to the plane (docs/paper.md I10). ``stamp`` is the
     time the reading refers to (camera latency makes it older than the tick).
     """
 

@@ -416,8 +416,9 @@ class Session:
             if self.log_path is not None:
                 try:
                     rec = self._open_recorder()
-                except OSError as e:  # before anything is enabled: a bad --out / record.path
-                    raise ConfigError(f"record.path: cannot write {self.log_path}: {e.strerror or e}") from None
+                except (OSError, RuntimeError) as e:  # before anything is enabled: a bad --out / record.path
+                    why = e.strerror if isinstance(e, OSError) and e.strerror else str(e).split(": ", 1)[-1]
+                    raise ConfigError(f"record.path: cannot write {self.log_path}: {why}") from None
             if self.live is not None:  # fan out to the live stream; waits for a viewer (--live-wait) here
                 rec, _ = self.live.attach(self, rec)
             if cfg.loop.gc == "freeze":  # the loop's full gc pass holds the GIL for tens of ms: do it

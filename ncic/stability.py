@@ -3,13 +3,14 @@
 * Eq. (19): per sphere, the poles of (Me + Mo)s² + (Be + Bo)s + (Ke + Ko) at its worst-case
   virtual inertia (for the variable inertia of eq. 28: M̃o over [0, M_max]); any pole with a
   non-negative real part ⇒ unstable.
-* Measured accelerations (PAPER_NOTES §7.1): with a delayed θ̈ the term Mo dẌ_o is fed back
+* Measured accelerations (docs/paper.md §7.1): with a delayed θ̈ the term Mo dẌ_o is fed back
   one sample (or a filter delay) late, and the loop Me ẍ_k = −Mo ẍ_{k−1} + … diverges when the
   virtual inertia reaches the end-effector inertia in some mode: ratio = λ_max(Me^{-1/2} Mo
   Me^{-1/2}) ≥ 1 ⇒ unstable. (With the low-pass 3f3 cascade the paper's notes saw stability up
   to 1.5; the guard keeps the conservative bound.) Ideal mode solves the loop exactly.
-* Discrete time: the fastest impedance mode ω_max = max √eig((Me+Mo)⁻¹(Ke+Ko)) times the
-  control period; ω·T ≥ 0.5 is refused as too coarse a sampling of the designed dynamics.
+* Discrete time: the fastest impedance mode ω_max = max √eig((Me+Mo)⁻¹(Ke+Ko)) — or, when
+  overdamped, the largest |pole| of eq. (19) (≈ (Be+Bo)/(Me+Mo)) — times the control period;
+  ω·T ≥ 0.5 is refused as too coarse a sampling of the designed dynamics.
 """
 
 from __future__ import annotations
@@ -69,10 +70,12 @@ def sphere_verdicts(controller) -> list[SphereVerdict]:
             if np.max(poles.real) >= 0.0:
                 reasons.append(f"eq.(19) pole at {np.max(poles.real):.3g} >= 0")
             w = np.linalg.eigvals(np.linalg.solve(Me + Mo, Ke + Ko))
-            omega_T = max(omega_T, float(np.sqrt(np.max(np.abs(w)))) * T)
+            # the fastest mode: √eig(M⁻¹K), or an overdamped pole ≈ −B/M far beyond it
+            fastest = max(float(np.sqrt(np.max(np.abs(w)))), float(np.max(np.abs(poles))) if poles.size else 0.0)
+            omega_T = max(omega_T, fastest * T)
         if measured and worst_ratio >= 1.0:
             reasons.append(f"Mo >= Me in a mode (ratio {worst_ratio:.2f}) with measured accelerations "
-                           "(PAPER_NOTES 7.1)")
+                           "(docs/paper.md §7.1)")
         if omega_T >= 0.5:
             reasons.append(f"omega*T = {omega_T:.2f} >= 0.5: the control period is too long for this impedance")
         out.append(SphereVerdict(name, worst_ratio, worst_poles, omega_T, not reasons, sorted(set(reasons))))
@@ -83,7 +86,9 @@ def end_effector_verdict(controller) -> tuple[bool, str]:
     g = controller.gains
     z = np.zeros_like(g.Me)
     poles = endpoint_poles(g.Me, g.Be, g.Ke, z, z, z)
-    wT = float(np.sqrt(np.max(np.abs(np.linalg.eigvals(np.linalg.solve(g.Me, g.Ke)))))) * controller.control_period
+    fastest = max(float(np.sqrt(np.max(np.abs(np.linalg.eigvals(np.linalg.solve(g.Me, g.Ke)))))),
+                  float(np.max(np.abs(poles))) if poles.size else 0.0)  # incl. an overdamped −B/M
+    wT = fastest * controller.control_period
     ok = bool(np.max(poles.real) < 0) and wT < 0.5
     return ok, (f"  end-effector impedance (2): poles {np.round(np.sort_complex(poles), 3).tolist()}, "
                 f"omega*T {wT:.3f} -> {'stable' if ok else 'UNSTABLE'}")
