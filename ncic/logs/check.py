@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .reader import scan
+from ncic.record.cdr import ros2msg_problems
+from ncic.record.schemas import binary_json_schema
+
+from .reader import LogScan, scan
 from .validate import compile_schema, schema_problems
+
+_JSON = object()  # marker: decode this message as JSON
 
 GAP_PERIODS = 2.0  # a gap is an inter-message interval > 2 × the topic's median period
 IRREGULAR_TOPICS = {"/events"}
@@ -68,9 +74,25 @@ def check(path: str | Path, max_errors: int = 5) -> CheckReport:
         except ValueError:
             r.lost_bound_s = None
     checks = {}
+    cdr_topics: set[str] = set()
+    for cid, ch in s.channels.items():
+        if not s.is_cdr(cid):
+            continue
+        cdr_topics.add(ch.topic)
+        sc = s.schemas[ch.schema_id]
+        probs = ros2msg_problems(sc.data)
+        if probs:
+            r.problems.append(f"{ch.topic}: ros2msg schema invalid: {probs[0]}")
+            continue
+        # the binary topics keep the JSON topics' constraints (fixed lengths, radius ≥ 0, …)
+        js = binary_json_schema(sc.name)
+        if js is not None:
+            checks[ch.topic] = compile_schema(js)
     for topic, schema in s.schema_of_topic().items():
+        if topic in cdr_topics:
+            continue
         if schema is None:
-            r.problems.append(f"{topic}: no JSON Schema")
+            r.problems.append(f"{topic}: no JSON Schema and not ros2msg/CDR")
             continue
         probs = schema_problems(schema)
         if probs:
@@ -78,17 +100,21 @@ def check(path: str | Path, max_errors: int = 5) -> CheckReport:
         checks[topic] = compile_schema(schema)
     errors_shown = 0
     per_t: dict[str, list[int]] = {}
-    for m in s.messages:
+    decoded = _decode_cdr(s)
+    for i, m in enumerate(s.messages):
         topic = s.topic_of(m.channel_id)
         per_t.setdefault(topic, []).append(m.log_time)
+        obj = decoded.get(i, _JSON)
         try:
-            import json
-
-            obj = json.loads(m.data)
+            if obj is _JSON:
+                obj = json.loads(m.data)
+            elif isinstance(obj, Exception):
+                raise obj
         except ValueError as e:
             r.invalid[topic] = r.invalid.get(topic, 0) + 1
             if errors_shown < max_errors:
-                r.problems.append(f"{topic} @ {m.log_time / 1e9:.6f} s: not JSON ({e})")
+                kind = "not CDR of its ros2msg schema" if topic in cdr_topics else "not JSON"
+                r.problems.append(f"{topic} @ {m.log_time / 1e9:.6f} s: {kind} ({e})")
                 errors_shown += 1
             continue
         chk = checks.get(topic)
@@ -140,6 +166,32 @@ def check(path: str | Path, max_errors: int = 5) -> CheckReport:
     if r.dropped:
         r.problems.append(f"recorder dropped {r.dropped} sample(s) (see /events recorder_drop)")
     return r
+
+
+def _decode_cdr(s: LogScan) -> dict[int, object]:
+    """{message index: decoded dict, or the ValueError of a message that does not decode}."""
+    by: dict[int, list[int]] = {}
+    for i, m in enumerate(s.messages):
+        if s.is_cdr(m.channel_id):
+            by.setdefault(m.channel_id, []).append(i)
+    out: dict[int, object] = {}
+    for cid, idx in by.items():
+        try:
+            dec = s.cdr_decoder(cid)
+        except Exception:  # noqa: BLE001 - the schema problem is reported on its own
+            continue
+        bufs = [s.messages[i].data for i in idx]
+        try:
+            objs = dec.decode_all(bufs)
+        except Exception:  # noqa: BLE001 - some message is damaged: decode one by one
+            objs = []
+            for b in bufs:
+                try:
+                    objs.append(dec.decode_one(b))
+                except Exception as e:  # noqa: BLE001
+                    objs.append(ValueError(f"{type(e).__name__}: {e}"))
+        out.update(zip(idx, objs))
+    return out
 
 
 def format_check(r: CheckReport) -> str:

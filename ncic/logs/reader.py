@@ -82,15 +82,36 @@ class LogScan:
                 out[ch.topic] = None
         return out
 
+    def is_cdr(self, channel_id: int) -> bool:
+        ch = self.channels.get(channel_id)
+        sc = self.schemas.get(ch.schema_id) if ch else None
+        return ch is not None and ch.message_encoding == "cdr" and sc is not None and sc.encoding == "ros2msg"
+
+    def cdr_decoder(self, channel_id: int):
+        """The :class:`ncic.record.cdr.BatchDecoder` of a CDR channel (cached)."""
+        from ncic.record.cdr import BatchDecoder
+
+        cache = self.__dict__.setdefault("_cdr", {})
+        if channel_id not in cache:
+            cache[channel_id] = BatchDecoder(self.schemas[self.channels[channel_id].schema_id].data)
+        return cache[channel_id]
+
     def decoded(self, topic: str | None = None):
-        """Yield (topic, log_time_ns, dict) for JSON messages (of one topic when given)."""
+        """Yield (topic, log_time_ns, dict) for JSON and CDR (ros2msg) messages, in file order
+        (of one topic when given). CDR messages are decoded a channel at a time with numpy."""
         ids = None
         if topic is not None:
             ids = {cid for cid, ch in self.channels.items() if ch.topic == topic}
-        for m in self.messages:
-            if ids is not None and m.channel_id not in ids:
-                continue
-            yield self.topic_of(m.channel_id), m.log_time, json.loads(m.data)
+        msgs = [m for m in self.messages if ids is None or m.channel_id in ids]
+        cdr: dict[int, list] = {cid: [] for cid in self.channels if self.is_cdr(cid)}
+        for m in msgs:
+            b = cdr.get(m.channel_id)
+            if b is not None:
+                b.append(m.data)
+        dec = {cid: iter(self.cdr_decoder(cid).decode_all(bufs)) for cid, bufs in cdr.items()}
+        for m in msgs:
+            it = dec.get(m.channel_id)
+            yield self.topic_of(m.channel_id), m.log_time, (next(it) if it is not None else json.loads(m.data))
 
 
 def _parse_one(raw: bytes):

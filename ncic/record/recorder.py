@@ -30,10 +30,11 @@ from typing import Literal
 
 import numpy as np
 
-from .ring import CLOSING, CONSUMED, DROPPED, LAST_DROP_T, ShmRing
+from .ring import CLOSING, CONSUMED, DROPPED, LAST_DROP_T, RowRing, ShmRing
 from .writer import DEFAULT_CHUNK_BYTES, EVENTS_TOPIC, McapSink, RecorderStats, process_main
 
 _ND = np.ndarray
+TICK_SLOTS = 16384
 _PLAIN = (float, int, str, bool, type(None))
 
 
@@ -109,6 +110,7 @@ class Recorder:
         ring_bytes: int | None = None,
         start_method: str = "spawn",
         start_timeout: float = 30.0,
+        tick_slots: int | None = None,
     ):
         if mode not in ("process", "thread", "inline"):
             raise ValueError(f"mode must be process|thread|inline, not {mode!r}")
@@ -117,6 +119,11 @@ class Recorder:
         self.path = Path(path)
         self.mode = mode
         self.buffer_ticks = int(buffer_ticks)
+        # per-tick rows waiting for the writer: ≥ 0.3 s of a 50× real-time 1 kHz run (16 MiB for
+        # a 7-joint, 8-sphere row) so that a writer stall of a few chunks drops nothing
+        self.tick_slots = max(self.buffer_ticks, TICK_SLOTS) if tick_slots is None else int(tick_slots)
+        if self.tick_slots < 1:
+            raise ValueError("tick_slots must be >= 1")
         self._topics: dict[str, int] = {EVENTS_TOPIC: -1}
         self._n_topics = 1
         self._cap = self.buffer_ticks
@@ -126,6 +133,9 @@ class Recorder:
         self._closed = False
         self._stats: RecorderStats | None = None
         self._pack = Packer().dumps
+        self._layout = None
+        self._rows: RowRing | None = None
+        self._n_pending = 0
         metadata = metadata or {}
         attachments = [(str(n), str(m), bytes(d)) for n, m, d in attachments]
         if mode == "inline":
@@ -215,33 +225,83 @@ class Recorder:
             self._q.append(self._pack((handle, t, msg)))
             self._pushed += 1
         else:
+            self._flush_pending()
             self._sink.write(handle, t, msg)
             self._pushed += 1
 
     def add_tick_layout(self, layout, sphere_names: list[str], radii) -> None:
         """Register the per-tick row layout (:mod:`ncic.record.layout`) and its topics.
 
-        Contract for the control tick: after this, :meth:`push_tick` takes one row per tick.
-        (This implementation splits the row into the per-topic messages in the control
-        process; the packed-ring recorder replaces it without changing the signature.)
+        After this, :meth:`push_tick` takes one row per tick; the writer encodes the rows of
+        the per-tick topics (``ncic.record.tickcodec.tick_topics``) as CDR messages with ros2msg
+        schemas (``ncic.record.schemas.ROS2MSG``). Once per recorder; the names and radii are
+        the run's constants (they go into every /virtual_spheres message).
         """
-        from .schemas import TOPIC_SCHEMAS
+        from .tickcodec import tick_topics
 
+        if self._closed:
+            raise RuntimeError("recorder is closed")
+        if self._layout is not None:
+            raise RuntimeError("a tick layout is already registered")
+        names = [str(n) for n in sphere_names]
+        radii = np.asarray(radii, dtype=float).reshape(-1).copy()
+        if len(names) != layout.k or len(radii) != layout.k:
+            raise ValueError(f"layout has {layout.k} spheres: got {len(names)} names and {len(radii)} radii")
+        for tp in tick_topics(layout):
+            if tp in self._topics:
+                raise ValueError(f"{tp} is already a JSON topic of this recorder")
         self._layout = layout
-        self._tick_names = list(sphere_names)
-        self._tick_radii = np.asarray(radii, dtype=float).copy()
-        topics = ["/joint_state", "/end_effector", "/objects", "/virtual_spheres", "/contact", "/loop"]
-        if layout.robust:
-            topics.append("/robust")
-        self._tick_handles = {tp: self.add_topic(tp, TOPIC_SCHEMAS[tp]) for tp in topics}
+        handle = len(self._topics) - 1
+        for tp in tick_topics(layout):
+            self._topics[tp] = handle  # one handle for the whole row
+        self._width = layout.size
+        if self.mode == "inline":
+            self._sink.add_tick_layout(layout, names, radii)
+            self._pending = np.empty((256, layout.size))
+            self._n_pending = 0
+            return
+        self._rows = RowRing(slots=self.tick_slots, width=layout.size)
+        if self.mode == "thread":
+            self._q.append(("layout", layout, names, radii, self._rows))
+            return
+        rec = self._pack(("layout", layout, names, radii, self._rows.name, self._rows.slots))
+        deadline = time.monotonic() + 10.0
+        while not self._ring.try_write(rec):
+            if time.monotonic() > deadline:
+                raise RuntimeError("recorder ring full while registering the tick layout")
+            time.sleep(0.001)
+        self._pushed += 1
 
     def push_tick(self, row: np.ndarray) -> None:
-        """Queue one per-tick row (copied; the caller may reuse it at once). Never blocks."""
-        from .layout import tick_messages
+        """Queue one per-tick row (copied; the caller may reuse it at once). Never blocks.
 
-        t = float(row[0])
-        for topic, msg in tick_messages(self._layout, row, self._tick_names, self._tick_radii):
-            self.push(self._tick_handles[topic], t, msg)
+        Process and thread mode: one copy of the row into a shared-memory slot; a full ring
+        drops the row (one dropped sample, counted, reported as a ``recorder_drop`` event).
+        """
+        if self._closed:
+            return
+        rows = self._rows
+        if rows is not None:
+            hdr = rows.hdr
+            w = hdr[0]
+            if w - hdr[1] >= rows.slots:
+                self._drop(row[0])
+                return
+            rows.arr[w % rows.slots] = row
+            hdr[0] = w + 1  # publish after the copy
+            return
+        if self._layout is None:
+            raise RuntimeError("push_tick before add_tick_layout")
+        # inline: batch rows so the sink encodes them with numpy, many at a time
+        self._pending[self._n_pending] = row
+        self._n_pending += 1
+        if self._n_pending == len(self._pending):
+            self._flush_pending()
+
+    def _flush_pending(self) -> None:
+        if self.mode == "inline" and self._layout is not None and self._n_pending:
+            self._sink.write_rows(self._pending[: self._n_pending])
+            self._n_pending = 0
 
     def _drop(self, t: float) -> None:
         self._dropped += 1
@@ -260,6 +320,7 @@ class Recorder:
         elif self.mode == "thread":
             self._ev.append((float(t), str(kind), str(reason), data))
         else:
+            self._flush_pending()
             self._sink.event(t, kind, reason, data)
 
     @property
@@ -273,6 +334,7 @@ class Recorder:
     # ------------------------------------------------------------------ writer thread
     def _thread_main(self) -> None:
         sink = self._sink
+        rows = None  # the RowRing, from the "layout" item (so no row is read before the layout)
         try:
             while True:
                 stopping = self._stop.is_set()
@@ -283,10 +345,18 @@ class Recorder:
                         item = pickle.loads(item)
                     if len(item) == 3:
                         sink.write(*item)
+                    elif item[0] == "layout":
+                        sink.add_tick_layout(item[1], item[2], item[3])
+                        rows = item[4]
                     else:
                         sink.add_topic(item[1], item[2], item[3])
                     self._consumed += 1 if len(item) == 3 else 0
                     n += 1
+                if rows is not None:
+                    batch = rows.read_available(limit=8192)
+                    if len(batch):
+                        sink.write_rows(batch)
+                        n += len(batch)
                 while self._ev:
                     sink.event(*self._ev.popleft())
                 sink.report_drops(self._dropped, self._last_drop_t)
@@ -305,6 +375,7 @@ class Recorder:
             return self._stats
         self._closed = True
         if self.mode == "inline":
+            self._flush_pending()
             self._sink.report_drops(self._dropped, self._last_drop_t)
             self._stats = self._sink.close(dropped=self._dropped)
         elif self.mode == "thread":
@@ -314,6 +385,8 @@ class Recorder:
             if self._thread.is_alive():
                 err = "writer thread did not finish in time"
             self._stats = self._sink.close(dropped=self._dropped, error=err)
+            if self._rows is not None:
+                self._rows.close()
         else:
             self._ring.hdr[CLOSING] = 1
             self._ctrl.put(("close",))
@@ -337,6 +410,8 @@ class Recorder:
             if err and not stats.error:
                 stats.error = err
             self._ring.close()
+            if self._rows is not None:
+                self._rows.close()
             self._ctrl.close()
             self._result.close()
             self._stats = stats

@@ -108,3 +108,66 @@ class ShmRing:
                 self.shm.unlink()
             except FileNotFoundError:
                 pass
+
+
+class RowRing:
+    """Single-producer / single-consumer ring of fixed-size float64 rows in shared memory.
+
+    The per-tick record (:mod:`ncic.record.layout`) goes in as one ``arr[slot] = row`` copy: no
+    pickling, no length prefix. Header words (uint64): 0 rows written, 1 rows read; same
+    publish-after-copy protocol as :class:`ShmRing`.
+    """
+
+    def __init__(self, slots: int | None = None, width: int | None = None, name: str | None = None):
+        if name is None:
+            assert slots is not None and slots >= 1 and width is not None and width >= 1
+            self.shm = shared_memory.SharedMemory(
+                name=f"ncic-rec-{os.getpid()}-{secrets.token_hex(4)}", create=True,
+                size=HEADER_BYTES + slots * width * 8)
+            self.owner = True
+        else:
+            self.shm = shared_memory.SharedMemory(name=name)
+            self.owner = False
+            assert slots is not None and width is not None
+        self.slots, self.width = int(slots), int(width)
+        self.hdr = self.shm.buf[:HEADER_BYTES].cast("Q")
+        self.arr = np.ndarray((self.slots, self.width), dtype=np.float64, buffer=self.shm.buf, offset=HEADER_BYTES)
+        if self.owner:
+            self.hdr[0] = self.hdr[1] = 0
+            self.arr[:] = 0.0  # resident from the start (see ShmRing)
+
+    @property
+    def name(self) -> str:
+        return self.shm.name
+
+    def try_write(self, row: np.ndarray) -> bool:
+        w = self.hdr[0]
+        if w - self.hdr[1] >= self.slots:
+            return False
+        self.arr[w % self.slots] = row
+        self.hdr[0] = w + 1
+        return True
+
+    def read_available(self, limit: int = 1 << 30) -> np.ndarray:
+        """A copy of up to ``limit`` published rows, oldest first (frees their slots)."""
+        r, w = self.hdr[1], self.hdr[0]
+        n = min(w - r, limit)
+        if n <= 0:
+            return self.arr[:0].copy()
+        i = r % self.slots
+        if i + n <= self.slots:
+            out = self.arr[i:i + n].copy()
+        else:
+            out = np.concatenate([self.arr[i:], self.arr[: n - (self.slots - i)]])
+        self.hdr[1] = r + n  # free the slots only after the rows were copied out
+        return out
+
+    def close(self, unlink: bool | None = None) -> None:
+        self.hdr.release()
+        del self.arr
+        self.shm.close()
+        if self.owner if unlink is None else unlink:
+            try:
+                self.shm.unlink()
+            except FileNotFoundError:
+                pass

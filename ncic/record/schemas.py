@@ -391,3 +391,69 @@ def scene_update(
             entity("virtual_forces", arrows=arrows),
         ],
     }
+
+
+# ---------------------------------------------------------------- binary per-tick topics (ros2msg / CDR)
+# The per-tick topics of a run recorded with a tick layout (Recorder.add_tick_layout) are CDR
+# messages with these ros2msg schemas (ncic.record.cdr); the fields are the JSON topics' fields
+# one for one, except /objects.positions, flattened to 3 numbers per object point. Booleans are
+# CDR bools. The rosbag2 convention for dependent types: a line of 80 '=' and "MSG: pkg/Type".
+_SPHERE_MSG = """string name
+float64[3] center      # sphere centre, world frame [m]
+float64 radius         # [m]
+float64[3] force       # virtual force F_o on the sphere, world frame [N]
+bool active            # an object is inside the sphere
+"""
+
+ROS2MSG: dict[str, tuple[str, str]] = {
+    "/joint_state": ("ncic/msg/JointState", """float64 t              # controller time [s]
+float64[] position     # q [rad or m]
+float64[] velocity     # dq/dt
+float64[] acceleration # d2q/dt2
+float64[] torque       # commanded joint torque after the safety filter [N m or N]
+bool[] saturated       # the torque of that joint hit its limit
+"""),
+    "/end_effector": ("ncic/msg/EndEffector", """float64 t              # controller time [s]
+float64[3] position    # X, world frame [m]
+float64[3] desired     # X_d
+float64[3] velocity    # dX/dt [m/s]
+"""),
+    "/objects": ("ncic/msg/Objects", """float64 t              # controller time [s]
+float64[] positions    # object points, world frame [m]: 3 numbers (x, y, z) per point
+bool[] valid           # per point: the reading is valid
+float64 stamp          # time the reading refers to [s] (camera latency: older than t)
+"""),
+    "/virtual_spheres": ("ncic/msg/VirtualSpheres", """float64 t              # controller time [s]
+ncic/Sphere[] spheres
+""" + "=" * 80 + "\nMSG: ncic/Sphere\n" + _SPHERE_MSG),
+    "/contact": ("ncic/msg/Contact", """float64 t              # controller time [s]
+float64[3] force       # measured contact force, world frame [N]
+"""),
+    "/loop": ("ncic/msg/Loop", """float64 t              # controller time [s]
+float64 period         # measured period [s]
+float64 compute        # compute time of the tick [s]
+bool overrun
+"""),
+    # robust law only (eqs. 29-47)
+    "/robust": ("ncic/msg/Robust", """float64 t              # controller time [s]
+float64[3] ideal       # the impedance filter's ideal trajectory X_v, world frame [m]
+float64[3] error       # tracking error e = X - X_v [m]
+float64[3] correction  # Kuo-Wang correction E_V
+"""),
+}
+
+
+def binary_json_schema(ros2msg_name: str) -> dict | None:
+    """The JSON Schema that a decoded binary per-tick message satisfies (``ncic log check``):
+    the JSON topic's schema, with /objects.positions flat (3 numbers per point)."""
+    import copy
+
+    topic = next((tp for tp, (name, _text) in ROS2MSG.items() if name == ros2msg_name), None)
+    if topic is None:
+        return None
+    s = copy.deepcopy(TOPIC_SCHEMAS[topic])
+    if topic == "/objects":
+        s["properties"]["positions"] = {"type": "array", "items": {"type": "number"},
+                                        "description": "3 numbers (x, y, z) per object point"}
+    s["required"] = list(s["properties"])  # a CDR message always has every field
+    return s

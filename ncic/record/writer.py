@@ -19,17 +19,41 @@ import json
 import math
 import os
 import signal
+import struct
 import time
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from mcap.writer import CompressionType, Writer
+import zstandard
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Attachment,
+    AttachmentIndex,
+    Channel,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
 
 from .schemas import TOPIC_SCHEMAS, schema_name
+from .tickcodec import TickEncoder, rows_to_ns, topic_codecs
 
 DEFAULT_CHUNK_BYTES = 1 << 20
 EVENTS_TOPIC = "/events"
+ZSTD_LEVEL = 1
+MAGIC = b"\x89MCAP0\r\n"
+_MSG = struct.Struct("<BQHIQQ")  # Message record header: opcode, length, channel, sequence, log, publish
+_CHUNK_HEAD = struct.Struct("<BQQQQII")  # opcode, length, start, end, uncompressed size, crc, len("zstd")
+_MI_HEAD = struct.Struct("<BQHI")  # MessageIndex: opcode, length, channel, entries byte length
 
 
 @dataclass
@@ -68,7 +92,18 @@ def to_ns(t: float) -> int:
 
 
 class McapSink:
-    """Owns the mcap Writer. ``handle`` ids are the Recorder's, mapped to MCAP channel ids."""
+    """Writes the MCAP file itself: records from ``mcap.records``, chunks built here.
+
+    ``handle`` ids are the Recorder's, mapped to MCAP channel ids. JSON topics (``add_topic``)
+    take one dict per message (:meth:`write`); the per-tick topics of a tick layout
+    (:meth:`add_tick_layout`) take whole batches of rows (:meth:`write_rows`) and are encoded as
+    CDR with numpy (:mod:`ncic.record.tickcodec`): mcap's ``Writer.add_message`` costs ≈ 10 µs a
+    message in Python, more than the 3 µs a message that a 50× real-time run leaves.
+    The file is what ``mcap.writer.Writer`` writes: header, metadata, attachments, schemas and
+    channels (top level, before the first chunk that uses them), zstd chunks each followed by
+    its message indexes, then data end and the summary (schemas, channels, statistics, chunk,
+    attachment and metadata indexes, summary offsets) and the footer.
+    """
 
     def __init__(
         self,
@@ -77,26 +112,50 @@ class McapSink:
         attachments=(),
         chunk_ms: float = 100.0,
         chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+        zstd_level: int = ZSTD_LEVEL,
     ):
         self.path = str(path)
         self._f = open(self.path, "wb")
-        self._w = Writer(self._f, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
-        self._w.start(profile="", library="ncic")
+        self._pos = 0
+        self._rb = RecordBuilder()
+        self._zstd = zstandard.ZstdCompressor(level=zstd_level)
+        self._schemas: list[Schema] = []
+        self._channel_recs: list[Channel] = []
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._attachment_indexes: list[AttachmentIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._channel_counts: dict[int, int] = {}
+        self._t_min: int | None = None
+        self._t_max = 0
+        self._out(MAGIC)
+        self._record(Header(profile="", library="ncic"))
         for name, data in (metadata or {}).items():
-            self._w.add_metadata(str(name), {str(k): str(v) for k, v in data.items()})
+            self._add_metadata(str(name), {str(k): str(v) for k, v in data.items()})
         # how much a crash can lose: `ncic log check` reads this back for a truncated file
-        self._w.add_metadata("ncic.record", {"chunk_ms": f"{chunk_ms:g}", "chunk_bytes": str(int(chunk_bytes))})
+        self._add_metadata("ncic.record", {"chunk_ms": f"{chunk_ms:g}", "chunk_bytes": str(int(chunk_bytes)),
+                                           "compression": f"zstd level {zstd_level}"})
         for name, media_type, data in attachments or ():
-            self._w.add_attachment(create_time=0, log_time=0, name=name, media_type=media_type, data=data)
+            off = self._pos
+            att = Attachment(create_time=0, log_time=0, name=name, media_type=media_type, data=data)
+            self._record(att)
+            self._attachment_indexes.append(AttachmentIndex(
+                offset=off, length=self._pos - off, create_time=0, log_time=0, data_size=len(data),
+                name=name, media_type=media_type))
         self._f.flush()
         self._chunk_ns = int(chunk_ms * 1e6)
+        self._chunk_bytes = int(chunk_bytes)
         self._chunk_t0: int | None = None  # log-time span [t0, t1] of the open chunk
         self._chunk_t1 = 0
         self._chunk_wall0 = 0.0
         self._chunk_wall_s = 2.0 * chunk_ms / 1000.0
+        self._segs: list = []  # the open chunk's records (bytes or uint8 arrays)
+        self._seg_bytes = 0
+        self._idx: dict[int, list] = {}  # channel id -> [(log times, offsets) arrays or lists]
         self._channels: dict[int, int] = {}
         self._topics: dict[int, str] = {}
         self._seq: dict[int, int] = {}
+        self._ticks: TickEncoder | None = None
+        self._tick_seq = 0
         self.per_topic: dict[str, int] = {}
         self.messages = 0
         self.last_ns = 0
@@ -106,36 +165,140 @@ class McapSink:
         self.events_handle = -1
         self.add_topic(self.events_handle, EVENTS_TOPIC, TOPIC_SCHEMAS[EVENTS_TOPIC])
 
+    # ------------------------------------------------------------------ low level
+    def _out(self, b) -> None:
+        self._f.write(b)
+        self._pos += len(b)
+
+    def _record(self, rec) -> None:
+        rec.write(self._rb)
+        self._out(self._rb.end())
+
+    def _add_metadata(self, name: str, data: dict[str, str]) -> None:
+        off = self._pos
+        self._record(Metadata(name=name, metadata=data))
+        self._metadata_indexes.append(MetadataIndex(offset=off, length=self._pos - off, name=name))
+
+    def _register(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
+                  message_encoding: str, metadata: dict[str, str] | None = None) -> int:
+        sch = Schema(id=len(self._schemas) + 1, name=schema_name, encoding=schema_encoding, data=schema_data)
+        self._schemas.append(sch)
+        ch = Channel(id=len(self._channel_recs) + 1, topic=topic, message_encoding=message_encoding,
+                     schema_id=sch.id, metadata=dict(metadata or {}))
+        self._channel_recs.append(ch)
+        # top level, before any chunk: the open chunk is still in memory and comes after
+        self._record(sch)
+        self._record(ch)
+        self._channel_counts[ch.id] = 0
+        return ch.id
+
+    # ------------------------------------------------------------------ topics
     def add_topic(self, handle: int, topic: str, schema: dict) -> None:
-        sid = self._w.register_schema(schema_name(topic, schema), "jsonschema", json.dumps(schema).encode())
-        self._channels[handle] = self._w.register_channel(topic, "json", sid)
+        cid = self._register(topic, schema_name(topic, schema), "jsonschema", json.dumps(schema).encode(), "json")
+        self._channels[handle] = cid
         self._topics[handle] = topic
         self._seq[handle] = 0
         self.per_topic.setdefault(topic, 0)
 
-    def write(self, handle: int, t: float, msg, now: float | None = None) -> None:
-        """Encode and add one message (msg: dict, or already-encoded JSON bytes)."""
-        ns = to_ns(t)
-        if self._chunk_t0 is not None and (
-            max(ns, self._chunk_t1) - min(ns, self._chunk_t0) >= self._chunk_ns
-        ):  # adding it would make the chunk span ≥ chunk_ms (also for a late, out-of-order event)
-            self.flush()
+    def add_tick_layout(self, layout, sphere_names, radii) -> None:
+        """Register the CDR channels of the per-tick topics of ``layout`` (once per file)."""
+        if self._ticks is not None:
+            raise RuntimeError("a tick layout is already registered")
+        codecs = topic_codecs(layout, list(sphere_names), radii)
+        cids = []
+        for c in codecs:
+            cids.append(self._register(c.topic, c.schema_name, "ros2msg", c.schema_text.encode(), "cdr"))
+            self.per_topic.setdefault(c.topic, 0)
+        self._ticks = TickEncoder(codecs, cids)
+        self._tick_width = layout.size
+
+    # ------------------------------------------------------------------ chunks
+    def _open(self, ns_lo: int, ns_hi: int, now: float | None) -> None:
         if self._chunk_t0 is None:
-            self._chunk_t0 = self._chunk_t1 = ns
+            self._chunk_t0, self._chunk_t1 = ns_lo, ns_hi
             self._chunk_wall0 = time.monotonic() if now is None else now
-        elif ns < self._chunk_t0:
-            self._chunk_t0 = ns
-        elif ns > self._chunk_t1:
-            self._chunk_t1 = ns
+        else:
+            self._chunk_t0 = min(self._chunk_t0, ns_lo)
+            self._chunk_t1 = max(self._chunk_t1, ns_hi)
+
+    def _would_stretch(self, lo: int, hi: int) -> bool:
+        return self._chunk_t0 is not None and (
+            max(hi, self._chunk_t1) - min(lo, self._chunk_t0) >= self._chunk_ns
+            or self._seg_bytes >= self._chunk_bytes)
+
+    def write(self, handle: int, t: float, msg, now: float | None = None) -> None:
+        """Encode and add one JSON message (msg: dict, or already-encoded JSON bytes)."""
+        ns = to_ns(t)
+        if self._would_stretch(ns, ns):  # it would make the chunk span ≥ chunk_ms (also a late event)
+            self.flush()
+        self._open(ns, ns, now)
         data = msg if isinstance(msg, bytes) else encode(msg)
         seq = self._seq[handle]
         self._seq[handle] = seq + 1
-        self._w.add_message(self._channels[handle], log_time=ns, data=data, publish_time=ns, sequence=seq)
-        self.messages += 1
-        if ns > self.last_ns:
-            self.last_ns = ns
-        topic = self._topics[handle]
-        self.per_topic[topic] += 1
+        cid = self._channels[handle]
+        rec = _MSG.pack(0x05, 22 + len(data), cid, seq & 0xFFFFFFFF, ns, ns) + data
+        ix = self._idx.get(cid)
+        if ix is None:
+            ix = self._idx[cid] = ([], [], [], [])  # JSON: times, offsets; rows: time arrays, offset arrays
+        ix[0].append(ns)
+        ix[1].append(self._seg_bytes)
+        self._segs.append(rec)
+        self._seg_bytes += len(rec)
+        self._count(cid, 1, ns, ns)
+        self.per_topic[self._topics[handle]] += 1
+
+    def _count(self, cid: int, n: int, lo: int, hi: int) -> None:
+        self.messages += n
+        self._channel_counts[cid] += n
+        self._t_min = lo if self._t_min is None else min(self._t_min, lo)
+        self._t_max = max(self._t_max, hi)
+        if hi > self.last_ns:
+            self.last_ns = hi
+
+    def write_rows(self, rows: np.ndarray, now: float | None = None) -> None:
+        """Add a batch of per-tick rows (n, layout.size): one message per tick topic per row."""
+        enc = self._ticks
+        if enc is None:
+            raise RuntimeError("write_rows before add_tick_layout")
+        rows = np.asarray(rows, dtype=float).reshape(-1, self._tick_width)
+        ns_all = rows_to_ns(rows[:, 0])
+        i, n = 0, len(rows)
+        while i < n:
+            ns = ns_all[i:]
+            # largest prefix that keeps the open chunk < chunk_ms (and under chunk_bytes)
+            if self._chunk_t0 is None:
+                lo0, hi0 = int(ns[0]), int(ns[0])
+            else:
+                lo0, hi0 = self._chunk_t0, self._chunk_t1
+            span = np.maximum(np.maximum.accumulate(ns), hi0) - np.minimum(np.minimum.accumulate(ns), lo0)
+            k = int(np.argmax(span >= self._chunk_ns)) if span[-1] >= self._chunk_ns else len(ns)
+            room = max(0, (self._chunk_bytes - self._seg_bytes) // enc.size)
+            k = min(k, room)
+            if k == 0:
+                if self._chunk_t0 is None:
+                    k = 1  # a single tick always goes in (an empty chunk cannot be too long)
+                else:
+                    self.flush()
+                    continue
+            part = rows[i:i + k]
+            pns = ns[:k]
+            lo, hi = int(pns.min()), int(pns.max())
+            self._open(lo, hi, now)
+            raw = enc.encode(part, pns, self._tick_seq)
+            base = self._seg_bytes + np.arange(k, dtype=np.int64) * enc.size
+            for cid, off in zip(enc.channel_ids, enc.record_offsets):
+                ix = self._idx.get(cid)
+                if ix is None:
+                    ix = self._idx[cid] = ([], [], [], [])
+                ix[2].append(pns)
+                ix[3].append(base + off)
+                self._count(cid, k, lo, hi)
+            for c in enc.codecs:
+                self.per_topic[c.topic] += k
+            self._segs.append(raw)
+            self._seg_bytes += raw.size
+            self._tick_seq += k
+            i += k
 
     def event(self, t: float, kind: str, reason: str, data: dict | None = None) -> None:
         msg = {"t": float(t), "kind": str(kind), "reason": str(reason)}
@@ -158,17 +321,74 @@ class McapSink:
             if now - self._chunk_wall0 >= self._chunk_wall_s:
                 self.flush()
 
-    def flush(self) -> None:
-        if self._chunk_t0 is not None:
-            self._w.flush()
-            self.chunks += 1
+    def _finish_chunk(self) -> None:
+        if self._chunk_t0 is None:
+            return
+        data = b"".join(s if isinstance(s, bytes) else s.data for s in self._segs)
+        comp = self._zstd.compress(data)
+        start = self._pos
+        self._out(_CHUNK_HEAD.pack(0x06, 8 + 8 + 8 + 4 + 4 + 4 + 8 + len(comp), self._chunk_t0, self._chunk_t1,
+                                   len(data), zlib.crc32(data), 4) + b"zstd" + struct.pack("<Q", len(comp)))
+        self._out(comp)
+        chunk_len = self._pos - start
+        mi_start = self._pos
+        offsets = {}
+        parts = []
+        for cid in sorted(self._idx):
+            ts, offs, ta, oa = self._idx[cid]
+            t = np.concatenate(ta + [np.asarray(ts, dtype=np.int64)])
+            o = np.concatenate(oa + [np.asarray(offs, dtype=np.int64)])
+            if len(t) > 1 and np.any(np.diff(t) < 0):  # readers expect log-time order in an index
+                order = np.argsort(t, kind="stable")
+                t, o = t[order], o[order]
+            ent = np.empty((len(t), 2), "<u8")
+            ent[:, 0] = t
+            ent[:, 1] = o
+            offsets[cid] = mi_start + sum(len(p) for p in parts)
+            parts.append(_MI_HEAD.pack(0x07, 2 + 4 + ent.nbytes, cid, ent.nbytes) + ent.tobytes())
+        self._out(b"".join(parts))
+        self._chunk_indexes.append(ChunkIndex(
+            message_start_time=self._chunk_t0, message_end_time=self._chunk_t1, chunk_start_offset=start,
+            chunk_length=chunk_len, message_index_offsets=offsets, message_index_length=self._pos - mi_start,
+            compression="zstd", compressed_size=len(comp), uncompressed_size=len(data)))
+        self.chunks += 1
+        self._segs = []
+        self._seg_bytes = 0
+        self._idx = {}
         self._chunk_t0 = None
+
+    def flush(self) -> None:
+        """Close the open chunk and hand everything to the kernel."""
+        self._finish_chunk()
+        self._f.flush()
 
     def close(self, dropped: int = 0, error: str | None = None) -> RecorderStats:
         if not self.closed:
-            if self._chunk_t0 is not None:
-                self.chunks += 1
-            self._w.finish()
+            self._finish_chunk()
+            self._record(DataEnd(data_section_crc=0))
+            summary_start = self._pos
+            groups = [(Opcode.SCHEMA, self._schemas), (Opcode.CHANNEL, self._channel_recs),
+                      (Opcode.STATISTICS, [Statistics(
+                          message_count=self.messages, schema_count=len(self._schemas),
+                          channel_count=len(self._channel_recs), attachment_count=len(self._attachment_indexes),
+                          metadata_count=len(self._metadata_indexes), chunk_count=len(self._chunk_indexes),
+                          message_start_time=self._t_min or 0, message_end_time=self._t_max,
+                          channel_message_counts=dict(self._channel_counts))]),
+                      (Opcode.CHUNK_INDEX, self._chunk_indexes),
+                      (Opcode.ATTACHMENT_INDEX, self._attachment_indexes),
+                      (Opcode.METADATA_INDEX, self._metadata_indexes)]
+            offsets = []
+            for op, recs in groups:
+                g0 = self._pos
+                for r in recs:
+                    self._record(r)
+                offsets.append(SummaryOffset(group_opcode=op, group_start=g0, group_length=self._pos - g0))
+            summary_offset_start = self._pos
+            for so in offsets:
+                self._record(so)
+            self._record(Footer(summary_start=summary_start, summary_offset_start=summary_offset_start,
+                                summary_crc=0))
+            self._out(MAGIC)
             self._f.close()
             self.closed = True
         return RecorderStats(
@@ -195,11 +415,12 @@ def process_main(ring_name: str, ctrl, result, path: str, metadata, attachments,
     import pickle
     import queue
 
-    from .ring import CLOSING, CONSUMED, DROPPED, LAST_DROP_T, ShmRing
+    from .ring import CLOSING, CONSUMED, DROPPED, LAST_DROP_T, RowRing, ShmRing
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     ring = ShmRing(name=ring_name)
+    rows = None  # RowRing of the per-tick rows, once a tick layout is registered
     sink = None
     err = None
     orphaned = False
@@ -209,21 +430,29 @@ def process_main(ring_name: str, ctrl, result, path: str, metadata, attachments,
         consumed = 0
 
         def drain() -> int:
-            nonlocal consumed
+            nonlocal consumed, rows
             n = 0
             while True:
                 recs = ring.read_available(limit=4096)
-                if not recs:
-                    return n
                 for rec in recs:
                     item = pickle.loads(rec)
                     if len(item) == 3:
                         sink.write(item[0], item[1], item[2])
+                    elif item[0] == "layout":  # ("layout", TickLayout, names, radii, ring name, slots)
+                        sink.add_tick_layout(item[1], item[2], item[3])
+                        rows = RowRing(slots=item[5], width=item[1].size, name=item[4])
                     else:  # ("topic", handle, topic, schema_json)
                         sink.add_topic(item[1], item[2], json.loads(item[3]))
                 consumed += len(recs)
                 ring.hdr[CONSUMED] = consumed
                 n += len(recs)
+                # rows after the byte records: a layout is always read before its first row
+                batch = rows.read_available(limit=8192) if rows is not None else None
+                if batch is not None and len(batch):
+                    sink.write_rows(batch)
+                    n += len(batch)
+                elif not recs:
+                    return n
 
         closing = False
 
@@ -275,5 +504,7 @@ def process_main(ring_name: str, ctrl, result, path: str, metadata, attachments,
     try:
         result.put(("stats", stats, err))
     finally:
+        if rows is not None:
+            rows.close(unlink=orphaned)
         ring.close(unlink=orphaned)
 
