@@ -271,3 +271,32 @@ def test_check_flags_binary_messages_that_break_the_topic_constraints(tmp_path):
     r = check(path)
     assert not r.ok and r.invalid == {"/virtual_spheres": 10}
     assert any("minimum" in p for p in r.problems)
+
+
+@pytest.mark.parametrize("mode", ["process", "inline"])
+def test_a_dict_pushed_to_a_binary_topic_is_encoded_as_cdr(tmp_path, mode):
+    """The safe-stop ticks log /joint_state and /loop as dicts: same channel, same CDR type."""
+    lay = TickLayout(m=3, k=1, p=2)
+    path = tmp_path / "m.mcap"
+    rec = Recorder(path, {}, mode=mode)
+    rec.add_tick_layout(lay, ["s"], [0.1])
+    rows = rows_for(lay, 5)
+    rows[:, 1:] = np.clip(np.nan_to_num(rows[:, 1:]), -1e3, 1e3)
+    for r in rows:
+        rec.push_tick(r)
+    h = rec.add_topic("/joint_state", TOPIC_SCHEMAS["/joint_state"])  # the binary topic's handle
+    q = np.array([0.25, -1.5, 3.0])
+    rec.push(h, 0.005, {"t": 0.005, "position": q, "velocity": q * 2, "acceleration": q * 0, "torque": -q,
+                        "saturated": [True, False, True]})
+    rec.push(rec.add_topic("/objects", TOPIC_SCHEMAS["/objects"]), 0.005,
+             {"t": 0.005, "positions": [[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]], "valid": [True, False]})
+    st = rec.close()
+    assert st.per_topic["/joint_state"] == 6 and st.per_topic["/loop"] == 5
+    s = scan(path)
+    assert len(s.channels) == len(tick_topics(lay)) + 1  # + /events: no second /joint_state channel
+    js = [m for _t, _ns, m in s.decoded("/joint_state")]
+    assert js[-1] == {"t": 0.005, "position": q.tolist(), "velocity": (q * 2).tolist(), "acceleration": [0.0] * 3,
+                      "torque": (-q).tolist(), "saturated": [True, False, True]}
+    ob = [m for _t, _ns, m in s.decoded("/objects")][-1]
+    assert ob == {"t": 0.005, "positions": [1.0, 2.0, 3.0, 4.0, 5.0, 6.0], "valid": [True, False], "stamp": 0.0}
+    assert check(path).ok

@@ -120,3 +120,60 @@ def test_replay_duration_follows_the_log(tmp_path):
     assert s.ticks == 250
     ev = [m for _t, _ns, m in scan(src).decoded("/events")]
     assert [e["kind"] for e in ev] == ["start", "stop"] and ev[-1]["t"] == pytest.approx(0.25, abs=1e-12)
+
+
+def to_binary(src: Path, dst: Path) -> Path:
+    """Rewrite a JSON-topic log as the binary one a run with a tick layout writes: same metadata,
+    attachments, /tf, /scene, /events; the per-tick topics as rows through push_tick."""
+    from ncic.record import Recorder
+    from ncic.record.layout import TickLayout, row_from_messages
+
+    s = scan(src)
+    first = {tp: next(m for _t, _n, m in s.decoded(tp)) for tp in ("/joint_state", "/virtual_spheres", "/objects")}
+    sp = first["/virtual_spheres"]["spheres"]
+    lay = TickLayout(m=len(first["/joint_state"]["position"]), k=len(sp),
+                     p=len(np.reshape(first["/objects"]["positions"], (-1, 3))))
+    rec = Recorder(dst, {m.name: dict(m.metadata) for m in s.metadata if m.name != "ncic.record"},
+                   [(a.name, a.media_type, a.data) for a in s.attachments], mode="inline")
+    rec.add_tick_layout(lay, [x["name"] for x in sp], [x["radius"] for x in sp])
+    json_topics = {"/tf", "/scene"}
+    h = {tp: rec.add_topic(tp, sch) for tp, sch in s.schema_of_topic().items() if tp in json_topics}
+    tick: dict[int, dict] = {}
+    for tp, ns, m in s.decoded():
+        if tp == "/events":
+            rec.event(m["t"], m["kind"], m["reason"], m.get("data"))
+        elif tp in json_topics:
+            rec.push(h[tp], ns / 1e9, m)
+        else:
+            tick.setdefault(ns, {})[tp] = m
+    for ns in sorted(tick):
+        rec.push_tick(row_from_messages(lay, tick[ns]))
+    assert rec.close().dropped == 0
+    return dst
+
+
+def test_replay_of_a_binary_log(recorded, tmp_path):
+    """The same run as binary (CDR) topics: the recorded torques and objects read back the same,
+    and replaying it reproduces every torque, as for the JSON log."""
+    binary = to_binary(recorded, tmp_path / "bin.mcap")
+    assert {ch.message_encoding for ch in scan(binary).channels.values()} == {"cdr", "json"}
+    ta, qa = recorded_torques(recorded)
+    tb, qb = recorded_torques(binary)
+    np.testing.assert_array_equal(ta, tb)
+    np.testing.assert_array_equal(qa, qb)
+    summary = replay(binary, [], tmp_path / "same.mcap")
+    assert summary.fault is None and summary.ticks == 1500
+    tc, qc = recorded_torques(tmp_path / "same.mcap")
+    np.testing.assert_array_equal(ta, tc)
+    assert np.max(np.abs(qa - qc)) <= 1e-9
+    # the recorded objects read back the same, and drive a replay to the same torques
+    from ncic.replay import RecordedObjects
+
+    oa, ob = RecordedObjects.from_scan(scan(recorded)), RecordedObjects.from_scan(scan(binary))
+    np.testing.assert_array_equal(oa.t, ob.t)
+    np.testing.assert_array_equal(oa.stamps, ob.stamps)
+    np.testing.assert_array_equal(np.array(oa.positions), np.array(ob.positions))
+    np.testing.assert_array_equal(np.array(oa.valid), np.array(ob.valid))
+    replay(recorded, [], tmp_path / "ra.mcap", objects="recorded")
+    replay(binary, [], tmp_path / "rb.mcap", objects="recorded")
+    np.testing.assert_array_equal(recorded_torques(tmp_path / "ra.mcap")[1], recorded_torques(tmp_path / "rb.mcap")[1])

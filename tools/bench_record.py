@@ -1,12 +1,22 @@
-"""Recorder benchmark: throughput, and 1 kHz loop jitter with recording off / thread / process.
+"""Recorder benchmark: the per-tick row path (push_tick -> shared-memory row ring -> CDR writer).
 
-    python tools/bench_record.py [--seconds 3] [--json FILE]
+    python tools/bench_record.py [--seconds 3] [--rate-seconds 10] [--json FILE]
 
-Messages per tick (one realistic 7-DoF, 8-sphere, 3-object tick): /joint_state, /end_effector,
-/objects, /virtual_spheres, /contact, /loop at 1 kHz, plus /tf (8 frames) and /scene every
-``--viz-every`` ticks (1 = all topics at 1 kHz, the worst case the chunk size is chosen for).
-The loop uses absolute deadlines, sleeps until 200 µs before the deadline and spins the rest;
-lateness = wake time − deadline.
+Layouts (ncic.record.layout.TickLayout) are the real ones of the two demos with 8 spheres:
+planar4 (m = 4 joints, config/demo.yaml's 8 spheres, 1 object point) and Panda (m = 7, the 5
+spheres of config/panda_demo.yaml + 3, 1 object point); 6 per-tick topics each.
+
+Sections:
+
+* ``writer``: the writer alone (McapSink.write_rows: CDR encoding with numpy, MCAP records,
+  zstd chunks of 100 ms of log time), ticks/s and messages/s, bytes per tick; and the old JSON
+  path (one dict per topic, ``McapSink.write``) for comparison.
+* ``rate``: a producer pushing rows at 50 000 per second (50× real time of a 1 kHz loop, busy
+  pacing, one core) plus /tf and /scene as dicts every 33 rows (30 Hz of controller time) into
+  the default process-mode recorder for ``--rate-seconds``: push_tick cost in the control
+  process (median, p99), rows dropped, writer CPU.
+* ``loops``: a 1 kHz loop with ``--work-us`` of compute for ``--seconds``, recording off /
+  thread / process: lateness (wake − deadline) and the cost of the tick's pushes.
 """
 
 from __future__ import annotations
@@ -21,88 +31,158 @@ from pathlib import Path
 import numpy as np
 
 from ncic.record import TOPIC_SCHEMAS, Recorder, frame_transforms, scene_update
+from ncic.record.layout import TickLayout
+from ncic.record.tickcodec import tick_topics
+from ncic.record.writer import McapSink, encode
 
-TOPICS = ["/joint_state", "/end_effector", "/objects", "/virtual_spheres", "/contact", "/loop", "/tf", "/scene"]
-
-
-class Tick:
-    """Builds one tick's messages from preallocated arrays (as a careful controller would)."""
-
-    def __init__(self, dof: int = 7, n_spheres: int = 8, n_obj: int = 3):
-        self.q = np.zeros(dof)
-        self.dq = np.zeros(dof)
-        self.centers = np.zeros((n_spheres, 3))
-        self.forces = np.zeros((n_spheres, 3))
-        self.obj = np.zeros((n_obj, 3))
-        self.n_spheres = n_spheres
-
-    def messages(self, k: int, t: float, viz: bool) -> list[tuple[str, dict]]:
-        s = np.sin(t)
-        self.q[:] = s
-        self.dq[:] = np.cos(t)
-        self.centers[:, 0] = s
-        self.forces[:, 1] = s
-        self.obj[:, 2] = t
-        out = [
-            ("/joint_state", {"t": t, "position": self.q, "velocity": self.dq, "acceleration": self.dq,
-                              "torque": self.q}),
-            ("/end_effector", {"t": t, "position": self.centers[0], "desired": self.centers[1],
-                               "velocity": self.centers[2]}),
-            ("/objects", {"t": t, "positions": self.obj, "valid": [True] * len(self.obj)}),
-            ("/virtual_spheres", {"t": t, "spheres": [
-                {"name": f"s{i}", "center": self.centers[i], "radius": 0.1, "force": self.forces[i],
-                 "active": bool(i % 2)} for i in range(self.n_spheres)]}),
-            ("/contact", {"t": t, "force": self.forces[0]}),
-            ("/loop", {"t": t, "period": 1e-3, "compute": 4e-5, "overrun": False}),
-        ]
-        if viz:
-            out.append(("/tf", {**frame_transforms(t, [("world", f"link{i}", self.centers[i], (0, 0, 0, 1))
-                                                       for i in range(self.n_spheres)])}))
-            out.append(("/scene", scene_update(
-                t, [(f"s{i}", self.centers[i], 0.1, bool(i % 2)) for i in range(self.n_spheres)],
-                list(self.obj), [(self.centers[i], self.forces[i] * 10) for i in range(self.n_spheres)])))
-        return out
+PLANAR4_SPHERES = ["link1_mid", "link2_mid", "link3_mid", "link4_mid", "joint2", "joint3", "joint4", "ee"]
+PANDA_SPHERES = ["elbow", "forearm", "wrist", "hand", "ee", "link2_mid", "link3_mid", "link5_mid"]
+CASES = {
+    "planar4": (TickLayout(m=4, k=8, p=1), PLANAR4_SPHERES, np.full(8, 0.1)),
+    "panda": (TickLayout(m=7, k=8, p=1), PANDA_SPHERES, np.array([0.15, 0.15, 0.12, 0.1, 0.08, 0.1, 0.1, 0.1])),
+}
+RATE_HZ = 50_000.0  # 50× real time of a 1 kHz loop
+VIZ_EVERY = 33  # /tf and /scene at 30 Hz of controller time, as ncic.runner
 
 
-def throughput(tmp: Path, n_ticks: int = 2000) -> dict:
-    """Inline recording as fast as possible: messages/s and bytes/s (JSON in, file out)."""
-    tick = Tick()
-    rec = Recorder(tmp / "tp.mcap", {"ncic": {"version": "bench"}}, mode="inline")
-    h = {tp: rec.add_topic(tp, TOPIC_SCHEMAS[tp]) for tp in TOPICS}
-    from ncic.record.writer import encode
+def signal_rows(lay: TickLayout, n: int, t0: float = 0.0) -> np.ndarray:
+    """Smooth per-column signals (what a run records: compresses like real data, not like noise)."""
+    t = t0 + np.arange(n) * 1e-3
+    w = 0.5 + np.arange(lay.size) * 0.37
+    rows = np.sin(np.outer(t, w) + np.arange(lay.size))
+    for f in ("saturated", "obj_valid", "active", "overrun"):
+        o, sh = lay.offsets[f]
+        k = int(np.prod(sh)) if sh else 1
+        rows[:, o:o + k] = rows[:, o:o + k] > 0.9
+    rows[:, 0] = t
+    return rows
 
-    json_bytes = 0
-    per_tick_bytes = 0
+
+def viz(lay: TickLayout, names: list[str], row: np.ndarray) -> tuple[dict, dict]:
+    v = lay.views(row)
+    t = float(row[0])
+    tf = frame_transforms(t, [("world", f"link{i}", v["centres"][i], (0.0, 0.0, 0.0, 1.0)) for i in range(lay.k)])
+    sc = scene_update(t, [(names[i], v["centres"][i], 0.1, bool(v["active"][i])) for i in range(lay.k)],
+                      list(v["obj_pos"]), [(v["centres"][i], v["forces"][i]) for i in range(lay.k)])
+    return tf, sc
+
+
+def writer_throughput(tmp: Path, case: str, n: int = 30_000, batch: int = 500) -> dict:
+    lay, names, radii = CASES[case]
+    rows = signal_rows(lay, n)
+    s = McapSink(tmp / f"w_{case}.mcap", {"ncic": {"version": "bench"}})
+    s.add_tick_layout(lay, names, radii)
     t0 = time.perf_counter()
-    for k in range(n_ticks):
-        t = k * 1e-3
-        for tp, m in tick.messages(k, t, True):
-            rec.push(h[tp], t, m)
+    for i in range(0, n, batch):
+        s.write_rows(rows[i:i + batch])
+    st = s.close()
     dt = time.perf_counter() - t0
-    stats = rec.close()
-    for _tp, m in tick.messages(0, 0.0, True):
-        per_tick_bytes += len(encode(m))
-    json_bytes = per_tick_bytes * n_ticks
-    return {
-        "messages": stats.messages, "seconds": dt, "messages_per_s": stats.messages / dt,
-        "json_bytes_per_s": json_bytes / dt, "file_bytes_per_s": stats.bytes / dt,
-        "json_bytes_per_tick": per_tick_bytes, "json_bytes_per_100ms_chunk": per_tick_bytes * 100,
-        "compression_ratio": json_bytes / stats.bytes, "file_bytes_per_s_at_1kHz": stats.bytes / (n_ticks * 1e-3),
-    }
+    return {"case": case, "ticks": n, "topics": len(tick_topics(lay)), "seconds": dt, "ticks_per_s": n / dt,
+            "messages_per_s": st.messages / dt, "file_bytes_per_tick": st.bytes / n,
+            "cdr_bytes_per_tick": s_bytes_per_tick(lay, names, radii), "chunks": st.chunks}
+
+
+def s_bytes_per_tick(lay, names, radii) -> int:
+    from ncic.record.tickcodec import topic_codecs
+
+    return sum(len(c.template) for c in topic_codecs(lay, names, radii))
+
+
+def json_throughput(tmp: Path, case: str, n: int = 2000) -> dict:
+    """The old path for comparison: one JSON dict per topic and tick through McapSink.write."""
+    from ncic.record.layout import tick_messages
+
+    lay, names, radii = CASES[case]
+    rows = signal_rows(lay, n)
+    msgs = [tick_messages(lay, r, names, radii) for r in rows]  # built outside the timing
+    s = McapSink(tmp / f"j_{case}.mcap", {})
+    h = {}
+    for i, tp in enumerate(tick_topics(lay)):
+        s.add_topic(i, tp, TOPIC_SCHEMAS[tp])
+        h[tp] = i
+    t0 = time.perf_counter()
+    for r, ms in zip(rows, msgs):
+        for tp, m in ms:
+            s.write(h[tp], float(r[0]), m)
+    st = s.close()
+    dt = time.perf_counter() - t0
+    return {"case": case, "ticks": n, "ticks_per_s": n / dt, "messages_per_s": st.messages / dt,
+            "json_bytes_per_tick": sum(len(encode(m)) for _tp, m in msgs[0]), "file_bytes_per_tick": st.bytes / n}
+
+
+def _cpu_s(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def rate(tmp: Path, case: str, seconds: float, rate_hz: float = RATE_HZ) -> dict:
+    """Push rows at rate_hz (busy pacing) into the process-mode recorder: cost, drops, writer CPU."""
+    lay, names, radii = CASES[case]
+    n = int(seconds * rate_hz)
+    block = signal_rows(lay, 10_000)
+    vizmsgs = [viz(lay, names, block[i]) for i in range(0, len(block), VIZ_EVERY)]
+    rec = Recorder(tmp / f"rate_{case}.mcap", {"ncic": {"version": "bench"}})
+    rec.add_tick_layout(lay, names, radii)
+    h_tf, h_sc = rec.add_topic("/tf", TOPIC_SCHEMAS["/tf"]), rec.add_topic("/scene", TOPIC_SCHEMAS["/scene"])
+    wpid = rec._proc.pid
+    cpu0 = _cpu_s(wpid)
+    cost = np.zeros(n)
+    viz_cost = []
+    row = np.empty(lay.size)
+    period = 1.0 / rate_hz
+    clock = time.perf_counter
+    t_start = clock() + 0.02
+    for k in range(n):
+        deadline = t_start + k * period
+        while clock() < deadline:
+            pass
+        row[:] = block[k % len(block)]
+        row[0] = k * 1e-3  # controller time: 1 ms per tick
+        c0 = clock()
+        rec.push_tick(row)
+        cost[k] = clock() - c0
+        if k % VIZ_EVERY == 0:
+            tf, sc = vizmsgs[(k // VIZ_EVERY) % len(vizmsgs)]
+            c0 = clock()
+            rec.push(h_tf, row[0], tf)
+            rec.push(h_sc, row[0], sc)
+            viz_cost.append(clock() - c0)
+    wall = clock() - t_start
+    lag = 0
+    rows = rec._rows
+    if rows is not None:
+        lag = int(rows.hdr[0] - rows.hdr[1])  # rows still waiting when the producer stopped
+    cpu1 = _cpu_s(wpid)
+    t_close = clock()
+    st = rec.close()
+    close_s = clock() - t_close
+    return {"case": case, "rows": n, "rate_hz": n / wall, "target_rate_hz": rate_hz, "seconds": wall,
+            "push_tick_us": {"p50": float(np.median(cost) * 1e6), "p99": float(np.percentile(cost, 99) * 1e6),
+                             "max": float(cost.max() * 1e6)},
+            "viz_push_us_p50": float(np.median(viz_cost) * 1e6),
+            "dropped": st.dropped, "messages": st.messages, "backlog_rows_at_end": lag, "close_s": close_s,
+            "writer_cpu_fraction": (cpu1 - cpu0) / wall, "file_mb": st.bytes / 1e6,
+            # load-independent: rows the writer handled per second of its own CPU time
+            "writer_rows_per_cpu_s": (n - st.dropped - lag) / max(cpu1 - cpu0, 1e-9),
+            "loadavg_1min": os.getloadavg()[0]}
 
 
 def loop(mode: str | None, tmp: Path, seconds: float, viz_every: int, work_us: float) -> dict:
-    """1 kHz loop for ``seconds``; mode None = no recording."""
-    tick = Tick()
+    """1 kHz loop for ``seconds``; mode None = no recording. Panda layout."""
+    lay, names, radii = CASES["panda"]
+    block = signal_rows(lay, 1000)
     rec = None
     if mode is not None:
         rec = Recorder(tmp / f"loop_{mode}.mcap", {"ncic": {"version": "bench"}}, mode=mode)
-        h = {tp: rec.add_topic(tp, TOPIC_SCHEMAS[tp]) for tp in TOPICS}
+        rec.add_tick_layout(lay, names, radii)
+        h_tf, h_sc = rec.add_topic("/tf", TOPIC_SCHEMAS["/tf"]), rec.add_topic("/scene", TOPIC_SCHEMAS["/scene"])
     period = 1e-3
     n = int(seconds / period)
     late = np.zeros(n)
     push = np.zeros(n)
     a = np.random.default_rng(0).standard_normal((7, 7))
+    row = np.empty(lay.size)
     t_start = time.perf_counter() + 0.05
     for k in range(n):
         deadline = t_start + k * period
@@ -117,11 +197,14 @@ def loop(mode: str | None, tmp: Path, seconds: float, viz_every: int, work_us: f
         while time.perf_counter() < w_end:
             a @ a
         if rec is not None:
-            t = k * period
-            msgs = tick.messages(k, t, k % viz_every == 0)  # the controller builds these anyway
+            row[:] = block[k % len(block)]
+            row[0] = k * period
+            vz = viz(lay, names, row) if k % viz_every == 0 else None  # the tick builds these anyway
             p0 = time.perf_counter()
-            for tp, m in msgs:
-                rec.push(h[tp], t, m)
+            rec.push_tick(row)
+            if vz is not None:
+                rec.push(h_tf, row[0], vz[0])
+                rec.push(h_sc, row[0], vz[1])
             push[k] = time.perf_counter() - p0
     out = {"mode": mode or "off", "ticks": n}
     for name, arr in (("lateness", late), ("push", push)):
@@ -138,25 +221,42 @@ def loop(mode: str | None, tmp: Path, seconds: float, viz_every: int, work_us: f
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seconds", type=float, default=3.0)
-    ap.add_argument("--viz-every", type=int, default=20, help="publish /tf and /scene every N ticks")
+    ap.add_argument("--seconds", type=float, default=3.0, help="duration of each 1 kHz loop")
+    ap.add_argument("--rate-seconds", type=float, default=None,
+                    help="duration of each 50 kHz push run (default: 10, or 2 when --seconds < 1)")
+    ap.add_argument("--viz-every", type=int, default=VIZ_EVERY, help="publish /tf and /scene every N ticks")
     ap.add_argument("--work-us", type=float, default=40.0, help="simulated control compute per tick [µs]")
     ap.add_argument("--json", help="write the results to this file")
     a = ap.parse_args(argv)
-    try:
-        os.sched_setaffinity(0, os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        pass
+    rate_s = a.rate_seconds if a.rate_seconds is not None else (2.0 if a.seconds < 1 else 10.0)
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        tp = throughput(tmp)
+        writers = [writer_throughput(tmp, c) for c in CASES]
+        jsons = [json_throughput(tmp, c) for c in CASES]
+        rates = [rate(tmp, c, rate_s) for c in CASES]
         loops = [loop(m, tmp, a.seconds, a.viz_every, a.work_us) for m in (None, "thread", "process")]
-    print(f"throughput (inline, all 8 topics every tick): {tp['messages_per_s']:.0f} msg/s, "
-          f"{tp['json_bytes_per_s'] / 1e6:.2f} MB/s JSON in, {tp['file_bytes_per_s'] / 1e6:.2f} MB/s file out "
-          f"(zstd ×{tp['compression_ratio']:.1f}); {tp['json_bytes_per_tick']} B JSON per tick = "
-          f"{tp['json_bytes_per_100ms_chunk'] / 1e3:.0f} kB per 100 ms chunk; "
-          f"{tp['file_bytes_per_s_at_1kHz'] / 1e6:.2f} MB of file per s at 1 kHz")
-    print(f"\n1 kHz loop, {a.seconds:g} s each, {a.work_us:g} µs compute, /tf+/scene every {a.viz_every} ticks")
+    print(f"writer alone (CDR rows, zstd, 100 ms chunks) vs the JSON path ({len(tick_topics(CASES['panda'][0]))} "
+          "per-tick topics)")
+    hdr = (f"{'layout':<9} {'ticks/s':>9} {'msg/s':>9} {'B/tick CDR':>10} {'B/tick file':>11}   "
+           f"{'JSON ticks/s':>12} {'msg/s':>8}")
+    print(hdr + "\n" + "-" * len(hdr))
+    for w, j in zip(writers, jsons):
+        print(f"{w['case']:<9} {w['ticks_per_s']:>9.0f} {w['messages_per_s']:>9.0f} {w['cdr_bytes_per_tick']:>10} "
+              f"{w['file_bytes_per_tick']:>11.0f}   {j['ticks_per_s']:>12.0f} {j['messages_per_s']:>8.0f}")
+    print(f"\n{RATE_HZ:.0f} rows/s pushed for {rate_s:g} s (50× real time), process recorder, "
+          f"/tf+/scene every {VIZ_EVERY} rows")
+    hdr = (f"{'layout':<9} {'rate':>8} {'push_tick p50':>13} {'p99':>6} {'max':>7} {'dropped':>8} "
+           f"{'writer CPU':>10} {'rows/CPU-s':>10} {'/tf+/scene push':>15}")
+    print(hdr + "\n" + "-" * len(hdr))
+    for r in rates:
+        pu = r["push_tick_us"]
+        print(f"{r['case']:<9} {r['rate_hz']:>8.0f} {pu['p50']:>13.2f} {pu['p99']:>6.2f} {pu['max']:>7.1f} "
+              f"{r['dropped']:>8} {r['writer_cpu_fraction'] * 100:>9.0f}% {r['writer_rows_per_cpu_s']:>10.0f} "
+              f"{r['viz_push_us_p50']:>12.1f} µs")
+    print(f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores: a writer that gets less than a "
+          "core drops rows)")
+    print(f"\n1 kHz loop (Panda row), {a.seconds:g} s each, {a.work_us:g} µs compute, "
+          f"/tf+/scene every {a.viz_every} ticks")
     hdr = (f"{'recording':<10} {'late p50':>9} {'p99':>8} {'p99.9':>8} {'max':>8}  "
            f"{'push p50':>9} {'p99':>8} {'max':>8} {'overruns':>8} {'dropped':>8}")
     print(hdr + "\n" + "-" * len(hdr))
@@ -164,9 +264,15 @@ def main(argv: list[str] | None = None) -> int:
         la, pu = r["lateness_us"], r["push_us"]
         print(f"{r['mode']:<10} {la['p50']:>9.1f} {la['p99']:>8.1f} {la['p99.9']:>8.1f} {la['max']:>8.1f}  "
               f"{pu['p50']:>9.1f} {pu['p99']:>8.1f} {pu['max']:>8.1f} {r['overruns']:>8} {r.get('dropped', 0):>8}")
-    print("(µs; lateness = wake − deadline; push = all pushes of one tick)")
+    print("(µs; lateness = wake − deadline; push = all pushes of one tick: the row, plus /tf and /scene on viz ticks)")
     if a.json:
-        Path(a.json).write_text(json.dumps({"throughput": tp, "loops": loops, "args": vars(a)}, indent=2))
+        panda = next(w for w in writers if w["case"] == "panda")
+        Path(a.json).write_text(json.dumps({
+            "throughput": panda,  # bench.py's summary line reads messages_per_s
+            "writer": writers, "json_writer": jsons, "rate": rates, "loops": loops,
+            "targets": {"push_tick_p50_us_le": 5.0, "dropped_at_50x_eq": 0,
+                        "writer_ticks_per_s_ge": RATE_HZ},
+            "args": vars(a)}, indent=2))
     return 0
 
 

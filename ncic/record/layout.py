@@ -104,3 +104,42 @@ def tick_messages(lay: TickLayout, row: np.ndarray, sphere_names: list[str], rad
         msgs.append(("/robust", {"t": t, "ideal": v["Xv"].tolist(), "error": v["e"].tolist(),
                                  "correction": v["EV"].tolist()}))
     return msgs
+
+
+def row_from_messages(lay: TickLayout, msgs: dict[str, dict], row: np.ndarray | None = None) -> np.ndarray:
+    """The inverse of :func:`tick_messages`: one row from a tick's per-topic dicts (JSON or
+    decoded CDR shape; a missing topic or field leaves zeros). ``distance``, ``fade`` and
+    ``regularised`` are not on any topic and stay 0. Used to convert JSON logs to rows."""
+    row = lay.new_row() if row is None else row
+    v = lay.views(row)
+
+    def put(name: str, value) -> None:
+        if value is not None:
+            a = np.ravel(np.asarray(value, dtype=float))
+            dst = v[name].reshape(-1)
+            dst[: min(len(a), len(dst))] = a[: len(dst)]
+
+    js, ee, ob = msgs.get("/joint_state", {}), msgs.get("/end_effector", {}), msgs.get("/objects", {})
+    vs, ct, lp, rb = (msgs.get(tp, {}) for tp in ("/virtual_spheres", "/contact", "/loop", "/robust"))
+    t = next((m["t"] for m in msgs.values() if "t" in m), 0.0)
+    row[0] = t
+    for name, key in (("q", "position"), ("dq", "velocity"), ("qdd", "acceleration"), ("tau", "torque"),
+                      ("saturated", "saturated")):
+        put(name, js.get(key))
+    for name, key in (("X", "position"), ("Xd", "desired"), ("Xdot", "velocity")):
+        put(name, ee.get(key))
+    put("obj_pos", ob.get("positions"))
+    put("obj_valid", ob.get("valid"))
+    put("obj_stamp", ob.get("stamp", t if ob else None))
+    sp = vs.get("spheres") or []
+    if sp:
+        put("centres", [s["center"] for s in sp])
+        put("forces", [s["force"] for s in sp])
+        put("active", [s["active"] for s in sp])
+    put("contact", ct.get("force"))
+    for name in ("period", "compute", "overrun"):
+        put(name, lp.get(name))
+    if lay.robust:
+        for name, key in (("Xv", "ideal"), ("e", "error"), ("EV", "correction")):
+            put(name, rb.get(key))
+    return row

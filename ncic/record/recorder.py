@@ -212,9 +212,9 @@ class Recorder:
         mode = self.mode
         if mode == "process":
             ring = self._ring
-            if self._pushed - ring.hdr[CONSUMED] >= self._cap or not ring.try_write(
-                self._pack((handle, t, msg))
-            ):
+            # with a row ring: the rows pushed so far, so the writer keeps this message after them
+            item = (handle, t, msg) if self._rows is None else (handle, t, msg, self._rows.hdr[0])
+            if self._pushed - ring.hdr[CONSUMED] >= self._cap or not ring.try_write(self._pack(item)):
                 self._drop(t)
                 return
             self._pushed += 1
@@ -222,7 +222,8 @@ class Recorder:
             if self._pushed - self._consumed >= self._cap:
                 self._drop(t)
                 return
-            self._q.append(self._pack((handle, t, msg)))
+            item = (handle, t, msg) if self._rows is None else (handle, t, msg, self._rows.hdr[0])
+            self._q.append(self._pack(item))
             self._pushed += 1
         else:
             self._flush_pending()
@@ -251,20 +252,23 @@ class Recorder:
             if tp in self._topics:
                 raise ValueError(f"{tp} is already a JSON topic of this recorder")
         self._layout = layout
-        handle = len(self._topics) - 1
-        for tp in tick_topics(layout):
-            self._topics[tp] = handle  # one handle for the whole row
+        handles = []
+        for tp in tick_topics(layout):  # handles for push(): a dict for a binary topic is encoded as CDR
+            handles.append(len(self._topics) - 1)
+            self._topics[tp] = handles[-1]
+            self._n_topics += 1
+        self._cap = self.buffer_ticks * self._n_topics
         self._width = layout.size
         if self.mode == "inline":
-            self._sink.add_tick_layout(layout, names, radii)
+            self._sink.add_tick_layout(layout, names, radii, handles)
             self._pending = np.empty((256, layout.size))
             self._n_pending = 0
             return
         self._rows = RowRing(slots=self.tick_slots, width=layout.size)
         if self.mode == "thread":
-            self._q.append(("layout", layout, names, radii, self._rows))
+            self._q.append(("layout", layout, names, radii, handles, self._rows))
             return
-        rec = self._pack(("layout", layout, names, radii, self._rows.name, self._rows.slots))
+        rec = self._pack(("layout", layout, names, radii, handles, self._rows.name, self._rows.slots))
         deadline = time.monotonic() + 10.0
         while not self._ring.try_write(rec):
             if time.monotonic() > deadline:
@@ -343,14 +347,18 @@ class Recorder:
                     item = self._q.popleft()
                     if type(item) is bytes:
                         item = pickle.loads(item)
-                    if len(item) == 3:
+                    if len(item) == 4 and type(item[0]) is int:  # pushed after item[3] rows: write those first
+                        while rows is not None and rows.hdr[1] < item[3]:
+                            sink.write_rows(rows.read_available(limit=item[3] - rows.hdr[1]))
+                        sink.write(*item[:3])
+                    elif len(item) == 3:
                         sink.write(*item)
                     elif item[0] == "layout":
-                        sink.add_tick_layout(item[1], item[2], item[3])
-                        rows = item[4]
+                        sink.add_tick_layout(item[1], item[2], item[3], item[4])
+                        rows = item[5]
                     else:
                         sink.add_topic(item[1], item[2], item[3])
-                    self._consumed += 1 if len(item) == 3 else 0
+                    self._consumed += 1 if type(item[0]) is int else 0
                     n += 1
                 if rows is not None:
                     batch = rows.read_available(limit=8192)

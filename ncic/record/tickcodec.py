@@ -75,6 +75,27 @@ class TopicCodec:
     template: bytes  # CDR message with the run's constants, zeros where the numbers go
     f8: list[tuple[int, int, int]]  # (byte offset in message, row column, count): float64 leaves
     bools: list[tuple[int, int, int]]  # the same for bool leaves (row value != 0)
+    paths: dict[int, str]  # row column of a leaf -> its path in the message ("spheres.3.force")
+    width: int  # layout.size
+
+    def encode_dict(self, msg: dict) -> bytes:
+        """One message from a dict shaped like the JSON topic (``push`` to a binary topic, e.g.
+        a tick the control loop logs outside the row path). Missing fields are 0 / false;
+        nested lists (/objects positions) are flattened; names and radii are the run's."""
+        row = np.zeros(self.width)
+        for col, path in self.paths.items():
+            v = msg
+            try:
+                for key in path.split("."):
+                    v = v[int(key)] if isinstance(v, list) else v[key]
+            except (KeyError, IndexError, TypeError):
+                continue
+            a = np.ravel(np.asarray(v, dtype=float))
+            n = next(n for _o, c, n in self.f8 + self.bools if c == col)
+            row[col:col + min(n, len(a))] = a[:n]
+        if "t" in msg:
+            row[0] = float(msg["t"])
+        return self.encode(row)
 
     def encode(self, row: np.ndarray) -> bytes:
         """One message from one row (the reference for the batch path)."""
@@ -96,16 +117,17 @@ def topic_codecs(lay: TickLayout, names: list[str], radii) -> list[TopicCodec]:
         _, defs = parse(text)
         proto, cols = _prototype(topic, lay, list(names), radii)
         data, leaves = serialize(defs, proto)
-        f8, bools = [], []
+        f8, bools, paths = [], [], {}
         for path, off, dt, n in leaves:
             if path not in cols:
                 continue  # a constant of the run (sphere radius)
             field, start = cols[path]
             col = lay.offsets[field][0] + start
             (f8 if dt == "<f8" else bools).append((off, col, n))
+            paths[col] = path
             if dt not in ("<f8", "|u1"):
                 raise AssertionError(f"{topic}.{path}: unexpected leaf type {dt}")
-        out.append(TopicCodec(topic, name, text, data, f8, bools))
+        out.append(TopicCodec(topic, name, text, data, f8, bools, paths, lay.size))
     return out
 
 

@@ -155,6 +155,7 @@ class McapSink:
         self._topics: dict[int, str] = {}
         self._seq: dict[int, int] = {}
         self._ticks: TickEncoder | None = None
+        self._cdr: dict[int, object] = {}  # handle -> TopicCodec of a binary topic
         self._tick_seq = 0
         self.per_topic: dict[str, int] = {}
         self.messages = 0
@@ -200,15 +201,22 @@ class McapSink:
         self._seq[handle] = 0
         self.per_topic.setdefault(topic, 0)
 
-    def add_tick_layout(self, layout, sphere_names, radii) -> None:
-        """Register the CDR channels of the per-tick topics of ``layout`` (once per file)."""
+    def add_tick_layout(self, layout, sphere_names, radii, handles: list[int] | None = None) -> None:
+        """Register the CDR channels of the per-tick topics of ``layout`` (once per file).
+
+        ``handles`` (one per tick topic) let :meth:`write` take dicts for these topics too."""
         if self._ticks is not None:
             raise RuntimeError("a tick layout is already registered")
         codecs = topic_codecs(layout, list(sphere_names), radii)
         cids = []
-        for c in codecs:
-            cids.append(self._register(c.topic, c.schema_name, "ros2msg", c.schema_text.encode(), "cdr"))
+        for j, c in enumerate(codecs):
+            cid = self._register(c.topic, c.schema_name, "ros2msg", c.schema_text.encode(), "cdr")
+            cids.append(cid)
             self.per_topic.setdefault(c.topic, 0)
+            if handles is not None:
+                h = handles[j]
+                self._channels[h], self._topics[h], self._seq[h] = cid, c.topic, 0
+                self._cdr[h] = c
         self._ticks = TickEncoder(codecs, cids)
         self._tick_width = layout.size
 
@@ -227,12 +235,17 @@ class McapSink:
             or self._seg_bytes >= self._chunk_bytes)
 
     def write(self, handle: int, t: float, msg, now: float | None = None) -> None:
-        """Encode and add one JSON message (msg: dict, or already-encoded JSON bytes)."""
+        """Encode and add one message: msg a dict (or already-encoded JSON bytes); a dict for a
+        binary per-tick topic is encoded as its CDR message (TopicCodec.encode_dict)."""
         ns = to_ns(t)
         if self._would_stretch(ns, ns):  # it would make the chunk span ≥ chunk_ms (also a late event)
             self.flush()
         self._open(ns, ns, now)
-        data = msg if isinstance(msg, bytes) else encode(msg)
+        codec = self._cdr.get(handle)
+        if codec is not None:
+            data = codec.encode_dict(msg)
+        else:
+            data = msg if isinstance(msg, bytes) else encode(msg)
         seq = self._seq[handle]
         self._seq[handle] = seq + 1
         cid = self._channels[handle]
@@ -436,11 +449,15 @@ def process_main(ring_name: str, ctrl, result, path: str, metadata, attachments,
                 recs = ring.read_available(limit=4096)
                 for rec in recs:
                     item = pickle.loads(rec)
-                    if len(item) == 3:
+                    if len(item) == 4 and type(item[0]) is int:  # pushed after item[3] rows: write those first
+                        while rows is not None and rows.hdr[1] < item[3]:
+                            sink.write_rows(rows.read_available(limit=item[3] - rows.hdr[1]))
                         sink.write(item[0], item[1], item[2])
-                    elif item[0] == "layout":  # ("layout", TickLayout, names, radii, ring name, slots)
-                        sink.add_tick_layout(item[1], item[2], item[3])
-                        rows = RowRing(slots=item[5], width=item[1].size, name=item[4])
+                    elif len(item) == 3:
+                        sink.write(item[0], item[1], item[2])
+                    elif item[0] == "layout":  # ("layout", TickLayout, names, radii, handles, ring, slots)
+                        sink.add_tick_layout(item[1], item[2], item[3], item[4])
+                        rows = RowRing(slots=item[6], width=item[1].size, name=item[5])
                     else:  # ("topic", handle, topic, schema_json)
                         sink.add_topic(item[1], item[2], json.loads(item[3]))
                 consumed += len(recs)
