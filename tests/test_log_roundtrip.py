@@ -23,6 +23,8 @@ from ncic.config import load_config
 from ncic.logs import check, recover, stats
 from ncic.logs.reader import scan
 from ncic.logs.validate import compile_schema
+from ncic.record.cdr import BatchDecoder
+from ncic.record.schemas import binary_json_schema
 from ncic.robots import load_robot
 from ncic.runner import Session
 
@@ -82,15 +84,21 @@ def test_sixty_seconds_round_trip(tmp_path):
         counts = {summ.channels[c].topic: n for c, n in summ.statistics.channel_message_counts.items()}
         assert counts["/joint_state"] == counts["/loop"] == counts["/objects"] == 60_000
         assert counts["/tf"] == counts["/scene"] == len(range(0, 60_000, 33))  # every 33rd tick (30 Hz)
-        checks, n = {}, 0
-        for schema, channel, message in r.iter_messages(log_time_order=False):
-            if channel.id not in checks:
-                checks[channel.id] = compile_schema(json.loads(schema.data))
-            errs: list[str] = []
-            checks[channel.id](json.loads(message.data), "", errs)
-            assert not errs, (channel.topic, errs[:3])
-            n += 1
-        assert n == sum(counts.values())
+        per: dict[int, list[bytes]] = {}
+        for _schema, channel, message in r.iter_messages(log_time_order=False):
+            per.setdefault(channel.id, []).append(message.data)
+        assert sum(map(len, per.values())) == sum(counts.values())
+        for cid, datas in per.items():  # JSON topics, or the binary (CDR) per-tick topics
+            ch = summ.channels[cid]
+            sch = summ.schemas[ch.schema_id]
+            if ch.message_encoding == "cdr":
+                chk, objs = compile_schema(binary_json_schema(sch.name)), BatchDecoder(sch.data).decode_all(datas)
+            else:
+                chk, objs = compile_schema(json.loads(sch.data)), [json.loads(d) for d in datas]
+            for o in objs:
+                errs: list[str] = []
+                chk(o, "", errs)
+                assert not errs, (ch.topic, errs[:3])
     assert check(out).ok
 
 
@@ -235,7 +243,7 @@ def test_foxglove_topics_validate_and_match_the_arm(demo_log):
     jsonschema = pytest.importorskip("jsonschema")
     out, _ = demo_log
     s = scan(out)
-    sch = s.schema_of_topic()
+    sch = s.validation_schemas()  # JSON Schema per topic (the binary topics' decoded form too)
     names = {ch.topic: s.schemas[ch.schema_id].name for ch in s.channels.values()}
     assert names["/tf"] == "foxglove.FrameTransforms" and names["/scene"] == "foxglove.SceneUpdate"
     own = {t: jsonschema.Draft202012Validator(x) for t, x in sch.items()}

@@ -82,6 +82,17 @@ class LogScan:
                 out[ch.topic] = None
         return out
 
+    def validation_schemas(self) -> dict[str, dict | None]:
+        """Per topic, the JSON Schema its decoded messages satisfy: the channel's own for JSON
+        topics, :func:`ncic.record.schemas.binary_json_schema` for ncic's ros2msg/CDR topics."""
+        from ncic.record.schemas import binary_json_schema
+
+        out = self.schema_of_topic()
+        for cid, ch in self.channels.items():
+            if self.is_cdr(cid):
+                out[ch.topic] = binary_json_schema(self.schemas[ch.schema_id].name)
+        return out
+
     def is_cdr(self, channel_id: int) -> bool:
         ch = self.channels.get(channel_id)
         sc = self.schemas.get(ch.schema_id) if ch else None

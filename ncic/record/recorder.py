@@ -1,16 +1,22 @@
-"""Recorder: the control loop's only handle on logging. ``push`` never blocks.
+"""Recorder: the control loop's only handle on logging. ``push`` and ``push_tick`` never block.
 
-Hot-path cost (2-core VM, CPython 3.11): ``push`` snapshots the message into bytes with a C
-pickler whose reducer turns numpy arrays into lists (``ndarray.tolist``) — so the caller may
-reuse its arrays at once. Measured per message: /joint_state (4×7) ≈ 3–4 µs, 8 spheres ≈ 9 µs,
-/scene ≈ 8 µs; numpy's own array pickling costs 10 µs / 29 µs and a Python-level walk + marshal
-20 µs / 56 µs for the last two. In process mode the bytes go into a shared-memory ring
-(:mod:`ncic.record.ring`, ≈ 2 µs); JSON encoding, MCAP framing and zstd run in the writer.
+Per-tick topics (``add_tick_layout`` + ``push_tick``): the control tick packs everything it logs
+into one float64 row (:mod:`ncic.record.layout`); ``push_tick`` copies it into a slot of a
+shared-memory row ring (:class:`ncic.record.ring.RowRing`): no pickling, no dict, ≈ 0.5 µs
+(tools/bench_record.py). The writer encodes the rows as CDR messages, many at a time.
 
-Bounded buffer: at most ``buffer_ticks × (number of topics)`` messages (and, in process mode,
-``ring_bytes`` bytes) wait for the writer; beyond that a sample is dropped and counted, the
-writer writes a ``recorder_drop`` event and ``RecorderStats.dropped`` holds the total.
-Events (``event``) use a separate unbounded queue and are never dropped.
+Dict messages (``push``, for /tf and /scene at ~30 Hz, and any JSON topic): snapshotted into bytes
+with a C pickler whose reducer turns numpy arrays into lists (``ndarray.tolist``) — so the caller
+may reuse its arrays at once. Measured per message: /joint_state (4×7) ≈ 3–4 µs, 8 spheres
+≈ 9 µs, /scene ≈ 8 µs. In process mode the bytes go into a shared-memory byte ring
+(:mod:`ncic.record.ring`, ≈ 2 µs); JSON encoding, MCAP framing and zstd run in the writer. A
+message pushed after some rows carries the row count, so the writer writes it after them.
+
+Bounded buffers: ``tick_slots`` rows (default max(buffer_ticks, 16384): ≥ 0.3 s of a 50× real
+time run) and ``buffer_ticks × (number of JSON topics)`` messages (and, in process mode,
+``ring_bytes`` bytes) wait for the writer; beyond that a sample (a row, or a message) is dropped
+and counted, the writer writes a ``recorder_drop`` event and ``RecorderStats.dropped`` holds the
+total. Events (``event``) use a separate unbounded queue and are never dropped.
 """
 
 from __future__ import annotations

@@ -1,16 +1,22 @@
-"""The MCAP side of the recorder: JSON encoding, time-bounded zstd chunks, drop events.
+"""The MCAP side of the recorder: CDR per-tick rows, JSON messages, time-bounded zstd chunks.
 
 This runs off the control hot path: in the writer process (``mode="process"``), in the writer
 thread (``mode="thread"``) or synchronously (``mode="inline"``, tests and tools).
 
-Chunking: a chunk is closed *before* a message that would stretch the open chunk's log-time span
-to ≥ ``chunk_ms``, so every chunk spans < chunk_ms of log time and a SIGKILL
-loses at most that much (the data of closed chunks is already handed to the kernel with
-``Writer.flush``). ``chunk_bytes`` is only a backstop. Measured (tools/bench_record.py; 7 joints,
-8 spheres, 3 objects): the six ncic topics are 1.15 kB of JSON per tick, 5.2 kB with /tf (8 frames)
-and /scene added, so a 100 ms chunk at 1 kHz holds 115 kB — 517 kB with every topic at 1 kHz —
-before zstd (×13); the backstop DEFAULT_CHUNK_BYTES = 1 MiB is above that and never decides.
-A wall-clock rule closes a chunk left open for 2 × chunk_ms when the controller stalls.
+Encodings: the per-tick topics of a tick layout are CDR with ros2msg schemas, a batch of rows at
+a time (:mod:`ncic.record.tickcodec`); ``/events``, ``/tf``, ``/scene`` and any topic registered
+with ``add_topic`` are JSON with their JSON Schema.
+
+Chunking: a chunk is closed *before* a message (or the part of a row batch) that would stretch
+the open chunk's log-time span to ≥ ``chunk_ms``, so every chunk spans < chunk_ms of log time
+and a SIGKILL loses at most that much (closed chunks are handed to the kernel at once).
+``chunk_bytes`` is only a backstop: 100 ms at 1 kHz of the Panda row is 110 kB of CDR (1.1 kB a
+tick), 1 MiB holds ~0.9 s. A wall-clock rule closes a chunk left open for 2 × chunk_ms when the
+controller stalls.
+
+Compression: zstd level 1 (≈ 3 µs a tick of CPU for the 1.1 kB Panda tick, ratio ≈ 1.7 on
+float64 signals; level 3 costs ≈ 5 µs for the same ratio, lz4 ≈ 1.9 µs at ratio 1.4), which
+leaves the writer ≥ 2× headroom at 50 000 ticks/s on one core (tools/bench_record.py).
 """
 
 from __future__ import annotations
