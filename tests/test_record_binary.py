@@ -5,6 +5,7 @@ seekable reading by time, drops when the row ring is full, ``ncic log`` on the n
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -300,3 +301,32 @@ def test_a_dict_pushed_to_a_binary_topic_is_encoded_as_cdr(tmp_path, mode):
     ob = [m for _t, _ns, m in s.decoded("/objects")][-1]
     assert ob == {"t": 0.005, "positions": [1.0, 2.0, 3.0, 4.0, 5.0, 6.0], "valid": [True, False], "stamp": 0.0}
     assert check(path).ok
+
+
+# ------------------------------------------------------------------ logs of the JSON era
+V0 = Path(__file__).resolve().parent / "data" / "json_log_v0.mcap"  # tests/data/make_json_log_v0.py
+
+
+def test_old_json_logs_still_read():
+    """A log written by the JSON-only recorder (mcap's Writer: schemas and channels inside the
+    chunks) reads back with every value its generator wrote, and passes ``log check``."""
+    from ncic.replay import RecordedObjects
+
+    s = scan(V0)
+    assert {ch.message_encoding for ch in s.channels.values()} == {"json"}
+    js = [m for _t, _ns, m in s.decoded("/joint_state")]
+    assert len(js) == 300
+    for k in (0, 150, 299):
+        t = k * 1e-3
+        assert js[k]["t"] == t and js[k]["position"] == [math.sin(t * (j + 1)) for j in range(4)]
+        assert js[k]["torque"] == [k * 0.01 * (j + 1) for j in range(4)]
+    r = check(V0)
+    assert r.ok, r.problems
+    d = info(V0)
+    assert d["topics"]["/joint_state"]["schema"] == "ncic.JointState" and d["topics"]["/tf"]["count"] == 10
+    st = stats(V0)
+    assert st["torque_peak"] == [299 * 0.01 * (j + 1) for j in range(4)]
+    assert st["saturation_s"]["any"] == pytest.approx(1e-3)
+    assert st["spheres"]["ee"]["peak_force_N"] == pytest.approx(29.9)
+    ob = RecordedObjects.from_scan(s)
+    np.testing.assert_array_equal(ob.positions[299], [[1.0 - 0.299, 0.4, 0.0]])
