@@ -330,3 +330,81 @@ def test_old_json_logs_still_read():
     assert st["spheres"]["ee"]["peak_force_N"] == pytest.approx(29.9)
     ob = RecordedObjects.from_scan(s)
     np.testing.assert_array_equal(ob.positions[299], [[1.0 - 0.299, 0.4, 0.0]])
+
+
+# ------------------------------------------------------------------ crash safety of the row path
+KILL_CHILD = """
+import mmap, struct, sys, time
+import numpy as np
+from ncic.record import Recorder, TOPIC_SCHEMAS
+from ncic.record.layout import TickLayout
+if __name__ == "__main__":
+    path, progress = sys.argv[1], sys.argv[2]
+    fd = open(progress, "r+b"); mm = mmap.mmap(fd.fileno(), 8)
+    lay = TickLayout(m=4, k=2, p=1)
+    rec = Recorder(path, {"ncic": {"version": "kill"}})
+    rec.add_tick_layout(lay, ["a", "b"], [0.1, 0.1])
+    row = lay.new_row()
+    t0 = time.perf_counter()
+    k = 0
+    while True:  # real-time 1 kHz, absolute deadlines
+        while time.perf_counter() < t0 + k * 1e-3:
+            time.sleep(1e-4)
+        row[0] = k * 1e-3
+        row[1:5] = k  # q = tick number
+        rec.push_tick(row)
+        mm[:8] = struct.pack("<d", row[0])
+        k += 1
+"""
+
+
+@pytest.mark.parametrize("group", [True, False], ids=["whole_run", "controller_only"])
+def test_sigkill_with_the_row_ring(tmp_path, group):
+    """SIGKILL of the whole process group loses < 1 chunk (+ the ring's backlog) and recovers;
+    SIGKILL of the controller only: the writer drains the row ring and finishes the file."""
+    import os
+    import signal
+    import struct
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "child.py"
+    script.write_text(KILL_CHILD)
+    progress = tmp_path / "progress"
+    progress.write_bytes(struct.pack("<d", -1.0))
+    path = tmp_path / "kill.mcap"
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    p = subprocess.Popen([sys.executable, str(script), str(path), str(progress)], env=env, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60
+        while struct.unpack("<d", progress.read_bytes())[0] < 1.0:
+            assert p.poll() is None, "recording child died"
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        (os.killpg if group else os.kill)(p.pid, signal.SIGKILL)
+        p.wait(10)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+        if group:  # the resource tracker died too: remove the child's ring segments ourselves
+            for seg in Path("/dev/shm").glob(f"ncic-rec-{p.pid}-*"):
+                seg.unlink()
+    last_pushed = struct.unpack("<d", progress.read_bytes())[0]
+    if not group:
+        deadline = time.monotonic() + 30
+        while check(path).truncated and time.monotonic() < deadline:
+            time.sleep(0.1)
+    ticks = [int(m["position"][0]) for _t, _ns, m in scan(path).decoded("/joint_state")]
+    assert ticks == list(range(len(ticks)))  # every readable tick, in order, no hole
+    lost = last_pushed - ticks[-1] * DT
+    r = check(path)
+    if group:
+        assert r.truncated and 0.0 <= lost <= 0.120, lost
+        out = tmp_path / "recovered.mcap"
+        rep = recover(path, out)
+        assert rep.source_truncated and check(out).ok
+        assert [m["position"] for _t, _n, m in scan(out).decoded("/joint_state")] == [[float(k)] * 4 for k in ticks]
+    else:
+        assert not r.truncated and lost <= 0.002
+        assert [m["kind"] for _t, _ns, m in scan(path).decoded("/events")] == ["recorder_orphaned"]
