@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from ncic.logs import check, export, info, recover, scan, stats
+from ncic.logs import check, export, info, plot, recover, scan, stats
 from ncic.record import TOPIC_SCHEMAS, Recorder, frame_transforms
 from ncic.record.cdr import BatchDecoder, parse, serialize
 from ncic.record.layout import TickLayout
@@ -253,6 +253,11 @@ def test_log_tools_on_a_binary_log(tmp_path):
     files = export(path, "csv", tmp_path / "csv")
     head = files["/joint_state"].read_text().splitlines()[0].split(",")
     assert head[:3] == ["log_time_ns", "t", "position.0"]
+    from matplotlib.image import imread
+
+    assert imread(plot(path, tmp_path / "p.png")).shape[:2] == (900, 1200)
+    assert imread(plot(path, tmp_path / "q.png", topic="/virtual_spheres", width_px=640, height_px=480)
+                  ).shape[:2] == (480, 640)
     out = tmp_path / "rec.mcap"
     rep = recover(path, out)
     assert rep.messages == len(scan(path).messages) and check(out).ok
