@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -11,7 +10,7 @@ import numpy as np
 from ncic.record.cdr import ros2msg_problems
 from ncic.record.schemas import binary_json_schema
 
-from .reader import LogScan, scan
+from .reader import LogScan, loads, scan
 from .validate import compile_schema, schema_problems
 
 _JSON = object()  # marker: decode this message as JSON
@@ -107,7 +106,7 @@ def check(path: str | Path, max_errors: int = 5) -> CheckReport:
         obj = decoded.get(i, _JSON)
         try:
             if obj is _JSON:
-                obj = json.loads(m.data)
+                obj = loads(m.data)
             elif isinstance(obj, Exception):
                 raise obj
         except ValueError as e:

@@ -30,6 +30,21 @@ from mcap.records import (
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 MAGIC = b"\x89MCAP0\r\n"
+
+try:
+    import orjson as _orjson
+except ImportError:
+    _orjson = None
+
+
+def loads(data: bytes):
+    """JSON message -> Python (orjson when installed; ``json`` for NaN/Infinity tokens)."""
+    if _orjson is not None:
+        try:
+            return _orjson.loads(data)
+        except ValueError:
+            pass
+    return json.loads(data)
 _OPLEN = struct.Struct("<BQ")
 
 
@@ -122,7 +137,7 @@ class LogScan:
         dec = {cid: iter(self.cdr_decoder(cid).decode_all(bufs)) for cid, bufs in cdr.items()}
         for m in msgs:
             it = dec.get(m.channel_id)
-            yield self.topic_of(m.channel_id), m.log_time, (next(it) if it is not None else json.loads(m.data))
+            yield self.topic_of(m.channel_id), m.log_time, (next(it) if it is not None else loads(m.data))
 
 
 def _parse_one(raw: bytes):

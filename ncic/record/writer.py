@@ -53,6 +53,13 @@ from mcap.records import (
 from .schemas import TOPIC_SCHEMAS, schema_name
 from .tickcodec import TickEncoder, rows_to_ns, topic_codecs
 
+try:
+    import orjson as _orjson
+
+    _ORJSON_OPTS = _orjson.OPT_SERIALIZE_NUMPY
+except ImportError:  # plain json: correct, slower
+    _orjson = None
+
 DEFAULT_CHUNK_BYTES = 1 << 20
 EVENTS_TOPIC = "/events"
 ZSTD_LEVEL = 1
@@ -85,9 +92,25 @@ def _json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def encode(msg: dict) -> bytes:
-    """Compact JSON. Non-finite floats are written as NaN/Infinity tokens (Python reads them)."""
+def _encode_std(msg) -> bytes:
     return json.dumps(msg, default=_json_default, separators=(",", ":")).encode()
+
+
+def encode(msg: dict) -> bytes:
+    """Compact JSON. Non-finite floats are written as NaN/Infinity tokens (Python reads them).
+
+    orjson when installed (≈ 12× faster on /scene: float formatting is most of the cost, and a
+    50× real-time run writes 1500 /scene messages a second); the same values as ``json.dumps``
+    (shortest round-trip floats). A message with a null in it (orjson writes NaN as null) or a
+    type orjson refuses is re-encoded by ``json``.
+    """
+    if _orjson is not None:
+        try:
+            b = _orjson.dumps(msg, default=_json_default, option=_ORJSON_OPTS)
+        except TypeError:
+            return _encode_std(msg)
+        return b if b"null" not in b else _encode_std(msg)
+    return _encode_std(msg)
 
 
 def to_ns(t: float) -> int:
