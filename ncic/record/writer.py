@@ -63,6 +63,8 @@ except ImportError:  # plain json: correct, slower
 DEFAULT_CHUNK_BYTES = 1 << 20
 EVENTS_TOPIC = "/events"
 ZSTD_LEVEL = 1
+MIN_BATCH = 128  # rows the writer process waits for before encoding (or BATCH_WAIT_S)
+BATCH_WAIT_S = 0.005
 MAGIC = b"\x89MCAP0\r\n"
 _MSG = struct.Struct("<BQHIQQ")  # Message record header: opcode, length, channel, sequence, log, publish
 _CHUNK_HEAD = struct.Struct("<BQQQQII")  # opcode, length, start, end, uncompressed size, crc, len("zstd")
@@ -471,8 +473,12 @@ def process_main(ring_name: str, ctrl, result, path: str, metadata, attachments,
         result.put(("started", None))
         consumed = 0
 
-        def drain() -> int:
-            nonlocal consumed, rows
+        last_rows = time.monotonic()
+
+        def drain(all_rows: bool = False) -> int:
+            """Write what the rings hold. Rows are taken in batches of ≥ MIN_BATCH (or after
+            BATCH_WAIT_S): encoding 10 rows at a time costs twice as much CPU per row as 100."""
+            nonlocal consumed, rows, last_rows
             n = 0
             while True:
                 recs = ring.read_available(limit=4096)
@@ -493,7 +499,12 @@ def process_main(ring_name: str, ctrl, result, path: str, metadata, attachments,
                 ring.hdr[CONSUMED] = consumed
                 n += len(recs)
                 # rows after the byte records: a layout is always read before its first row
-                batch = rows.read_available(limit=8192) if rows is not None else None
+                batch = None
+                if rows is not None:
+                    now = time.monotonic()
+                    if all_rows or rows.hdr[0] - rows.hdr[1] >= MIN_BATCH or now - last_rows >= BATCH_WAIT_S:
+                        batch = rows.read_available(limit=8192)
+                        last_rows = now
                 if batch is not None and len(batch):
                     sink.write_rows(batch)
                     n += len(batch)
@@ -527,11 +538,11 @@ def process_main(ring_name: str, ctrl, result, path: str, metadata, attachments,
                         closing = handle(ctrl.get(timeout=0.05))
                     except queue.Empty:
                         continue
-                drain()
+                drain(all_rows=True)
                 sink.report_drops(int(ring.hdr[DROPPED]), ring.hdr_d[LAST_DROP_T])
                 break
             if os.getppid() != parent_pid:
-                drain()
+                drain(all_rows=True)
                 orphaned = True
                 sink.event(sink.last_ns / 1e9, "recorder_orphaned",
                            "control process exited without closing the recorder")
