@@ -14,9 +14,12 @@ and a SIGKILL loses at most that much (closed chunks are handed to the kernel at
 tick), 1 MiB holds ~0.9 s. A wall-clock rule closes a chunk left open for 2 × chunk_ms when the
 controller stalls.
 
-Compression: zstd level 1 (≈ 3 µs a tick of CPU for the 1.1 kB Panda tick, ratio ≈ 1.7 on
-float64 signals; level 3 costs ≈ 5 µs for the same ratio, lz4 ≈ 1.9 µs at ratio 1.4), which
-leaves the writer ≥ 2× headroom at 50 000 ticks/s on one core (tools/bench_record.py).
+Compression: zstd at level −3 (one of zstd's "fast" levels: standard zstd frames, which every
+MCAP reader and Foxglove decompress). Measured on the Panda row (1.1 kB of CDR a tick, float64
+signals), whole writer: level 3 82 000 ticks per CPU-second at 856 B/tick in the file, level 1
+99 000 at 854 B, level −3 130 000 at 888 B (lz4 compresses worse than zstd −3 and is no
+faster). A 50× real-time run needs 50 000 ticks/s plus /tf and /scene: level −3 leaves the
+writer ~2× headroom on one core for 4 % more bytes than level 1 (tools/bench_record.py).
 """
 
 from __future__ import annotations
@@ -62,7 +65,7 @@ except ImportError:  # plain json: correct, slower
 
 DEFAULT_CHUNK_BYTES = 1 << 20
 EVENTS_TOPIC = "/events"
-ZSTD_LEVEL = 1
+ZSTD_LEVEL = -3  # zstd's fast mode; see the module docstring
 MIN_BATCH = 128  # rows the writer process waits for before encoding (or BATCH_WAIT_S)
 BATCH_WAIT_S = 0.005
 MAGIC = b"\x89MCAP0\r\n"
