@@ -4,6 +4,7 @@ seekable reading by time, drops when the row ring is full, ``ncic log`` on the n
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -413,3 +414,30 @@ def test_sigkill_with_the_row_ring(tmp_path, group):
     else:
         assert not r.truncated and lost <= 0.002
         assert [m["kind"] for _t, _ns, m in scan(path).decoded("/events")] == ["recorder_orphaned"]
+
+
+@pytest.mark.parametrize("mode", ["process", "thread", "inline"])
+def test_scene_derived_in_the_writer(tmp_path, mode):
+    """add_tick_layout(scene_every=N): /scene every N-th row, equal to what the control process
+    would have built from the same values with scene_update (valid objects, active forces)."""
+    from ncic.record import scene_update
+
+    lay, n, every = TickLayout(m=4, k=3, p=2), 700, 33
+    names, radii = ["a", "b", "c"], [0.1, 0.2, 0.3]
+    rows = rows_for(lay, n, seed=7)
+    rows[:, 1:] = np.clip(np.nan_to_num(rows[:, 1:]), -1e3, 1e3)
+    path = tmp_path / "s.mcap"
+    rec = Recorder(path, {}, mode=mode)
+    rec.add_tick_layout(lay, names, radii, scene_every=every)
+    for r in rows:
+        rec.push_tick(r)
+    st = rec.close()
+    assert st.per_topic["/scene"] == len(range(0, n, every))
+    got = [(ns, m) for _t, ns, m in scan(path).decoded("/scene")]
+    for (ns, m), k in zip(got, range(0, n, every)):
+        v = lay.views(rows[k])
+        want = scene_update(rows[k, 0], [(names[i], v["centres"][i], radii[i], bool(v["active"][i])) for i in range(3)],
+                            [p for p, ok in zip(v["obj_pos"], v["obj_valid"]) if ok],
+                            [(v["centres"][i], v["forces"][i]) for i in range(3) if v["active"][i]])
+        assert ns == round(k * DT * 1e9) and m == json.loads(json.dumps(want, default=lambda a: a.tolist()))
+    assert check(path).ok

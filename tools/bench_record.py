@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ncic.record import TOPIC_SCHEMAS, Recorder, frame_transforms, scene_update
+from ncic.record import TOPIC_SCHEMAS, Recorder, frame_transforms
 from ncic.record.layout import TickLayout
 from ncic.record.tickcodec import tick_topics
 from ncic.record.writer import McapSink, encode
@@ -58,13 +58,22 @@ def signal_rows(lay: TickLayout, n: int, t0: float = 0.0) -> np.ndarray:
     return rows
 
 
+def build_tf(lay: TickLayout, row: np.ndarray) -> dict:
+    """/tf as ncic.runner builds it (one frame per sphere centre here, as a stand-in for the links)."""
+    c0 = lay.offsets["centres"][0]
+    c = row[c0:c0 + 3 * lay.k].reshape(-1, 3)
+    return frame_transforms(float(row[0]), [("world", f"link{i}", c[i], (0.0, 0.0, 0.0, 1.0)) for i in range(lay.k)])
+
+
+def build_scene(lay: TickLayout, names: list[str], radii, row: np.ndarray) -> dict:
+    """/scene as ncic.runner's record_scene builds it in the control process."""
+    from ncic.record.tickcodec import scene_from_row
+
+    return scene_from_row(lay, row, names, radii)
+
+
 def viz(lay: TickLayout, names: list[str], row: np.ndarray) -> tuple[dict, dict]:
-    v = lay.views(row)
-    t = float(row[0])
-    tf = frame_transforms(t, [("world", f"link{i}", v["centres"][i], (0.0, 0.0, 0.0, 1.0)) for i in range(lay.k)])
-    sc = scene_update(t, [(names[i], v["centres"][i], 0.1, bool(v["active"][i])) for i in range(lay.k)],
-                      list(v["obj_pos"]), [(v["centres"][i], v["forces"][i]) for i in range(lay.k)])
-    return tf, sc
+    return build_tf(lay, row), build_scene(lay, names, np.full(lay.k, 0.1), row)
 
 
 def writer_throughput(tmp: Path, case: str, n: int = 30_000, batch: int = 500) -> dict:
@@ -116,15 +125,17 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def rate(tmp: Path, case: str, seconds: float, rate_hz: float = RATE_HZ) -> dict:
-    """Push rows at rate_hz (busy pacing) into the process-mode recorder: cost, drops, writer CPU."""
+def rate(tmp: Path, case: str, seconds: float, rate_hz: float = RATE_HZ, scene_in_writer: bool = False) -> dict:
+    """Push rows at rate_hz (busy pacing) into the process-mode recorder, and every VIZ_EVERY rows
+    /tf and /scene built and pushed as dicts (or /tf only, /scene derived by the writer):
+    control-process cost per tick (push_tick, and the /tf + /scene work amortised), drops, writer CPU."""
     lay, names, radii = CASES[case]
     n = int(seconds * rate_hz)
     block = signal_rows(lay, 10_000)
-    vizmsgs = [viz(lay, names, block[i]) for i in range(0, len(block), VIZ_EVERY)]
     rec = Recorder(tmp / f"rate_{case}.mcap", {"ncic": {"version": "bench"}})
-    rec.add_tick_layout(lay, names, radii)
-    h_tf, h_sc = rec.add_topic("/tf", TOPIC_SCHEMAS["/tf"]), rec.add_topic("/scene", TOPIC_SCHEMAS["/scene"])
+    rec.add_tick_layout(lay, names, radii, scene_every=VIZ_EVERY if scene_in_writer else 0)
+    h_tf = rec.add_topic("/tf", TOPIC_SCHEMAS["/tf"])
+    h_sc = None if scene_in_writer else rec.add_topic("/scene", TOPIC_SCHEMAS["/scene"])
     wpid = rec._proc.pid
     cpu0 = _cpu_s(wpid)
     cost = np.zeros(n)
@@ -143,10 +154,10 @@ def rate(tmp: Path, case: str, seconds: float, rate_hz: float = RATE_HZ) -> dict
         rec.push_tick(row)
         cost[k] = clock() - c0
         if k % VIZ_EVERY == 0:
-            tf, sc = vizmsgs[(k // VIZ_EVERY) % len(vizmsgs)]
             c0 = clock()
-            rec.push(h_tf, row[0], tf)
-            rec.push(h_sc, row[0], sc)
+            rec.push(h_tf, row[0], build_tf(lay, row))
+            if h_sc is not None:
+                rec.push(h_sc, row[0], build_scene(lay, names, radii, row))
             viz_cost.append(clock() - c0)
     wall = clock() - t_start
     lag = 0
@@ -157,10 +168,16 @@ def rate(tmp: Path, case: str, seconds: float, rate_hz: float = RATE_HZ) -> dict
     t_close = clock()
     st = rec.close()
     close_s = clock() - t_close
-    return {"case": case, "rows": n, "rate_hz": n / wall, "target_rate_hz": rate_hz, "seconds": wall,
+    return {"case": case, "scene": "writer" if scene_in_writer else "control", "rows": n, "rate_hz": n / wall,
+            "target_rate_hz": rate_hz, "seconds": wall,
             "push_tick_us": {"p50": float(np.median(cost) * 1e6), "p99": float(np.percentile(cost, 99) * 1e6),
-                             "max": float(cost.max() * 1e6)},
-            "viz_push_us_p50": float(np.median(viz_cost) * 1e6),
+                             "max": float(cost.max() * 1e6), "mean": float(np.mean(cost) * 1e6)},
+            "viz_us_p50": float(np.median(viz_cost) * 1e6),
+            # everything recording costs the control process, per tick: the row, plus the
+            # /tf (+ /scene) building and pushing of every VIZ_EVERY-th tick spread over the ticks
+            # (medians: on a loaded machine a mean is dominated by preemptions inside the timing)
+            "recording_us_per_tick": float((np.median(cost) + np.median(viz_cost) / VIZ_EVERY) * 1e6),
+            "recording_us_per_tick_mean": float((np.sum(cost) + np.sum(viz_cost)) / n * 1e6),
             "dropped": st.dropped, "messages": st.messages, "backlog_rows_at_end": lag, "close_s": close_s,
             "writer_cpu_fraction": (cpu1 - cpu0) / wall, "file_mb": st.bytes / 1e6,
             # load-independent: rows the writer handled per second of its own CPU time
@@ -199,8 +216,8 @@ def loop(mode: str | None, tmp: Path, seconds: float, viz_every: int, work_us: f
         if rec is not None:
             row[:] = block[k % len(block)]
             row[0] = k * period
-            vz = viz(lay, names, row) if k % viz_every == 0 else None  # the tick builds these anyway
             p0 = time.perf_counter()
+            vz = viz(lay, names, row) if k % viz_every == 0 else None
             rec.push_tick(row)
             if vz is not None:
                 rec.push(h_tf, row[0], vz[0])
@@ -233,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
         tmp = Path(d)
         writers = [writer_throughput(tmp, c) for c in CASES]
         jsons = [json_throughput(tmp, c) for c in CASES]
-        rates = [rate(tmp, c, rate_s) for c in CASES]
+        rates = [rate(tmp, c, rate_s, scene_in_writer=w) for c in CASES for w in (False, True)]
         loops = [loop(m, tmp, a.seconds, a.viz_every, a.work_us) for m in (None, "thread", "process")]
     print(f"writer alone (CDR rows, zstd, 100 ms chunks) vs the JSON path ({len(tick_topics(CASES['panda'][0]))} "
           "per-tick topics)")
@@ -245,14 +262,16 @@ def main(argv: list[str] | None = None) -> int:
               f"{w['file_bytes_per_tick']:>11.0f}   {j['ticks_per_s']:>12.0f} {j['messages_per_s']:>8.0f}")
     print(f"\n{RATE_HZ:.0f} rows/s pushed for {rate_s:g} s (50× real time), process recorder, "
           f"/tf+/scene every {VIZ_EVERY} rows")
-    hdr = (f"{'layout':<9} {'rate':>8} {'push_tick p50':>13} {'p99':>6} {'max':>7} {'dropped':>8} "
-           f"{'writer CPU':>10} {'rows/CPU-s':>10} {'/tf+/scene push':>15}")
+    hdr = (f"{'layout':<9} {'/scene by':<8} {'rate':>6} {'push_tick p50':>13} {'p99':>5} {'rec/tick':>8} "
+           f"{'/tf+/scene':>10} {'dropped':>8} {'writer CPU':>10} {'rows/CPU-s':>10}")
     print(hdr + "\n" + "-" * len(hdr))
     for r in rates:
         pu = r["push_tick_us"]
-        print(f"{r['case']:<9} {r['rate_hz']:>8.0f} {pu['p50']:>13.2f} {pu['p99']:>6.2f} {pu['max']:>7.1f} "
-              f"{r['dropped']:>8} {r['writer_cpu_fraction'] * 100:>9.0f}% {r['writer_rows_per_cpu_s']:>10.0f} "
-              f"{r['viz_push_us_p50']:>12.1f} µs")
+        print(f"{r['case']:<9} {r['scene']:<8} {r['rate_hz']:>6.0f} {pu['p50']:>13.2f} {pu['p99']:>5.2f} "
+              f"{r['recording_us_per_tick']:>8.2f} {r['viz_us_p50']:>10.1f} {r['dropped']:>8} "
+              f"{r['writer_cpu_fraction'] * 100:>9.0f}% {r['writer_rows_per_cpu_s']:>10.0f}")
+    print("(µs; rec/tick = what the control process spends on recording per tick: push_tick p50 plus the "
+          f"/tf (and /scene) building and pushing p50 of every {VIZ_EVERY}th tick, amortised)")
     print(f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores: a writer that gets less than a "
           "core drops rows)")
     print(f"\n1 kHz loop (Panda row), {a.seconds:g} s each, {a.work_us:g} µs compute, "
@@ -264,7 +283,8 @@ def main(argv: list[str] | None = None) -> int:
         la, pu = r["lateness_us"], r["push_us"]
         print(f"{r['mode']:<10} {la['p50']:>9.1f} {la['p99']:>8.1f} {la['p99.9']:>8.1f} {la['max']:>8.1f}  "
               f"{pu['p50']:>9.1f} {pu['p99']:>8.1f} {pu['max']:>8.1f} {r['overruns']:>8} {r.get('dropped', 0):>8}")
-    print("(µs; lateness = wake − deadline; push = all pushes of one tick: the row, plus /tf and /scene on viz ticks)")
+    print("(µs; lateness = wake − deadline; push = all recording work of one tick: the row, plus building and "
+          "pushing /tf and /scene on viz ticks)")
     if a.json:
         panda = next(w for w in writers if w["case"] == "panda")
         Path(a.json).write_text(json.dumps({

@@ -236,13 +236,17 @@ class Recorder:
             self._sink.write(handle, t, msg)
             self._pushed += 1
 
-    def add_tick_layout(self, layout, sphere_names: list[str], radii) -> None:
+    def add_tick_layout(self, layout, sphere_names: list[str], radii, *, scene_every: int = 0) -> None:
         """Register the per-tick row layout (:mod:`ncic.record.layout`) and its topics.
 
         After this, :meth:`push_tick` takes one row per tick; the writer encodes the rows of
         the per-tick topics (``ncic.record.tickcodec.tick_topics``) as CDR messages with ros2msg
         schemas (``ncic.record.schemas.ROS2MSG``). Once per recorder; the names and radii are
         the run's constants (they go into every /virtual_spheres message).
+
+        ``scene_every`` > 0: the writer derives ``/scene`` from every scene_every-th row (the
+        rows' sphere centres, activity, forces and valid object points): the control process
+        then neither builds nor pushes /scene (≈ 35 µs a /scene in the control process).
         """
         from .tickcodec import tick_topics
 
@@ -254,7 +258,8 @@ class Recorder:
         radii = np.asarray(radii, dtype=float).reshape(-1).copy()
         if len(names) != layout.k or len(radii) != layout.k:
             raise ValueError(f"layout has {layout.k} spheres: got {len(names)} names and {len(radii)} radii")
-        for tp in tick_topics(layout):
+        scene_every = int(scene_every)
+        for tp in tick_topics(layout) + (["/scene"] if scene_every > 0 else []):
             if tp in self._topics:
                 raise ValueError(f"{tp} is already a JSON topic of this recorder")
         self._layout = layout
@@ -263,18 +268,22 @@ class Recorder:
             handles.append(len(self._topics) - 1)
             self._topics[tp] = handles[-1]
             self._n_topics += 1
+        opts = {}
+        if scene_every > 0:
+            opts = {"scene_every": scene_every, "scene_handle": len(self._topics) - 1}
+            self._topics["/scene"] = opts["scene_handle"]  # written by the writer; push nothing to it
         self._cap = self.buffer_ticks * self._n_topics
         self._width = layout.size
         if self.mode == "inline":
-            self._sink.add_tick_layout(layout, names, radii, handles)
+            self._sink.add_tick_layout(layout, names, radii, handles, **opts)
             self._pending = np.empty((256, layout.size))
             self._n_pending = 0
             return
         self._rows = RowRing(slots=self.tick_slots, width=layout.size)
         if self.mode == "thread":
-            self._q.append(("layout", layout, names, radii, handles, self._rows))
+            self._q.append(("layout", layout, names, radii, handles, self._rows, opts))
             return
-        rec = self._pack(("layout", layout, names, radii, handles, self._rows.name, self._rows.slots))
+        rec = self._pack(("layout", layout, names, radii, handles, self._rows.name, self._rows.slots, opts))
         deadline = time.monotonic() + 10.0
         while not self._ring.try_write(rec):
             if time.monotonic() > deadline:
@@ -360,7 +369,7 @@ class Recorder:
                     elif len(item) == 3:
                         sink.write(*item)
                     elif item[0] == "layout":
-                        sink.add_tick_layout(item[1], item[2], item[3], item[4])
+                        sink.add_tick_layout(item[1], item[2], item[3], item[4], **item[6])
                         rows = item[5]
                     else:
                         sink.add_topic(item[1], item[2], item[3])

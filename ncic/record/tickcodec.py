@@ -186,3 +186,24 @@ def rows_to_ns(t: np.ndarray) -> np.ndarray:
     t = np.asarray(t, dtype=float)
     ok = np.isfinite(t) & (t >= 0.0)
     return np.where(ok, np.rint(np.where(ok, t, 0.0) * 1e9), 0.0).astype(np.int64)
+
+
+def scene_from_row(lay: TickLayout, row: np.ndarray, names: list[str], radii: np.ndarray,
+                   frame_id: str = "world") -> dict:
+    """``/scene`` (:func:`ncic.record.schemas.scene_update`) from one row: the spheres coloured by
+    activity, the valid object points, the forces of the active spheres as arrows from their
+    centres — what ``ncic.runner`` builds in the control process, derived in the writer."""
+    from .schemas import scene_update
+
+    o = lay.offsets
+    c0, a0, f0 = o["centres"][0], o["active"][0], o["forces"][0]
+    p0, v0 = o["obj_pos"][0], o["obj_valid"][0]
+    centres = row[c0:c0 + 3 * lay.k].reshape(-1, 3)
+    forces = row[f0:f0 + 3 * lay.k].reshape(-1, 3)
+    active = row[a0:a0 + lay.k] != 0
+    pts = row[p0:p0 + 3 * lay.p].reshape(-1, 3)
+    valid = row[v0:v0 + lay.p] != 0
+    return scene_update(float(row[0]),
+                        [(names[i], centres[i], float(radii[i]), bool(active[i])) for i in range(lay.k)],
+                        [pts[j] for j in range(lay.p) if valid[j]],
+                        [(centres[i], forces[i]) for i in range(lay.k) if active[i]], frame_id=frame_id)

@@ -54,7 +54,7 @@ from mcap.records import (
 )
 
 from .schemas import TOPIC_SCHEMAS, schema_name
-from .tickcodec import TickEncoder, rows_to_ns, topic_codecs
+from .tickcodec import TickEncoder, rows_to_ns, scene_from_row, topic_codecs
 
 try:
     import orjson as _orjson
@@ -66,6 +66,7 @@ except ImportError:  # plain json: correct, slower
 DEFAULT_CHUNK_BYTES = 1 << 20
 EVENTS_TOPIC = "/events"
 ZSTD_LEVEL = -3  # zstd's fast mode; see the module docstring
+SCENE_HANDLE = -2  # the writer's own /scene channel when it derives /scene from the rows
 MIN_BATCH = 128  # rows the writer process waits for before encoding (or BATCH_WAIT_S)
 BATCH_WAIT_S = 0.005
 MAGIC = b"\x89MCAP0\r\n"
@@ -190,6 +191,7 @@ class McapSink:
         self._seq: dict[int, int] = {}
         self._ticks: TickEncoder | None = None
         self._cdr: dict[int, object] = {}  # handle -> TopicCodec of a binary topic
+        self._scene: tuple | None = None  # (every, handle, layout, names, radii): /scene from rows
         self._tick_seq = 0
         self.per_topic: dict[str, int] = {}
         self.messages = 0
@@ -235,12 +237,20 @@ class McapSink:
         self._seq[handle] = 0
         self.per_topic.setdefault(topic, 0)
 
-    def add_tick_layout(self, layout, sphere_names, radii, handles: list[int] | None = None) -> None:
+    def add_tick_layout(self, layout, sphere_names, radii, handles: list[int] | None = None,
+                        scene_every: int = 0, scene_handle: int = SCENE_HANDLE) -> None:
         """Register the CDR channels of the per-tick topics of ``layout`` (once per file).
 
-        ``handles`` (one per tick topic) let :meth:`write` take dicts for these topics too."""
+        ``handles`` (one per tick topic) let :meth:`write` take dicts for these topics too.
+        ``scene_every`` > 0: the writer derives ``/scene`` (``foxglove.SceneUpdate``, JSON) from
+        every scene_every-th row itself (:func:`ncic.record.tickcodec.scene_from_row`), so the
+        control process neither builds nor pushes it."""
         if self._ticks is not None:
             raise RuntimeError("a tick layout is already registered")
+        if scene_every:
+            self.add_topic(scene_handle, "/scene", TOPIC_SCHEMAS["/scene"])
+            self._scene = (int(scene_every), scene_handle, layout, list(sphere_names),
+                           np.asarray(radii, dtype=float).reshape(-1))
         codecs = topic_codecs(layout, list(sphere_names), radii)
         cids = []
         for j, c in enumerate(codecs):
@@ -344,6 +354,10 @@ class McapSink:
                 self.per_topic[c.topic] += k
             self._segs.append(raw)
             self._seg_bytes += raw.size
+            if self._scene is not None:
+                every, h, lay, names, radii = self._scene
+                for j in range(-self._tick_seq % every, k, every):
+                    self.write(h, float(part[j, 0]), scene_from_row(lay, part[j], names, radii), now)
             self._tick_seq += k
             i += k
 
@@ -493,8 +507,8 @@ def process_main(ring_name: str, ctrl, result, path: str, metadata, attachments,
                         sink.write(item[0], item[1], item[2])
                     elif len(item) == 3:
                         sink.write(item[0], item[1], item[2])
-                    elif item[0] == "layout":  # ("layout", TickLayout, names, radii, handles, ring, slots)
-                        sink.add_tick_layout(item[1], item[2], item[3], item[4])
+                    elif item[0] == "layout":  # ("layout", layout, names, radii, handles, ring, slots, opts)
+                        sink.add_tick_layout(item[1], item[2], item[3], item[4], **item[7])
                         rows = RowRing(slots=item[6], width=item[1].size, name=item[5])
                     else:  # ("topic", handle, topic, schema_json)
                         sink.add_topic(item[1], item[2], json.loads(item[3]))
