@@ -441,3 +441,21 @@ def test_scene_derived_in_the_writer(tmp_path, mode):
                             [(v["centres"][i], v["forces"][i]) for i in range(3) if v["active"][i]])
         assert ns == round(k * DT * 1e9) and m == json.loads(json.dumps(want, default=lambda a: a.tolist()))
     assert check(path).ok
+
+
+def test_stats_spheres_vectorised_equals_the_loop(tmp_path):
+    """log stats' numpy path = its per-message loop: peak force, minimum distance, clearance
+    (objects valid or not per tick, NaN forces skipped)."""
+    from ncic.logs._series import topic_messages
+    from ncic.logs.stats import _spheres_loop, _spheres_vectorised
+
+    lay = TickLayout(m=2, k=4, p=3)
+    rows = rows_for(lay, 600, seed=11)
+    rows[:, 1:] = np.clip(rows[:, 1:], -5.0, 5.0)  # keeps NaN, clips ±inf
+    path = tmp_path / "v.mcap"
+    record_rows(path, lay, rows, "inline", ["a", "b", "c", "d"], [0.1, 0.2, 0.3, 0.4])
+    s = scan(path)
+    ts, sm = topic_messages(s, "/virtual_spheres")
+    to, om = topic_messages(s, "/objects")
+    fast, slow = _spheres_vectorised(ts, sm, to, om), _spheres_loop(ts, sm, to, om)
+    assert fast == slow and all(v["min_distance_m"] is not None for v in fast.values())

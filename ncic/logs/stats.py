@@ -24,6 +24,84 @@ def _runs_time(t: np.ndarray, flag: np.ndarray) -> float:
     return float(np.sum(dt[flag]))
 
 
+def _spheres_loop(ts, smsgs, to, omsgs) -> dict:
+    """Per sphere: peak |F|, minimum object distance and clearance (any message shapes)."""
+    names = [sp["name"] for sp in smsgs[0]["spheres"]]
+    peak = {n: 0.0 for n in names}
+    dmin = {n: float("inf") for n in names}
+    clear = {n: float("inf") for n in names}
+    for k, m in enumerate(smsgs):
+        obj = None
+        if omsgs:
+            j = int(np.searchsorted(to, ts[k], side="right")) - 1  # latest objects at or before t
+            if j >= 0:
+                o = omsgs[j]
+                p = np.asarray(o["positions"], dtype=float).reshape(-1, 3)
+                valid = np.asarray(o.get("valid", [True] * len(p)), dtype=bool)
+                obj = p[valid[: len(p)]] if len(valid) == len(p) else p
+        for sp in m["spheres"]:
+            n = sp["name"]
+            f = float(np.linalg.norm(sp["force"]))
+            peak[n] = max(peak.get(n, 0.0), f)
+            if obj is not None and len(obj):
+                d = float(np.min(np.linalg.norm(obj - np.asarray(sp["center"], dtype=float), axis=1)))
+                if d < dmin.get(n, np.inf):
+                    dmin[n] = d
+                    clear[n] = d - float(sp["radius"])
+    return {n: {"peak_force_N": peak[n],
+                "min_distance_m": None if not np.isfinite(dmin[n]) else dmin[n],
+                "min_clearance_m": None if not np.isfinite(clear[n]) else clear[n]}
+            for n in peak}
+
+
+def _spheres_vectorised(ts, smsgs, to, omsgs) -> dict | None:
+    """:func:`_spheres_loop` with numpy when every message has the same spheres and object count
+    (every log ncic writes); None otherwise. Same numbers: the same norms, minima and ties (the
+    first minimum in time wins)."""
+    names = [sp["name"] for sp in smsgs[0]["spheres"]]
+    k = len(names)
+    try:
+        if any(len(m["spheres"]) != k for m in smsgs) or any(
+                [sp["name"] for sp in m["spheres"]] != names for m in (smsgs[0], smsgs[-1])):
+            return None
+        c = np.array([[sp["center"] for sp in m["spheres"]] for m in smsgs], dtype=float).reshape(len(smsgs), k, 3)
+        f = np.array([[sp["force"] for sp in m["spheres"]] for m in smsgs], dtype=float).reshape(len(smsgs), k, 3)
+        r = np.array([[sp["radius"] for sp in m["spheres"]] for m in smsgs], dtype=float)
+        if any([sp["name"] for sp in m["spheres"]] != names for m in smsgs):
+            return None
+    except (KeyError, ValueError, TypeError):
+        return None
+    fn = np.linalg.norm(f, axis=2)
+    peak = np.fmax.reduce(fn, axis=0, initial=0.0)  # fmax: a NaN force is skipped, as max() skips it
+    dmin = np.full(k, np.inf)
+    clear = np.full(k, np.inf)
+    if omsgs:
+        pts = [np.asarray(o["positions"], dtype=float).reshape(-1, 3) for o in omsgs]
+        p = len(pts[0])
+        if any(len(x) != p for x in pts):
+            return None
+        val = []
+        for o in omsgs:
+            v = np.asarray(o.get("valid", [True] * p), dtype=bool)
+            val.append(v if len(v) == p else np.ones(p, bool))
+        P, V = np.array(pts).reshape(len(pts), p, 3), np.array(val).reshape(len(pts), p)
+        j = np.searchsorted(to, ts, side="right") - 1  # latest objects at or before t
+        has = j >= 0
+        if p and has.any():
+            jj = j[has]
+            d = np.linalg.norm(P[jj][:, None, :, :] - c[has][:, :, None, :], axis=3)  # (n, k, p)
+            d = np.where(V[jj][:, None, :], d, np.inf).min(axis=2)  # (n, k); NaN if any valid one is NaN
+            d[np.isnan(d)] = np.inf  # ... and such a tick is skipped, as `d < dmin` skips it
+            first = np.argmin(d, axis=0)  # the first tick reaching the minimum
+            cols = np.arange(k)
+            dmin = d[first, cols]
+            clear = np.where(np.isfinite(dmin), dmin - r[has][first, cols], np.inf)
+    return {n: {"peak_force_N": float(peak[i]),
+                "min_distance_m": None if not np.isfinite(dmin[i]) else float(dmin[i]),
+                "min_clearance_m": None if not np.isfinite(clear[i]) else float(clear[i])}
+            for i, n in enumerate(names)}
+
+
 def stats(path: str | Path) -> dict:
     """Loop jitter and overruns, torque saturation, per-sphere minimum object distance and peak
     virtual force, peak contact force, end-effector tracking error (max and RMS of |x − x_d|)."""
@@ -57,34 +135,8 @@ def stats(path: str | Path) -> dict:
     ts, smsgs = topic_messages(s, "/virtual_spheres")
     to, omsgs = topic_messages(s, "/objects")
     if smsgs:
-        names = [sp["name"] for sp in smsgs[0]["spheres"]]
-        peak = {n: 0.0 for n in names}
-        dmin = {n: float("inf") for n in names}
-        clear = {n: float("inf") for n in names}
-        for k, m in enumerate(smsgs):
-            obj = None
-            if omsgs:
-                j = int(np.searchsorted(to, ts[k], side="right")) - 1  # latest objects at or before t
-                if j >= 0:
-                    o = omsgs[j]
-                    p = np.asarray(o["positions"], dtype=float).reshape(-1, 3)
-                    valid = np.asarray(o.get("valid", [True] * len(p)), dtype=bool)
-                    obj = p[valid[: len(p)]] if len(valid) == len(p) else p
-            for sp in m["spheres"]:
-                n = sp["name"]
-                f = float(np.linalg.norm(sp["force"]))
-                peak[n] = max(peak.get(n, 0.0), f)
-                if obj is not None and len(obj):
-                    d = float(np.min(np.linalg.norm(obj - np.asarray(sp["center"], dtype=float), axis=1)))
-                    if d < dmin.get(n, np.inf):
-                        dmin[n] = d
-                        clear[n] = d - float(sp["radius"])
-        out["spheres"] = {
-            n: {"peak_force_N": peak[n],
-                "min_distance_m": None if not np.isfinite(dmin[n]) else dmin[n],
-                "min_clearance_m": None if not np.isfinite(clear[n]) else clear[n]}
-            for n in peak
-        }
+        fast = _spheres_vectorised(ts, smsgs, to, omsgs)
+        out["spheres"] = fast if fast is not None else _spheres_loop(ts, smsgs, to, omsgs)
     t, msgs = topic_messages(s, "/contact")
     if msgs:
         out["contact_peak_N"] = float(np.nanmax(np.linalg.norm(stack(msgs, "force", 3), axis=1)))
