@@ -261,7 +261,8 @@ class Recorder:
         scene_every = int(scene_every)
         for tp in tick_topics(layout) + (["/scene"] if scene_every > 0 else []):
             if tp in self._topics:
-                raise ValueError(f"{tp} is already a JSON topic of this recorder")
+                raise ValueError(f"{tp} is already a JSON topic of this recorder: call add_tick_layout before "
+                                 "add_topic (after it, add_topic of a per-tick topic returns its binary handle)")
         self._layout = layout
         handles = []
         for tp in tick_topics(layout):  # handles for push(): a dict for a binary topic is encoded as CDR
