@@ -241,6 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=3.0, help="duration of each 1 kHz loop")
     ap.add_argument("--rate-seconds", type=float, default=None,
                     help="duration of each 50 kHz push run (default: 10, or 2 when --seconds < 1)")
+    ap.add_argument("--rate-hz", type=float, default=RATE_HZ, help="rows per second of the push runs (50× = 50000)")
     ap.add_argument("--viz-every", type=int, default=VIZ_EVERY, help="publish /tf and /scene every N ticks")
     ap.add_argument("--work-us", type=float, default=40.0, help="simulated control compute per tick [µs]")
     ap.add_argument("--json", help="write the results to this file")
@@ -250,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
         tmp = Path(d)
         writers = [writer_throughput(tmp, c) for c in CASES]
         jsons = [json_throughput(tmp, c) for c in CASES]
-        rates = [rate(tmp, c, rate_s, scene_in_writer=w) for c in CASES for w in (False, True)]
+        rates = [rate(tmp, c, rate_s, a.rate_hz, scene_in_writer=w) for c in CASES for w in (False, True)]
         loops = [loop(m, tmp, a.seconds, a.viz_every, a.work_us) for m in (None, "thread", "process")]
     print(f"writer alone (CDR rows, zstd, 100 ms chunks) vs the JSON path ({len(tick_topics(CASES['panda'][0]))} "
           "per-tick topics)")
@@ -260,7 +261,7 @@ def main(argv: list[str] | None = None) -> int:
     for w, j in zip(writers, jsons):
         print(f"{w['case']:<9} {w['ticks_per_s']:>9.0f} {w['messages_per_s']:>9.0f} {w['cdr_bytes_per_tick']:>10} "
               f"{w['file_bytes_per_tick']:>11.0f}   {j['ticks_per_s']:>12.0f} {j['messages_per_s']:>8.0f}")
-    print(f"\n{RATE_HZ:.0f} rows/s pushed for {rate_s:g} s (50× real time), process recorder, "
+    print(f"\n{a.rate_hz:.0f} rows/s pushed for {rate_s:g} s ({a.rate_hz / 1000:g}× real time), process recorder, "
           f"/tf+/scene every {VIZ_EVERY} rows")
     hdr = (f"{'layout':<9} {'/scene by':<8} {'rate':>6} {'push_tick p50':>13} {'p99':>5} {'rec/tick':>8} "
            f"{'/tf+/scene':>10} {'dropped':>8} {'writer CPU':>10} {'rows/CPU-s':>10}")

@@ -24,6 +24,7 @@ writer ~2× headroom on one core for 4 % more bytes than level 1 (tools/bench_re
 
 from __future__ import annotations
 
+import collections
 import json
 import math
 import os
@@ -491,6 +492,7 @@ def process_main(ring_name: str, ctrl, result, path: str, metadata, attachments,
         consumed = 0
 
         last_rows = time.monotonic()
+        held: collections.deque = collections.deque()  # messages waiting for the rows pushed before them
 
         def drain(all_rows: bool = False) -> int:
             """Write what the rings hold. Rows are taken in batches of ≥ MIN_BATCH (or after
@@ -501,10 +503,13 @@ def process_main(ring_name: str, ctrl, result, path: str, metadata, attachments,
                 recs = ring.read_available(limit=4096)
                 for rec in recs:
                     item = pickle.loads(rec)
-                    if len(item) == 4 and type(item[0]) is int:  # pushed after item[3] rows: write those first
-                        while rows is not None and rows.hdr[1] < item[3]:
-                            sink.write_rows(rows.read_available(limit=item[3] - rows.hdr[1]))
-                        sink.write(item[0], item[1], item[2])
+                    if len(item) == 4 and type(item[0]) is int:  # pushed after item[3] rows: held
+                        # until those are written, so that the file stays in time order without
+                        # cutting the row batches into the 33-row pieces between two /tf
+                        if held or (rows is not None and rows.hdr[1] < item[3]):
+                            held.append(item)
+                        else:
+                            sink.write(item[0], item[1], item[2])
                     elif len(item) == 3:
                         sink.write(item[0], item[1], item[2])
                     elif item[0] == "layout":  # ("layout", layout, names, radii, handles, ring, slots, opts)
@@ -525,7 +530,12 @@ def process_main(ring_name: str, ctrl, result, path: str, metadata, attachments,
                 if batch is not None and len(batch):
                     sink.write_rows(batch)
                     n += len(batch)
+                    while held and held[0][3] <= rows.hdr[1]:
+                        sink.write(*held.popleft()[:3])
                 elif not recs:
+                    if all_rows:
+                        while held:
+                            sink.write(*held.popleft()[:3])
                     return n
 
         closing = False
