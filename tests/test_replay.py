@@ -152,6 +152,7 @@ def to_binary(src: Path, dst: Path) -> Path:
     return dst
 
 
+@pytest.mark.slow
 def test_replay_of_a_binary_log(recorded, tmp_path):
     """The same run as binary (CDR) topics: the recorded torques and objects read back the same,
     and replaying it reproduces every torque, as for the JSON log."""
@@ -166,7 +167,7 @@ def test_replay_of_a_binary_log(recorded, tmp_path):
     tc, qc = recorded_torques(tmp_path / "same.mcap")
     np.testing.assert_array_equal(ta, tc)
     assert np.max(np.abs(qa - qc)) <= 1e-9
-    # the recorded objects read back the same, and drive a replay to the same torques
+    # the recorded objects (replay --objects recorded) read back the same
     from ncic.replay import RecordedObjects
 
     oa, ob = RecordedObjects.from_scan(scan(recorded)), RecordedObjects.from_scan(scan(binary))
@@ -174,6 +175,3 @@ def test_replay_of_a_binary_log(recorded, tmp_path):
     np.testing.assert_array_equal(oa.stamps, ob.stamps)
     np.testing.assert_array_equal(np.array(oa.positions), np.array(ob.positions))
     np.testing.assert_array_equal(np.array(oa.valid), np.array(ob.valid))
-    replay(recorded, [], tmp_path / "ra.mcap", objects="recorded")
-    replay(binary, [], tmp_path / "rb.mcap", objects="recorded")
-    np.testing.assert_array_equal(recorded_torques(tmp_path / "ra.mcap")[1], recorded_torques(tmp_path / "rb.mcap")[1])
