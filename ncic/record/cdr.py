@@ -281,11 +281,12 @@ class BatchDecoder:
     def decode_one(self, buf: bytes) -> dict:
         return deserialize(self.defs, buf)[0]
 
-    def columns(self, bufs: list[bytes]) -> tuple[dict | None, dict[str, np.ndarray], np.ndarray]:
-        """(prototype dict, {leaf path: (n, count) array}, mask of messages decoded this way)."""
+    def columns(self, bufs: list[bytes]) -> tuple[dict | None, list[Leaf], dict[str, np.ndarray], np.ndarray]:
+        """(prototype dict, leaves, {leaf path: (n_ok, count) array}, mask of the n messages
+        decoded this way: those with the first message's size and layout bytes)."""
         n = len(bufs)
         if n == 0:
-            return None, {}, np.zeros(0, bool)
+            return None, [], {}, np.zeros(0, bool)
         proto, leaves, consts = deserialize(self.defs, bufs[0])
         size = len(bufs[0])
         same = np.fromiter((len(b) == size for b in bufs), bool, n)
@@ -308,14 +309,13 @@ class BatchDecoder:
             rec = np.ascontiguousarray(raw).view(dt).reshape(-1)
             for path, _o, _d, _c in leaves:
                 cols[path] = rec[path]
-        return proto, {"__leaves__": leaves, **cols}, mask
+        return proto, leaves, cols, mask
 
     def decode_all(self, bufs: list[bytes]) -> list[dict]:
         """Every message as a dict (numpy fast path where the layout allows)."""
-        proto, cols, mask = self.columns(bufs)
+        proto, leaves, cols, mask = self.columns(bufs)
         out: list[dict | None] = [None] * len(bufs)
         if proto is not None and mask.any():
-            leaves = cols.pop("__leaves__")
             idx = np.nonzero(mask)[0]
             # copy out of the (unaligned, strided) records first: tolist is then ~10× faster
             lists = [(cols[p] != 0).tolist() if self._is_bool(p) else np.ascontiguousarray(cols[p]).tolist()
