@@ -192,8 +192,10 @@ def test_drops_counted_when_the_row_ring_is_full(tmp_path):
     rec = Recorder(path, {}, mode="process", tick_slots=4)
     rec.add_tick_layout(lay, [f"s{i}" for i in range(lay.k)], np.full(lay.k, 0.1))
     rows = rows_for(lay, 20_000)
+    assert rec.tick_room() == 4
     for r in rows:
         rec.push_tick(r)
+        assert 0 <= rec.tick_room() <= 4
     st = rec.close()
     assert st.dropped == rec.dropped > 0
     assert st.per_topic["/loop"] + st.dropped == len(rows) == st.per_topic["/joint_state"] + st.dropped

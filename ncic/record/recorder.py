@@ -318,6 +318,14 @@ class Recorder:
         if self._n_pending == len(self._pending):
             self._flush_pending()
 
+    def tick_room(self) -> int:
+        """Free row slots (process/thread mode; inline: always room). A lockstep (``--fast``)
+        run that must not drop can wait while this is low: push_tick itself never blocks."""
+        rows = self._rows
+        if rows is None:
+            return 1 << 62
+        return int(rows.slots - (rows.hdr[0] - rows.hdr[1]))
+
     def _flush_pending(self) -> None:
         if self.mode == "inline" and self._layout is not None and self._n_pending:
             self._sink.write_rows(self._pending[: self._n_pending])
