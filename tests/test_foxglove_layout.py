@@ -138,7 +138,7 @@ def test_sphere_script_distance_matches_the_controllers_activity(log, tmp_path):
         m = e["message"]
         if e["topic"] == "/objects":
             assert o is None
-            objects = np.array(m["positions"])[np.array(m["valid"], dtype=bool)]
+            objects = np.array(m["positions"], dtype=float).reshape(-1, 3)[np.array(m["valid"], dtype=bool)]
             continue
         assert o["t"] == m["t"]
         for s, so in zip(m["spheres"], o["spheres"]):

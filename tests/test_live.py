@@ -29,7 +29,9 @@ from ncic.live import LiveStream  # noqa: E402
 from ncic.live.stream import package_resolver, parse_address  # noqa: E402
 from ncic.logs.reader import scan  # noqa: E402
 from ncic.record import TOPIC_SCHEMAS  # noqa: E402
+from ncic.record.cdr import BatchDecoder  # noqa: E402
 from ncic.record.layout import TickLayout, tick_messages  # noqa: E402
+from ncic.record.schemas import ROS2MSG  # noqa: E402
 from ncic.replay import compare_torques  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -116,7 +118,21 @@ def _message_data(m: bytes) -> tuple[int, int, bytes]:
     return sid, ns, m[13:]
 
 
-def _collect(ws, subs: dict[int, str]) -> list[tuple[str, int, dict]]:
+def _decoders(chans: dict[int, dict]) -> dict[str, object]:
+    """Per topic, a decoder for what the channel advertises: CDR with its ros2msg schema (the
+    per-tick topics, as in the log) or JSON."""
+    out = {}
+    for c in chans.values():
+        if c["encoding"] == "cdr":
+            assert c["schemaEncoding"] == "ros2msg"
+            out[c["topic"]] = BatchDecoder(c["schema"]).decode_one
+        else:
+            assert c["encoding"] == "json" and c["schemaEncoding"] == "jsonschema"
+            out[c["topic"]] = json.loads
+    return out
+
+
+def _collect(ws, subs: dict[int, str], decode: dict[str, object] | None = None) -> list[tuple[str, int, dict]]:
     """Every message until the server closes the connection (the run ended)."""
     got = []
     deadline = time.monotonic() + TIMEOUT
@@ -125,7 +141,8 @@ def _collect(ws, subs: dict[int, str]) -> list[tuple[str, int, dict]]:
             m = ws.recv(timeout=max(1.0, deadline - time.monotonic()))
             if isinstance(m, bytes) and m[:1] == b"\x01":
                 sid, ns, data = _message_data(m)
-                got.append((subs[sid], ns, json.loads(data)))
+                topic = subs[sid]
+                got.append((topic, ns, (decode or {}).get(topic, json.loads)(data)))
     except ConnectionClosed:
         pass
     return got
@@ -164,11 +181,14 @@ def test_run_live_stream_equals_log(tmp_path):
             assert info["op"] == "serverInfo" and info["name"] == "ncic"
             assert "assets" in info["capabilities"]  # package:// meshes of the URDF are served
             for c in chans.values():  # the log's schemas, as the log's writer names them
-                assert c["encoding"] == "json" and c["schemaEncoding"] == "jsonschema"
-                if c["topic"] in TOPIC_SCHEMAS:
+                if c["topic"] in ROS2MSG:  # per-tick topics: CDR with the log's ros2msg schema
+                    assert (c["encoding"], c["schemaEncoding"]) == ("cdr", "ros2msg")
+                    assert (c["schemaName"], c["schema"]) == ROS2MSG[c["topic"]]
+                elif c["topic"] in TOPIC_SCHEMAS:
+                    assert (c["encoding"], c["schemaEncoding"]) == ("json", "jsonschema")
                     assert json.loads(c["schema"]) == TOPIC_SCHEMAS[c["topic"]]
                     assert c["schemaName"] == TOPIC_SCHEMAS[c["topic"]]["title"]
-            got = _collect(ws, _subscribe(ws, chans))
+            got = _collect(ws, _subscribe(ws, chans), _decoders(chans))
     finally:
         rc, out, err = proc.finish()
     assert rc == 0, err
@@ -197,7 +217,7 @@ def test_replay_live_stream_equals_log(tmp_path):
     try:
         with _connect(proc.wait_port()) as ws:
             _info, chans = _handshake(ws, STREAMED)
-            got = _collect(ws, _subscribe(ws, chans))
+            got = _collect(ws, _subscribe(ws, chans), _decoders(chans))
     finally:
         rc, _out, err = proc.finish()
     assert rc == 0, err
@@ -282,7 +302,7 @@ def test_rows_are_throttled_to_the_plot_rate_and_equal_tick_messages():
                 live.push_tick(row)
                 row[:] = np.nan  # the stream copied it
             threading.Thread(target=live.close, daemon=True).start()
-            got = _collect(ws, {i: c["topic"] for i, c in enumerate(chans.values())})
+            got = _collect(ws, {i: c["topic"] for i, c in enumerate(chans.values())}, _decoders(chans))
     finally:
         live.close()
     ee = [(ns, m) for tp, ns, m in got if tp == "/end_effector"]
@@ -361,7 +381,7 @@ def test_fanout_row_path_reaches_log_and_client_alike(tmp_path):
             if k % 5 == 0:
                 fan.push(h["/tf"], t, frame_transforms(t, [("world", "link1", v["X"], (0.0, 0.0, 0.0, 1.0))]))
         threading.Thread(target=fan.close, daemon=True).start()
-        got = _collect(ws, subs)
+        got = _collect(ws, subs, _decoders(chans))
     fan.close()
     counts = _check_stream_equals_log(got, _logged(tmp_path / "rows.mcap"), urdf)
     assert counts["/end_effector"] == counts["/joint_state"] == 20  # 200 ticks at 1 kHz, 100 Hz

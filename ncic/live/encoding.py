@@ -94,3 +94,51 @@ class JsonEncoder:
     def encode_tick(self, layout: TickLayout, row: np.ndarray, sphere_names: list[str],
                     radii: np.ndarray) -> list[tuple[str, bytes]]:
         return [(tp, self._dumps(m).encode()) for tp, m in tick_messages(layout, row, sphere_names, radii)]
+
+
+class LogEncoder(JsonEncoder):
+    """The log's own encoding (the default): the per-tick topics as CDR with the log's ros2msg
+    schemas (:mod:`ncic.record.tickcodec`, the same bytes the recorder writes for a row), the
+    others (``/tf``, ``/scene``, ``/events``, ``/robot_description``) as JSON with their JSON
+    Schemas — exactly the channels of the MCAP file."""
+
+    def __init__(self, schemas: dict[str, dict] | None = None) -> None:
+        super().__init__(schemas)
+        self._codecs: dict[str, object] = {}
+        self._codec_key = None
+
+    def channels(self, topics: list[str]) -> list[ChannelSpec]:
+        from ncic.record.schemas import ROS2MSG
+
+        out = []
+        for tp in topics:
+            if tp in ROS2MSG:
+                name, text = ROS2MSG[tp]
+                out.append(ChannelSpec(tp, "cdr", name, "ros2msg", text.encode()))
+            else:
+                out.extend(super().channels([tp]))
+        return out
+
+    def bind_layout(self, layout: TickLayout, sphere_names: list[str], radii: np.ndarray) -> None:
+        """Build the run's per-tick codecs (before any message of those topics is encoded)."""
+        self._codecs_for(layout, sphere_names, radii)
+
+    def _codecs_for(self, layout: TickLayout, sphere_names: list[str], radii: np.ndarray) -> dict:
+        key = (layout, tuple(sphere_names))
+        if key != self._codec_key:
+            from ncic.record.tickcodec import topic_codecs
+
+            self._codecs = {c.topic: c for c in topic_codecs(layout, list(sphere_names), radii)}
+            self._codec_key = key
+        return self._codecs
+
+    def encode(self, topic: str, t: float, msg: dict) -> bytes:
+        codec = self._codecs.get(topic)
+        if codec is not None:  # a per-tick topic pushed as a dict (safe-stop ticks)
+            return codec.encode_dict(msg)
+        return super().encode(topic, t, msg)
+
+    def encode_tick(self, layout: TickLayout, row: np.ndarray, sphere_names: list[str],
+                    radii: np.ndarray) -> list[tuple[str, bytes]]:
+        codecs = self._codecs_for(layout, sphere_names, radii)
+        return [(tp, c.encode(row)) for tp, c in codecs.items()]

@@ -39,7 +39,7 @@ from ncic.record.layout import tick_messages
 from ncic.record.recorder import snapshot
 from ncic.record.schemas import TOPIC_SCHEMAS
 
-from .encoding import ROBOT_DESCRIPTION, ROBOT_DESCRIPTION_SCHEMA, JsonEncoder, LiveEncoder
+from .encoding import ROBOT_DESCRIPTION, ROBOT_DESCRIPTION_SCHEMA, LiveEncoder, LogEncoder
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765  # the Foxglove app's default
@@ -159,7 +159,7 @@ class LiveStream:
                 raise LiveError(f"{key}: must be > 0 Hz (got {v:g})")
         if wait_s < 0 or linger_s < 0:
             raise LiveError("--live-wait / --live-linger: must be >= 0 s")
-        self.encoder = encoder if encoder is not None else JsonEncoder()
+        self.encoder = encoder if encoder is not None else LogEncoder()
         self.period_3d = 1.0 / float(rate_3d_hz)
         self.period_plot = 1.0 / float(rate_plot_hz)
         self.wait_s, self.linger_s = float(wait_s), float(linger_s)
@@ -227,6 +227,9 @@ class LiveStream:
         """Register the per-tick row layout (:mod:`ncic.record.layout`) and advertise its topics."""
         self._tick_names = list(sphere_names)
         self._tick_radii = np.asarray(radii, dtype=float).copy()
+        bind = getattr(self.encoder, "bind_layout", None)
+        if bind is not None:  # an encoder whose per-tick messages depend on the layout (CDR)
+            bind(layout, self._tick_names, self._tick_radii)
         for tp, _m in tick_messages(layout, layout.new_row(), self._tick_names, self._tick_radii):
             self.add_topic(tp, TOPIC_SCHEMAS.get(tp))
         self._layout = layout

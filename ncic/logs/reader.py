@@ -9,12 +9,16 @@ chunk being written (the open chunk lives in the writer's memory and never reach
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import io
 import json
 import struct
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from mcap.data_stream import ReadDataStream
 from mcap.records import (
     Attachment,
     Channel,
@@ -27,9 +31,24 @@ from mcap.records import (
     Schema,
     Statistics,
 )
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.stream_reader import StreamReader
 
 MAGIC = b"\x89MCAP0\r\n"
+
+try:
+    import orjson as _orjson
+except ImportError:
+    _orjson = None
+
+
+def loads(data: bytes):
+    """JSON message -> Python (orjson when installed; ``json`` for NaN/Infinity tokens)."""
+    if _orjson is not None:
+        try:
+            return _orjson.loads(data)
+        except ValueError:
+            pass
+    return json.loads(data)
 _OPLEN = struct.Struct("<BQ")
 
 
@@ -82,23 +101,120 @@ class LogScan:
                 out[ch.topic] = None
         return out
 
+    def validation_schemas(self) -> dict[str, dict | None]:
+        """Per topic, the JSON Schema its decoded messages satisfy: the channel's own for JSON
+        topics, :func:`ncic.record.schemas.binary_json_schema` for ncic's ros2msg/CDR topics."""
+        from ncic.record.schemas import binary_json_schema
+
+        out = self.schema_of_topic()
+        for cid, ch in self.channels.items():
+            if self.is_cdr(cid):
+                out[ch.topic] = binary_json_schema(self.schemas[ch.schema_id].name)
+        return out
+
+    def is_cdr(self, channel_id: int) -> bool:
+        ch = self.channels.get(channel_id)
+        sc = self.schemas.get(ch.schema_id) if ch else None
+        return ch is not None and ch.message_encoding == "cdr" and sc is not None and sc.encoding == "ros2msg"
+
+    def cdr_decoder(self, channel_id: int):
+        """The :class:`ncic.record.cdr.BatchDecoder` of a CDR channel (cached)."""
+        from ncic.record.cdr import BatchDecoder
+
+        cache = self.__dict__.setdefault("_cdr", {})
+        if channel_id not in cache:
+            cache[channel_id] = BatchDecoder(self.schemas[self.channels[channel_id].schema_id].data)
+        return cache[channel_id]
+
     def decoded(self, topic: str | None = None):
-        """Yield (topic, log_time_ns, dict) for JSON messages (of one topic when given)."""
+        """Yield (topic, log_time_ns, dict) for JSON and CDR (ros2msg) messages, in file order
+        (of one topic when given). CDR messages are decoded a channel at a time with numpy."""
         ids = None
         if topic is not None:
             ids = {cid for cid, ch in self.channels.items() if ch.topic == topic}
-        for m in self.messages:
-            if ids is not None and m.channel_id not in ids:
-                continue
-            yield self.topic_of(m.channel_id), m.log_time, json.loads(m.data)
+        msgs = [m for m in self.messages if ids is None or m.channel_id in ids]
+        cdr: dict[int, list] = {cid: [] for cid in self.channels if self.is_cdr(cid)}
+        for m in msgs:
+            b = cdr.get(m.channel_id)
+            if b is not None:
+                b.append(m.data)
+        with no_gc():
+            dec = {cid: iter(self.cdr_decoder(cid).decode_all(bufs)) for cid, bufs in cdr.items() if bufs}
+        for m in msgs:
+            it = dec.get(m.channel_id)
+            yield self.topic_of(m.channel_id), m.log_time, (next(it) if it is not None else loads(m.data))
+
+
+_MSG_HEAD = struct.Struct("<HIQQ")
+
+
+def chunk_records(chunk: Chunk) -> list:
+    """The Message, Schema and Channel records of a chunk (CRC checked when the chunk has one).
+
+    Same result as ``mcap.stream_reader.breakup_chunk``, ≈ 5× faster on message records (one
+    ``unpack_from`` per message instead of a stream read per field): a 1 kHz run holds ~6 000
+    messages a second of log."""
+    if chunk.compression == "zstd":
+        import zstandard
+
+        data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        import lz4.frame
+
+        data = lz4.frame.decompress(chunk.data)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise ValueError(f"unsupported chunk compression {chunk.compression!r}")
+    if len(data) != chunk.uncompressed_size:
+        raise ValueError(f"chunk decompresses to {len(data)} B, {chunk.uncompressed_size} announced")
+    if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise ValueError("chunk CRC mismatch")
+    out: list = []
+    pos, n = 0, len(data)
+    unpack_op, unpack_msg = _OPLEN.unpack_from, _MSG_HEAD.unpack_from
+    while pos < n:
+        if pos + 9 > n:
+            raise ValueError("chunk ends inside a record header")
+        op, length = unpack_op(data, pos)
+        end = pos + 9 + length
+        if end > n:
+            raise ValueError("chunk ends inside a record")
+        if op == 0x05:
+            cid, seq, log_time, pub_time = unpack_msg(data, pos + 9)
+            out.append(Message(channel_id=cid, sequence=seq, log_time=log_time, publish_time=pub_time,
+                               data=data[pos + 31:end]))
+        elif op in (0x03, 0x04):  # Schema, Channel
+            stream = ReadDataStream(io.BytesIO(data[pos + 9:end]))
+            out.append((Schema if op == 0x03 else Channel).read(stream))
+        pos = end
+    return out
 
 
 def _parse_one(raw: bytes):
     return next(iter(StreamReader(io.BytesIO(raw), skip_magic=True, emit_chunks=True).records))
 
 
+@contextlib.contextmanager
+def no_gc():
+    """Pause the cyclic garbage collector while building many acyclic objects (messages, dicts):
+    its collections are triggered by allocation counts and would rescan them again and again."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
 def scan(path: str | Path) -> LogScan:
     """Read every whole record of the file; see the module docstring."""
+    with no_gc():
+        return _scan(path)
+
+
+def _scan(path: str | Path) -> LogScan:
     p = Path(path)
     if not p.is_file():
         raise LogError(f"{p}: no such file")
@@ -122,6 +238,9 @@ def scan(path: str | Path) -> LogScan:
             if op == 0x06 and n - pos - 9 >= 16:  # chunk: its first fields are start/end log time
                 out.tail_chunk_span_ns = struct.unpack_from("<QQ", data, pos + 9)
             break
+        if op == 0x07:  # MessageIndex: not needed for a sequential read (and slow to parse)
+            pos = end
+            continue
         raw = data[pos:end]
         try:
             rec = _parse_one(raw)
@@ -130,7 +249,7 @@ def scan(path: str | Path) -> LogScan:
             break
         if isinstance(rec, Chunk):
             try:
-                inner = breakup_chunk(rec, validate_crc=True)
+                inner = chunk_records(rec)
             except Exception as e:
                 out.chunks_bad += 1
                 out.bad_bytes += end - pos
