@@ -21,8 +21,11 @@ from hal.base import JointState, ObjectReading, TorqueCommand
 from ncic.config import ConfigError, RunConfig, SphereCfg, as_matrix, as_vector
 from ncic.design import DesignError, common_modes, rotation
 from ncic.impedance import OperationalSpace, operational_space
-from ncic.law import Gains, Reference, ncic_torque
+from ncic.kernel import TickKernel, announce_compile
+from ncic.kernel import tick as _tick
+from ncic.law import AffineTorque, Gains, Reference, ncic_torque
 from ncic.model import Kinematics, ModelError, PointSpec, RobotModel
+from ncic.record.layout import TickLayout
 from ncic.trajectory import Hold, Quintic
 from ncic.virtual import SphereForces, SphereSet, virtual_forces
 
@@ -44,6 +47,22 @@ class TickOutput:
     f_ext3: np.ndarray
     regularised: bool
     Mo_eff: np.ndarray
+
+
+_F64 = np.dtype(np.float64)
+
+
+def _f64(x) -> np.ndarray:
+    """x as a float64 array without a copy when it already is one (the tick's inputs)."""
+    if type(x) is np.ndarray and x.dtype is _F64:
+        return x
+    return np.ascontiguousarray(x, dtype=np.float64)
+
+
+def _valid(x) -> np.ndarray:
+    if type(x) is np.ndarray and x.dtype == np.bool_:
+        return x
+    return np.asarray(x, dtype=bool)
 
 
 def controller_model(robot, cfg: RunConfig) -> pin.Model:
@@ -116,11 +135,25 @@ class Controller:
         self._qdd = np.zeros(m)
         self._next_control = -np.inf
         self._held: TorqueCommand | None = None
-        self.out: TickOutput | None = None
+        self.out_reference: TickOutput | None = None
         self.min_eig = 0.0
         self.fade = 1.0
         #: object sample period [s]: the camera's frame period (set by the runner), else the loop's
         self.object_dt = self.dt
+        # the compiled tick (ncic.kernel): one for step, one for the pure ideal-mode policy
+        announce_compile()
+        self._tk = TickKernel(self.model, self.spheres, self.ee_index, robust=c.kind == "robust")
+        self._pk = TickKernel(self.model, self.spheres, self.ee_index)
+        self._sens = c.acceleration == "ideal" and c.kind != "robust"
+        self._mode = 2 if c.acceleration == "ideal" else 0
+        self._zero_m = np.zeros(m)
+        self._zero_obj = np.zeros((0, 3))
+        self._f_ext3 = np.zeros(3)
+        self._out: TickOutput | None = None
+        self._out_fresh = False
+        #: the per-tick record row (ncic.record.layout) and its layout, set by :meth:`start`
+        self.layout: TickLayout | None = None
+        self.row: np.ndarray | None = None
 
     # --- construction ---------------------------------------------------------------------
     def _sphere_set(self, spheres: list[SphereCfg]) -> SphereSet:
@@ -199,6 +232,31 @@ class Controller:
         self._prev_dq = v.copy()
         self._next_control = -np.inf
         self._held = None
+        self.layout = TickLayout(m=self.m, k=len(self.sphere_names), p=int(objects.positions.shape[0]),
+                                 robust=self._robust is not None)
+        self.row = self.layout.new_row()
+        self._reg_off = self.layout.offsets["regularised"][0]
+        self._out_fresh = False
+        Rd = self.ref.Rd
+        for tk, law in ((self._tk, self._robust), (self._pk, None)):
+            tk.pack(self.gains, self.trajectory, self.ref.theta_d, Rd, self.dt, law,
+                    self.layout if tk is self._tk else None)
+            tk._planes_src = None
+            tk.views["prev_dq"][:] = v
+        if self._robust is not None:
+            self._bind_robust_state()
+        self._prev_dq = self._tk.views["prev_dq"]
+
+    def _bind_robust_state(self) -> None:
+        """The robust law's filter/integrator state lives in the kernel's workspace (views)."""
+        from ncic.robust import RobustState
+
+        vw, l, law = self._tk.views, self.l, self._robust
+        rx = vw["rx"]
+        rx[:] = law._x
+        law._x = rx
+        law.state = RobustState(rx[:l], rx[l:], vw["integral"], vw["Xv"], vw["Xvd"], vw["e"], vw["EV"],
+                                law.state.calls)
 
     # --- the tick -------------------------------------------------------------------------
     def _reference(self, t: float, theta_d: np.ndarray) -> Reference:
@@ -206,6 +264,7 @@ class Controller:
         return Reference(Xd, Xdd, Xddd, theta_d, self.ref.Rd)
 
     def _objects_task(self, obj: ObjectReading, estimate: bool):
+        """The reference (numpy) path's object data in task coordinates (see ncic.kernel for the tick)."""
         model = self.model
         pos = model.to_task(obj.positions)
         if obj.velocities is not None and obj.accelerations is not None and self._obj_est is None:
@@ -240,13 +299,9 @@ class Controller:
     def _os(self, kin: Kinematics) -> OperationalSpace:
         return operational_space(kin.M, kin.J, self.min_eig)
 
-    def policy(self, t: float, q: np.ndarray, v: np.ndarray, objects: ObjectReading,
-               f_ext3: np.ndarray) -> TorqueCommand:
-        """Ideal mode: the law at (t, q, v) with exact object kinematics, affine in θ̈ and F_ext.
-
-        Pure in its arguments (no estimator or filter state advances); the simulator calls it
-        at every integrator stage.
-        """
+    def policy_reference(self, t: float, q: np.ndarray, v: np.ndarray, objects: ObjectReading,
+                         f_ext3: np.ndarray) -> AffineTorque:
+        """:meth:`policy` from the per-equation numpy functions (the oracle of the compiled tick)."""
         kin = self.model.update(q, v, rates=False)
         os = self._os(kin)
         sf = self._forces(kin, self._objects_task(objects, estimate=False))
@@ -255,19 +310,141 @@ class Controller:
                           np.zeros(self.m), scale=self.fade, sensitivities=True)
         S3 = np.zeros((self.m, 3))
         S3[:, : self.lp] = res.S
-        return TorqueCommand(res.tau, res.T, S3, np.asarray(f_ext3, dtype=float).copy())
+        return AffineTorque(res.tau, res.T, S3, np.asarray(f_ext3, dtype=float).copy(), t)
+
+    def policy(self, t: float, q: np.ndarray, v: np.ndarray, objects: ObjectReading,
+               f_ext3: np.ndarray) -> AffineTorque:
+        """Ideal mode: the law at (t, q, v) with exact object kinematics, affine in θ̈ and F_ext.
+
+        Pure in its arguments (no estimator or filter state advances; its own Pinocchio data and
+        buffers, so the last :meth:`step`'s results stay as they were); the simulator calls it at
+        every integrator stage. Returns fresh arrays.
+        """
+        pk = self._pk
+        q = _f64(q)
+        v = _f64(v)
+        pos, vel, acc = objects.positions, objects.velocities, objects.accelerations
+        if vel is None or acc is None:
+            vel = acc = np.zeros_like(pos)
+        f3 = _f64(f_ext3)
+        pk.pinocchio(q, v)
+        if pk.traj_kind == 2:
+            self._external_reference(pk, t)
+        ok = _tick(t, q, v, v, 2, pos, vel, acc, _valid(objects.valid), self._planes_of(objects, pk), f3,
+                   self.fade, self.min_eig, True, pk.P, pk.I, pk.W, pk.row)
+        if not ok:
+            raise np.linalg.LinAlgError("control law: M or J M^-1 J^T is not positive definite")
+        vw = pk.views
+        return AffineTorque(vw["tau"].copy(), vw["T"].copy(), vw["S"].copy(), f3.copy(), t)
 
     def step(self, state: JointState, objects: ObjectReading) -> TorqueCommand:
-        """One control tick (measured or ideal mode); the result is also in :attr:`out`."""
+        """One control tick (measured or ideal mode): the compiled kernel (:mod:`ncic.kernel`).
+
+        The record fields of the tick are written into :attr:`row` (see :attr:`layout`);
+        :attr:`out` gives them as a :class:`TickOutput`.
+        """
+        t = state.t
+        q = _f64(state.q)
+        tk = self._tk
+        je = self._joint_est
+        if je is not None:
+            dq, qdd = je.update_buffers(q)
+            mode = 1
+        else:
+            dq = self._zero_m if state.dq is None else _f64(state.dq)
+            qdd = dq
+            mode = self._mode
+        # an object estimator must see every sample, even on the ticks that only hold the torque
+        oe = self._obj_est
+        if oe is not None:
+            pos, vel, acc = oe.update_buffers(objects.stamp, objects.positions, objects.valid)
+        if t + 1e-12 < self._next_control and self._held is not None:
+            if mode != 1:  # keep the backward difference one loop period wide
+                self._prev_dq[:] = dq
+            return self._held  # multi-rate: torque held between control ticks
+        if oe is None:
+            pos, vel, acc = objects.positions, objects.velocities, objects.accelerations
+            if vel is None or acc is None:
+                vel = acc = self._zero_obj if pos.shape[0] == 0 else np.zeros_like(pos)
+        # absolute control schedule: on average exactly one control period apart
+        nc = self._next_control
+        if nc == -np.inf:
+            nc = t
+        while nc <= t + 1e-12:
+            nc += self.control_period
+        self._next_control = nc
+        f3 = _f64(state.f_ext)
+        tk.pinocchio(q, dq)
+        if tk.traj_kind == 2:
+            self._external_reference(tk, t)
+        ok = _tick(t, q, dq, qdd, mode, pos, vel, acc, _valid(objects.valid), self._planes_of(objects, tk), f3,
+                   self.fade, self.min_eig, self._sens, tk.P, tk.I, tk.W, self.row)
+        if not ok:
+            raise np.linalg.LinAlgError("control law: M or J M^-1 J^T is not positive definite")
+        if self._robust is not None:
+            self._robust.state.calls += 1
+        vw = tk.views
+        if self._sens:
+            cmd = TorqueCommand(vw["tau"].copy(), vw["T"].copy(), vw["S"].copy(), f3.copy(), t)
+        else:
+            cmd = TorqueCommand(vw["tau"].copy())
+        self._held = cmd
+        self._f_ext3[:] = f3
+        self._out_fresh = True
+        return cmd
+
+    def _external_reference(self, tk: TickKernel, t: float) -> None:
+        Xd, Xdd, Xddd = self.trajectory(t)
+        vw = tk.views
+        vw["Xd"][:] = Xd
+        vw["Xdd"][:] = Xdd
+        vw["Xddd"][:] = Xddd
+
+    def _planes_of(self, objects: ObjectReading, tk: TickKernel) -> np.ndarray:
+        pl = objects.planes
+        if not pl:
+            return tk._no_planes
+        if pl is not tk._planes_src:  # prepared once per distinct planes tuple
+            tk._planes_src = pl
+            tk._planes = tk.prepare_planes(pl)
+        return tk._planes
+
+    @property
+    def out(self) -> TickOutput | None:
+        """The last control tick as 3-D world vectors: live views of :attr:`row` (copy what you keep)."""
+        if not self._out_fresh:
+            return None
+        o = self._out
+        lay, row = self.layout, self.row
+        if o is None or o._row is not row:
+            v = lay.views(row)
+            k = lay.k
+            o = TickOutput(t=0.0, X3=v["X"], Xd3=v["Xd"], Xdot3=v["Xdot"], centres3=v["centres"],
+                           forces3=v["forces"], active=np.zeros(k, dtype=bool), distance=v["distance"],
+                           qdd=v["qdd"], tau=v["tau"], f_ext3=self._f_ext3, regularised=False,
+                           Mo_eff=self._tk.views["Moeff"][:k])
+            o._row = row
+            o._active = v["active"]
+            self._out = o
+        o.t = float(row[0])
+        o.regularised = bool(row[self._reg_off])
+        np.not_equal(o._active, 0.0, out=o.active)
+        return o
+
+    def step_reference(self, state: JointState, objects: ObjectReading) -> TorqueCommand:
+        """:meth:`step` from the per-equation numpy functions (the oracle of the compiled tick).
+
+        Same schedule, estimators (their numpy ``update``) and laws (:func:`ncic.law.ncic_torque`,
+        :meth:`ncic.robust.RobustLaw.torque`); the result is in :attr:`out_reference`. Use either
+        this or :meth:`step` on one controller, not both (they advance the same state).
+        """
         q = np.asarray(state.q, dtype=float)
         dq, qdd = self._joint_rates(state)
-        # an object estimator must see every sample, even on the ticks that only hold the torque
         obj = self._objects_task(objects, estimate=True) if self._obj_est is not None else None
         if state.t + 1e-12 < self._next_control and self._held is not None:
-            return self._held  # multi-rate: torque held between control ticks
+            return self._held
         if obj is None:
             obj = self._objects_task(objects, estimate=True)
-        # absolute control schedule: on average exactly one control period apart
         self._next_control = state.t if not np.isfinite(self._next_control) else self._next_control
         while self._next_control <= state.t + 1e-12:
             self._next_control += self.control_period
@@ -290,7 +467,7 @@ class Controller:
             cmd = TorqueCommand(res.tau, res.T, S3, np.asarray(state.f_ext, dtype=float).copy(), state.t)
         self._held = cmd
         model = self.model
-        self.out = TickOutput(
+        self.out_reference = TickOutput(
             t=state.t, X3=kin.X3.copy(), Xd3=model.to_world(ref.Xd), Xdot3=model.to_world(kin.Xdot[: self.lp]),
             centres3=kin.C3.copy(), forces3=model.to_world(res.F), active=sf.active.copy(),
             distance=sf.distance.copy(), qdd=qdd.copy(), tau=res.tau.copy(),

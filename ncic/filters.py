@@ -30,6 +30,9 @@ import numpy as np
 from filterpy.common import Q_continuous_white_noise
 from filterpy.kalman import KalmanFilter
 
+from ncic.kernel import fir_joint as _fir_joint
+from ncic.kernel import fir_objects as _fir_objects
+
 __all__ = [
     "usui_amidror_taps",
     "usui_amidror_delay",
@@ -264,6 +267,14 @@ class JointEstimator:
         self._d2 = LowPassDifferentiator(n_joints, n, m, dt, order=2)
         self.dq = np.zeros(self.n_joints)
         self.ddq = np.zeros(self.n_joints)
+        # the compiled path's own state (ncic.kernel.fir_joint): update_buffers
+        from ncic.kernel import fir_state, fir_views
+
+        self._S1 = fir_state(self.n_joints, self._d1.taps)
+        self._S2 = fir_state(self.n_joints, self._d2.taps)
+        self._y1 = fir_views(self._S1)[1]
+        self._y2 = fir_views(self._S2)[1]
+        self._all = np.ones(self.n_joints, dtype=bool)
 
     @property
     def velocity_delay_s(self) -> float:
@@ -275,16 +286,28 @@ class JointEstimator:
 
     def reset(self, q0) -> None:
         """Warm start both filters with q0: the following estimates are exactly zero."""
+        from ncic.kernel import fir_reset
+
         self._d1.reset(q0)
         self._d2.reset(q0)
         self.dq[:] = 0.0
         self.ddq[:] = 0.0
+        q0 = np.asarray(q0, dtype=float)
+        for S in (self._S1, self._S2):
+            fir_reset(S, q0, self._all)
+            S[3] = 1.0
 
     def update(self, q) -> tuple[np.ndarray, np.ndarray]:
         """Push q (n_joints,) and return copies of (dq, ddq); latest values also in .dq/.ddq."""
         self._d1.update(q, out=self.dq)
         self._d2.update(q, out=self.ddq)
         return self.dq.copy(), self.ddq.copy()
+
+    def update_buffers(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`update` compiled (ncic.kernel.fir_joint), on its own state: returns internal
+        (dq, ddq) buffers, valid until the next call. Use either this or :meth:`update`."""
+        _fir_joint(q, self._S1, self._S2)
+        return self._y1, self._y2
 
 
 # --------------------------------------------------------------------------------------------
@@ -492,6 +515,7 @@ class FirObjectEstimator:
         self._x = np.zeros(max(c, 1))
         self._y1 = np.zeros(max(c, 1))
         self._y2 = np.zeros(max(c, 1))
+        self._nm = (n, m)
         self.reset()
 
     @property
@@ -515,6 +539,24 @@ class FirObjectEstimator:
         self._tracking = np.zeros(p, dtype=bool)  # valid at the previous sample
         self._last_stamp: float | None = None
         self._x[:] = 0.0
+        # the compiled path's own state (ncic.kernel.fir_objects): update_buffers
+        from ncic.kernel import fir_objects_state, fir_state
+
+        c = max(3 * p, 1)
+        self._So = fir_objects_state(p, self.dt)
+        self._S1 = fir_state(c, self._d1.taps)
+        self._S2 = fir_state(c, self._d2.taps)
+        self._bufs = tuple(self._So[3 + 3 * p * i:3 + 3 * p * (i + 1)].reshape(p, 3) for i in (1, 2, 3))
+
+    def update_buffers(self, stamp: float, positions, valid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`update` compiled (ncic.kernel.fir_objects), on its own state: returns internal
+        (pos, vel, acc) buffers (NaN rows never seen), valid until the next call."""
+        if type(positions) is not np.ndarray or positions.dtype != np.float64 or positions.ndim != 2:
+            positions = np.asarray(positions, dtype=float).reshape(self.n_objects, 3)
+        if type(valid) is not np.ndarray or valid.dtype != np.bool_:
+            valid = np.asarray(valid, dtype=bool).reshape(self.n_objects)
+        _fir_objects(float(stamp), positions, valid, self._So, self._S1, self._S2)
+        return self._bufs
 
     def _out(self):
         return self._pos.copy(), self._vel.copy(), self._acc.copy()
@@ -600,6 +642,8 @@ class KalmanObjectEstimator:
             t.update(stamp, positions[i], bool(valid[i]))
         self._cache = self._collect()
         return tuple(a.copy() for a in self._cache)
+
+    update_buffers = update  # (filterpy: the per-tick update stays in Python)
 
 
 def make_object_estimator(kind: str, n_objects: int, dt: float, **params) -> ObjectEstimator:

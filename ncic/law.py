@@ -71,6 +71,23 @@ def task_error(kin: Kinematics, ref: Reference) -> tuple[np.ndarray, np.ndarray,
 
 
 @dataclass
+class AffineTorque:
+    """The law's torque at one state, affine in θ̈ and the end-effector force (ideal mode).
+
+    The applied torque is ``tau + d_tau_d_qdd @ qdd + d_tau_d_fext @ (f − f_used)``:
+    ``d_tau_d_qdd`` T = ∂τ/∂θ̈ (m×m), ``d_tau_d_fext`` S = ∂τ/∂F_ext (m×3, world force columns;
+    zero z column in ``planar_xy``), ``f_used`` the force (3,) the law was evaluated with, ``t``
+    the time. A closed-loop simulator solves (M − T) θ̈ = τ0 − h + … exactly (PAPER_NOTES §7.1).
+    """
+
+    tau: np.ndarray
+    d_tau_d_qdd: np.ndarray
+    d_tau_d_fext: np.ndarray
+    f_used: np.ndarray
+    t: float
+
+
+@dataclass
 class LawResult:
     tau: np.ndarray
     T: np.ndarray | None

@@ -1,0 +1,1458 @@
+"""The compiled control tick: one numba kernel from Pinocchio's arrays to the torque (issue 10).
+
+Everything after the two Pinocchio calls of a tick — ``computeAllTerms`` (M, nle, g, joint
+Jacobians, joint placements) and ``computeJointJacobiansTimeVariation`` (J̇) — runs here, in one
+``@njit(cache=True)`` call over preallocated buffers, with no allocation per tick:
+
+* kinematics of every point (end-effector, sphere centres) from its joint's world-frame columns
+  of ``data.J`` / ``data.dJ`` (masked to the joint's support): for a point p rigidly on joint j,
+  J_p = J_lin − [p]× J_ang, ṗ = J_p θ̇, J̇_p θ̇ = J̇_lin θ̇ − ṗ × (J_ang θ̇) − p × (J̇_ang θ̇); in the
+  ``pose`` task space the angular rows are J_ang and J̇_ang θ̇ (docs/paper.md §0, §5);
+* the desired trajectory (hold or quintic, docs/paper.md §1.5) and the task error (log₃ for pose);
+* the virtual forces (10)–(13) of every sphere kind (point objects, planes, the end-effector
+  sphere, the design rule (26)–(28), the exact direction derivative), affine in θ̈;
+* the operational space Mx = (J M̂⁻¹ Jᵀ)⁻¹, J̄, Γ (8) with hand-written Cholesky solves, and the
+  regularised (eigenvalue-lifted) inverse when ``min_eig`` > 0 (Jacobi eigen-decomposition);
+* the fused NCIC law (15) with its sensitivities T = ∂τ/∂θ̈, S = ∂τ/∂F_ext, or the robust law
+  (48)–(51), τ = Jᵀw + ĝ + Γ(...) with w = −Mx(u − Me⁻¹E_V) − F_ext + J̄ᵀ(ĥ − ĝ), including the
+  impedance filter and the Kuo–Wang feedback E_V (29)–(47);
+* the per-tick record row (:class:`ncic.record.layout.TickLayout`).
+
+The readable per-equation numpy functions (:mod:`ncic.virtual`, :mod:`ncic.impedance`,
+:mod:`ncic.law`, :mod:`ncic.robust`) are the oracle: ``tests/test_kernel.py`` holds this kernel
+equal to them to 1e-12.
+
+Pinocchio's arrays are read in place: ``data.M`` (only its upper triangle is filled by CRBA),
+``data.nle``, ``data.g``, ``data.J``, ``data.dJ`` and the joint placements ``data.oMi`` (one
+contiguous block of 12 doubles per joint, rotation column-major then translation) are fixed
+memory for the lifetime of ``data``; their addresses go into the kernel's integer parameters,
+which keeps the call to a handful of arguments (dispatch cost grows with each array argument).
+:class:`TickKernel` checks the addresses against Pinocchio's own views when it is built.
+
+Parameters live in three flat arrays: ``P`` (float parameters), ``I`` (integers: sizes, flags,
+addresses, offsets) and ``W`` (workspace and outputs). Their layouts are the name lists below;
+:class:`TickKernel` builds them and exposes named views.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+from numba import carray, njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
+
+# --------------------------------------------------------------------------------------------
+# layouts: header slots of I, then named parts of P, I (integer arrays) and W
+# --------------------------------------------------------------------------------------------
+(H_M, H_L, H_LP, H_K, H_POSE, H_EE, H_FULL, H_JIMP, H_EXACT, H_ROBUST, H_REN, H_TRAJ, H_NJ,
+ H_AM, H_ANLE, H_AG, H_AJ, H_ADJ, H_AOMI, H_NV, H_ANYDESIGN, H_EEPT) = range(22)
+ROW_FIELDS = ("t", "qdd", "tau", "X", "Xd", "Xdot", "centres", "forces", "active", "distance", "fade",
+              "regularised", "Xv", "e", "EV")
+H_ROW = 24  # 15 row offsets (−1: field absent)
+H_POFF = H_ROW + len(ROW_FIELDS)
+
+P_PARTS = ("Me_inv", "MeinvKe", "MeinvBe", "Mj", "Bj", "Kj", "alpha", "damping", "theta_d", "X0", "X1",
+           "traj", "Rd", "radius", "Mo", "Bo", "Ko", "zeta", "omega", "Mmax", "Me_m", "Be_m", "Ke_m", "Tm",
+           "pt_off", "Ree", "dt", "Phi", "Gd", "K1", "K2", "K3", "Tc")
+(P_MEINV, P_MEINVKE, P_MEINVBE, P_MJ, P_BJ, P_KJ, P_ALPHA, P_DAMP, P_THD, P_X0, P_X1, P_TRAJ, P_RD, P_RAD,
+ P_MO, P_BO, P_KO, P_ZETA, P_OMEGA, P_MMAX, P_MEM, P_BEM, P_KEM, P_TM, P_PTOFF, P_REE, P_DT, P_PHI, P_GD,
+ P_K1, P_K2, P_K3, P_TC) = range(len(P_PARTS))
+H_IOFF = H_POFF + len(P_PARTS)
+
+I_PARTS = ("pt_joint", "support", "design")
+I_PTJ, I_SUP, I_DES = range(len(I_PARTS))
+H_WOFF = H_IOFF + len(I_PARTS)
+
+W_PARTS = ("Ms", "Lm", "h", "g", "Jt", "Jdv", "X3", "Xdot", "R", "C3", "Cdot", "Jc", "Jcdv", "F0", "G", "Moeff",
+           "active", "distance", "F", "A", "Lam", "Ll", "Mx", "Jbar", "Gam", "AtA", "eigw", "eigV", "tau", "T",
+           "S", "prev_dq", "qdd", "Xd", "Xdd", "Xddd", "dX", "dXdot", "Xdd_l", "rx", "integral", "Xv", "Xvd",
+           "e", "EV", "u", "w", "tl", "tl2", "tm", "tm2", "null", "tauo", "Mo_s", "Bo_s", "Ko_s", "Gp", "Pa",
+           "v3", "JtGJ", "tmm", "GJ", "Kee", "xnew", "pl3", "flags", "Rerr")
+(W_MS, W_LM, W_H, W_G, W_JT, W_JDV, W_X3, W_XDOT, W_R, W_C3, W_CDOT, W_JC, W_JCDV, W_F0, W_GG, W_MOEFF, W_ACT,
+ W_DIST, W_F, W_A, W_LAM, W_LL, W_MX, W_JBAR, W_GAM, W_ATA, W_EIGW, W_EIGV, W_TAU, W_T, W_S, W_PREV, W_QDD,
+ W_XD, W_XDD, W_XDDD, W_DX, W_DXDOT, W_XDDL, W_RX, W_INT, W_XV, W_XVD, W_E, W_EV, W_U, W_W, W_TL, W_TL2, W_TM,
+ W_TM2, W_NULL, W_TAUO, W_MOS, W_BOS, W_KOS, W_GP, W_PA, W_V3, W_JTGJ, W_TMM, W_GJ, W_KEE, W_XNEW, W_PL3,
+ W_FLAGS, W_RERR) = range(len(W_PARTS))
+H_SIZE = H_WOFF + len(W_PARTS)
+
+# W[flags] slots
+F_REG, F_OK = 0, 1
+
+
+def w_shapes(m: int, l: int, lp: int, k: int) -> dict[str, tuple[int, ...]]:
+    """Shapes of the workspace parts (the kernel's buffers and outputs)."""
+    kk = max(k, 1)
+    return {
+        "Ms": (m, m), "Lm": (m, m), "h": (m,), "g": (m,), "Jt": (l, m), "Jdv": (l,), "X3": (3,), "Xdot": (l,),
+        "R": (3, 3), "C3": (kk, 3), "Cdot": (kk, lp), "Jc": (kk, lp, m), "Jcdv": (kk, lp), "F0": (kk, lp),
+        "G": (kk, lp, lp), "Moeff": (kk, lp, lp), "active": (kk,), "distance": (kk,), "F": (kk, lp), "A": (m, l),
+        "Lam": (l, l), "Ll": (l, l), "Mx": (l, l), "Jbar": (m, l), "Gam": (m, m), "AtA": (l, l), "eigw": (l,),
+        "eigV": (l, l), "tau": (m,), "T": (m, m), "S": (m, 3), "prev_dq": (m,), "qdd": (m,), "Xd": (lp,),
+        "Xdd": (lp,), "Xddd": (lp,), "dX": (l,), "dXdot": (l,), "Xdd_l": (l,), "rx": (2 * l,), "integral": (l,),
+        "Xv": (l,), "Xvd": (l,), "e": (l,), "EV": (l,), "u": (l,), "w": (l,), "tl": (max(l, 3),),
+        "tl2": (max(l, 3),), "tm": (m,), "tm2": (m,), "null": (m,), "tauo": (m,), "Mo_s": (lp, lp),
+        "Bo_s": (lp, lp), "Ko_s": (lp, lp), "Gp": (lp, lp), "Pa": (lp, lp), "v3": (12,), "JtGJ": (m, m),
+        "tmm": (m, m), "GJ": (lp, m), "Kee": (m, lp), "xnew": (2 * l,), "pl3": (6,), "flags": (4,),
+        "Rerr": (3, 3),
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# raw memory access (Pinocchio's arrays by address)
+# --------------------------------------------------------------------------------------------
+@intrinsic
+def _voidptr(typingctx, src):
+    """int64 address -> void* (to read Pinocchio's fixed buffers without passing them)."""
+    sig = types.voidptr(src)
+
+    def codegen(cgctx, builder, sig, args):
+        return builder.inttoptr(args[0], cgutils.voidptr_t)
+
+    return sig, codegen
+
+
+@njit(cache=True)
+def _mem(addr, n):
+    return carray(_voidptr(addr), (n,), dtype=np.float64)
+
+
+def address(a: np.ndarray) -> int:
+    return int(a.__array_interface__["data"][0])
+
+
+# --------------------------------------------------------------------------------------------
+# small dense linear algebra (no LAPACK: its small calls allocate)
+# --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def chol(A, L, n):
+    """Lower Cholesky factor L of the SPD n×n A (only A's lower triangle read); False if not SPD."""
+    for j in range(n):
+        s = A[j, j]
+        for p in range(j):
+            s -= L[j, p] * L[j, p]
+        if not s > 0.0:
+            return False
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            s = A[i, j]
+            for p in range(j):
+                s -= L[i, p] * L[j, p]
+            L[i, j] = s / d
+        for i in range(j):
+            L[i, j] = 0.0
+    return True
+
+
+@njit(cache=True)
+def chol_solve(L, b, n):
+    """In place b ← A⁻¹ b for A = L Lᵀ (forward then backward substitution)."""
+    for i in range(n):
+        s = b[i]
+        for p in range(i):
+            s -= L[i, p] * b[p]
+        b[i] = s / L[i, i]
+    for i in range(n - 1, -1, -1):
+        s = b[i]
+        for p in range(i + 1, n):
+            s -= L[p, i] * b[p]
+        b[i] = s / L[i, i]
+
+
+@njit(cache=True)
+def jacobi_eig(A, n, w, V, S):
+    """Eigen-decomposition of the symmetric n×n A (cyclic Jacobi): w ascending, V columns; S scratch."""
+    for i in range(n):
+        for j in range(n):
+            S[i, j] = A[i, j]
+            V[i, j] = 1.0 if i == j else 0.0
+    for _sweep in range(100):
+        off = 0.0
+        for i in range(n):
+            for j in range(i + 1, n):
+                off += S[i, j] * S[i, j]
+        if off == 0.0:
+            break
+        for p in range(n):
+            for q in range(p + 1, n):
+                apq = S[p, q]
+                if apq == 0.0:
+                    continue
+                theta = (S[q, q] - S[p, p]) / (2.0 * apq)
+                t = (1.0 if theta >= 0.0 else -1.0) / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                s = t * c
+                for r in range(n):
+                    srp, srq = S[r, p], S[r, q]
+                    S[r, p] = c * srp - s * srq
+                    S[r, q] = s * srp + c * srq
+                for r in range(n):
+                    spr, sqr = S[p, r], S[q, r]
+                    S[p, r] = c * spr - s * sqr
+                    S[q, r] = s * spr + c * sqr
+                S[p, q] = 0.0
+                S[q, p] = 0.0
+                for r in range(n):
+                    vrp, vrq = V[r, p], V[r, q]
+                    V[r, p] = c * vrp - s * vrq
+                    V[r, q] = s * vrp + c * vrq
+    for i in range(n):
+        w[i] = S[i, i]
+    for i in range(1, n):  # insertion sort, ascending
+        j = i
+        while j > 0 and w[j - 1] > w[j]:
+            w[j - 1], w[j] = w[j], w[j - 1]
+            for r in range(n):
+                V[r, j - 1], V[r, j] = V[r, j], V[r, j - 1]
+            j -= 1
+
+
+@njit(cache=True)
+def log3(R, out):
+    """Rotation vector of R (Pinocchio's log3, the same branches)."""
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr >= 3.0:
+        theta = 0.0
+    elif tr <= -1.0:
+        theta = math.pi
+    else:
+        theta = math.acos((tr - 1.0) / 2.0)
+    if theta >= math.pi - 1e-2:
+        cphi = math.cos(theta - math.pi)
+        beta = theta * theta / (1.0 + cphi)
+        t0 = (R[0, 0] + cphi) * beta
+        t1 = (R[1, 1] + cphi) * beta
+        t2 = (R[2, 2] + cphi) * beta
+        out[0] = (1.0 if R[2, 1] > R[1, 2] else -1.0) * (math.sqrt(t0) if t0 > 0.0 else 0.0)
+        out[1] = (1.0 if R[0, 2] > R[2, 0] else -1.0) * (math.sqrt(t1) if t1 > 0.0 else 0.0)
+        out[2] = (1.0 if R[1, 0] > R[0, 1] else -1.0) * (math.sqrt(t2) if t2 > 0.0 else 0.0)
+    else:
+        t = (theta / math.sin(theta) if theta > _TAYLOR3 else 1.0) / 2.0
+        out[0] = t * (R[2, 1] - R[1, 2])
+        out[1] = t * (R[0, 2] - R[2, 0])
+        out[2] = t * (R[1, 0] - R[0, 1])
+
+
+_TAYLOR3 = float(np.finfo(np.float64).eps ** (1.0 / 4.0))
+
+
+# --------------------------------------------------------------------------------------------
+# views of the flat arrays
+# --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def _v(W, I, part, n):
+    o = I[H_WOFF + part]
+    return W[o:o + n]
+
+
+@njit(cache=True)
+def _m(W, I, part, r, c):
+    o = I[H_WOFF + part]
+    return W[o:o + r * c].reshape((r, c))
+
+
+@njit(cache=True)
+def _t3(W, I, part, a, r, c):
+    o = I[H_WOFF + part]
+    return W[o:o + a * r * c].reshape((a, r, c))
+
+
+@njit(cache=True)
+def _pv(P, I, part, n):
+    o = I[H_POFF + part]
+    return P[o:o + n]
+
+
+@njit(cache=True)
+def _pm(P, I, part, r, c):
+    o = I[H_POFF + part]
+    return P[o:o + r * c].reshape((r, c))
+
+
+@njit(cache=True)
+def _iv(I, part, n):
+    o = I[H_IOFF + part]
+    return I[o:o + n]
+
+
+# --------------------------------------------------------------------------------------------
+# pieces of the tick
+# --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def _point(oMi, jnt, off, p3):
+    """World position of the point with local offset ``off`` on joint ``jnt``."""
+    b = 12 * jnt
+    for r in range(3):
+        p3[r] = oMi[b + 9 + r] + oMi[b + r] * off[0] + oMi[b + 3 + r] * off[1] + oMi[b + 6 + r] * off[2]
+
+
+@njit(cache=True)
+def _point_rates(Jw, dJw, v, p3, sup, m, lp, Jp, pdot, Jpdv, wv, dwv):
+    """Point Jacobian rows (lp×m), velocity ṗ and J̇_p θ̇ from the world-frame joint Jacobians.
+
+    ``Jw``/``dJw``: data.J / data.dJ as flat column-major 6×nv; ``sup`` the support mask of the
+    point's joint; ``wv``/``dwv`` (3,) scratch for ω = J_ang θ̇ and J̇_ang θ̇.
+    """
+    for r in range(3):
+        wv[r] = 0.0
+        dwv[r] = 0.0
+    vl0 = 0.0
+    vl1 = 0.0
+    vl2 = 0.0
+    al0 = 0.0
+    al1 = 0.0
+    al2 = 0.0
+    for c in range(m):
+        b = 6 * c
+        if sup[c]:
+            j0, j1, j2, j3, j4, j5 = Jw[b], Jw[b + 1], Jw[b + 2], Jw[b + 3], Jw[b + 4], Jw[b + 5]
+            # J_p column = J_lin − p × J_ang
+            c0 = j0 - (p3[1] * j5 - p3[2] * j4)
+            c1 = j1 - (p3[2] * j3 - p3[0] * j5)
+            c2 = j2 - (p3[0] * j4 - p3[1] * j3)
+            vc = v[c]
+            wv[0] += j3 * vc
+            wv[1] += j4 * vc
+            wv[2] += j5 * vc
+            d0, d1, d2 = dJw[b], dJw[b + 1], dJw[b + 2]
+            dwv[0] += dJw[b + 3] * vc
+            dwv[1] += dJw[b + 4] * vc
+            dwv[2] += dJw[b + 5] * vc
+            al0 += d0 * vc
+            al1 += d1 * vc
+            al2 += d2 * vc
+        else:
+            c0 = c1 = c2 = 0.0
+        Jp[0, c] = c0
+        Jp[1, c] = c1
+        if lp == 3:
+            Jp[2, c] = c2
+        vl0 += c0 * v[c]
+        vl1 += c1 * v[c]
+        vl2 += c2 * v[c]
+    # J̇_p θ̇ = J̇_lin θ̇ − ṗ × ω − p × (J̇_ang θ̇)
+    a0 = al0 - (vl1 * wv[2] - vl2 * wv[1]) - (p3[1] * dwv[2] - p3[2] * dwv[1])
+    a1 = al1 - (vl2 * wv[0] - vl0 * wv[2]) - (p3[2] * dwv[0] - p3[0] * dwv[2])
+    a2 = al2 - (vl0 * wv[1] - vl1 * wv[0]) - (p3[0] * dwv[1] - p3[1] * dwv[0])
+    pdot[0] = vl0
+    pdot[1] = vl1
+    Jpdv[0] = a0
+    Jpdv[1] = a1
+    if lp == 3:
+        pdot[2] = vl2
+        Jpdv[2] = a2
+
+
+@njit(cache=True)
+def _impedance(P, I, i, depth, lp, Mo, Bo, Ko):
+    """(Mo, Bo, Ko) of sphere i at ``depth`` = ρ − r (< 0 inside): constant, or eqs. (23)–(28)."""
+    des = _iv(I, I_DES, I[H_K])
+    k = I[H_K]
+    if des[i]:
+        r = _pv(P, I, P_RAD, k)[i]
+        Tm = _pm(P, I, P_TM, lp, lp)
+        zeta = _pm(P, I, P_ZETA, k, lp)
+        omega = _pm(P, I, P_OMEGA, k, lp)
+        Mmax = _pm(P, I, P_MMAX, k, lp)
+        Me_m = _pv(P, I, P_MEM, lp)
+        Be_m = _pv(P, I, P_BEM, lp)
+        Ke_m = _pv(P, I, P_KEM, lp)
+        s = -depth / r
+        s = min(max(s, 0.0), 1.0)
+        for a in range(lp):
+            for b in range(lp):
+                Mo[a, b] = 0.0
+                Bo[a, b] = 0.0
+                Ko[a, b] = 0.0
+        for j in range(lp):
+            mo = s * Mmax[i, j]
+            tot = Me_m[j] + mo
+            bo = 2.0 * zeta[i, j] * omega[i, j] * tot - Be_m[j]
+            ko = omega[i, j] ** 2 * tot - Ke_m[j]
+            for a in range(lp):
+                ta = Tm[j, a]
+                for b in range(lp):
+                    tt = ta * Tm[j, b]
+                    Mo[a, b] += tt * mo
+                    Bo[a, b] += tt * bo
+                    Ko[a, b] += tt * ko
+    else:
+        o = I[H_POFF + P_MO] + i * lp * lp
+        ob = I[H_POFF + P_BO] + i * lp * lp
+        ok = I[H_POFF + P_KO] + i * lp * lp
+        for a in range(lp):
+            for b in range(lp):
+                Mo[a, b] = P[o + a * lp + b]
+                Bo[a, b] = P[ob + a * lp + b]
+                Ko[a, b] = P[ok + a * lp + b]
+
+
+@njit(cache=True)
+def _sphere_rates(i, P, I, W, v, Jw, dJw, m, lp, k):
+    jnt = _iv(I, I_PTJ, k + 1)[i]
+    sup = _iv(I, I_SUP, (k + 1) * m)[i * m:(i + 1) * m]
+    p3 = _m(W, I, W_C3, max(k, 1), 3)[i]
+    Jc = _t3(W, I, W_JC, max(k, 1), lp, m)[i]
+    Cdot = _m(W, I, W_CDOT, max(k, 1), lp)[i]
+    Jcdv = _m(W, I, W_JCDV, max(k, 1), lp)[i]
+    v3 = _v(W, I, W_V3, 12)
+    _point_rates(Jw, dJw, v, p3, sup, m, lp, Jc, Cdot, Jcdv, v3[0:3], v3[3:6])
+    return jnt
+
+
+@njit(cache=True)
+def _forces(P, I, W, v, Jw, dJw, pos, vel, acc, valid, planes, m, lp, k):
+    """Eqs. (10)–(12) for every sphere, affine in θ̈ (F = F0 − G J⁽ⁱ⁾θ̈); rates of active spheres."""
+    C3 = _m(W, I, W_C3, max(k, 1), 3)
+    Cdot = _m(W, I, W_CDOT, max(k, 1), lp)
+    Jcdv = _m(W, I, W_JCDV, max(k, 1), lp)
+    F0 = _m(W, I, W_F0, max(k, 1), lp)
+    G = _t3(W, I, W_GG, max(k, 1), lp, lp)
+    Moe = _t3(W, I, W_MOEFF, max(k, 1), lp, lp)
+    act = _v(W, I, W_ACT, max(k, 1))
+    dist = _v(W, I, W_DIST, max(k, 1))
+    rad = _pv(P, I, P_RAD, k)
+    Mo = _m(W, I, W_MOS, lp, lp)
+    Bo = _m(W, I, W_BOS, lp, lp)
+    Ko = _m(W, I, W_KOS, lp, lp)
+    Gp = _m(W, I, W_GP, lp, lp)
+    Pa = _m(W, I, W_PA, lp, lp)
+    t = _v(W, I, W_TL, 3)
+    t2 = _v(W, I, W_TL2, 3)
+    v3 = _v(W, I, W_V3, 12)
+    exact = I[H_EXACT] != 0
+    p = pos.shape[0]
+    npl = planes.shape[0]
+    for i in range(k):
+        # distances first: the rates only for the spheres with something inside
+        d = np.inf
+        for j in range(p):
+            if not valid[j]:
+                continue
+            ok = True
+            for a in range(lp):
+                if not (math.isfinite(pos[j, a]) and math.isfinite(vel[j, a]) and math.isfinite(acc[j, a])):
+                    ok = False
+            if not ok:
+                continue
+            s = 0.0
+            for a in range(lp):
+                x = pos[j, a] - C3[i, a]
+                s += x * x
+            dd = math.sqrt(s) - rad[i]
+            if dd < d:
+                d = dd
+        for n in range(npl):
+            dd = 0.0
+            for a in range(lp):
+                dd += (C3[i, a] - planes[n, a]) * planes[n, 3 + a]
+            dd -= rad[i]
+            if dd < d:
+                d = dd
+        dist[i] = d
+        act[i] = 1.0 if d < 0.0 else 0.0
+        for a in range(lp):
+            F0[i, a] = 0.0
+            for b in range(lp):
+                G[i, a, b] = 0.0
+                Moe[i, a, b] = 0.0
+        if not d < 0.0:
+            continue
+        _sphere_rates(i, P, I, W, v, Jw, dJw, m, lp, k)
+        r = rad[i]
+        for j in range(p):
+            if not valid[j]:
+                continue
+            ok = True
+            for a in range(lp):
+                if not (math.isfinite(pos[j, a]) and math.isfinite(vel[j, a]) and math.isfinite(acc[j, a])):
+                    ok = False
+            if not ok:
+                continue
+            s = 0.0
+            for a in range(lp):
+                x = pos[j, a] - C3[i, a]
+                s += x * x
+            rho = math.sqrt(s)
+            if not (rho - r < 0.0 and rho > 0.0):
+                continue
+            _impedance(P, I, i, rho - r, lp, Mo, Bo, Ko)
+            # a = X_r/ρ, dX_o = X_r − r a, Ẋ_r, Ẍ_r (at θ̈ = 0) into v3 slots
+            for a in range(lp):
+                xr = pos[j, a] - C3[i, a]
+                ua = xr / rho
+                v3[a] = ua  # a
+                v3[3 + a] = xr - r * ua  # dX_o
+                v3[6 + a] = vel[j, a] - Cdot[i, a]  # Ẋ_r
+                v3[9 + a] = acc[j, a] - Jcdv[i, a]  # Ẍ_r0
+            if exact:
+                # ȧ = P Ẋ_r/ρ, P = I − aaᵀ; dẊ_o = Ẋ_r − r ȧ;
+                # dẌ_o0 = (I − (r/ρ)P) Ẍ_r0 + r(2(ρ̇/ρ) ȧ + |ȧ|² a)
+                rho_d = 0.0
+                for a in range(lp):
+                    rho_d += v3[a] * v3[6 + a]
+                for a in range(lp):
+                    s = 0.0
+                    for b in range(lp):
+                        pab = (1.0 if a == b else 0.0) - v3[a] * v3[b]
+                        Pa[a, b] = pab
+                        s += pab * v3[6 + b]
+                    t[a] = s / rho  # ȧ
+                ad2 = 0.0
+                for a in range(lp):
+                    ad2 += t[a] * t[a]
+                for a in range(lp):
+                    s = 0.0
+                    for b in range(lp):
+                        s += ((1.0 if a == b else 0.0) - (r / rho) * Pa[a, b]) * v3[9 + b]
+                    t2[a] = s + r * (2.0 * (rho_d / rho) * t[a] + ad2 * v3[a])
+                for a in range(lp):
+                    v3[6 + a] = v3[6 + a] - r * t[a]
+                    v3[9 + a] = t2[a]
+                # Gp = Mo (I − (r/ρ)P)
+                for a in range(lp):
+                    for b in range(lp):
+                        s = 0.0
+                        for c in range(lp):
+                            s += Mo[a, c] * ((1.0 if c == b else 0.0) - (r / rho) * Pa[c, b])
+                        Gp[a, b] = s
+            else:
+                for a in range(lp):
+                    for b in range(lp):
+                        Gp[a, b] = Mo[a, b]
+            for a in range(lp):
+                s = 0.0
+                for b in range(lp):
+                    s += Mo[a, b] * v3[9 + b] + Bo[a, b] * v3[6 + b] + Ko[a, b] * v3[3 + b]
+                F0[i, a] += s
+                for b in range(lp):
+                    G[i, a, b] += Gp[a, b]
+                    Moe[i, a, b] += Mo[a, b]
+        for n in range(npl):
+            dd = 0.0
+            for a in range(lp):
+                dd += (C3[i, a] - planes[n, a]) * planes[n, 3 + a]
+            if not dd < r:
+                continue
+            _impedance(P, I, i, dd - r, lp, Mo, Bo, Ko)
+            ncd = 0.0
+            ncj = 0.0
+            for a in range(lp):
+                ncd += planes[n, 3 + a] * Cdot[i, a]
+                ncj += planes[n, 3 + a] * Jcdv[i, a]
+            for a in range(lp):
+                na = planes[n, 3 + a]
+                v3[3 + a] = (r - dd) * na  # dX_o, continuous through contact (I10)
+                v3[6 + a] = -na * ncd  # −n nᵀ Ċ
+                v3[9 + a] = -na * ncj  # −n nᵀ J̇θ̇
+            for a in range(lp):
+                s = 0.0
+                for b in range(lp):
+                    s += Mo[a, b] * v3[9 + b] + Bo[a, b] * v3[6 + b] + Ko[a, b] * v3[3 + b]
+                F0[i, a] += s
+                for b in range(lp):
+                    mn = 0.0
+                    for c in range(lp):
+                        mn += Mo[a, c] * planes[n, 3 + c]
+                    G[i, a, b] += mn * planes[n, 3 + b]
+                    Moe[i, a, b] += Mo[a, b]
+
+
+@njit(cache=True)
+def _opspace(W, I, m, l, min_eig):
+    """Mx = (J M̂⁻¹ Jᵀ)⁻¹, J̄ = A Mx, Γ = I − A(AᵀA)⁻¹Aᵀ (A = M̂⁻¹Jᵀ); eigenvalue lift below min_eig."""
+    Ms = _m(W, I, W_MS, m, m)
+    Lm = _m(W, I, W_LM, m, m)
+    J = _m(W, I, W_JT, l, m)
+    A = _m(W, I, W_A, m, l)
+    Lam = _m(W, I, W_LAM, l, l)
+    Ll = _m(W, I, W_LL, l, l)
+    Mx = _m(W, I, W_MX, l, l)
+    Jbar = _m(W, I, W_JBAR, m, l)
+    Gam = _m(W, I, W_GAM, m, m)
+    AtA = _m(W, I, W_ATA, l, l)
+    ew = _v(W, I, W_EIGW, l)
+    eV = _m(W, I, W_EIGV, l, l)
+    tm = _v(W, I, W_TM, m)
+    tl = _v(W, I, W_TL, l)
+    flags = _v(W, I, W_FLAGS, 4)
+    if not chol(Ms, Lm, m):
+        flags[F_OK] = 0.0
+        return
+    for c in range(l):
+        for r in range(m):
+            tm[r] = J[c, r]
+        chol_solve(Lm, tm, m)
+        for r in range(m):
+            A[r, c] = tm[r]
+    for a in range(l):
+        for b in range(a, l):
+            s = 0.0
+            for r in range(m):
+                s += J[a, r] * A[r, b]
+            Lam[a, b] = s
+            Lam[b, a] = s
+    reg = False
+    if min_eig > 0.0:
+        jacobi_eig(Lam, l, ew, eV, Ll)
+        if ew[0] < min_eig:
+            reg = True
+            for a in range(l):
+                for b in range(l):
+                    s = 0.0
+                    for c in range(l):
+                        s += eV[a, c] * eV[b, c] / max(ew[c], min_eig)
+                    Mx[a, b] = s
+    if not reg:
+        if not chol(Lam, Ll, l):
+            flags[F_OK] = 0.0
+            return
+        for c in range(l):
+            for r in range(l):
+                tl[r] = 1.0 if r == c else 0.0
+            chol_solve(Ll, tl, l)
+            for r in range(l):
+                Mx[r, c] = tl[r]
+    flags[F_REG] = 1.0 if reg else 0.0
+    for r in range(m):
+        for c in range(l):
+            s = 0.0
+            for b in range(l):
+                s += A[r, b] * Mx[b, c]
+            Jbar[r, c] = s
+    # Γ = I − A (AᵀA)⁻¹ Aᵀ; at a singularity (regularised) I − A A⁺ from the eigenpairs of AᵀA
+    for a in range(l):
+        for b in range(a, l):
+            s = 0.0
+            for r in range(m):
+                s += A[r, a] * A[r, b]
+            AtA[a, b] = s
+            AtA[b, a] = s
+    if reg:
+        jacobi_eig(AtA, l, ew, eV, Ll)
+        cut = (1e-10 * math.sqrt(max(ew[l - 1], 0.0))) ** 2
+        # B = A V diag(1/s²) (only s² > cut), Γ = I − B (A V)ᵀ
+        for r in range(m):
+            for c in range(m):
+                s = 0.0
+                for e in range(l):
+                    if ew[e] > cut:
+                        av_r = 0.0
+                        av_c = 0.0
+                        for b in range(l):
+                            av_r += A[r, b] * eV[b, e]
+                            av_c += A[c, b] * eV[b, e]
+                        s += av_r * av_c / ew[e]
+                Gam[r, c] = (1.0 if r == c else 0.0) - s
+    else:
+        if not chol(AtA, Ll, l):
+            flags[F_OK] = 0.0
+            return
+        for c in range(m):
+            for b in range(l):
+                tl[b] = A[c, b]
+            chol_solve(Ll, tl, l)  # (AᵀA)⁻¹ Aᵀ column c
+            for r in range(m):
+                s = 0.0
+                for b in range(l):
+                    s += A[r, b] * tl[b]
+                Gam[r, c] = (1.0 if r == c else 0.0) - s
+
+
+@njit(cache=True)
+def tick(t, q, v, qdd_in, qdd_given, pos, vel, acc, valid, planes, f3, fade, min_eig, sens, P, I, W, row):
+    """One control tick (see module docstring). Returns False if M̂ or J M̂⁻¹Jᵀ is not SPD.
+
+    ``qdd_given``: 1 ⇒ ``qdd_in`` is the measured θ̈ (estimator); 0 ⇒ backward difference of
+    ``v`` against the previous call's; 2 ⇒ as 0, but the law uses θ̈ = 0 (ideal mode).
+    ``sens``: also write T = ∂τ/∂θ̈ (m×m) and S = ∂τ/∂F_ext (m×3) (NCIC law only).
+    """
+    m, l, lp, k = I[H_M], I[H_L], I[H_LP], I[H_K]
+    kk = max(k, 1)
+    pose = I[H_POSE] != 0
+    nv = I[H_NV]
+    flags = _v(W, I, W_FLAGS, 4)
+    flags[F_OK] = 1.0
+    flags[F_REG] = 0.0
+    Mp = _mem(I[H_AM], nv * nv)
+    nle = _mem(I[H_ANLE], nv)
+    gp = _mem(I[H_AG], nv)
+    Jw = _mem(I[H_AJ], 6 * nv)
+    dJw = _mem(I[H_ADJ], 6 * nv)
+    oMi = _mem(I[H_AOMI], 12 * I[H_NJ])
+    # --- θ̈ used by the law and the one logged
+    qdd = _v(W, I, W_QDD, m)
+    prev = _v(W, I, W_PREV, m)
+    dt = _pv(P, I, P_DT, 1)[0]
+    if qdd_given == 1:
+        for r in range(m):
+            qdd[r] = qdd_in[r]
+    else:
+        for r in range(m):
+            qdd[r] = (v[r] - prev[r]) / dt
+            prev[r] = v[r]
+    ideal = qdd_given == 2
+    # --- model terms: M symmetrised from its upper triangle, ĥ = nle + D θ̇, ĝ
+    Ms = _m(W, I, W_MS, m, m)
+    h = _v(W, I, W_H, m)
+    g = _v(W, I, W_G, m)
+    damp = _pv(P, I, P_DAMP, m)
+    for c in range(m):
+        for r in range(c + 1):
+            x = Mp[r + c * nv]
+            Ms[r, c] = x
+            Ms[c, r] = x
+        h[c] = damp[c] * v[c] + nle[c]
+        g[c] = gp[c]
+    # --- end-effector: position, task Jacobian, velocity, J̇θ̇ (and rotation for pose)
+    pt_joint = _iv(I, I_PTJ, k + 1)
+    sup = _iv(I, I_SUP, (k + 1) * m)
+    ptoff = _pm(P, I, P_PTOFF, k + 1, 3)
+    X3 = _v(W, I, W_X3, 3)
+    J = _m(W, I, W_JT, l, m)
+    Xdot = _v(W, I, W_XDOT, l)
+    Jdv = _v(W, I, W_JDV, l)
+    v3 = _v(W, I, W_V3, 12)
+    je = pt_joint[k]
+    _point(oMi, je, ptoff[k], X3)
+    _point_rates(Jw, dJw, v, X3, sup[k * m:(k + 1) * m], m, lp, J, Xdot, Jdv, v3[0:3], v3[3:6])
+    R = _m(W, I, W_R, 3, 3)
+    if pose:
+        # angular rows: J_ang (masked), ω, J̇_ang θ̇; R = R_j R_f
+        b0 = 12 * je
+        Ree = _pm(P, I, P_REE, 3, 3)
+        for a in range(3):
+            for b in range(3):
+                s = 0.0
+                for c in range(3):
+                    s += oMi[b0 + 3 * c + a] * Ree[c, b]
+                R[a, b] = s
+        se = sup[k * m:(k + 1) * m]
+        for a in range(3):
+            wa = 0.0
+            da = 0.0
+            for c in range(m):
+                x = Jw[6 * c + 3 + a] if se[c] else 0.0
+                J[3 + a, c] = x
+                wa += x * v[c]
+                if se[c]:
+                    da += dJw[6 * c + 3 + a] * v[c]
+            Xdot[3 + a] = wa
+            Jdv[3 + a] = da
+    # --- sphere centres (rates only where active, in _forces)
+    C3 = _m(W, I, W_C3, kk, 3)
+    for i in range(k):
+        _point(oMi, pt_joint[i], ptoff[i], C3[i])
+    # --- desired trajectory (docs/paper.md §1.5)
+    Xd = _v(W, I, W_XD, lp)
+    Xdd = _v(W, I, W_XDD, lp)
+    Xddd = _v(W, I, W_XDDD, lp)
+    tk = I[H_TRAJ]
+    if tk <= 1:
+        X0 = _pv(P, I, P_X0, lp)
+        X1 = _pv(P, I, P_X1, lp)
+        tr = _pv(P, I, P_TRAJ, 2)
+        if tk == 0:
+            for a in range(lp):
+                Xd[a] = X0[a]
+                Xdd[a] = 0.0
+                Xddd[a] = 0.0
+        else:
+            T = tr[0]
+            s = min(max((t - tr[1]) / T, 0.0), 1.0)
+            pp = s ** 3 * (10 - 15 * s + 6 * s ** 2)
+            if 0.0 < s < 1.0:
+                dp = 30 * s ** 2 * (1 - s) ** 2 / T
+                ddp = 60 * s * (1 - 3 * s + 2 * s ** 2) / T ** 2
+            else:
+                dp = 0.0
+                ddp = 0.0
+            for a in range(lp):
+                dd = X1[a] - X0[a]
+                Xd[a] = X0[a] + dd * pp
+                Xdd[a] = dd * dp
+                Xddd[a] = dd * ddp
+    # (tk == 2: Xd, Xdd, Xddd written by the caller)
+    # --- virtual forces (10)–(12)
+    _forces(P, I, W, v, Jw, dJw, pos, vel, acc, valid, planes, m, lp, k)
+    # --- operational space
+    _opspace(W, I, m, l, min_eig)
+    if flags[F_OK] == 0.0:
+        return False
+    _law(t, q, v, qdd, ideal, f3, fade, sens, P, I, W, m, l, lp, k)
+    # --- the record row
+    _row(t, fade, P, I, W, row, m, l, lp, k)
+    return True
+
+
+@njit(cache=True)
+def _law(t, q, v, qdd_meas, ideal, f3, fade, sens, P, I, W, m, l, lp, k):
+    """Eq. (15) fused (or the robust law (48)–(51)); writes τ, F and, with ``sens``, T and S."""
+    kk = max(k, 1)
+    ee = I[H_EE]
+    robust = I[H_ROBUST] != 0
+    J = _m(W, I, W_JT, l, m)
+    X3 = _v(W, I, W_X3, 3)
+    Xdot = _v(W, I, W_XDOT, l)
+    Jdv = _v(W, I, W_JDV, l)
+    Mx = _m(W, I, W_MX, l, l)
+    Jbar = _m(W, I, W_JBAR, m, l)
+    Gam = _m(W, I, W_GAM, m, m)
+    h = _v(W, I, W_H, m)
+    g = _v(W, I, W_G, m)
+    Jc = _t3(W, I, W_JC, kk, lp, m)
+    F0 = _m(W, I, W_F0, kk, lp)
+    G = _t3(W, I, W_GG, kk, lp, lp)
+    act = _v(W, I, W_ACT, kk)
+    F = _m(W, I, W_F, kk, lp)
+    Xd = _v(W, I, W_XD, lp)
+    Xdd = _v(W, I, W_XDD, lp)
+    Xddd = _v(W, I, W_XDDD, lp)
+    dX = _v(W, I, W_DX, l)
+    dXdot = _v(W, I, W_DXDOT, l)
+    Xdl = _v(W, I, W_XDDL, l)
+    u = _v(W, I, W_U, l)
+    w = _v(W, I, W_W, l)
+    tl = _v(W, I, W_TL, l)
+    null = _v(W, I, W_NULL, m)
+    tauo = _v(W, I, W_TAUO, m)
+    tau = _v(W, I, W_TAU, m)
+    Me_inv = _pm(P, I, P_MEINV, l, l)
+    MeKe = _pm(P, I, P_MEINVKE, l, l)
+    MeBe = _pm(P, I, P_MEINVBE, l, l)
+    alpha = _pv(P, I, P_ALPHA, 1)[0]
+    thd = _pv(P, I, P_THD, m)
+    # θ̈ in the law: 0 in ideal mode (the simulator adds T θ̈)
+    # task error: positions X − X_d; pose: log₃(R R_dᵀ)
+    for a in range(lp):
+        dX[a] = X3[a] - Xd[a]
+        dXdot[a] = Xdot[a] - Xdd[a]
+        Xdl[a] = Xddd[a]
+    if l > lp:
+        R = _m(W, I, W_R, 3, 3)
+        Rd = _pm(P, I, P_RD, 3, 3)
+        Re = _m(W, I, W_RERR, 3, 3)
+        for a in range(3):
+            for b in range(3):
+                s = 0.0
+                for c in range(3):
+                    s += R[a, c] * Rd[b, c]
+                Re[a, b] = s
+        log3(Re, dX[3:6])
+        for a in range(3, 6):
+            dXdot[a] = Xdot[a]
+            Xdl[a] = 0.0
+    # sphere forces at the θ̈ used (12), faded: F = fade (F0 − G J⁽ⁱ⁾θ̈)
+    for i in range(k):
+        if act[i] == 0.0:
+            for a in range(lp):
+                F[i, a] = 0.0
+            continue
+        for a in range(lp):
+            s = 0.0
+            if not ideal:
+                for b in range(lp):
+                    jq = 0.0
+                    for c in range(m):
+                        jq += Jc[i, b, c] * qdd_meas[c]
+                    s += G[i, a, b] * jq
+            F[i, a] = fade * (F0[i, a] - s)
+    ee_active = ee >= 0 and act[ee] != 0.0
+    # u = Me⁻¹(Ke dX + Be dẊ) − Me⁻¹(F_ext + F_o⁽ⁿ⁾) + J̇θ̇ − Ẍ_d   (robust: − Me⁻¹ E_V as well)
+    for a in range(l):
+        ft = 0.0
+        if a < lp:
+            ft = f3[a]
+            if ee_active:
+                ft += F[ee, a]
+        tl[a] = ft
+    if robust:
+        rx = _v(W, I, W_RX, 2 * l)
+        integ = _v(W, I, W_INT, l)
+        Xv = _v(W, I, W_XV, l)
+        Xvd = _v(W, I, W_XVD, l)
+        e = _v(W, I, W_E, l)
+        EV = _v(W, I, W_EV, l)
+        Tc = _pv(P, I, P_TC, 1)[0]
+        K1 = _pm(P, I, P_K1, l, l)
+        K2 = _pm(P, I, P_K2, l, l)
+        K3 = _pm(P, I, P_K3, l, l)
+        for a in range(l):
+            Xv[a] = Xd[a] + rx[a]
+            Xvd[a] = Xdd[a] + rx[l + a]
+            e[a] = X3[a] - Xv[a]
+        for a in range(l):
+            Xvd_e = Xdot[a] - Xvd[a]
+            dXdot[a] = Xvd_e  # borrow: ė (restored below)
+        if I[H_REN] != 0:
+            for a in range(l):
+                integ[a] += Tc * e[a]
+            for a in range(l):
+                s = 0.0
+                for b in range(l):
+                    s += K1[a, b] * integ[b] + K2[a, b] * e[b] + K3[a, b] * dXdot[b]
+                EV[a] = -s
+        else:
+            for a in range(l):
+                EV[a] = 0.0
+        for a in range(l):
+            dXdot[a] = Xdot[a] - Xdd[a]
+    for a in range(l):
+        s = 0.0
+        for b in range(l):
+            s += MeKe[a, b] * dX[b] + MeBe[a, b] * dXdot[b] - Me_inv[a, b] * tl[b]
+            if robust:
+                s -= Me_inv[a, b] * _v(W, I, W_EV, l)[b]
+        u[a] = s + Jdv[a] - Xdl[a]
+    for a in range(l):
+        s = 0.0
+        for b in range(l):
+            s += Mx[a, b] * u[b]
+        w[a] = -s
+        if a < lp:
+            w[a] -= f3[a]
+    full = I[H_FULL] != 0 and not robust
+    if not full:  # + J̄ᵀ ĥ (robust: J̄ᵀ(ĥ − ĝ))
+        for a in range(l):
+            s = 0.0
+            for r in range(m):
+                s += Jbar[r, a] * (h[r] - g[r] if robust else h[r])
+            w[a] += s
+    for r in range(m):
+        s = 0.0
+        for a in range(l):
+            s += J[a, r] * w[a]
+        if full:
+            s += h[r]
+        elif robust:
+            s += g[r]
+        tau[r] = s
+    # eq. (7) and the arm spheres' {(1−α)I + αΓ} Σ J⁽ⁱ⁾ᵀ F_o⁽ⁱ⁾, one Γ product
+    Mj = _pm(P, I, P_MJ, m, m)
+    Bj = _pm(P, I, P_BJ, m, m)
+    Kj = _pm(P, I, P_KJ, m, m)
+    jimp = I[H_JIMP] != 0
+    for r in range(m):
+        s = 0.0
+        if jimp:
+            for c in range(m):
+                s += Bj[r, c] * v[c] + Kj[r, c] * (q[c] - thd[c])
+                if not ideal:
+                    s += Mj[r, c] * qdd_meas[c]
+        null[r] = -s
+        tauo[r] = 0.0
+    n_arm = 0
+    for i in range(k):
+        if act[i] == 0.0 or i == ee:
+            continue
+        n_arm += 1
+        for r in range(m):
+            s = 0.0
+            for a in range(lp):
+                s += Jc[i, a, r] * F[i, a]
+            tauo[r] += s
+    if n_arm:
+        for r in range(m):
+            null[r] += alpha * tauo[r]
+            tau[r] += (1.0 - alpha) * tauo[r]
+    for r in range(m):
+        s = 0.0
+        for c in range(m):
+            s += Gam[r, c] * null[c]
+        tau[r] += s
+    if robust:  # the filter update with the input held over the period (ZOH)
+        rx = _v(W, I, W_RX, 2 * l)
+        xn = _v(W, I, W_XNEW, 2 * l)
+        Phi = _pm(P, I, P_PHI, 2 * l, 2 * l)
+        Gd = _pm(P, I, P_GD, 2 * l, l)
+        for a in range(2 * l):
+            s = 0.0
+            for b in range(2 * l):
+                s += Phi[a, b] * rx[b]
+            for b in range(l):
+                s += Gd[a, b] * tl[b]
+            xn[a] = s
+        for a in range(2 * l):
+            rx[a] = xn[a]
+    if sens and not robust:
+        _sensitivities(fade, P, I, W, m, l, lp, k, ee_active, n_arm, alpha, jimp)
+
+
+@njit(cache=True)
+def _sensitivities(fade, P, I, W, m, l, lp, k, ee_active, n_arm, alpha, jimp):
+    """T = −ΓMj − fade(Jᵀ Mx Me⁻¹)G⁽ⁿ⁾J − fade{(1−α)ΣJ⁽ⁱ⁾ᵀG⁽ⁱ⁾J⁽ⁱ⁾ + αΓΣ…}; S = JᵀMxMe⁻¹ − Jᵀ (force columns)."""
+    kk = max(k, 1)
+    ee = I[H_EE]
+    J = _m(W, I, W_JT, l, m)
+    Mx = _m(W, I, W_MX, l, l)
+    Gam = _m(W, I, W_GAM, m, m)
+    Jc = _t3(W, I, W_JC, kk, lp, m)
+    G = _t3(W, I, W_GG, kk, lp, lp)
+    act = _v(W, I, W_ACT, kk)
+    T = _m(W, I, W_T, m, m)
+    S = _m(W, I, W_S, m, 3)
+    Kee = _m(W, I, W_KEE, m, lp)
+    GJ = _m(W, I, W_GJ, lp, m)
+    JtGJ = _m(W, I, W_JTGJ, m, m)
+    tl = _v(W, I, W_TL, l)
+    Me_inv = _pm(P, I, P_MEINV, l, l)
+    Mj = _pm(P, I, P_MJ, m, m)
+    # Kee = Jᵀ Mx Me⁻¹[:, :lp]; S = Kee − Jᵀ[:, :lp]
+    for r in range(m):
+        for a in range(l):
+            s = 0.0
+            for b in range(l):
+                s += J[b, r] * Mx[b, a]
+            tl[a] = s
+        for c in range(lp):
+            s = 0.0
+            for a in range(l):
+                s += tl[a] * Me_inv[a, c]
+            Kee[r, c] = s
+            S[r, c] = s - J[c, r]
+        for c in range(lp, 3):
+            S[r, c] = 0.0
+    for r in range(m):
+        for c in range(m):
+            s = 0.0
+            if jimp:
+                for b in range(m):
+                    s += Gam[r, b] * Mj[b, c]
+            T[r, c] = -s
+    if ee_active:
+        for a in range(lp):
+            for c in range(m):
+                s = 0.0
+                for b in range(lp):
+                    s += G[ee, a, b] * J[b, c]
+                GJ[a, c] = s
+        for r in range(m):
+            for c in range(m):
+                s = 0.0
+                for a in range(lp):
+                    s += Kee[r, a] * GJ[a, c]
+                T[r, c] -= fade * s
+    if n_arm:
+        for r in range(m):
+            for c in range(m):
+                JtGJ[r, c] = 0.0
+        for i in range(k):
+            if act[i] == 0.0 or i == ee:
+                continue
+            for a in range(lp):
+                for c in range(m):
+                    s = 0.0
+                    for b in range(lp):
+                        s += G[i, a, b] * Jc[i, b, c]
+                    GJ[a, c] = s
+            for r in range(m):
+                for c in range(m):
+                    s = 0.0
+                    for a in range(lp):
+                        s += Jc[i, a, r] * GJ[a, c]
+                    JtGJ[r, c] += s
+        for r in range(m):
+            for c in range(m):
+                s = 0.0
+                for b in range(m):
+                    s += Gam[r, b] * JtGJ[b, c]
+                T[r, c] -= fade * ((1.0 - alpha) * JtGJ[r, c] + alpha * s)
+
+
+@njit(cache=True)
+def _row(t, fade, P, I, W, row, m, l, lp, k):
+    """The per-tick record fields this tick owns (3-D world vectors; z = 0 in planar_xy)."""
+    kk = max(k, 1)
+    o = I[H_ROW + 0]
+    if o < 0:  # no record row (the policy's kernel)
+        return
+    row[o] = t
+    qdd = _v(W, I, W_QDD, m)
+    tau = _v(W, I, W_TAU, m)
+    o1 = I[H_ROW + 1]
+    o2 = I[H_ROW + 2]
+    for r in range(m):
+        row[o1 + r] = qdd[r]
+        row[o2 + r] = tau[r]
+    X3 = _v(W, I, W_X3, 3)
+    Xd = _v(W, I, W_XD, lp)
+    Xdot = _v(W, I, W_XDOT, l)
+    oX, oXd, oXdot = I[H_ROW + 3], I[H_ROW + 4], I[H_ROW + 5]
+    for a in range(3):
+        row[oX + a] = X3[a]
+        row[oXd + a] = Xd[a] if a < lp else 0.0
+        row[oXdot + a] = Xdot[a] if a < lp else 0.0
+    C3 = _m(W, I, W_C3, kk, 3)
+    F = _m(W, I, W_F, kk, lp)
+    act = _v(W, I, W_ACT, kk)
+    dist = _v(W, I, W_DIST, kk)
+    oc, of, oa, od = I[H_ROW + 6], I[H_ROW + 7], I[H_ROW + 8], I[H_ROW + 9]
+    for i in range(k):
+        for a in range(3):
+            row[oc + 3 * i + a] = C3[i, a]
+            row[of + 3 * i + a] = F[i, a] if a < lp else 0.0
+        row[oa + i] = act[i]
+        row[od + i] = dist[i]
+    row[I[H_ROW + 10]] = fade
+    row[I[H_ROW + 11]] = _v(W, I, W_FLAGS, 4)[F_REG]
+    if I[H_ROBUST] != 0 and I[H_ROW + 12] >= 0:
+        Xv = _v(W, I, W_XV, l)
+        e = _v(W, I, W_E, l)
+        EV = _v(W, I, W_EV, l)
+        ov, oe, oev = I[H_ROW + 12], I[H_ROW + 13], I[H_ROW + 14]
+        for a in range(3):
+            row[ov + a] = Xv[a] if a < l else 0.0
+            row[oe + a] = e[a] if a < l else 0.0
+            row[oev + a] = EV[a] if a < l else 0.0
+
+
+# --------------------------------------------------------------------------------------------
+# compile-cache note
+# --------------------------------------------------------------------------------------------
+def cache_is_warm() -> bool:
+    """Whether numba's on-disk cache already holds the tick kernel (else the first call compiles)."""
+    try:
+        path = Path(tick._cache._cache_path)  # numba's FunctionCache location
+    except AttributeError:
+        return True
+    return any(path.glob(f"{Path(__file__).stem}.tick-*.nbi")) if path.is_dir() else False
+
+
+_announced = False
+
+
+def announce_compile(stream=None) -> None:
+    """One line on stderr the first time this process must compile the kernels (cold cache)."""
+    global _announced
+    if _announced or os.environ.get("NCIC_QUIET_COMPILE"):
+        return
+    _announced = True
+    if not cache_is_warm():
+        (stream or sys.stderr).write("ncic: compiling the control kernels (numba, once; cached for later runs)\n")
+        (stream or sys.stderr).flush()
+
+
+# --------------------------------------------------------------------------------------------
+# the Python side: parameters, buffers, named views
+# --------------------------------------------------------------------------------------------
+class _Flat:
+    """Named parts of one flat array (offsets in order of addition)."""
+
+    def __init__(self, dtype=np.float64) -> None:
+        self.parts: list[np.ndarray] = []
+        self.off: dict[str, int] = {}
+        self.n = 0
+        self.dtype = dtype
+
+    def add(self, name: str, a) -> None:
+        a = np.ascontiguousarray(a, dtype=self.dtype).ravel()
+        self.off[name] = self.n
+        self.parts.append(a)
+        self.n += a.size
+
+    def array(self) -> np.ndarray:
+        return np.concatenate(self.parts) if self.parts else np.zeros(0, self.dtype)
+
+
+class TickKernel:
+    """The compiled tick of one controller: packed parameters, workspace, own Pinocchio data.
+
+    ``model`` is a :class:`ncic.model.RobotModel` (its Pinocchio model and point frames; the kernel
+    gets a Data of its own, so the oracle :meth:`RobotModel.update` and this kernel never share
+    buffers). :meth:`pack` (at start) takes the law's parameters; :meth:`run` is one tick.
+    """
+
+    def __init__(self, model, spheres, ee_index: int | None, robust: bool = False) -> None:
+        import pinocchio as pin
+
+        self.pin = pin
+        self.rm = model
+        self.model = model.model
+        self.data = self.model.createData()
+        self.m, self.l, self.lp, self.k = model.m, model.l, model.lp, model.n_points
+        self.pose = model.pose
+        self.spheres = spheres
+        self.ee_index = -1 if ee_index is None else int(ee_index)
+        self.robust = bool(robust)
+        m, l, lp, k = self.m, self.l, self.lp, self.k
+        shapes = w_shapes(m, l, lp, k)
+        wf = _Flat()
+        for name in W_PARTS:
+            wf.add(name, np.zeros(shapes[name]))
+        self.W = wf.array()
+        self.woff = wf.off
+        self.views = {name: self.W[wf.off[name]:wf.off[name] + int(np.prod(shapes[name]))].reshape(shapes[name])
+                      for name in W_PARTS}
+        self._zero_obj = np.zeros((0, 3))
+        self._no_valid = np.zeros(0, dtype=bool)
+        self._no_planes = np.zeros((0, 6))
+        self._f3 = np.zeros(3)
+        self.P = np.zeros(0)
+        self.I = np.zeros(0, dtype=np.int64)
+        self._pin_views()
+
+    # -- Pinocchio memory --------------------------------------------------------------------
+    def _pin_views(self) -> None:
+        """Grab Pinocchio's result arrays once and check they are the fixed buffers we read."""
+        pin, model, d = self.pin, self.model, self.data
+        nv, nj = model.nv, model.njoints
+        q = pin.neutral(model)
+        v = np.zeros(nv)
+        pin.computeAllTerms(model, d, q, v)
+        pin.computeJointJacobiansTimeVariation(model, d, q, v)
+        self._M, self._nle, self._g, self._J, self._dJ = d.M, d.nle, d.g, d.J, d.dJ
+        for name, a, shape in (("M", self._M, (nv, nv)), ("J", self._J, (6, nv)), ("dJ", self._dJ, (6, nv))):
+            if a.shape != shape or not a.flags.f_contiguous:
+                raise RuntimeError(f"kernel: data.{name} is not a column-major {shape} buffer")
+        base = address(d.oMi[0].rotation)
+        for j in range(nj):
+            R, t = d.oMi[j].rotation, d.oMi[j].translation
+            if address(R) != base + 96 * j or address(t) != base + 96 * j + 72 or not R.flags.f_contiguous:
+                raise RuntimeError("kernel: data.oMi is not one contiguous block of 12 doubles per joint")
+        self._oMi0 = d.oMi[0].rotation  # keeps a reference into the block
+        self.addr = (address(self._M), address(self._nle), address(self._g), address(self._J), address(self._dJ),
+                     base)
+
+    # -- parameters --------------------------------------------------------------------------
+    def pack(self, gains, trajectory, theta_d: np.ndarray, Rd: np.ndarray | None, dt: float, robust_law=None,
+             layout=None) -> None:
+        """Pack the law's parameters (call at start, after the gains' compensation is decided)."""
+        from ncic.trajectory import Hold, Quintic
+
+        m, l, lp, k = self.m, self.l, self.lp, self.k
+        s = self.spheres
+        P = _Flat()
+        P.add("Me_inv", gains.Me_inv)
+        P.add("MeinvKe", gains.MeinvKe)
+        P.add("MeinvBe", gains.MeinvBe)
+        P.add("Mj", gains.Mj)
+        P.add("Bj", gains.Bj)
+        P.add("Kj", gains.Kj)
+        P.add("alpha", [gains.alpha])
+        P.add("damping", self.rm.damping)
+        P.add("theta_d", theta_d)
+        if type(trajectory) is Quintic:
+            traj, X0, X1, tr = 1, trajectory.X0, trajectory.X1, [trajectory.T, trajectory.t0]
+        elif type(trajectory) is Hold:
+            traj, X0, X1, tr = 0, trajectory.X0, trajectory.X0, [1.0, 0.0]
+        else:  # any other trajectory: evaluated in Python by the caller (see Controller.step)
+            traj, X0, X1, tr = 2, np.zeros(lp), np.zeros(lp), [1.0, 0.0]
+        self.traj_kind = traj
+        P.add("X0", np.asarray(X0, dtype=float)[:lp])
+        P.add("X1", np.asarray(X1, dtype=float)[:lp])
+        P.add("traj", tr)
+        P.add("Rd", np.eye(3) if Rd is None else Rd)
+        P.add("radius", s.radius if k else np.zeros(1))
+        for name in ("Mo", "Bo", "Ko", "zeta", "omega"):
+            P.add(name, getattr(s, name) if k else np.zeros(1))
+        P.add("Mmax", s.M_max if k else np.zeros(1))
+        P.add("Me_m", s.Me_modes)
+        P.add("Be_m", s.Be_modes)
+        P.add("Ke_m", s.Ke_modes)
+        P.add("Tm", s.T)
+        model = self.model
+        frames = list(self.rm.point_frames) + [self.rm.ee_frame]
+        offs = np.array([model.frames[f].placement.translation for f in frames], dtype=float)
+        P.add("pt_off", offs)
+        P.add("Ree", model.frames[self.rm.ee_frame].placement.rotation)
+        P.add("dt", [dt])
+        if robust_law is not None:
+            P.add("Phi", robust_law.Phi)
+            P.add("Gd", robust_law.Gam_d)
+            P.add("K1", robust_law.K1)
+            P.add("K2", robust_law.K2)
+            P.add("K3", robust_law.K3)
+            P.add("Tc", [robust_law.Tc])
+        else:
+            for name in ("Phi", "Gd", "K1", "K2", "K3", "Tc"):
+                P.add(name, [0.0])
+        Iv = _Flat(np.int64)
+        joints = [model.frames[f].parentJoint for f in frames]
+        Iv.add("pt_joint", joints)
+        sup = np.zeros((k + 1, m), dtype=np.int64)
+        for i, j in enumerate(joints):
+            for jj in model.supports[j]:
+                if jj > 0:
+                    jm = model.joints[jj]
+                    sup[i, jm.idx_v:jm.idx_v + jm.nv] = 1
+        Iv.add("support", sup)
+        Iv.add("design", s.design.astype(np.int64) if k else np.zeros(1, dtype=np.int64))
+        Pa = P.array()
+        Ia = Iv.array()
+        head = np.zeros(H_SIZE, dtype=np.int64)
+        head[H_M], head[H_L], head[H_LP], head[H_K] = m, l, lp, k
+        head[H_POSE] = int(self.pose)
+        head[H_EE] = self.ee_index
+        head[H_FULL] = int(bool(gains.full_compensation))
+        head[H_JIMP] = int(bool(gains.joint_impedance))
+        head[H_EXACT] = int(bool(s.exact_direction))
+        head[H_ROBUST] = int(robust_law is not None)
+        head[H_REN] = int(bool(robust_law.enabled)) if robust_law is not None else 0
+        head[H_TRAJ] = traj
+        head[H_NJ] = model.njoints
+        head[H_AM:H_AOMI + 1] = self.addr
+        head[H_NV] = model.nv
+        head[H_ANYDESIGN] = int(bool(k and s.design.any()))
+        head[H_EEPT] = k
+        for i, name in enumerate(ROW_FIELDS):
+            head[H_ROW + i] = layout.offsets[name][0] if (layout is not None and name in layout.offsets) else -1
+        for i, name in enumerate(P_PARTS):
+            head[H_POFF + i] = P.off[name]
+        for i, name in enumerate(I_PARTS):
+            head[H_IOFF + i] = H_SIZE + Iv.off[name]
+        for i, name in enumerate(W_PARTS):
+            head[H_WOFF + i] = self.woff[name]
+        self.P = Pa
+        self.I = np.concatenate([head, Ia])
+        if layout is None:
+            self.row = np.zeros(1)  # no record row: the kernel skips it (t offset −1)
+        self.W[self.woff["rx"]:self.woff["rx"] + 2 * l] = 0.0
+
+    def prepare_planes(self, planes) -> np.ndarray:
+        """(n, 6) [point, unit normal] of the object reading's planes (degenerate normals dropped)."""
+        rows = []
+        for point, normal in planes:
+            n = np.asarray(normal, dtype=float)[: self.lp]
+            norm = np.linalg.norm(n)
+            if norm > 1e-12:
+                r = np.zeros(6)
+                r[: self.lp] = np.asarray(point, dtype=float)[: self.lp]
+                r[3:3 + self.lp] = n / norm
+                rows.append(r)
+        return np.array(rows).reshape(-1, 6) if rows else self._no_planes
+
+    def pinocchio(self, q: np.ndarray, v: np.ndarray) -> None:
+        """The tick's two Pinocchio calls (the bench's floor)."""
+        pin, model, d = self.pin, self.model, self.data
+        pin.computeAllTerms(model, d, q, v)
+        pin.computeJointJacobiansTimeVariation(model, d, q, v)
+
+
+# --------------------------------------------------------------------------------------------
+# estimators: the Usui–Amidror FIR (ncic.filters) per tick
+# --------------------------------------------------------------------------------------------
+def fir_state(n_channels: int, taps_newest_first: np.ndarray) -> np.ndarray:
+    """Packed state of a causal FIR over c channels for :func:`fir_push`:
+    [pos, L, c, started, ref (c), y (c), taps oldest first (L), doubled ring (2L × c)]."""
+    L, c = taps_newest_first.size, int(n_channels)
+    S = np.zeros(4 + 2 * c + L + 2 * L * c)
+    S[0], S[1], S[2] = L - 1, L, c
+    S[4 + 2 * c:4 + 2 * c + L] = taps_newest_first[::-1]
+    return S
+
+
+def fir_views(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(ref, y) views of a packed FIR state."""
+    c = int(S[2])
+    return S[4:4 + c], S[4 + c:4 + 2 * c]
+
+
+@njit(cache=True)
+def fir_reset(S, x0, ch):
+    """Warm start (as if x0 had been held forever) of the channels with ch[j] True."""
+    L, c = int(S[1]), int(S[2])
+    ob = 4 + 2 * c + L
+    for j in range(c):
+        if ch[j]:
+            S[4 + j] = x0[j]
+            S[4 + c + j] = 0.0
+            for r in range(2 * L):
+                S[ob + r * c + j] = 0.0
+
+
+@njit(cache=True)
+def fir_push(x, S):
+    """Push sample x (c,) and write y = Σ_j b[j] (x(k−j) − ref) (the LowPassDifferentiator update)."""
+    L, c = int(S[1]), int(S[2])
+    ot = 4 + 2 * c
+    ob = ot + L
+    if S[3] == 0.0:  # the first sample without a reset warm-starts every channel with it
+        for j in range(c):
+            S[4 + j] = x[j]
+            S[4 + c + j] = 0.0
+        for r in range(2 * L * c):
+            S[ob + r] = 0.0
+        S[3] = 1.0
+    p = int(S[0]) + 1
+    if p == L:
+        p = 0
+    S[0] = p
+    for j in range(c):
+        d = x[j] - S[4 + j]
+        S[ob + p * c + j] = d
+        S[ob + (p + L) * c + j] = d
+    for j in range(c):
+        s = 0.0
+        for r in range(L):
+            s += S[ot + r] * S[ob + (p + 1 + r) * c + j]
+        S[4 + c + j] = s
+
+
+@njit(cache=True)
+def fir_joint(q, S1, S2):
+    """JointEstimator per tick: θ̇ (3f3) and θ̈ (3f3 cascade) from q."""
+    fir_push(q, S1)
+    fir_push(q, S2)
+
+
+def fir_objects_state(p: int, dt: float) -> np.ndarray:
+    """[last_stamp, has_last, dt, x (3p), pos (3p), vel (3p), acc (3p), seen (p), tracking (p), warm (3p)]."""
+    S = np.zeros(3 + 17 * p)
+    S[2] = dt
+    S[3 + 3 * p:3 + 12 * p] = np.nan
+    return S
+
+
+@njit(cache=True)
+def fir_objects(stamp, positions, valid, So, S1, S2):
+    """FirObjectEstimator.update on packed state (same rules: repeated stamp holds, a gap > 1.5 dt
+    restarts every track, a reappearing object is warm-started, invalid rows hold)."""
+    p = valid.shape[0]
+    ox, opos, ovel, oacc = 3, 3 + 3 * p, 3 + 6 * p, 3 + 9 * p
+    oseen, otr, owarm = 3 + 12 * p, 3 + 13 * p, 3 + 14 * p
+    if So[1] != 0.0:
+        if stamp <= So[0]:
+            return
+        if stamp - So[0] > 1.5 * So[2]:
+            for j in range(p):
+                So[otr + j] = 0.0
+    So[0] = stamp
+    So[1] = 1.0
+    if p == 0:
+        return
+    anywarm = False
+    for j in range(p):
+        ok = valid[j]
+        for a in range(3):
+            if not math.isfinite(positions[j, a]):
+                ok = False
+        vj = 1.0 if ok else 0.0
+        if ok:
+            for a in range(3):
+                So[ox + 3 * j + a] = positions[j, a]
+        w = ok and So[otr + j] == 0.0
+        for a in range(3):
+            So[owarm + 3 * j + a] = 1.0 if w else 0.0
+        anywarm = anywarm or w
+        So[otr + j] = vj  # tracking for the next sample (valid now); read above first
+    x = So[ox:ox + 3 * p]
+    if anywarm:
+        ch = So[owarm:owarm + 3 * p] != 0.0
+        fir_reset(S1, x, ch)
+        fir_reset(S2, x, ch)
+    fir_push(x, S1)
+    fir_push(x, S2)
+    c = 3 * p
+    for j in range(p):
+        if So[otr + j] == 0.0:
+            continue
+        for a in range(3):
+            So[opos + 3 * j + a] = positions[j, a]
+            So[ovel + 3 * j + a] = S1[4 + c + 3 * j + a]
+            So[oacc + 3 * j + a] = S2[4 + c + 3 * j + a]
+        So[oseen + j] = 1.0
