@@ -148,7 +148,6 @@ class Controller:
         self._mode = 2 if c.acceleration == "ideal" else 0
         self._zero_m = np.zeros(m)
         self._zero_obj = np.zeros((0, 3))
-        self._f_ext3 = np.zeros(3)
         self._out: TickOutput | None = None
         self._out_fresh = False
         #: the per-tick record row (ncic.record.layout) and its layout, set by :meth:`start`
@@ -239,8 +238,11 @@ class Controller:
         self._out_fresh = False
         Rd = self.ref.Rd
         for tk, law in ((self._tk, self._robust), (self._pk, None)):
-            tk.pack(self.gains, self.trajectory, self.ref.theta_d, Rd, self.dt, law,
-                    self.layout if tk is self._tk else None)
+            main = tk is self._tk
+            qdd_buf = self._joint_est._y2 if (main and self._joint_est is not None) else None
+            tk.pack(self.gains, self.trajectory, self.ref.theta_d, Rd, self.dt, law, self.layout if main else None,
+                    mode=((1 if qdd_buf is not None else 0) | self._mode) if main else 2,
+                    sens=self._sens if main else True, qdd_buffer=qdd_buf)
             tk._planes_src = None
             tk.views["prev_dq"][:] = v
         if self._robust is not None:
@@ -318,7 +320,8 @@ class Controller:
 
         Pure in its arguments (no estimator or filter state advances; its own Pinocchio data and
         buffers, so the last :meth:`step`'s results stay as they were); the simulator calls it at
-        every integrator stage. Returns fresh arrays.
+        every integrator stage. The result's arrays are output slots of the kernel (no copies):
+        valid for the next ``ncic.kernel.N_SLOTS − 1`` calls; copy what you keep longer.
         """
         pk = self._pk
         q = _f64(q)
@@ -330,36 +333,35 @@ class Controller:
         pk.pinocchio(q, v)
         if pk.traj_kind == 2:
             self._external_reference(pk, t)
-        ok = _tick(t, q, v, v, 2, pos, vel, acc, _valid(objects.valid), self._planes_of(objects, pk), f3,
-                   self.fade, self.min_eig, True, pk.P, pk.I, pk.W, pk.row)
+        if objects.planes or pk._planes_src is not None:
+            self._planes_of(objects, pk)
+        tau, T, S, f = pk.next_slot()
+        ok = _tick(t, q, v, pos, vel, acc, _valid(objects.valid), f3, self.fade, self.min_eig, pk.iaddr, pk.row)
         if not ok:
             raise np.linalg.LinAlgError("control law: M or J M^-1 J^T is not positive definite")
-        vw = pk.views
-        return AffineTorque(vw["tau"].copy(), vw["T"].copy(), vw["S"].copy(), f3.copy(), t)
+        return AffineTorque(tau, T, S, f, t)
 
     def step(self, state: JointState, objects: ObjectReading) -> TorqueCommand:
         """One control tick (measured or ideal mode): the compiled kernel (:mod:`ncic.kernel`).
 
         The record fields of the tick are written into :attr:`row` (see :attr:`layout`);
-        :attr:`out` gives them as a :class:`TickOutput`.
+        :attr:`out` gives them as a :class:`TickOutput`. The command's arrays are output slots of
+        the kernel (no copies), valid for the next ``ncic.kernel.N_SLOTS − 1`` control ticks.
         """
         t = state.t
         q = _f64(state.q)
         tk = self._tk
         je = self._joint_est
         if je is not None:
-            dq, qdd = je.update_buffers(q)
-            mode = 1
+            dq = je.update_buffers(q)[0]  # (θ̈: the kernel reads the estimator's buffer)
         else:
             dq = self._zero_m if state.dq is None else _f64(state.dq)
-            qdd = dq
-            mode = self._mode
         # an object estimator must see every sample, even on the ticks that only hold the torque
         oe = self._obj_est
         if oe is not None:
             pos, vel, acc = oe.update_buffers(objects.stamp, objects.positions, objects.valid)
         if t + 1e-12 < self._next_control and self._held is not None:
-            if mode != 1:  # keep the backward difference one loop period wide
+            if je is None:  # keep the backward difference one loop period wide
                 self._prev_dq[:] = dq
             return self._held  # multi-rate: torque held between control ticks
         if oe is None:
@@ -377,19 +379,16 @@ class Controller:
         tk.pinocchio(q, dq)
         if tk.traj_kind == 2:
             self._external_reference(tk, t)
-        ok = _tick(t, q, dq, qdd, mode, pos, vel, acc, _valid(objects.valid), self._planes_of(objects, tk), f3,
-                   self.fade, self.min_eig, self._sens, tk.P, tk.I, tk.W, self.row)
+        if objects.planes or tk._planes_src is not None:
+            self._planes_of(objects, tk)
+        tau, T, S, f = tk.next_slot()
+        ok = _tick(t, q, dq, pos, vel, acc, _valid(objects.valid), f3, self.fade, self.min_eig, tk.iaddr, self.row)
         if not ok:
             raise np.linalg.LinAlgError("control law: M or J M^-1 J^T is not positive definite")
         if self._robust is not None:
             self._robust.state.calls += 1
-        vw = tk.views
-        if self._sens:
-            cmd = TorqueCommand(vw["tau"].copy(), vw["T"].copy(), vw["S"].copy(), f3.copy(), t)
-        else:
-            cmd = TorqueCommand(vw["tau"].copy())
+        cmd = TorqueCommand(tau, T, S, f, t) if self._sens else TorqueCommand(tau)
         self._held = cmd
-        self._f_ext3[:] = f3
         self._out_fresh = True
         return cmd
 
@@ -400,14 +399,11 @@ class Controller:
         vw["Xdd"][:] = Xdd
         vw["Xddd"][:] = Xddd
 
-    def _planes_of(self, objects: ObjectReading, tk: TickKernel) -> np.ndarray:
+    def _planes_of(self, objects: ObjectReading, tk: TickKernel) -> None:
         pl = objects.planes
-        if not pl:
-            return tk._no_planes
         if pl is not tk._planes_src:  # prepared once per distinct planes tuple
-            tk._planes_src = pl
-            tk._planes = tk.prepare_planes(pl)
-        return tk._planes
+            tk._planes_src = pl if pl else None
+            tk.set_planes(tk.prepare_planes(pl) if pl else tk._no_planes)
 
     @property
     def out(self) -> TickOutput | None:
@@ -421,13 +417,14 @@ class Controller:
             k = lay.k
             o = TickOutput(t=0.0, X3=v["X"], Xd3=v["Xd"], Xdot3=v["Xdot"], centres3=v["centres"],
                            forces3=v["forces"], active=np.zeros(k, dtype=bool), distance=v["distance"],
-                           qdd=v["qdd"], tau=v["tau"], f_ext3=self._f_ext3, regularised=False,
+                           qdd=v["qdd"], tau=v["tau"], f_ext3=np.zeros(3), regularised=False,
                            Mo_eff=self._tk.views["Moeff"][:k])
             o._row = row
             o._active = v["active"]
             self._out = o
         o.t = float(row[0])
         o.regularised = bool(row[self._reg_off])
+        o.f_ext3 = self._tk.slots[self._tk.slot][3]
         np.not_equal(o._active, 0.0, out=o.active)
         return o
 

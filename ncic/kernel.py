@@ -50,10 +50,11 @@ from numba.extending import intrinsic
 # layouts: header slots of I, then named parts of P, I (integer arrays) and W
 # --------------------------------------------------------------------------------------------
 (H_M, H_L, H_LP, H_K, H_POSE, H_EE, H_FULL, H_JIMP, H_EXACT, H_ROBUST, H_REN, H_TRAJ, H_NJ,
- H_AM, H_ANLE, H_AG, H_AJ, H_ADJ, H_AOMI, H_NV, H_ANYDESIGN, H_EEPT) = range(22)
+ H_AM, H_ANLE, H_AG, H_AJ, H_ADJ, H_AOMI, H_NV, H_ANYDESIGN, H_EEPT, H_WADDR, H_PADDR,
+ H_IADDR, H_MODE, H_SENS, H_QDDADDR, H_PLADDR, H_NPL, H_SLOT) = range(31)
 ROW_FIELDS = ("t", "qdd", "tau", "X", "Xd", "Xdot", "centres", "forces", "active", "distance", "fade",
               "regularised", "Xv", "e", "EV")
-H_ROW = 24  # 15 row offsets (−1: field absent)
+H_ROW = 31  # 15 row offsets (−1: field absent)
 H_POFF = H_ROW + len(ROW_FIELDS)
 
 P_PARTS = ("Me_inv", "MeinvKe", "MeinvBe", "Mj", "Bj", "Kj", "alpha", "damping", "theta_d", "X0", "X1",
@@ -72,16 +73,19 @@ W_PARTS = ("Ms", "Lm", "h", "g", "Jt", "Jdv", "X3", "Xdot", "R", "C3", "Cdot", "
            "active", "distance", "F", "A", "Lam", "Ll", "Mx", "Jbar", "Gam", "AtA", "eigw", "eigV", "tau", "T",
            "S", "prev_dq", "qdd", "Xd", "Xdd", "Xddd", "dX", "dXdot", "Xdd_l", "rx", "integral", "Xv", "Xvd",
            "e", "EV", "u", "w", "tl", "tl2", "tm", "tm2", "null", "tauo", "Mo_s", "Bo_s", "Ko_s", "Gp", "Pa",
-           "v3", "JtGJ", "tmm", "GJ", "Kee", "xnew", "pl3", "flags", "Rerr")
+           "v3", "JtGJ", "tmm", "GJ", "Kee", "xnew", "pl3", "flags", "Rerr", "f_ext3")
 (W_MS, W_LM, W_H, W_G, W_JT, W_JDV, W_X3, W_XDOT, W_R, W_C3, W_CDOT, W_JC, W_JCDV, W_F0, W_GG, W_MOEFF, W_ACT,
  W_DIST, W_F, W_A, W_LAM, W_LL, W_MX, W_JBAR, W_GAM, W_ATA, W_EIGW, W_EIGV, W_TAU, W_T, W_S, W_PREV, W_QDD,
  W_XD, W_XDD, W_XDDD, W_DX, W_DXDOT, W_XDDL, W_RX, W_INT, W_XV, W_XVD, W_E, W_EV, W_U, W_W, W_TL, W_TL2, W_TM,
  W_TM2, W_NULL, W_TAUO, W_MOS, W_BOS, W_KOS, W_GP, W_PA, W_V3, W_JTGJ, W_TMM, W_GJ, W_KEE, W_XNEW, W_PL3,
- W_FLAGS, W_RERR) = range(len(W_PARTS))
+ W_FLAGS, W_RERR, W_FEXT) = range(len(W_PARTS))
 H_SIZE = H_WOFF + len(W_PARTS)
 
 # W[flags] slots
 F_REG, F_OK = 0, 1
+#: output slots (τ, T, S, F_ext) written in turn, so that the arrays of a returned command stay
+#: valid for the next N_SLOTS − 1 ticks without a copy
+N_SLOTS = 8
 
 
 def w_shapes(m: int, l: int, lp: int, k: int) -> dict[str, tuple[int, ...]]:
@@ -92,13 +96,13 @@ def w_shapes(m: int, l: int, lp: int, k: int) -> dict[str, tuple[int, ...]]:
         "R": (3, 3), "C3": (kk, 3), "Cdot": (kk, lp), "Jc": (kk, lp, m), "Jcdv": (kk, lp), "F0": (kk, lp),
         "G": (kk, lp, lp), "Moeff": (kk, lp, lp), "active": (kk,), "distance": (kk,), "F": (kk, lp), "A": (m, l),
         "Lam": (l, l), "Ll": (l, l), "Mx": (l, l), "Jbar": (m, l), "Gam": (m, m), "AtA": (l, l), "eigw": (l,),
-        "eigV": (l, l), "tau": (m,), "T": (m, m), "S": (m, 3), "prev_dq": (m,), "qdd": (m,), "Xd": (lp,),
+        "eigV": (l, l), "tau": (N_SLOTS, m), "T": (N_SLOTS, m, m), "S": (N_SLOTS, m, 3), "prev_dq": (m,), "qdd": (m,), "Xd": (lp,),
         "Xdd": (lp,), "Xddd": (lp,), "dX": (l,), "dXdot": (l,), "Xdd_l": (l,), "rx": (2 * l,), "integral": (l,),
         "Xv": (l,), "Xvd": (l,), "e": (l,), "EV": (l,), "u": (l,), "w": (l,), "tl": (max(l, 3),),
         "tl2": (max(l, 3),), "tm": (m,), "tm2": (m,), "null": (m,), "tauo": (m,), "Mo_s": (lp, lp),
         "Bo_s": (lp, lp), "Ko_s": (lp, lp), "Gp": (lp, lp), "Pa": (lp, lp), "v3": (12,), "JtGJ": (m, m),
         "tmm": (m, m), "GJ": (lp, m), "Kee": (m, lp), "xnew": (2 * l,), "pl3": (6,), "flags": (4,),
-        "Rerr": (3, 3),
+        "Rerr": (3, 3), "f_ext3": (N_SLOTS, 3),
     }
 
 
@@ -116,7 +120,7 @@ def _voidptr(typingctx, src):
     return sig, codegen
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _mem(addr, n):
     return carray(_voidptr(addr), (n,), dtype=np.float64)
 
@@ -223,14 +227,26 @@ def log3(R, out):
     else:
         theta = math.acos((tr - 1.0) / 2.0)
     if theta >= math.pi - 1e-2:
+        # near π (Pinocchio's branch): |ω_i| from the diagonal; the sign of the largest component
+        # from the antisymmetric part, the others relative to it from the symmetric off-diagonals
+        # (R_ij + R_ji = 2(1 − cos θ) ω_i ω_j/θ²), so that exp₃ of the result is R even at π
         cphi = math.cos(theta - math.pi)
         beta = theta * theta / (1.0 + cphi)
-        t0 = (R[0, 0] + cphi) * beta
-        t1 = (R[1, 1] + cphi) * beta
-        t2 = (R[2, 2] + cphi) * beta
-        out[0] = (1.0 if R[2, 1] > R[1, 2] else -1.0) * (math.sqrt(t0) if t0 > 0.0 else 0.0)
-        out[1] = (1.0 if R[0, 2] > R[2, 0] else -1.0) * (math.sqrt(t1) if t1 > 0.0 else 0.0)
-        out[2] = (1.0 if R[1, 0] > R[0, 1] else -1.0) * (math.sqrt(t2) if t2 > 0.0 else 0.0)
+        for a in range(3):
+            x = (R[a, a] + cphi) * beta
+            out[a] = math.sqrt(x) if x > 0.0 else 0.0
+        i = 0
+        if out[1] > out[i]:
+            i = 1
+        if out[2] > out[i]:
+            i = 2
+        j, k = (i + 1) % 3, (i + 2) % 3
+        if R[k, j] - R[j, k] < 0.0:
+            out[i] = -out[i]
+        if (R[i, j] + R[j, i]) * out[i] < 0.0:
+            out[j] = -out[j]
+        if (R[i, k] + R[k, i]) * out[i] < 0.0:
+            out[k] = -out[k]
     else:
         t = (theta / math.sin(theta) if theta > _TAYLOR3 else 1.0) / 2.0
         out[0] = t * (R[2, 1] - R[1, 2])
@@ -244,40 +260,41 @@ _TAYLOR3 = float(np.finfo(np.float64).eps ** (1.0 / 4.0))
 # --------------------------------------------------------------------------------------------
 # views of the flat arrays
 # --------------------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _v(W, I, part, n):
-    o = I[H_WOFF + part]
-    return W[o:o + n]
+    # carray over the workspace's address: no reshape, no reference counting (W lives in TickKernel)
+    return carray(_voidptr(I[H_WADDR] + 8 * I[H_WOFF + part]), (n,), dtype=np.float64)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _m(W, I, part, r, c):
-    o = I[H_WOFF + part]
-    return W[o:o + r * c].reshape((r, c))
+    return carray(_voidptr(I[H_WADDR] + 8 * I[H_WOFF + part]), (r, c), dtype=np.float64)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _t3(W, I, part, a, r, c):
-    o = I[H_WOFF + part]
-    return W[o:o + a * r * c].reshape((a, r, c))
+    return carray(_voidptr(I[H_WADDR] + 8 * I[H_WOFF + part]), (a, r, c), dtype=np.float64)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
+def _sv(W, I, part, n):
+    """The current output slot (I[H_SLOT]) of a slotted part, as a flat (n,) array."""
+    return carray(_voidptr(I[H_WADDR] + 8 * (I[H_WOFF + part] + n * I[H_SLOT])), (n,), dtype=np.float64)
+
+
+@njit(cache=True, inline="always")
 def _pv(P, I, part, n):
-    o = I[H_POFF + part]
-    return P[o:o + n]
+    return carray(_voidptr(I[H_PADDR] + 8 * I[H_POFF + part]), (n,), dtype=np.float64)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _pm(P, I, part, r, c):
-    o = I[H_POFF + part]
-    return P[o:o + r * c].reshape((r, c))
+    return carray(_voidptr(I[H_PADDR] + 8 * I[H_POFF + part]), (r, c), dtype=np.float64)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _iv(I, part, n):
-    o = I[H_IOFF + part]
-    return I[o:o + n]
+    return carray(_voidptr(I[H_IADDR] + 8 * I[H_IOFF + part]), (n,), dtype=np.int64)
 
 
 # --------------------------------------------------------------------------------------------
@@ -665,13 +682,21 @@ def _opspace(W, I, m, l, min_eig):
 
 
 @njit(cache=True)
-def tick(t, q, v, qdd_in, qdd_given, pos, vel, acc, valid, planes, f3, fade, min_eig, sens, P, I, W, row):
+def tick(t, q, v, pos, vel, acc, valid, f3, fade, min_eig, iaddr, row):
     """One control tick (see module docstring). Returns False if M̂ or J M̂⁻¹Jᵀ is not SPD.
 
-    ``qdd_given``: 1 ⇒ ``qdd_in`` is the measured θ̈ (estimator); 0 ⇒ backward difference of
-    ``v`` against the previous call's; 2 ⇒ as 0, but the law uses θ̈ = 0 (ideal mode).
-    ``sens``: also write T = ∂τ/∂θ̈ (m×m) and S = ∂τ/∂F_ext (m×3) (NCIC law only).
+    ``iaddr``: address of the kernel's integer parameters I (:class:`TickKernel`), which hold the
+    addresses of P, W, Pinocchio's buffers and the planes. ``I[H_MODE]`` bit 0: θ̈ is the
+    estimator's (its buffer at ``I[H_QDDADDR]``), else the backward difference of ``v`` against
+    the previous call's; bit 1: ideal mode, the law uses θ̈ = 0 (the θ̈ estimate is only logged).
+    ``I[H_SENS]``: also write T = ∂τ/∂θ̈ (m×m) and S = ∂τ/∂F_ext (m×3) (NCIC law only).
     """
+    I = carray(_voidptr(iaddr), (H_SIZE,), dtype=np.int64)
+    P = _mem(I[H_PADDR], 1)
+    W = _mem(I[H_WADDR], 1)
+    qdd_given = I[H_MODE]
+    sens = I[H_SENS] != 0
+    planes = carray(_voidptr(I[H_PLADDR]), (I[H_NPL], 6), dtype=np.float64)
     m, l, lp, k = I[H_M], I[H_L], I[H_LP], I[H_K]
     kk = max(k, 1)
     pose = I[H_POSE] != 0
@@ -689,14 +714,15 @@ def tick(t, q, v, qdd_in, qdd_given, pos, vel, acc, valid, planes, f3, fade, min
     qdd = _v(W, I, W_QDD, m)
     prev = _v(W, I, W_PREV, m)
     dt = _pv(P, I, P_DT, 1)[0]
-    if qdd_given == 1:
+    if qdd_given & 1:
+        qdd_in = _mem(I[H_QDDADDR], m)
         for r in range(m):
             qdd[r] = qdd_in[r]
     else:
         for r in range(m):
             qdd[r] = (v[r] - prev[r]) / dt
             prev[r] = v[r]
-    ideal = qdd_given == 2
+    ideal = (qdd_given & 2) != 0
     # --- model terms: M symmetrised from its upper triangle, ĥ = nle + D θ̇, ĝ
     Ms = _m(W, I, W_MS, m, m)
     h = _v(W, I, W_H, m)
@@ -785,6 +811,9 @@ def tick(t, q, v, qdd_in, qdd_given, pos, vel, acc, valid, planes, f3, fade, min
     if flags[F_OK] == 0.0:
         return False
     _law(t, q, v, qdd, ideal, f3, fade, sens, P, I, W, m, l, lp, k)
+    fo = _sv(W, I, W_FEXT, 3)
+    for a in range(3):
+        fo[a] = f3[a]
     # --- the record row
     _row(t, fade, P, I, W, row, m, l, lp, k)
     return True
@@ -821,7 +850,7 @@ def _law(t, q, v, qdd_meas, ideal, f3, fade, sens, P, I, W, m, l, lp, k):
     tl = _v(W, I, W_TL, l)
     null = _v(W, I, W_NULL, m)
     tauo = _v(W, I, W_TAUO, m)
-    tau = _v(W, I, W_TAU, m)
+    tau = _sv(W, I, W_TAU, m)
     Me_inv = _pm(P, I, P_MEINV, l, l)
     MeKe = _pm(P, I, P_MEINVKE, l, l)
     MeBe = _pm(P, I, P_MEINVBE, l, l)
@@ -994,8 +1023,8 @@ def _sensitivities(fade, P, I, W, m, l, lp, k, ee_active, n_arm, alpha, jimp):
     Jc = _t3(W, I, W_JC, kk, lp, m)
     G = _t3(W, I, W_GG, kk, lp, lp)
     act = _v(W, I, W_ACT, kk)
-    T = _m(W, I, W_T, m, m)
-    S = _m(W, I, W_S, m, 3)
+    T = _sv(W, I, W_T, m * m).reshape((m, m))
+    S = _sv(W, I, W_S, m * 3).reshape((m, 3))
     Kee = _m(W, I, W_KEE, m, lp)
     GJ = _m(W, I, W_GJ, lp, m)
     JtGJ = _m(W, I, W_JTGJ, m, m)
@@ -1017,26 +1046,8 @@ def _sensitivities(fade, P, I, W, m, l, lp, k, ee_active, n_arm, alpha, jimp):
             S[r, c] = s - J[c, r]
         for c in range(lp, 3):
             S[r, c] = 0.0
-    for r in range(m):
-        for c in range(m):
-            s = 0.0
-            if jimp:
-                for b in range(m):
-                    s += Gam[r, b] * Mj[b, c]
-            T[r, c] = -s
-    if ee_active:
-        for a in range(lp):
-            for c in range(m):
-                s = 0.0
-                for b in range(lp):
-                    s += G[ee, a, b] * J[b, c]
-                GJ[a, c] = s
-        for r in range(m):
-            for c in range(m):
-                s = 0.0
-                for a in range(lp):
-                    s += Kee[r, a] * GJ[a, c]
-                T[r, c] -= fade * s
+    # Σ J⁽ⁱ⁾ᵀ G⁽ⁱ⁾ J⁽ⁱ⁾ over the active arm spheres
+    M2 = _m(W, I, W_TMM, m, m)
     if n_arm:
         for r in range(m):
             for c in range(m):
@@ -1056,12 +1067,34 @@ def _sensitivities(fade, P, I, W, m, l, lp, k, ee_active, n_arm, alpha, jimp):
                     for a in range(lp):
                         s += Jc[i, a, r] * GJ[a, c]
                     JtGJ[r, c] += s
+    # T = −Γ(Mj + fade α ΣJᵀGJ) − fade(1−α) ΣJᵀGJ − fade Kee G⁽ⁿ⁾ J: one Γ product
+    for r in range(m):
+        for c in range(m):
+            x = Mj[r, c] if jimp else 0.0
+            if n_arm:
+                x += fade * alpha * JtGJ[r, c]
+            M2[r, c] = x
+    for r in range(m):
+        for c in range(m):
+            s = 0.0
+            for b in range(m):
+                s += Gam[r, b] * M2[b, c]
+            if n_arm:
+                s += fade * (1.0 - alpha) * JtGJ[r, c]
+            T[r, c] = -s
+    if ee_active:
+        for a in range(lp):
+            for c in range(m):
+                s = 0.0
+                for b in range(lp):
+                    s += G[ee, a, b] * J[b, c]
+                GJ[a, c] = s
         for r in range(m):
             for c in range(m):
                 s = 0.0
-                for b in range(m):
-                    s += Gam[r, b] * JtGJ[b, c]
-                T[r, c] -= fade * ((1.0 - alpha) * JtGJ[r, c] + alpha * s)
+                for a in range(lp):
+                    s += Kee[r, a] * GJ[a, c]
+                T[r, c] -= fade * s
 
 
 @njit(cache=True)
@@ -1073,7 +1106,7 @@ def _row(t, fade, P, I, W, row, m, l, lp, k):
         return
     row[o] = t
     qdd = _v(W, I, W_QDD, m)
-    tau = _v(W, I, W_TAU, m)
+    tau = _sv(W, I, W_TAU, m)
     o1 = I[H_ROW + 1]
     o2 = I[H_ROW + 2]
     for r in range(m):
@@ -1188,9 +1221,13 @@ class TickKernel:
         self.woff = wf.off
         self.views = {name: self.W[wf.off[name]:wf.off[name] + int(np.prod(shapes[name]))].reshape(shapes[name])
                       for name in W_PARTS}
+        vw = self.views
+        self.slots = [(vw["tau"][j], vw["T"][j], vw["S"][j], vw["f_ext3"][j]) for j in range(N_SLOTS)]
+        self.slot = 0
         self._zero_obj = np.zeros((0, 3))
         self._no_valid = np.zeros(0, dtype=bool)
         self._no_planes = np.zeros((0, 6))
+        self._no_planes_buf = np.zeros(6)  # a valid address for an empty plane list
         self._f3 = np.zeros(3)
         self.P = np.zeros(0)
         self.I = np.zeros(0, dtype=np.int64)
@@ -1220,8 +1257,12 @@ class TickKernel:
 
     # -- parameters --------------------------------------------------------------------------
     def pack(self, gains, trajectory, theta_d: np.ndarray, Rd: np.ndarray | None, dt: float, robust_law=None,
-             layout=None) -> None:
-        """Pack the law's parameters (call at start, after the gains' compensation is decided)."""
+             layout=None, mode: int = 2, sens: bool = True, qdd_buffer: np.ndarray | None = None) -> None:
+        """Pack the law's parameters (call at start, after the gains' compensation is decided).
+
+        ``mode``: how θ̈ is obtained (see :func:`tick`); ``qdd_buffer`` the estimator's θ̈ (mode 1),
+        a fixed buffer read by address; ``sens``: write T and S.
+        """
         from ncic.trajectory import Hold, Quintic
 
         m, l, lp, k = self.m, self.l, self.lp, self.k
@@ -1309,9 +1350,23 @@ class TickKernel:
             head[H_WOFF + i] = self.woff[name]
         self.P = Pa
         self.I = np.concatenate([head, Ia])
+        # the kernel reads its three arrays by address (they live as long as this object)
+        self.I[H_WADDR], self.I[H_PADDR], self.I[H_IADDR] = address(self.W), address(self.P), address(self.I)
+        self.iaddr = address(self.I)
+        self.I[H_MODE] = mode
+        self.I[H_SENS] = int(bool(sens))
+        self._qdd_buffer = qdd_buffer if qdd_buffer is not None else np.zeros(m)
+        self.I[H_QDDADDR] = address(self._qdd_buffer)
+        self.set_planes(self._no_planes)
         if layout is None:
             self.row = np.zeros(1)  # no record row: the kernel skips it (t offset −1)
         self.W[self.woff["rx"]:self.woff["rx"] + 2 * l] = 0.0
+
+    def set_planes(self, planes: np.ndarray) -> None:
+        """Make the prepared (n, 6) planes the kernel's (read by address until the next call)."""
+        self._planes_arr = np.ascontiguousarray(planes, dtype=np.float64)
+        self.I[H_PLADDR] = address(self._planes_arr) if self._planes_arr.size else address(self._no_planes_buf)
+        self.I[H_NPL] = self._planes_arr.shape[0]
 
     def prepare_planes(self, planes) -> np.ndarray:
         """(n, 6) [point, unit normal] of the object reading's planes (degenerate normals dropped)."""
@@ -1325,6 +1380,15 @@ class TickKernel:
                 r[3:3 + self.lp] = n / norm
                 rows.append(r)
         return np.array(rows).reshape(-1, 6) if rows else self._no_planes
+
+    def next_slot(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Advance to the next output slot; returns its (τ, T, S, F_ext) views."""
+        j = self.slot + 1
+        if j == N_SLOTS:
+            j = 0
+        self.slot = j
+        self.I[H_SLOT] = j
+        return self.slots[j]
 
     def pinocchio(self, q: np.ndarray, v: np.ndarray) -> None:
         """The tick's two Pinocchio calls (the bench's floor)."""
@@ -1456,3 +1520,81 @@ def fir_objects(stamp, positions, valid, So, S1, S2):
             So[ovel + 3 * j + a] = S1[4 + c + 3 * j + a]
             So[oacc + 3 * j + a] = S2[4 + c + 3 * j + a]
         So[oseen + j] = 1.0
+
+
+# --------------------------------------------------------------------------------------------
+# the safety layer per tick (ncic.safety.SafetyLayer)
+# --------------------------------------------------------------------------------------------
+# F (float state of filter_torque): [m, damp_on, rate_on, hi_soft, lo_soft, inv_zone, soft_damping,
+#  dtau_max, tau_max, prev, out] (each (m,) after the three scalars)
+def safety_state(m: int) -> np.ndarray:
+    F = np.zeros(3 + 8 * m)
+    F[0] = m
+    return F
+
+
+@njit(cache=True)
+def safety_filter(tau, q, dq, F, B, ticks):
+    """SafetyLayer.filter_torque: soft-zone damping, rate limit, saturation (same order, same
+    arithmetic). Returns 1 if tau, q or dq is not finite (nothing else done), else 0.
+    ``B`` (3, m) bool: saturated, rate_limited, soft_damping_active; ``ticks`` saturation counts."""
+    m = int(F[0])
+    for j in range(m):
+        if not (math.isfinite(tau[j]) and math.isfinite(q[j]) and math.isfinite(dq[j])):
+            return 1
+    hi, lo, iz, sd = 3, 3 + m, 3 + 2 * m, 3 + 3 * m
+    dmax, tmax, prev, out = 3 + 4 * m, 3 + 5 * m, 3 + 6 * m, 3 + 7 * m
+    for j in range(m):
+        F[out + j] = tau[j]
+    if F[1] != 0.0:
+        inside = False
+        for j in range(m):
+            if max(q[j] - F[hi + j], F[lo + j] - q[j]) > 0.0:
+                inside = True
+        if inside:
+            for j in range(m):
+                w = min(max((q[j] - F[hi + j]) * F[iz + j], 0.0), 1.0)
+                w *= 1.0 if dq[j] > 0.0 else 0.0
+                w2 = min(max((F[lo + j] - q[j]) * F[iz + j], 0.0), 1.0)
+                w2 *= 1.0 if dq[j] < 0.0 else 0.0
+                w += w2
+                B[2, j] = w > 0.0
+                w *= F[sd + j]
+                w *= dq[j]
+                F[out + j] -= w
+        else:
+            for j in range(m):
+                B[2, j] = False
+    if F[2] != 0.0:
+        for j in range(m):
+            w = F[out + j] - F[prev + j]
+            w2 = w
+            w = min(w, F[dmax + j])
+            w = max(w, -F[dmax + j])
+            B[1, j] = w != w2
+            F[out + j] = F[prev + j] + w
+    for j in range(m):
+        pre = F[out + j]
+        x = min(pre, F[tmax + j])
+        x = max(x, -F[tmax + j])
+        F[out + j] = x
+        s = x != pre
+        B[0, j] = s
+        if s:
+            ticks[j] += 1
+        F[prev + j] = x
+    return 0
+
+
+@njit(cache=True)
+def safety_check(q, dq, ddq, has_ddq, C):
+    """SafetyLayer.check_state's fast path: 0 if every margin is ≤ 0 (q within [q_lower, q_upper],
+    |dq| ≤ dq_max, |ddq| ≤ ddq_max); 1 otherwise or on NaN/inf (then the caller diagnoses).
+    ``C`` (4, m): q_upper, q_lower, dq_max, ddq bound."""
+    m = C.shape[1]
+    for j in range(m):
+        if not (q[j] - C[0, j] <= 0.0 and C[1, j] - q[j] <= 0.0 and abs(dq[j]) - C[2, j] <= 0.0):
+            return 1
+        if has_ddq and not (abs(ddq[j]) - C[3, j] <= 0.0):
+            return 1
+    return 0

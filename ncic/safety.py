@@ -25,6 +25,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ncic.kernel import safety_check as _safety_check
+from ncic.kernel import safety_filter as _safety_filter
+from ncic.kernel import safety_state
+
 __all__ = [
     "Fault",
     "FaultError",
@@ -252,14 +256,28 @@ class SafetyLayer:
         with np.errstate(divide="ignore"):
             self._inv_zone = np.where(limits.soft_zone > 0, 1.0 / limits.soft_zone, 0.0)
         self._dtau_max = None if limits.tau_rate_max is None else limits.tau_rate_max * self.dt
-        self._prev = np.zeros(m)
-        self._out = np.zeros(m)
+        # compiled per-tick path (ncic.kernel.safety_filter / safety_check): parameters and state
+        # in one float array F (its prev/out parts are _prev/_out), flags in one bool array B
+        F = safety_state(m)
+        self._F = F
+        F[1] = float(bool(np.any((limits.soft_zone > 0) & (limits.soft_damping > 0))))
+        F[2] = float(limits.tau_rate_max is not None)
+        F[3:3 + m] = self._hi_soft
+        F[3 + m:3 + 2 * m] = self._lo_soft
+        F[3 + 2 * m:3 + 3 * m] = self._inv_zone
+        F[3 + 3 * m:3 + 4 * m] = limits.soft_damping
+        F[3 + 4 * m:3 + 5 * m] = 0.0 if self._dtau_max is None else self._dtau_max
+        F[3 + 5 * m:3 + 6 * m] = limits.tau_max
+        self._prev = F[3 + 6 * m:3 + 7 * m]
+        self._out = F[3 + 7 * m:3 + 8 * m]
         self._w = np.zeros(m)
         self._w2 = np.zeros(m)
-        self.saturated = np.zeros(m, dtype=bool)
-        self.rate_limited = np.zeros(m, dtype=bool)
-        self.soft_damping_active = np.zeros(m, dtype=bool)
+        self._B = np.zeros((3, m), dtype=bool)
+        self.saturated = self._B[0]
+        self.rate_limited = self._B[1]
+        self.soft_damping_active = self._B[2]
         self.saturation_ticks = np.zeros(m, dtype=np.int64)
+        self._shape = (m,)
         self.regularised = False
         self._fade = ObjectFade(limits.object_timeout_s, limits.fade_s)
         # fast-path buffers: each check writes a margin (> 0 = violated) into a view of one
@@ -274,6 +292,7 @@ class SafetyLayer:
         self._b1 = np.zeros(m, dtype=bool)
         self._ddq_lim = limits.ddq_max if limits.ddq_max is not None else np.full(m, np.finfo(np.float64).max)
         self._damp_on = bool(np.any((limits.soft_zone > 0) & (limits.soft_damping > 0)))
+        self._C = np.ascontiguousarray(np.stack([limits.q_upper, limits.q_lower, limits.dq_max, self._ddq_lim]))
 
     # ---- state -------------------------------------------------------------------------
     def check_state(self, q: np.ndarray, dq: np.ndarray, ddq_est: np.ndarray | None = None,
@@ -282,9 +301,24 @@ class SafetyLayer:
         Fault("joint_limit") naming the joint; |dq| > dq_max (or |ddq| > ddq_max) ⇒
         Fault("velocity_limit"). Returns the first fault found (in that order) or None.
 
-        Fast path (~3 µs for 7 joints): all margins into one buffer, one ``max``; only when it
-        is not ``<= 0`` (a violation, NaN or inf) are the checks redone one by one for the message.
+        Fast path compiled (:func:`ncic.kernel.safety_check`): every margin ``<= 0``; only when one
+        is not (a violation, NaN or inf) are the checks redone one by one for the message.
         """
+        sh = self._shape
+        if type(q) is np.ndarray and type(dq) is np.ndarray and q.shape == sh and dq.shape == sh \
+                and q.dtype == np.float64 and dq.dtype == np.float64:
+            if ddq_est is None:
+                if _safety_check(q, dq, q, False, self._C) == 0:
+                    return None
+            elif type(ddq_est) is np.ndarray and ddq_est.shape == sh and ddq_est.dtype == np.float64:
+                if _safety_check(q, dq, ddq_est, True, self._C) == 0:
+                    return None
+            return self._diagnose_state(q, dq, ddq_est, t)
+        return self.check_state_reference(q, dq, ddq_est, t)
+
+    def check_state_reference(self, q: np.ndarray, dq: np.ndarray, ddq_est: np.ndarray | None = None,
+                              t: float = 0.0) -> Fault | None:
+        """:meth:`check_state` in numpy (the oracle of the compiled fast path)."""
         lim = self.limits
         try:
             v0, v1, v2, v3 = self._chk_v
@@ -346,9 +380,20 @@ class SafetyLayer:
            zero after construction / :meth:`reset`);
         3. saturation to ``±tau_max``; ``self.saturated`` records where it clipped.
 
-        Returns an internal buffer, valid until the next call (copy it to keep it). ~8 µs for
-        7 joints outside the soft bands.
+        Returns an internal buffer, valid until the next call (copy it to keep it). Compiled
+        (:func:`ncic.kernel.safety_filter`); :meth:`filter_torque_reference` is the numpy oracle.
         """
+        sh = self._shape
+        if (type(tau) is np.ndarray and type(q) is np.ndarray and type(dq) is np.ndarray and tau.shape == sh
+                and q.shape == sh and dq.shape == sh and tau.dtype == np.float64 and q.dtype == np.float64
+                and dq.dtype == np.float64):
+            if _safety_filter(tau, q, dq, self._F, self._B, self.saturation_ticks) == 0:
+                return self._out
+        return self.filter_torque_reference(tau, q, dq, t)
+
+    def filter_torque_reference(self, tau: np.ndarray, q: np.ndarray, dq: np.ndarray, t: float = 0.0) -> np.ndarray:
+        """:meth:`filter_torque` in numpy (the oracle of the compiled path; also its slow path:
+        shape errors and non-finite inputs raise :class:`FaultError` here)."""
         m = self.m
         if tau.shape != (m,) or q.shape != (m,) or dq.shape != (m,):
             bad = next(n for n, x in (("tau", tau), ("q", q), ("dq", dq)) if x.shape != (m,))

@@ -437,3 +437,60 @@ def test_small_linear_algebra():
         close(V @ np.diag(w) @ V.T, A)
         close(V.T @ V, np.eye(n))
     assert not K.chol(-np.eye(3), np.zeros((3, 3)), 3)
+
+
+# --------------------------------------------------------------------------------------------
+# the safety layer's compiled per-tick path
+# --------------------------------------------------------------------------------------------
+def _layers(rate=True, soft=True, m=4):
+    from ncic.safety import SafetyLayer, SafetyLimits
+
+    lim = SafetyLimits(tau_max=np.array([5.0, 4.0, 3.0, 2.0])[:m], q_lower=-1.0, q_upper=1.0, dq_max=3.0,
+                       tau_rate_max=200.0 if rate else None, soft_zone=0.2 if soft else 0.0,
+                       soft_damping=4.0 if soft else 0.0, ddq_max=50.0)
+    return SafetyLayer(lim, 1e-3), SafetyLayer(lim, 1e-3)
+
+
+@pytest.mark.parametrize("rate,soft", [(True, True), (False, True), (True, False), (False, False)])
+def test_safety_filter_compiled_equals_numpy(rate, soft):
+    """Saturation, rate limit and soft-zone damping: the compiled filter equals the numpy one
+    (outputs, flags, saturation counts) on random torques and states, inside and outside the bands."""
+    a, b = _layers(rate, soft)
+    rng = np.random.default_rng(12)
+    a.reset(np.ones(4))
+    b.reset(np.ones(4))
+    seen = np.zeros(3, dtype=bool)
+    for i in range(300):
+        tau = rng.standard_normal(4) * 6.0
+        if rate and i > 150:  # slow torques: the rate limit lets them through, saturation clips
+            tau = np.full(4, 20.0)
+        q = rng.uniform(-1.0, 1.0, 4)
+        dq = rng.standard_normal(4)
+        x = a.filter_torque(tau, q, dq).copy()
+        y = b.filter_torque_reference(tau, q, dq).copy()
+        np.testing.assert_array_equal(x, y)
+        np.testing.assert_array_equal(a.saturated, b.saturated)
+        np.testing.assert_array_equal(a.rate_limited, b.rate_limited)
+        np.testing.assert_array_equal(a.soft_damping_active, b.soft_damping_active)
+        np.testing.assert_array_equal(a.saturation_ticks, b.saturation_ticks)
+        seen |= [a.saturated.any(), a.rate_limited.any(), a.soft_damping_active.any()]
+    assert seen[0] and seen[1] == rate and seen[2] == soft  # every stage that is on took part
+
+
+def test_safety_filter_refuses_nan_and_check_state_compiled():
+    from ncic.safety import FaultError
+
+    a, b = _layers()
+    q = np.zeros(4)
+    with pytest.raises(FaultError) as e:
+        a.filter_torque(np.array([0.0, np.nan, 0.0, 0.0]), q, q)
+    assert e.value.fault.kind == "nan"
+    rng = np.random.default_rng(13)
+    for _ in range(300):
+        q = rng.uniform(-1.2, 1.2, 4)
+        dq = rng.standard_normal(4) * 2.5
+        ddq = rng.standard_normal(4) * 40.0 if rng.uniform() < 0.5 else None
+        if rng.uniform() < 0.05:
+            q[1] = np.nan
+        fa, fb = a.check_state(q, dq, ddq, 0.1), b.check_state_reference(q, dq, ddq, 0.1)
+        assert fa == fb
