@@ -21,7 +21,7 @@ from hal.base import JointState, ObjectReading, TorqueCommand
 from ncic.config import ConfigError, RunConfig, SphereCfg, as_matrix, as_vector
 from ncic.design import DesignError, common_modes, rotation
 from ncic.impedance import OperationalSpace, operational_space
-from ncic.kernel import TickKernel, announce_compile
+from ncic.kernel import N_SLOTS, TickKernel, announce_compile
 from ncic.kernel import tick as _tick
 from ncic.law import AffineTorque, Gains, Reference, ncic_torque
 from ncic.model import Kinematics, ModelError, PointSpec, RobotModel
@@ -50,6 +50,8 @@ class TickOutput:
 
 
 _F64 = np.dtype(np.float64)
+_cat = pin.computeAllTerms
+_jjtv = pin.computeJointJacobiansTimeVariation
 
 
 def _f64(x) -> np.ndarray:
@@ -233,7 +235,6 @@ class Controller:
         self._held = None
         self.layout = TickLayout(m=self.m, k=len(self.sphere_names), p=int(objects.positions.shape[0]),
                                  robust=self._robust is not None)
-        self.row = self.layout.new_row()
         self._reg_off = self.layout.offsets["regularised"][0]
         self._out_fresh = False
         Rd = self.ref.Rd
@@ -248,6 +249,10 @@ class Controller:
         if self._robust is not None:
             self._bind_robust_state()
         self._prev_dq = self._tk.views["prev_dq"]
+        self.row = self._tk.row
+        self._cmds = [TorqueCommand(tau, T, S, f) if self._sens else TorqueCommand(tau)
+                      for tau, T, S, f in self._tk.slots]
+        self._pcmds = [AffineTorque(tau, T, S, f, 0.0) for tau, T, S, f in self._pk.slots]
 
     def _bind_robust_state(self) -> None:
         """The robust law's filter/integrator state lives in the kernel's workspace (views)."""
@@ -335,11 +340,13 @@ class Controller:
             self._external_reference(pk, t)
         if objects.planes or pk._planes_src is not None:
             self._planes_of(objects, pk)
-        tau, T, S, f = pk.next_slot()
-        ok = _tick(t, q, v, pos, vel, acc, _valid(objects.valid), f3, self.fade, self.min_eig, pk.iaddr, pk.row)
+        pk.next_slot()
+        ok = _tick(t, q, v, pos, vel, acc, _valid(objects.valid), f3, self.fade, self.min_eig, pk.slot, pk.iaddr)
         if not ok:
             raise np.linalg.LinAlgError("control law: M or J M^-1 J^T is not positive definite")
-        return AffineTorque(tau, T, S, f, t)
+        res = self._pcmds[pk.slot]
+        res.t = t
+        return res
 
     def step(self, state: JointState, objects: ObjectReading) -> TorqueCommand:
         """One control tick (measured or ideal mode): the compiled kernel (:mod:`ncic.kernel`).
@@ -376,18 +383,26 @@ class Controller:
             nc += self.control_period
         self._next_control = nc
         f3 = _f64(state.f_ext)
-        tk.pinocchio(q, dq)
+        model, data = tk.model, tk.data
+        _cat(model, data, q, dq)  # the tick's two Pinocchio calls
+        _jjtv(model, data, q, dq)
         if tk.traj_kind == 2:
             self._external_reference(tk, t)
         if objects.planes or tk._planes_src is not None:
             self._planes_of(objects, tk)
-        tau, T, S, f = tk.next_slot()
-        ok = _tick(t, q, dq, pos, vel, acc, _valid(objects.valid), f3, self.fade, self.min_eig, tk.iaddr, self.row)
+        if self.row is not tk.row:
+            tk.bind_row(self.row)
+        j = tk.slot + 1
+        if j == N_SLOTS:
+            j = 0
+        tk.slot = j
+        ok = _tick(t, q, dq, pos, vel, acc, _valid(objects.valid), f3, self.fade, self.min_eig, j, tk.iaddr)
         if not ok:
             raise np.linalg.LinAlgError("control law: M or J M^-1 J^T is not positive definite")
         if self._robust is not None:
             self._robust.state.calls += 1
-        cmd = TorqueCommand(tau, T, S, f, t) if self._sens else TorqueCommand(tau)
+        cmd = self._cmds[j]  # one command object per output slot: no allocation per tick
+        cmd.t = t
         self._held = cmd
         self._out_fresh = True
         return cmd

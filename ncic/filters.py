@@ -31,7 +31,7 @@ from filterpy.common import Q_continuous_white_noise
 from filterpy.kalman import KalmanFilter
 
 from ncic.kernel import fir_joint as _fir_joint
-from ncic.kernel import fir_objects as _fir_objects
+from ncic.kernel import fir_objects_addr as _fir_objects
 
 __all__ = [
     "usui_amidror_taps",
@@ -275,6 +275,9 @@ class JointEstimator:
         self._y1 = fir_views(self._S1)[1]
         self._y2 = fir_views(self._S2)[1]
         self._all = np.ones(self.n_joints, dtype=bool)
+        from ncic.kernel import address
+
+        self._addr = (address(self._S1), self._S1.size, address(self._S2), self._S2.size)
 
     @property
     def velocity_delay_s(self) -> float:
@@ -306,7 +309,7 @@ class JointEstimator:
     def update_buffers(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`update` compiled (ncic.kernel.fir_joint), on its own state: returns internal
         (dq, ddq) buffers, valid until the next call. Use either this or :meth:`update`."""
-        _fir_joint(q, self._S1, self._S2)
+        _fir_joint(q, *self._addr)
         return self._y1, self._y2
 
 
@@ -516,6 +519,7 @@ class FirObjectEstimator:
         self._y1 = np.zeros(max(c, 1))
         self._y2 = np.zeros(max(c, 1))
         self._nm = (n, m)
+        self._shape = (self.n_objects, 3)
         self.reset()
 
     @property
@@ -547,15 +551,18 @@ class FirObjectEstimator:
         self._S1 = fir_state(c, self._d1.taps)
         self._S2 = fir_state(c, self._d2.taps)
         self._bufs = tuple(self._So[3 + 3 * p * i:3 + 3 * p * (i + 1)].reshape(p, 3) for i in (1, 2, 3))
+        from ncic.kernel import address
+
+        self._addr = tuple(x for S in (self._So, self._S1, self._S2) for x in (address(S), S.size))
 
     def update_buffers(self, stamp: float, positions, valid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`update` compiled (ncic.kernel.fir_objects), on its own state: returns internal
         (pos, vel, acc) buffers (NaN rows never seen), valid until the next call."""
-        if type(positions) is not np.ndarray or positions.dtype != np.float64 or positions.ndim != 2:
+        if type(positions) is not np.ndarray or positions.shape != self._shape:
             positions = np.asarray(positions, dtype=float).reshape(self.n_objects, 3)
         if type(valid) is not np.ndarray or valid.dtype != np.bool_:
             valid = np.asarray(valid, dtype=bool).reshape(self.n_objects)
-        _fir_objects(float(stamp), positions, valid, self._So, self._S1, self._S2)
+        _fir_objects(float(stamp), positions, valid, *self._addr)
         return self._bufs
 
     def _out(self):

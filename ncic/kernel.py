@@ -51,10 +51,10 @@ from numba.extending import intrinsic
 # --------------------------------------------------------------------------------------------
 (H_M, H_L, H_LP, H_K, H_POSE, H_EE, H_FULL, H_JIMP, H_EXACT, H_ROBUST, H_REN, H_TRAJ, H_NJ,
  H_AM, H_ANLE, H_AG, H_AJ, H_ADJ, H_AOMI, H_NV, H_ANYDESIGN, H_EEPT, H_WADDR, H_PADDR,
- H_IADDR, H_MODE, H_SENS, H_QDDADDR, H_PLADDR, H_NPL, H_SLOT) = range(31)
+ H_IADDR, H_MODE, H_SENS, H_QDDADDR, H_PLADDR, H_NPL, H_SLOT, H_ROWADDR, H_ROWSIZE) = range(33)
 ROW_FIELDS = ("t", "qdd", "tau", "X", "Xd", "Xdot", "centres", "forces", "active", "distance", "fade",
               "regularised", "Xv", "e", "EV")
-H_ROW = 31  # 15 row offsets (−1: field absent)
+H_ROW = 33  # 15 row offsets (−1: field absent)
 H_POFF = H_ROW + len(ROW_FIELDS)
 
 P_PARTS = ("Me_inv", "MeinvKe", "MeinvBe", "Mj", "Bj", "Kj", "alpha", "damping", "theta_d", "X0", "X1",
@@ -73,12 +73,12 @@ W_PARTS = ("Ms", "Lm", "h", "g", "Jt", "Jdv", "X3", "Xdot", "R", "C3", "Cdot", "
            "active", "distance", "F", "A", "Lam", "Ll", "Mx", "Jbar", "Gam", "AtA", "eigw", "eigV", "tau", "T",
            "S", "prev_dq", "qdd", "Xd", "Xdd", "Xddd", "dX", "dXdot", "Xdd_l", "rx", "integral", "Xv", "Xvd",
            "e", "EV", "u", "w", "tl", "tl2", "tm", "tm2", "null", "tauo", "Mo_s", "Bo_s", "Ko_s", "Gp", "Pa",
-           "v3", "JtGJ", "tmm", "GJ", "Kee", "xnew", "pl3", "flags", "Rerr", "f_ext3")
+           "v3", "JtGJ", "tmm", "GJ", "Kee", "xnew", "pl3", "flags", "Rerr", "f_ext3", "Bm", "KM")
 (W_MS, W_LM, W_H, W_G, W_JT, W_JDV, W_X3, W_XDOT, W_R, W_C3, W_CDOT, W_JC, W_JCDV, W_F0, W_GG, W_MOEFF, W_ACT,
  W_DIST, W_F, W_A, W_LAM, W_LL, W_MX, W_JBAR, W_GAM, W_ATA, W_EIGW, W_EIGV, W_TAU, W_T, W_S, W_PREV, W_QDD,
  W_XD, W_XDD, W_XDDD, W_DX, W_DXDOT, W_XDDL, W_RX, W_INT, W_XV, W_XVD, W_E, W_EV, W_U, W_W, W_TL, W_TL2, W_TM,
  W_TM2, W_NULL, W_TAUO, W_MOS, W_BOS, W_KOS, W_GP, W_PA, W_V3, W_JTGJ, W_TMM, W_GJ, W_KEE, W_XNEW, W_PL3,
- W_FLAGS, W_RERR, W_FEXT) = range(len(W_PARTS))
+ W_FLAGS, W_RERR, W_FEXT, W_BM, W_KM) = range(len(W_PARTS))
 H_SIZE = H_WOFF + len(W_PARTS)
 
 # W[flags] slots
@@ -92,17 +92,18 @@ def w_shapes(m: int, l: int, lp: int, k: int) -> dict[str, tuple[int, ...]]:
     """Shapes of the workspace parts (the kernel's buffers and outputs)."""
     kk = max(k, 1)
     return {
-        "Ms": (m, m), "Lm": (m, m), "h": (m,), "g": (m,), "Jt": (l, m), "Jdv": (l,), "X3": (3,), "Xdot": (l,),
+        "Ms": (m, m), "Lm": (m + 1, m), "h": (m,), "g": (m,), "Jt": (l, m), "Jdv": (l,), "X3": (3,), "Xdot": (l,),
         "R": (3, 3), "C3": (kk, 3), "Cdot": (kk, lp), "Jc": (kk, lp, m), "Jcdv": (kk, lp), "F0": (kk, lp),
         "G": (kk, lp, lp), "Moeff": (kk, lp, lp), "active": (kk,), "distance": (kk,), "F": (kk, lp), "A": (m, l),
-        "Lam": (l, l), "Ll": (l, l), "Mx": (l, l), "Jbar": (m, l), "Gam": (m, m), "AtA": (l, l), "eigw": (l,),
-        "eigV": (l, l), "tau": (N_SLOTS, m), "T": (N_SLOTS, m, m), "S": (N_SLOTS, m, 3), "prev_dq": (m,), "qdd": (m,), "Xd": (lp,),
+        "Lam": (l, l), "Ll": (l + 1, l), "Mx": (l, l), "Jbar": (m, l), "Gam": (m, m), "AtA": (l, l), "eigw": (l,),
+        "eigV": (l, l),
+        "tau": (N_SLOTS, m), "T": (N_SLOTS, m, m), "S": (N_SLOTS, m, 3), "prev_dq": (m,), "qdd": (m,), "Xd": (lp,),
         "Xdd": (lp,), "Xddd": (lp,), "dX": (l,), "dXdot": (l,), "Xdd_l": (l,), "rx": (2 * l,), "integral": (l,),
         "Xv": (l,), "Xvd": (l,), "e": (l,), "EV": (l,), "u": (l,), "w": (l,), "tl": (max(l, 3),),
         "tl2": (max(l, 3),), "tm": (m,), "tm2": (m,), "null": (m,), "tauo": (m,), "Mo_s": (lp, lp),
         "Bo_s": (lp, lp), "Ko_s": (lp, lp), "Gp": (lp, lp), "Pa": (lp, lp), "v3": (12,), "JtGJ": (m, m),
         "tmm": (m, m), "GJ": (lp, m), "Kee": (m, lp), "xnew": (2 * l,), "pl3": (6,), "flags": (4,),
-        "Rerr": (3, 3), "f_ext3": (N_SLOTS, 3),
+        "Rerr": (3, 3), "f_ext3": (N_SLOTS, 3), "Bm": (l, m), "KM": (l, l),
     }
 
 
@@ -134,7 +135,9 @@ def address(a: np.ndarray) -> int:
 # --------------------------------------------------------------------------------------------
 @njit(cache=True)
 def chol(A, L, n):
-    """Lower Cholesky factor L of the SPD n×n A (only A's lower triangle read); False if not SPD."""
+    """Lower Cholesky factor L (rows 0..n−1) of the SPD n×n A (only A's lower triangle read), and
+    the reciprocals of its diagonal in row n (L is (n+1)×n: solves multiply instead of divide);
+    False if A is not SPD."""
     for j in range(n):
         s = A[j, j]
         for p in range(j):
@@ -142,12 +145,14 @@ def chol(A, L, n):
         if not s > 0.0:
             return False
         d = math.sqrt(s)
+        di = 1.0 / d
         L[j, j] = d
+        L[n, j] = di
         for i in range(j + 1, n):
             s = A[i, j]
             for p in range(j):
                 s -= L[i, p] * L[j, p]
-            L[i, j] = s / d
+            L[i, j] = s * di
         for i in range(j):
             L[i, j] = 0.0
     return True
@@ -155,17 +160,17 @@ def chol(A, L, n):
 
 @njit(cache=True)
 def chol_solve(L, b, n):
-    """In place b ← A⁻¹ b for A = L Lᵀ (forward then backward substitution)."""
+    """In place b ← A⁻¹ b for A = L Lᵀ (:func:`chol`'s factor: forward then backward substitution)."""
     for i in range(n):
         s = b[i]
         for p in range(i):
             s -= L[i, p] * b[p]
-        b[i] = s / L[i, i]
+        b[i] = s * L[n, i]
     for i in range(n - 1, -1, -1):
         s = b[i]
         for p in range(i + 1, n):
             s -= L[p, i] * b[p]
-        b[i] = s / L[i, i]
+        b[i] = s * L[n, i]
 
 
 @njit(cache=True)
@@ -581,39 +586,63 @@ def _forces(P, I, W, v, Jw, dJw, pos, vel, acc, valid, planes, m, lp, k):
 
 
 @njit(cache=True)
+def chol_solve_cols(L, B, n, nc):
+    """In place B ← A⁻¹ B for A = L Lᵀ (:func:`chol`), all nc columns of the n×nc B at once (the
+    inner loop runs over independent columns)."""
+    for i in range(n):
+        for p in range(i):
+            lip = L[i, p]
+            for c in range(nc):
+                B[i, c] -= lip * B[p, c]
+        d = L[n, i]
+        for c in range(nc):
+            B[i, c] *= d
+    for i in range(n - 1, -1, -1):
+        for p in range(i + 1, n):
+            lpi = L[p, i]
+            for c in range(nc):
+                B[i, c] -= lpi * B[p, c]
+        d = L[n, i]
+        for c in range(nc):
+            B[i, c] *= d
+
+
+@njit(cache=True)
 def _opspace(W, I, m, l, min_eig):
     """Mx = (J M̂⁻¹ Jᵀ)⁻¹, J̄ = A Mx, Γ = I − A(AᵀA)⁻¹Aᵀ (A = M̂⁻¹Jᵀ); eigenvalue lift below min_eig."""
     Ms = _m(W, I, W_MS, m, m)
-    Lm = _m(W, I, W_LM, m, m)
+    Lm = _m(W, I, W_LM, m + 1, m)
     J = _m(W, I, W_JT, l, m)
     A = _m(W, I, W_A, m, l)
     Lam = _m(W, I, W_LAM, l, l)
-    Ll = _m(W, I, W_LL, l, l)
+    Ll = _m(W, I, W_LL, l + 1, l)
     Mx = _m(W, I, W_MX, l, l)
     Jbar = _m(W, I, W_JBAR, m, l)
     Gam = _m(W, I, W_GAM, m, m)
     AtA = _m(W, I, W_ATA, l, l)
+    Bm = _m(W, I, W_BM, l, m)
     ew = _v(W, I, W_EIGW, l)
     eV = _m(W, I, W_EIGV, l, l)
-    tm = _v(W, I, W_TM, m)
-    tl = _v(W, I, W_TL, l)
     flags = _v(W, I, W_FLAGS, 4)
     if not chol(Ms, Lm, m):
         flags[F_OK] = 0.0
         return
-    for c in range(l):
-        for r in range(m):
-            tm[r] = J[c, r]
-        chol_solve(Lm, tm, m)
-        for r in range(m):
-            A[r, c] = tm[r]
+    for r in range(m):
+        for c in range(l):
+            A[r, c] = J[c, r]
+    chol_solve_cols(Lm, A, m, l)  # A = M̂⁻¹ Jᵀ
     for a in range(l):
-        for b in range(a, l):
-            s = 0.0
-            for r in range(m):
-                s += J[a, r] * A[r, b]
-            Lam[a, b] = s
-            Lam[b, a] = s
+        for b in range(l):
+            Lam[a, b] = 0.0
+        for r in range(m):
+            jar = J[a, r]
+            for b in range(l):
+                Lam[a, b] += jar * A[r, b]
+    for a in range(l):  # exact symmetry (the eigen-decomposition and the Cholesky read one half)
+        for b in range(a + 1, l):
+            x = 0.5 * (Lam[a, b] + Lam[b, a])
+            Lam[a, b] = x
+            Lam[b, a] = x
     reg = False
     if min_eig > 0.0:
         jacobi_eig(Lam, l, ew, eV, Ll)
@@ -629,27 +658,27 @@ def _opspace(W, I, m, l, min_eig):
         if not chol(Lam, Ll, l):
             flags[F_OK] = 0.0
             return
-        for c in range(l):
-            for r in range(l):
-                tl[r] = 1.0 if r == c else 0.0
-            chol_solve(Ll, tl, l)
-            for r in range(l):
-                Mx[r, c] = tl[r]
+        for a in range(l):
+            for b in range(l):
+                Mx[a, b] = 1.0 if a == b else 0.0
+        chol_solve_cols(Ll, Mx, l, l)
     flags[F_REG] = 1.0 if reg else 0.0
     for r in range(m):
         for c in range(l):
-            s = 0.0
-            for b in range(l):
-                s += A[r, b] * Mx[b, c]
-            Jbar[r, c] = s
+            Jbar[r, c] = 0.0
+        for b in range(l):
+            arb = A[r, b]
+            for c in range(l):
+                Jbar[r, c] += arb * Mx[b, c]
     # Γ = I − A (AᵀA)⁻¹ Aᵀ; at a singularity (regularised) I − A A⁺ from the eigenpairs of AᵀA
     for a in range(l):
-        for b in range(a, l):
-            s = 0.0
-            for r in range(m):
-                s += A[r, a] * A[r, b]
-            AtA[a, b] = s
-            AtA[b, a] = s
+        for b in range(l):
+            AtA[a, b] = 0.0
+    for r in range(m):
+        for a in range(l):
+            ara = A[r, a]
+            for b in range(l):
+                AtA[a, b] += ara * A[r, b]
     if reg:
         jacobi_eig(AtA, l, ew, eV, Ll)
         cut = (1e-10 * math.sqrt(max(ew[l - 1], 0.0))) ** 2
@@ -670,28 +699,33 @@ def _opspace(W, I, m, l, min_eig):
         if not chol(AtA, Ll, l):
             flags[F_OK] = 0.0
             return
-        for c in range(m):
+        for b in range(l):
+            for c in range(m):
+                Bm[b, c] = A[c, b]
+        chol_solve_cols(Ll, Bm, l, m)  # (AᵀA)⁻¹ Aᵀ
+        for r in range(m):
+            for c in range(m):
+                Gam[r, c] = 1.0 if r == c else 0.0
             for b in range(l):
-                tl[b] = A[c, b]
-            chol_solve(Ll, tl, l)  # (AᵀA)⁻¹ Aᵀ column c
-            for r in range(m):
-                s = 0.0
-                for b in range(l):
-                    s += A[r, b] * tl[b]
-                Gam[r, c] = (1.0 if r == c else 0.0) - s
+                arb = A[r, b]
+                for c in range(m):
+                    Gam[r, c] -= arb * Bm[b, c]
 
 
 @njit(cache=True)
-def tick(t, q, v, pos, vel, acc, valid, f3, fade, min_eig, iaddr, row):
+def tick(t, q, v, pos, vel, acc, valid, f3, fade, min_eig, slot, iaddr):
     """One control tick (see module docstring). Returns False if M̂ or J M̂⁻¹Jᵀ is not SPD.
 
     ``iaddr``: address of the kernel's integer parameters I (:class:`TickKernel`), which hold the
-    addresses of P, W, Pinocchio's buffers and the planes. ``I[H_MODE]`` bit 0: θ̈ is the
+    addresses of P, W, the record row, Pinocchio's buffers and the planes; ``slot`` the output
+    slot (τ, T, S, F_ext) to write. ``I[H_MODE]`` bit 0: θ̈ is the
     estimator's (its buffer at ``I[H_QDDADDR]``), else the backward difference of ``v`` against
     the previous call's; bit 1: ideal mode, the law uses θ̈ = 0 (the θ̈ estimate is only logged).
     ``I[H_SENS]``: also write T = ∂τ/∂θ̈ (m×m) and S = ∂τ/∂F_ext (m×3) (NCIC law only).
     """
     I = carray(_voidptr(iaddr), (H_SIZE,), dtype=np.int64)
+    I[H_SLOT] = slot
+    row = _mem(I[H_ROWADDR], I[H_ROWSIZE])
     P = _mem(I[H_PADDR], 1)
     W = _mem(I[H_WADDR], 1)
     qdd_given = I[H_MODE]
@@ -877,19 +911,24 @@ def _law(t, q, v, qdd_meas, ideal, f3, fade, sens, P, I, W, m, l, lp, k):
             dXdot[a] = Xdot[a]
             Xdl[a] = 0.0
     # sphere forces at the θ̈ used (12), faded: F = fade (F0 − G J⁽ⁱ⁾θ̈)
+    jqv = _v(W, I, W_TL2, 3)
     for i in range(k):
         if act[i] == 0.0:
             for a in range(lp):
                 F[i, a] = 0.0
             continue
+        if not ideal:
+            Ji = Jc[i]
+            for b in range(lp):
+                jq = 0.0
+                for c in range(m):
+                    jq += Ji[b, c] * qdd_meas[c]
+                jqv[b] = jq
         for a in range(lp):
             s = 0.0
             if not ideal:
                 for b in range(lp):
-                    jq = 0.0
-                    for c in range(m):
-                        jq += Jc[i, b, c] * qdd_meas[c]
-                    s += G[i, a, b] * jq
+                    s += G[i, a, b] * jqv[b]
             F[i, a] = fade * (F0[i, a] - s)
     ee_active = ee >= 0 and act[ee] != 0.0
     # u = Me⁻¹(Ke dX + Be dẊ) − Me⁻¹(F_ext + F_o⁽ⁿ⁾) + J̇θ̇ − Ẍ_d   (robust: − Me⁻¹ E_V as well)
@@ -1028,22 +1067,26 @@ def _sensitivities(fade, P, I, W, m, l, lp, k, ee_active, n_arm, alpha, jimp):
     Kee = _m(W, I, W_KEE, m, lp)
     GJ = _m(W, I, W_GJ, lp, m)
     JtGJ = _m(W, I, W_JTGJ, m, m)
-    tl = _v(W, I, W_TL, l)
     Me_inv = _pm(P, I, P_MEINV, l, l)
     Mj = _pm(P, I, P_MJ, m, m)
-    # Kee = Jᵀ Mx Me⁻¹[:, :lp]; S = Kee − Jᵀ[:, :lp]
-    for r in range(m):
-        for a in range(l):
-            s = 0.0
-            for b in range(l):
-                s += J[b, r] * Mx[b, a]
-            tl[a] = s
+    # Kee = Jᵀ (Mx Me⁻¹)[:, :lp]; S = Kee − Jᵀ[:, :lp]
+    KM = _m(W, I, W_KM, l, l)
+    for a in range(l):
         for c in range(lp):
-            s = 0.0
-            for a in range(l):
-                s += tl[a] * Me_inv[a, c]
-            Kee[r, c] = s
-            S[r, c] = s - J[c, r]
+            KM[a, c] = 0.0
+        for b in range(l):
+            mab = Mx[a, b]
+            for c in range(lp):
+                KM[a, c] += mab * Me_inv[b, c]
+    for r in range(m):
+        for c in range(lp):
+            Kee[r, c] = 0.0
+        for a in range(l):
+            jar = J[a, r]
+            for c in range(lp):
+                Kee[r, c] += jar * KM[a, c]
+        for c in range(lp):
+            S[r, c] = Kee[r, c] - J[c, r]
         for c in range(lp, 3):
             S[r, c] = 0.0
     # Σ J⁽ⁱ⁾ᵀ G⁽ⁱ⁾ J⁽ⁱ⁾ over the active arm spheres
@@ -1055,46 +1098,49 @@ def _sensitivities(fade, P, I, W, m, l, lp, k, ee_active, n_arm, alpha, jimp):
         for i in range(k):
             if act[i] == 0.0 or i == ee:
                 continue
+            Gi = G[i]
+            Ji = Jc[i]
             for a in range(lp):
                 for c in range(m):
-                    s = 0.0
-                    for b in range(lp):
-                        s += G[i, a, b] * Jc[i, b, c]
-                    GJ[a, c] = s
+                    GJ[a, c] = 0.0
+                for b in range(lp):
+                    gab = Gi[a, b]
+                    for c in range(m):
+                        GJ[a, c] += gab * Ji[b, c]
             for r in range(m):
-                for c in range(m):
-                    s = 0.0
-                    for a in range(lp):
-                        s += Jc[i, a, r] * GJ[a, c]
-                    JtGJ[r, c] += s
+                for a in range(lp):
+                    jar = Ji[a, r]
+                    for c in range(m):
+                        JtGJ[r, c] += jar * GJ[a, c]
     # T = −Γ(Mj + fade α ΣJᵀGJ) − fade(1−α) ΣJᵀGJ − fade Kee G⁽ⁿ⁾ J: one Γ product
+    fa = fade * alpha
+    fb = fade * (1.0 - alpha)
     for r in range(m):
         for c in range(m):
             x = Mj[r, c] if jimp else 0.0
             if n_arm:
-                x += fade * alpha * JtGJ[r, c]
+                x += fa * JtGJ[r, c]
             M2[r, c] = x
     for r in range(m):
         for c in range(m):
-            s = 0.0
-            for b in range(m):
-                s += Gam[r, b] * M2[b, c]
-            if n_arm:
-                s += fade * (1.0 - alpha) * JtGJ[r, c]
-            T[r, c] = -s
+            T[r, c] = -fb * JtGJ[r, c] if n_arm else 0.0
+        for b in range(m):
+            grb = Gam[r, b]
+            for c in range(m):
+                T[r, c] -= grb * M2[b, c]
     if ee_active:
         for a in range(lp):
             for c in range(m):
-                s = 0.0
-                for b in range(lp):
-                    s += G[ee, a, b] * J[b, c]
-                GJ[a, c] = s
+                GJ[a, c] = 0.0
+            for b in range(lp):
+                gab = G[ee, a, b]
+                for c in range(m):
+                    GJ[a, c] += gab * J[b, c]
         for r in range(m):
-            for c in range(m):
-                s = 0.0
-                for a in range(lp):
-                    s += Kee[r, a] * GJ[a, c]
-                T[r, c] -= fade * s
+            for a in range(lp):
+                ka = fade * Kee[r, a]
+                for c in range(m):
+                    T[r, c] -= ka * GJ[a, c]
 
 
 @njit(cache=True)
@@ -1358,8 +1404,7 @@ class TickKernel:
         self._qdd_buffer = qdd_buffer if qdd_buffer is not None else np.zeros(m)
         self.I[H_QDDADDR] = address(self._qdd_buffer)
         self.set_planes(self._no_planes)
-        if layout is None:
-            self.row = np.zeros(1)  # no record row: the kernel skips it (t offset −1)
+        self.bind_row(layout.new_row() if layout is not None else np.zeros(1))  # (t offset −1: no row)
         self.W[self.woff["rx"]:self.woff["rx"] + 2 * l] = 0.0
 
     def set_planes(self, planes: np.ndarray) -> None:
@@ -1381,13 +1426,20 @@ class TickKernel:
                 rows.append(r)
         return np.array(rows).reshape(-1, 6) if rows else self._no_planes
 
+    def bind_row(self, row: np.ndarray) -> None:
+        """The record row the kernel writes (read by address: keep it alive, rebind when replaced)."""
+        if row.dtype != np.float64 or not row.flags.c_contiguous:
+            raise ValueError("kernel: the record row must be a contiguous float64 array")
+        self.row = row
+        self.I[H_ROWADDR] = address(row)
+        self.I[H_ROWSIZE] = row.size
+
     def next_slot(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Advance to the next output slot; returns its (τ, T, S, F_ext) views."""
+        """Advance to the next output slot (:attr:`slot`); returns its (τ, T, S, F_ext) views."""
         j = self.slot + 1
         if j == N_SLOTS:
             j = 0
         self.slot = j
-        self.I[H_SLOT] = j
         return self.slots[j]
 
     def pinocchio(self, q: np.ndarray, v: np.ndarray) -> None:
@@ -1458,10 +1510,11 @@ def fir_push(x, S):
 
 
 @njit(cache=True)
-def fir_joint(q, S1, S2):
-    """JointEstimator per tick: θ̇ (3f3) and θ̈ (3f3 cascade) from q."""
-    fir_push(q, S1)
-    fir_push(q, S2)
+def fir_joint(q, a1, n1, a2, n2):
+    """JointEstimator per tick: θ̇ (3f3) and θ̈ (3f3 cascade) from q; the two packed FIR states
+    by address and size (fewer array arguments: cheaper calls)."""
+    fir_push(q, _mem(a1, n1))
+    fir_push(q, _mem(a2, n2))
 
 
 def fir_objects_state(p: int, dt: float) -> np.ndarray:
@@ -1470,6 +1523,12 @@ def fir_objects_state(p: int, dt: float) -> np.ndarray:
     S[2] = dt
     S[3 + 3 * p:3 + 12 * p] = np.nan
     return S
+
+
+@njit(cache=True)
+def fir_objects_addr(stamp, positions, valid, ao, no, a1, n1, a2, n2):
+    """:func:`fir_objects` with the three packed states by address and size."""
+    fir_objects(stamp, positions, valid, _mem(ao, no), _mem(a1, n1), _mem(a2, n2))
 
 
 @njit(cache=True)
@@ -1534,6 +1593,17 @@ def safety_state(m: int) -> np.ndarray:
 
 
 @njit(cache=True)
+def safety_filter_addr(tau, q, dq, aF, nF, aB, aT):
+    """:func:`safety_filter` with its state arrays by address (F float (nF,), B bool (3, m),
+    ticks int64 (m,))."""
+    F = _mem(aF, nF)
+    m = int(F[0])
+    B = carray(_voidptr(aB), (3, m), dtype=np.bool_)
+    ticks = carray(_voidptr(aT), (m,), dtype=np.int64)
+    return safety_filter(tau, q, dq, F, B, ticks)
+
+
+@njit(cache=True)
 def safety_filter(tau, q, dq, F, B, ticks):
     """SafetyLayer.filter_torque: soft-zone damping, rate limit, saturation (same order, same
     arithmetic). Returns 1 if tau, q or dq is not finite (nothing else done), else 0.
@@ -1584,6 +1654,12 @@ def safety_filter(tau, q, dq, F, B, ticks):
             ticks[j] += 1
         F[prev + j] = x
     return 0
+
+
+@njit(cache=True)
+def safety_check_addr(q, dq, ddq, has_ddq, aC, m):
+    """:func:`safety_check` with C (4, m) by address."""
+    return safety_check(q, dq, ddq, has_ddq, carray(_voidptr(aC), (4, m), dtype=np.float64))
 
 
 @njit(cache=True)

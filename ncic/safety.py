@@ -25,8 +25,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ncic.kernel import safety_check as _safety_check
-from ncic.kernel import safety_filter as _safety_filter
+from ncic.kernel import address as _address
+from ncic.kernel import safety_check_addr as _safety_check
+from ncic.kernel import safety_filter_addr as _safety_filter
 from ncic.kernel import safety_state
 
 __all__ = [
@@ -293,6 +294,9 @@ class SafetyLayer:
         self._ddq_lim = limits.ddq_max if limits.ddq_max is not None else np.full(m, np.finfo(np.float64).max)
         self._damp_on = bool(np.any((limits.soft_zone > 0) & (limits.soft_damping > 0)))
         self._C = np.ascontiguousarray(np.stack([limits.q_upper, limits.q_lower, limits.dq_max, self._ddq_lim]))
+        # the compiled calls get the state arrays by address (fewer array arguments: cheaper calls)
+        self._addr = (_address(self._F), self._F.size, _address(self._B), _address(self.saturation_ticks))
+        self._caddr = _address(self._C)
 
     # ---- state -------------------------------------------------------------------------
     def check_state(self, q: np.ndarray, dq: np.ndarray, ddq_est: np.ndarray | None = None,
@@ -305,15 +309,15 @@ class SafetyLayer:
         is not (a violation, NaN or inf) are the checks redone one by one for the message.
         """
         sh = self._shape
-        if type(q) is np.ndarray and type(dq) is np.ndarray and q.shape == sh and dq.shape == sh \
-                and q.dtype == np.float64 and dq.dtype == np.float64:
-            if ddq_est is None:
-                if _safety_check(q, dq, q, False, self._C) == 0:
+        try:
+            if q.shape == sh and dq.shape == sh:
+                if ddq_est is None:
+                    if _safety_check(q, dq, q, False, self._caddr, self.m) == 0:
+                        return None
+                elif ddq_est.shape == sh and _safety_check(q, dq, ddq_est, True, self._caddr, self.m) == 0:
                     return None
-            elif type(ddq_est) is np.ndarray and ddq_est.shape == sh and ddq_est.dtype == np.float64:
-                if _safety_check(q, dq, ddq_est, True, self._C) == 0:
-                    return None
-            return self._diagnose_state(q, dq, ddq_est, t)
+        except AttributeError:  # not arrays: the numpy path
+            pass
         return self.check_state_reference(q, dq, ddq_est, t)
 
     def check_state_reference(self, q: np.ndarray, dq: np.ndarray, ddq_est: np.ndarray | None = None,
@@ -384,11 +388,11 @@ class SafetyLayer:
         (:func:`ncic.kernel.safety_filter`); :meth:`filter_torque_reference` is the numpy oracle.
         """
         sh = self._shape
-        if (type(tau) is np.ndarray and type(q) is np.ndarray and type(dq) is np.ndarray and tau.shape == sh
-                and q.shape == sh and dq.shape == sh and tau.dtype == np.float64 and q.dtype == np.float64
-                and dq.dtype == np.float64):
-            if _safety_filter(tau, q, dq, self._F, self._B, self.saturation_ticks) == 0:
+        try:
+            if tau.shape == sh and q.shape == sh and dq.shape == sh and _safety_filter(tau, q, dq, *self._addr) == 0:
                 return self._out
+        except AttributeError:  # not arrays: the numpy path names the problem
+            pass
         return self.filter_torque_reference(tau, q, dq, t)
 
     def filter_torque_reference(self, tau: np.ndarray, q: np.ndarray, dq: np.ndarray, t: float = 0.0) -> np.ndarray:

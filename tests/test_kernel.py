@@ -424,9 +424,10 @@ def test_small_linear_algebra():
     for n in (2, 3, 6, 7):
         B = rng.standard_normal((n, n))
         A = B @ B.T + n * np.eye(n)
-        L = np.zeros((n, n))
+        L = np.zeros((n + 1, n))
         assert K.chol(A, L, n)
-        close(L, np.linalg.cholesky(A))
+        close(L[:n], np.linalg.cholesky(A))
+        close(L[n], 1.0 / np.diag(np.linalg.cholesky(A)))
         b = rng.standard_normal(n)
         x = b.copy()
         K.chol_solve(L, x, n)
@@ -436,7 +437,7 @@ def test_small_linear_algebra():
         close(w, np.linalg.eigvalsh(A))
         close(V @ np.diag(w) @ V.T, A)
         close(V.T @ V, np.eye(n))
-    assert not K.chol(-np.eye(3), np.zeros((3, 3)), 3)
+    assert not K.chol(-np.eye(3), np.zeros((4, 3)), 3)
 
 
 # --------------------------------------------------------------------------------------------

@@ -5,14 +5,22 @@
 
 Measured side by side in one process (medians and p99 over per-call samples, µs):
 
-* ``tick.<case>``: ``tick_us`` — one full control tick without I/O, as the runner does it:
-  ``safety.check_state`` → ``safety.object_fade`` → ``controller.step`` (estimators, model
-  pass, law) → ``safety.filter_torque``; ``floor_us`` — the bare Pinocchio calls that tick
-  needs (``computeAllTerms`` + ``forwardKinematics(q, v, 0)`` + ``updateFramePlacements`` +
-  one ``getFrameJacobian`` and one ``getFrameClassicalAcceleration`` per distinct point frame,
-  end-effector included), timed call-by-call interleaved with the tick on the same (q, v);
-  ``ratio`` = median tick / median floor. ``policy_us``: the ideal-mode law with
-  sensitivities (:meth:`Controller.policy`, what the simulator calls per RK4 stage).
+* ``tick.<case>``: ``tick_us`` — one full control tick without I/O, as the runner does it, the
+  real methods: ``safety.check_state`` → ``safety.object_fade`` → ``controller.step``
+  (estimators, the two Pinocchio calls, the compiled kernel of ncic.kernel) →
+  ``safety.filter_torque``; ``floor_us`` — **the bare Pinocchio calls the tick makes**:
+  ``computeAllTerms`` + ``computeJointJacobiansTimeVariation`` on the same (q, v), on a Data of
+  their own, timed call-by-call interleaved with the tick; ``ratio`` = median tick / median
+  floor; ``p99_over_median`` = tick p99 / tick median. ``floor_frames_us`` — the previous
+  (per-frame) floor, kept for comparison: ``computeAllTerms`` + ``forwardKinematics(q, v, 0)`` +
+  ``updateFramePlacements`` + one ``getFrameJacobian`` and one ``getFrameClassicalAcceleration``
+  per distinct point frame (what a tick that asks Pinocchio for every point would pay);
+  ``ratio_frames`` = median tick / that. ``policy_us``: the ideal-mode law with sensitivities
+  (:meth:`Controller.policy`, what the simulator calls per RK4 stage).
+* ``tick.scaling``: Panda, translation task, 1, 8, 32 and 64 spheres along the arm, half of them
+  with the object inside: ``tick.scaling.<k>.tick_us`` (median), the floor, and the fitted cost
+  per active sphere (least squares of the tick against the number of active spheres), next to
+  the fitted per-frame cost Pinocchio itself would add (``floor_frames_us`` slope).
   States come from a short real run of the case with its object inside a sphere; every timed
   call advances ``state.t`` by the control period so :meth:`Controller.step` really recomputes
   (checked: ``recomputed`` must be 1.0), and the object stamp by the estimator period so the
@@ -27,8 +35,9 @@ Measured side by side in one process (medians and p99 over per-call samples, µs
 * ``loop``, ``record``, ``can``: ``tools/bench_loop.py``, ``tools/bench_record.py``,
   ``tools/bench_can.py`` run as subprocesses, their JSON collected.
 
-Targets (printed with pass/miss): every ``tick.*.ratio`` ≤ 3; ``sim.fig11.rtf`` ≥ 50 with
-recording on; ``startup_s`` ≤ 1.5; soak growth ≤ 1 MB between the two samples.
+Targets (printed with pass/miss): every ``tick.*.ratio`` ≤ 3 and ``tick.*.p99_over_median`` ≤ 2;
+``tick.scaling.us_per_active_sphere`` ≤ 0.5; ``sim.fig11.rtf`` ≥ 50 with recording on;
+``startup_s`` ≤ 1.5; soak growth ≤ 1 MB between the two samples.
 """
 
 from __future__ import annotations
@@ -60,7 +69,10 @@ TICK_CASES = ("planar4_1sphere", "planar4_8spheres", "dd3_robust_2spheres", "pan
               "panda_pose_8spheres")
 SIM_CASES = {"fig11": "config/paper/fig11a_alpha1.yaml", "panda": "config/panda_demo.yaml"}
 # name -> (description, comparison, threshold); value looked up by _target_values
-TARGETS = {"tick_ratio": "<= 3", "sim.fig11.rtf": ">= 50", "startup_s": "<= 1.5", "soak.growth_mb": "<= 1"}
+TARGETS = {"tick_ratio": "<= 3", "tick_p99": "<= 2", "tick_per_sphere": "<= 0.5", "sim.fig11.rtf": ">= 50",
+           "startup_s": "<= 1.5", "soak.growth_mb": "<= 1"}
+#: sphere counts of the scaling table (Panda translation, half of them active)
+SCALING_K = (1, 8, 32, 64)
 
 # the three extra Panda spheres that make the demo's five into eight (upper arm, lower arm, wrist)
 PANDA_EXTRA_SPHERES = [
@@ -240,6 +252,13 @@ class TickBench:
         return safety.filter_torque(cmd.tau, q, dq, state.t)
 
     def floor(self, q, dq):
+        """The Pinocchio calls the tick makes (ncic.kernel.TickKernel.pinocchio), on our own Data."""
+        pin, m, d = self.pin, self.model, self.data
+        pin.computeAllTerms(m, d, q, dq)
+        pin.computeJointJacobiansTimeVariation(m, d, q, dq)
+
+    def floor_frames(self, q, dq):
+        """The previous floor: every point frame asked of Pinocchio (for comparison)."""
         pin, m, d, lwa = self.pin, self.model, self.data, self.lwa
         pin.computeAllTerms(m, d, q, dq)
         pin.forwardKinematics(m, d, q, dq, self.zero)
@@ -253,16 +272,18 @@ class TickBench:
 
     def run(self, n: int, warmup: int = 200) -> dict:
         pc = time.perf_counter_ns
-        tick, floor, policy = self.tick, self.floor, self.policy
+        tick, floor, floor_frames, policy = self.tick, self.floor, self.floor_frames, self.policy
         do_policy = self.ideal
         for _ in range(warmup):
             args = self.next_inputs()
             tick(*args)
             floor(args[2], args[3])
+            floor_frames(args[2], args[3])
             if do_policy:
                 policy(*args)
         T = np.zeros(n)
         F = np.zeros(n)
+        F2 = np.zeros(n)
         P = np.zeros(n)
         recomputed = 0
         gc.collect()
@@ -280,7 +301,9 @@ class TickBench:
                 if do_policy:
                     policy(*args)
                 d = pc()
-                T[i], F[i], P[i] = b - a, c - b, d - c
+                floor_frames(q, dq)
+                e = pc()
+                T[i], F[i], P[i], F2[i] = b - a, c - b, d - c, e - d
                 recomputed += self.ctrl.out.t == args[0].t
         finally:
             if gc_was:
@@ -288,9 +311,13 @@ class TickBench:
         T /= 1e3
         F /= 1e3
         P /= 1e3
-        ts, fs = _stats(T), _stats(F)
+        F2 /= 1e3
+        ts, fs, f2 = _stats(T), _stats(F), _stats(F2)
         out = {"tick_us": ts, "floor_us": fs, "ratio": ts["median"] / fs["median"],
-               "ratio_p99": ts["p99"] / fs["p99"], "n": n, "recomputed": recomputed / n,
+               "ratio_p99": ts["p99"] / fs["p99"], "p99_over_median": ts["p99"] / ts["median"],
+               "floor": "computeAllTerms + computeJointJacobiansTimeVariation",
+               "floor_frames_us": f2, "ratio_frames": ts["median"] / f2["median"], "n": n,
+               "recomputed": recomputed / n,
                "active_spheres": self.active, "spheres": len(self.ctrl.sphere_names), "dof": self.m,
                "point_frames": len(self.frames), "law": self.session.cfg.controller.kind,
                "acceleration": self.session.cfg.controller.acceleration,
@@ -332,6 +359,59 @@ def bench_tick(name: str, quick: bool) -> dict:
     if isinstance(b, str):
         return {"skipped": b}
     return b.run(500 if quick else 3000)
+
+
+def scaling_raw(k: int) -> dict:
+    """Panda translation with k spheres spread along the arm (link points and joint frames) and
+    one static object point: half of the spheres (every other one) get a radius that contains it."""
+    from ncic.config import parse
+    from ncic.controller import Controller
+    from ncic.runner import load_robot_for
+
+    raw = _load_raw("config/panda_demo.yaml")
+    links = [f"panda_link{i}" for i in range(1, 8)]
+    spheres = []
+    for i in range(k):
+        link = links[i % len(links)]
+        frac = (0.15 + 0.7 * ((i // len(links)) % 10) / 9.0) if k > len(links) else 0.5
+        spheres.append({"name": f"s{i}", "at": {"link": link, "fraction": frac}, "radius": 0.1, "Mo": 0.5,
+                        "Bo": 10, "Ko": 100})
+    spheres[-1] = {"name": "ee", "at": "end_effector", "radius": 0.1, "Mo": 0.5, "Bo": 10, "Ko": 100}
+    raw["controller"]["spheres"] = spheres
+    cfg = parse(raw)
+    robot = load_robot_for(cfg)
+    ctrl = Controller(cfg, robot)
+    q0 = np.asarray(cfg.robot.q0, dtype=float) if cfg.robot.q0 is not None else robot.q_neutral  # as the sim
+    C = ctrl.model.update(q0, np.zeros(ctrl.m)).C3
+    obj = C[len(C) // 2] + np.array([0.05, 0.0, 0.0])  # near a mid-arm point
+    d = np.linalg.norm(C - obj, axis=1)
+    for i, s in enumerate(spheres):  # every other sphere (the EE's among them when k is even) contains it
+        s["radius"] = float(d[i] + 0.08) if (i % 2 == 1 or k == 1) else float(max(d[i] - 0.08, 0.01))
+    raw["objects"] = [{"kind": "point", "name": "object", "position": [float(x) for x in obj]}]
+    return raw
+
+
+def bench_scaling(quick: bool) -> dict:
+    """``tick.scaling``: tick and floors against the number of spheres (see module docstring)."""
+    rows = {}
+    for k in SCALING_K:
+        raw = scaling_raw(k)
+        session, samples = capture(raw, 0.05 if quick else 0.1)
+        r = TickBench(session, samples).run(400 if quick else 2000)
+        rows[str(k)] = {"tick_us": r["tick_us"]["median"], "floor_us": r["floor_us"]["median"],
+                        "floor_frames_us": r["floor_frames_us"]["median"], "active": r["active_spheres"],
+                        "spheres": k, "p99_us": r["tick_us"]["p99"]}
+    act = np.array([rows[str(k)]["active"] for k in SCALING_K], dtype=float)
+    frames = np.array([float(k) for k in SCALING_K])
+    tick = np.array([rows[str(k)]["tick_us"] for k in SCALING_K])
+    ff = np.array([rows[str(k)]["floor_frames_us"] for k in SCALING_K])
+    slope = float(np.polyfit(act, tick, 1)[0]) if np.ptp(act) > 0 else float("nan")
+    frame_slope = float(np.polyfit(frames, ff, 1)[0])
+    return {"rows": rows, "us_per_active_sphere": slope, "pinocchio_us_per_frame": frame_slope,
+            "note": "tick fitted against the number of active spheres; the new tick makes no per-frame "
+                    "Pinocchio call (every point from its joint's data.J / data.dJ columns), so the per-frame "
+                    "Pinocchio cost it avoids is pinocchio_us_per_frame (getFrameJacobian + "
+                    "getFrameClassicalAcceleration)"}
 
 
 # ------------------------------------------------------------------------------------------
@@ -576,6 +656,12 @@ def targets(res: dict) -> list[dict]:
     for case, r in res.get("tick", {}).items():
         if "ratio" in r:
             rows.append({"name": f"tick.{case}.ratio", "value": r["ratio"], "target": TARGETS["tick_ratio"]})
+            rows.append({"name": f"tick.{case}.p99_over_median", "value": r["p99_over_median"],
+                         "target": TARGETS["tick_p99"]})
+    sc = res.get("tick_scaling")
+    if sc and "us_per_active_sphere" in sc:
+        rows.append({"name": "tick.scaling.us_per_active_sphere", "value": sc["us_per_active_sphere"],
+                     "target": TARGETS["tick_per_sphere"]})
     fig11 = res.get("sim", {}).get("fig11")
     if fig11 and "rtf" in fig11:
         rows.append({"name": "sim.fig11.rtf", "value": fig11["rtf"], "target": TARGETS["sim.fig11.rtf"]})
@@ -595,8 +681,9 @@ def table(res: dict) -> str:
     ticks = res.get("tick", {})
     if ticks:
         L.append(f"{'tick case':<28} {'tick med':>9} {'p99':>8} {'floor med':>9} {'p99':>7} {'ratio':>6} "
-                 f"{'policy med':>10} {'p99':>8} {'pol/floor':>9}  active/k")
-        L.append("-" * 112)
+                 f"{'p99/med':>7} {'old floor':>9} {'ratio':>6} {'policy med':>10} {'p99':>8} {'pol/floor':>9}"
+                 "  active/k")
+        L.append("-" * 138)
         for case, r in ticks.items():
             if "skipped" in r or "error" in r:
                 L.append(f"{case:<28} " + (f"skipped: {r['skipped']}" if "skipped" in r else f"ERROR {r['error']}"))
@@ -605,10 +692,27 @@ def table(res: dict) -> str:
             p = r.get("policy_us")
             pol = f"{p['median']:>10.1f} {p['p99']:>8.1f} {r['policy_ratio']:>9.2f}" if p else f"{'-':>10} " \
                 f"{'-':>8} {'-':>9}"
+            f2 = r["floor_frames_us"]
             L.append(f"{case:<28} {t['median']:>9.1f} {t['p99']:>8.1f} {f['median']:>9.1f} {f['p99']:>7.1f} "
-                     f"{r['ratio']:>6.2f} {pol}  {r['active_spheres']}/{r['spheres']}")
-        L.append("(µs per call; ratio = median tick / median Pinocchio floor)")
+                     f"{r['ratio']:>6.2f} {r['p99_over_median']:>7.2f} {f2['median']:>9.1f} {r['ratio_frames']:>6.2f} "
+                     f"{pol}  {r['active_spheres']}/{r['spheres']}")
+        L.append("(µs per call; floor = the tick's own Pinocchio calls, computeAllTerms + "
+                 "computeJointJacobiansTimeVariation; ratio = median tick / median floor; old floor = those plus "
+                 "forwardKinematics, updateFramePlacements and per point frame getFrameJacobian + "
+                 "getFrameClassicalAcceleration)")
         L.append("")
+    sc = res.get("tick_scaling")
+    if sc and "rows" in sc:
+        L.append(f"{'tick.scaling (Panda translation)':<34} {'spheres':>7} {'active':>6} {'tick med':>9} {'p99':>8} "
+                 f"{'floor':>7} {'old floor':>9}")
+        for k, r in sc["rows"].items():
+            L.append(f"{'tick.scaling.' + k + '.tick_us':<34} {r['spheres']:>7} {r['active']:>6} {r['tick_us']:>9.1f} "
+                     f"{r['p99_us']:>8.1f} {r['floor_us']:>7.1f} {r['floor_frames_us']:>9.1f}")
+        L.append(f"fitted: {sc['us_per_active_sphere']:.3f} µs per active sphere (tick); Pinocchio per point frame "
+                 f"(old floor): {sc['pinocchio_us_per_frame']:.3f} µs, not paid by the tick")
+        L.append("")
+    elif sc:
+        L.append(f"tick.scaling ERROR {sc.get('error')}")
     sims = res.get("sim", {})
     for case, r in sims.items():
         if "error" in r:
@@ -633,7 +737,7 @@ def table(res: dict) -> str:
 # main
 # ------------------------------------------------------------------------------------------
 def all_names() -> list[str]:
-    return ([f"tick.{c}" for c in TICK_CASES] + [f"sim.{c}" for c in SIM_CASES]
+    return ([f"tick.{c}" for c in TICK_CASES] + ["tick.scaling"] + [f"sim.{c}" for c in SIM_CASES]
             + ["startup", "loop", "record", "can", "soak"])
 
 
@@ -695,7 +799,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"bench: {n} ...", file=sys.stderr, flush=True)
         try:
             kind, _, case = n.partition(".")
-            if kind == "tick":
+            if n == "tick.scaling":
+                res["tick_scaling"] = bench_scaling(a.quick)
+            elif kind == "tick":
                 res.setdefault("tick", {})[case] = bench_tick(case, a.quick)
             elif kind == "sim":
                 res.setdefault("sim", {})[case] = bench_sim(case, a.quick)
@@ -713,7 +819,9 @@ def main(argv: list[str] | None = None) -> int:
                 res["can"] = bench_can(a.quick)
         except Exception as e:  # one broken item must not lose the others' figures
             err = {"error": f"{type(e).__name__}: {e}"}
-            if kind in ("tick", "sim"):
+            if n == "tick.scaling":
+                res["tick_scaling"] = err
+            elif kind in ("tick", "sim"):
                 res.setdefault(kind, {})[case] = err
             else:
                 res[n] = err
