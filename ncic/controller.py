@@ -144,7 +144,7 @@ class Controller:
         self.object_dt = self.dt
         # the compiled tick (ncic.kernel): one for step, one for the pure ideal-mode policy
         announce_compile()
-        self._tk = TickKernel(self.model, self.spheres, self.ee_index, robust=c.kind == "robust")
+        self._tk = TickKernel(self.model, self.spheres, self.ee_index, robust=c.kind == "robust", own_data=False)
         self._pk = TickKernel(self.model, self.spheres, self.ee_index)
         self._sens = c.acceleration == "ideal" and c.kind != "robust"
         self._mode = 2 if c.acceleration == "ideal" else 0
@@ -253,6 +253,8 @@ class Controller:
         self._cmds = [TorqueCommand(tau, T, S, f) if self._sens else TorqueCommand(tau)
                       for tau, T, S, f in self._tk.slots]
         self._pcmds = [AffineTorque(tau, T, S, f, 0.0) for tau, T, S, f in self._pk.slots]
+        # load (or, once, compile) the kernel now, not inside the first tick of the loop
+        self.policy(state.t, q, v, objects, np.zeros(3))
 
     def _bind_robust_state(self) -> None:
         """The robust law's filter/integrator state lives in the kernel's workspace (views)."""

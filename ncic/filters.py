@@ -278,6 +278,8 @@ class JointEstimator:
         from ncic.kernel import address
 
         self._addr = (address(self._S1), self._S1.size, address(self._S2), self._S2.size)
+        S1, S2 = self._S1.copy(), self._S2.copy()  # load (or compile) the compiled update now
+        _fir_joint(np.zeros(self.n_joints), address(S1), S1.size, address(S2), S2.size)
 
     @property
     def velocity_delay_s(self) -> float:
@@ -554,6 +556,10 @@ class FirObjectEstimator:
         from ncic.kernel import address
 
         self._addr = tuple(x for S in (self._So, self._S1, self._S2) for x in (address(S), S.size))
+        if not getattr(self, "_warm", False):  # load (or compile) the compiled update now, on copies
+            self._warm = True
+            cp = [S.copy() for S in (self._So, self._S1, self._S2)]
+            _fir_objects(0.0, np.zeros((p, 3)), np.zeros(p, dtype=bool), *(x for S in cp for x in (address(S), S.size)))
 
     def update_buffers(self, stamp: float, positions, valid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`update` compiled (ncic.kernel.fir_objects), on its own state: returns internal

@@ -1194,12 +1194,16 @@ def _row(t, fade, P, I, W, row, m, l, lp, k):
 # compile-cache note
 # --------------------------------------------------------------------------------------------
 def cache_is_warm() -> bool:
-    """Whether numba's on-disk cache already holds the tick kernel (else the first call compiles)."""
-    try:
-        path = Path(tick._cache._cache_path)  # numba's FunctionCache location
-    except AttributeError:
-        return True
-    return any(path.glob(f"{Path(__file__).stem}.tick-*.nbi")) if path.is_dir() else False
+    """Whether numba's on-disk cache already holds the tick and safety kernels (else the first
+    call compiles them: tens of seconds once, then a fraction of a second per process)."""
+    for fn in (tick, safety_filter_addr, safety_check_addr):
+        try:
+            path = Path(fn._cache._cache_path)  # numba's FunctionCache location
+        except AttributeError:
+            return True
+        if not (path.is_dir() and any(path.glob(f"{Path(__file__).stem}.{fn.__name__}-*.nbi"))):
+            return False
+    return True
 
 
 _announced = False
@@ -1241,18 +1245,21 @@ class _Flat:
 class TickKernel:
     """The compiled tick of one controller: packed parameters, workspace, own Pinocchio data.
 
-    ``model`` is a :class:`ncic.model.RobotModel` (its Pinocchio model and point frames; the kernel
-    gets a Data of its own, so the oracle :meth:`RobotModel.update` and this kernel never share
-    buffers). :meth:`pack` (at start) takes the law's parameters; :meth:`run` is one tick.
+    ``model`` is a :class:`ncic.model.RobotModel` (its Pinocchio model and point frames; with
+    ``own_data`` the kernel gets a Data of its own, else it uses the model's, so that
+    :meth:`RobotModel.link_frames` shows the tick's posture). :meth:`pack` (at start) takes the
+    law's parameters; :meth:`pinocchio` makes the two Pinocchio calls; :func:`tick` is one tick.
     """
 
-    def __init__(self, model, spheres, ee_index: int | None, robust: bool = False) -> None:
+    def __init__(self, model, spheres, ee_index: int | None, robust: bool = False, own_data: bool = True) -> None:
         import pinocchio as pin
 
         self.pin = pin
         self.rm = model
         self.model = model.model
-        self.data = self.model.createData()
+        # the step's kernel shares the RobotModel's Data (its link frames are the tick's posture);
+        # the policy's has its own, so that the simulator's stages leave the tick's results alone
+        self.data = self.model.createData() if own_data else model.data
         self.m, self.l, self.lp, self.k = model.m, model.l, model.lp, model.n_points
         self.pose = model.pose
         self.spheres = spheres

@@ -235,7 +235,9 @@ class RobotModel:
         return np.asarray(x3, dtype=float)[..., self._prows]
 
     def link_frames(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
-        """(name, translation, quaternion xyzw) of every body frame after the last update."""
+        """(name, translation, quaternion xyzw) of every body frame after the last update (or the
+        compiled tick's Pinocchio pass, which leaves the frame placements to this call)."""
+        pin.updateFramePlacements(self.model, self.data)
         out = []
         for f, fr in zip(self.data.oMf, self.model.frames):
             if fr.type == pin.FrameType.BODY:

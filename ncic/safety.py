@@ -297,6 +297,11 @@ class SafetyLayer:
         # the compiled calls get the state arrays by address (fewer array arguments: cheaper calls)
         self._addr = (_address(self._F), self._F.size, _address(self._B), _address(self.saturation_ticks))
         self._caddr = _address(self._C)
+        # load (or, once, compile) the compiled paths now, not in the loop: on scratch state
+        z = np.zeros(m)
+        _safety_check(z, z, z, False, self._caddr, m)
+        F2, B2, T2 = self._F.copy(), np.zeros((3, m), dtype=bool), np.zeros(m, dtype=np.int64)
+        _safety_filter(z, z, z, _address(F2), F2.size, _address(B2), _address(T2))
 
     # ---- state -------------------------------------------------------------------------
     def check_state(self, q: np.ndarray, dq: np.ndarray, ddq_est: np.ndarray | None = None,

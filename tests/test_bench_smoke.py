@@ -49,12 +49,19 @@ def test_tick_case_keys(quick_tick):
 def test_targets_and_table(quick_tick):
     res, stdout = quick_tick
     rows = {t["name"]: t for t in res["targets"]}
-    assert set(rows) == {"tick.planar4_1sphere.ratio"}
+    assert set(rows) == {"tick.planar4_1sphere.ratio", "tick.planar4_1sphere.p99_over_median"}
     row = rows["tick.planar4_1sphere.ratio"]
     assert row["target"] == "<= 3"
     assert row["pass"] == (row["value"] <= 3.0)
     assert row["verdict"] in ("pass", "MISS")
     assert "planar4_1sphere" in stdout and row["verdict"] in stdout
+    p99 = rows["tick.planar4_1sphere.p99_over_median"]
+    r = res["tick"]["planar4_1sphere"]
+    assert p99["target"] == "<= 2" and p99["value"] == pytest.approx(r["tick_us"]["p99"] / r["tick_us"]["median"])
+    # the floor is the tick's own Pinocchio calls; the old per-frame floor is kept beside it
+    assert r["floor"] == "computeAllTerms + computeJointJacobiansTimeVariation"
+    assert r["ratio_frames"] == pytest.approx(r["tick_us"]["median"] / r["floor_frames_us"]["median"])
+    assert r["floor_frames_us"]["median"] > r["floor_us"]["median"]
 
 
 def test_selection_and_skip():

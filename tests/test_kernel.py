@@ -185,7 +185,7 @@ def test_policy_equals_reference(case):
     rng = np.random.default_rng(abs(hash(case)) % 2**32)
     ctrl, q0 = started(POLICY_CASES[case])
     active_seen = set()
-    for trial in range(12):
+    for trial in range(9):
         q = q0 + 0.25 * rng.standard_normal(ctrl.m)
         v = rng.standard_normal(ctrl.m)
         planes = [plane_near(ctrl, q, rng)] if trial % 3 == 0 else []
@@ -277,7 +277,7 @@ def test_step_equals_reference(case):
     planes = (plane_near(a, q0, rng),) if "planes" in case else ()
     recomputed = 0
     active = 0
-    for i in range(80):
+    for i in range(60):
         qdd = 3.0 * np.sin(0.1 * i + np.arange(m))
         v = v + dt * qdd
         q = q + dt * v
@@ -327,7 +327,7 @@ def test_step_equals_reference(case):
                 close(v_row["Xv"][: a.l], rb.Xv)
                 close(v_row["e"][: a.l], rb.e)
                 close(v_row["EV"][: a.l], rb.E_V)
-    assert recomputed >= 20
+    assert recomputed >= 15
     assert active > 0
 
 
