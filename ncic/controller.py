@@ -152,6 +152,7 @@ class Controller:
         self._zero_obj = np.zeros((0, 3))
         self._out: TickOutput | None = None
         self._out_fresh = False
+        self._oe_in_kernel = False
         #: the per-tick record row (ncic.record.layout) and its layout, set by :meth:`start`
         self.layout: TickLayout | None = None
         self.row: np.ndarray | None = None
@@ -248,6 +249,12 @@ class Controller:
             tk.views["prev_dq"][:] = v
         if self._robust is not None:
             self._bind_robust_state()
+        from ncic.filters import FirObjectEstimator
+
+        self._zero_pos = np.zeros((int(objects.positions.shape[0]), 3))
+        self._oe_in_kernel = isinstance(self._obj_est, FirObjectEstimator) and self._obj_est.n_objects > 0
+        if self._oe_in_kernel:
+            self._tk.bind_object_estimator(self._obj_est)
         self._prev_dq = self._tk.views["prev_dq"]
         self.row = self._tk.row
         self._cmds = [TorqueCommand(tau, T, S, f) if self._sens else TorqueCommand(tau)
@@ -343,7 +350,8 @@ class Controller:
         if objects.planes or pk._planes_src is not None:
             self._planes_of(objects, pk)
         pk.next_slot()
-        ok = _tick(t, q, v, pos, vel, acc, _valid(objects.valid), f3, self.fade, self.min_eig, pk.slot, pk.iaddr)
+        ok = _tick(t, q, v, pos, vel, acc, _valid(objects.valid), f3, self.fade, self.min_eig, pk.slot, 0.0,
+                   pk.iaddr)
         if not ok:
             raise np.linalg.LinAlgError("control law: M or J M^-1 J^T is not positive definite")
         res = self._pcmds[pk.slot]
@@ -366,17 +374,21 @@ class Controller:
         else:
             dq = self._zero_m if state.dq is None else _f64(state.dq)
         # an object estimator must see every sample, even on the ticks that only hold the torque
+        # (the FIR's update runs inside the kernel on the control ticks)
         oe = self._obj_est
-        if oe is not None:
+        held = t + 1e-12 < self._next_control and self._held is not None
+        if oe is not None and (held or not self._oe_in_kernel):
             pos, vel, acc = oe.update_buffers(objects.stamp, objects.positions, objects.valid)
-        if t + 1e-12 < self._next_control and self._held is not None:
+        if held:
             if je is None:  # keep the backward difference one loop period wide
                 self._prev_dq[:] = dq
             return self._held  # multi-rate: torque held between control ticks
-        if oe is None:
+        if oe is None or self._oe_in_kernel:
             pos, vel, acc = objects.positions, objects.velocities, objects.accelerations
             if vel is None or acc is None:
-                vel = acc = self._zero_obj if pos.shape[0] == 0 else np.zeros_like(pos)
+                vel = acc = self._zero_pos if pos.shape == self._zero_pos.shape else np.zeros_like(pos)
+            if self._oe_in_kernel and (type(pos) is not np.ndarray or pos.dtype != np.float64):
+                pos = np.ascontiguousarray(pos, dtype=np.float64)
         # absolute control schedule: on average exactly one control period apart
         nc = self._next_control
         if nc == -np.inf:
@@ -398,7 +410,8 @@ class Controller:
         if j == N_SLOTS:
             j = 0
         tk.slot = j
-        ok = _tick(t, q, dq, pos, vel, acc, _valid(objects.valid), f3, self.fade, self.min_eig, j, tk.iaddr)
+        ok = _tick(t, q, dq, pos, vel, acc, _valid(objects.valid), f3, self.fade, self.min_eig, j,
+                   float(objects.stamp), tk.iaddr)
         if not ok:
             raise np.linalg.LinAlgError("control law: M or J M^-1 J^T is not positive definite")
         if self._robust is not None:

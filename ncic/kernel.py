@@ -51,10 +51,11 @@ from numba.extending import intrinsic
 # --------------------------------------------------------------------------------------------
 (H_M, H_L, H_LP, H_K, H_POSE, H_EE, H_FULL, H_JIMP, H_EXACT, H_ROBUST, H_REN, H_TRAJ, H_NJ,
  H_AM, H_ANLE, H_AG, H_AJ, H_ADJ, H_AOMI, H_NV, H_ANYDESIGN, H_EEPT, H_WADDR, H_PADDR,
- H_IADDR, H_MODE, H_SENS, H_QDDADDR, H_PLADDR, H_NPL, H_SLOT, H_ROWADDR, H_ROWSIZE) = range(33)
+ H_IADDR, H_MODE, H_SENS, H_QDDADDR, H_PLADDR, H_NPL, H_SLOT, H_ROWADDR, H_ROWSIZE, H_OE, H_OE_SO, H_OE_NO,
+ H_OE_S1, H_OE_N1, H_OE_S2, H_OE_N2) = range(40)
 ROW_FIELDS = ("t", "qdd", "tau", "X", "Xd", "Xdot", "centres", "forces", "active", "distance", "fade",
               "regularised", "Xv", "e", "EV")
-H_ROW = 33  # 15 row offsets (−1: field absent)
+H_ROW = 40  # 15 row offsets (−1: field absent)
 H_POFF = H_ROW + len(ROW_FIELDS)
 
 P_PARTS = ("Me_inv", "MeinvKe", "MeinvBe", "Mj", "Bj", "Kj", "alpha", "damping", "theta_d", "X0", "X1",
@@ -713,7 +714,7 @@ def _opspace(W, I, m, l, min_eig):
 
 
 @njit(cache=True)
-def tick(t, q, v, pos, vel, acc, valid, f3, fade, min_eig, slot, iaddr):
+def tick(t, q, v, pos, vel, acc, valid, f3, fade, min_eig, slot, stamp, iaddr):
     """One control tick (see module docstring). Returns False if M̂ or J M̂⁻¹Jᵀ is not SPD.
 
     ``iaddr``: address of the kernel's integer parameters I (:class:`TickKernel`), which hold the
@@ -722,9 +723,19 @@ def tick(t, q, v, pos, vel, acc, valid, f3, fade, min_eig, slot, iaddr):
     estimator's (its buffer at ``I[H_QDDADDR]``), else the backward difference of ``v`` against
     the previous call's; bit 1: ideal mode, the law uses θ̈ = 0 (the θ̈ estimate is only logged).
     ``I[H_SENS]``: also write T = ∂τ/∂θ̈ (m×m) and S = ∂τ/∂F_ext (m×3) (NCIC law only).
+    ``I[H_OE]`` = p > 0: the FIR object estimator (:func:`fir_objects`, its packed states by
+    address in I) runs first on the reading (``pos``, ``valid``, ``stamp``) and its estimates
+    (NaN rows: never seen, then ignored) replace ``pos``, ``vel``, ``acc``.
     """
     I = carray(_voidptr(iaddr), (H_SIZE,), dtype=np.int64)
     I[H_SLOT] = slot
+    po = I[H_OE]
+    if po > 0:
+        So = _mem(I[H_OE_SO], I[H_OE_NO])
+        fir_objects(stamp, pos, valid, So, _mem(I[H_OE_S1], I[H_OE_N1]), _mem(I[H_OE_S2], I[H_OE_N2]))
+        pos = carray(_voidptr(I[H_OE_SO] + 8 * (3 + 3 * po)), (po, 3), dtype=np.float64)
+        vel = carray(_voidptr(I[H_OE_SO] + 8 * (3 + 6 * po)), (po, 3), dtype=np.float64)
+        acc = carray(_voidptr(I[H_OE_SO] + 8 * (3 + 9 * po)), (po, 3), dtype=np.float64)
     row = _mem(I[H_ROWADDR], I[H_ROWSIZE])
     P = _mem(I[H_PADDR], 1)
     W = _mem(I[H_WADDR], 1)
@@ -1413,6 +1424,14 @@ class TickKernel:
         self.set_planes(self._no_planes)
         self.bind_row(layout.new_row() if layout is not None else np.zeros(1))  # (t offset −1: no row)
         self.W[self.woff["rx"]:self.woff["rx"] + 2 * l] = 0.0
+
+    def bind_object_estimator(self, est) -> None:
+        """Run a FirObjectEstimator's compiled update inside :func:`tick` (its states by address)."""
+        ao, no, a1, n1, a2, n2 = est._addr
+        self._oe = est
+        self.I[H_OE] = est.n_objects
+        self.I[H_OE_SO], self.I[H_OE_NO], self.I[H_OE_S1], self.I[H_OE_N1] = ao, no, a1, n1
+        self.I[H_OE_S2], self.I[H_OE_N2] = a2, n2
 
     def set_planes(self, planes: np.ndarray) -> None:
         """Make the prepared (n, 6) planes the kernel's (read by address until the next call)."""
