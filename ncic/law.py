@@ -77,7 +77,7 @@ class AffineTorque:
     The applied torque is ``tau + d_tau_d_qdd @ qdd + d_tau_d_fext @ (f − f_used)``:
     ``d_tau_d_qdd`` T = ∂τ/∂θ̈ (m×m), ``d_tau_d_fext`` S = ∂τ/∂F_ext (m×3, world force columns;
     zero z column in ``planar_xy``), ``f_used`` the force (3,) the law was evaluated with, ``t``
-    the time. A closed-loop simulator solves (M − T) θ̈ = τ0 − h + … exactly (PAPER_NOTES §7.1).
+    the time. A closed-loop simulator solves (M − T) θ̈ = τ0 − h + … exactly (docs/paper.md §7.1).
     """
 
     tau: np.ndarray
