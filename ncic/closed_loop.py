@@ -32,27 +32,12 @@ evaluation per step, the loop still solved exactly; Fig. 9 within 0.1 mm at 1 kH
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 
 from hal.base import HalError, ObjectReading
+from ncic.law import AffineTorque
 from ncic.safety import FaultError, SafetyLayer, SafetyLimits
-
-
-@dataclass
-class AffineTorque:
-    """τ(θ̈, F) = tau + d_tau_d_qdd θ̈ + d_tau_d_fext (F − f_used), evaluated at state time ``t``.
-
-    (The kernel's ``ncic.law.AffineTorque`` has the same field names; this module reads them
-    by name only.)"""
-
-    tau: np.ndarray
-    d_tau_d_qdd: np.ndarray
-    d_tau_d_fext: np.ndarray
-    f_used: np.ndarray
-    t: float
-
 
 #: policy(t, q, v, exact objects, contact force at θ̈ = 0 (3,), fade) -> AffineTorque
 Policy = Callable[[float, np.ndarray, np.ndarray, ObjectReading, np.ndarray, float], AffineTorque]

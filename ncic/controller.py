@@ -19,12 +19,14 @@ import numpy as np
 import pinocchio as pin
 
 from hal.base import JointState, ObjectReading, TorqueCommand
-from ncic.closed_loop import AffineTorque
 from ncic.config import ConfigError, RunConfig, SphereCfg, as_matrix, as_vector
 from ncic.design import DesignError, common_modes, rotation
 from ncic.impedance import OperationalSpace, operational_space
-from ncic.law import Gains, Reference, ncic_torque
+from ncic.kernel import N_SLOTS, TickKernel, announce_compile
+from ncic.kernel import tick as _tick
+from ncic.law import AffineTorque, Gains, Reference, ncic_torque
 from ncic.model import Kinematics, ModelError, PointSpec, RobotModel
+from ncic.record.layout import TickLayout
 from ncic.trajectory import Hold, Quintic
 from ncic.virtual import SphereForces, SphereSet, virtual_forces
 
@@ -46,6 +48,24 @@ class TickOutput:
     f_ext3: np.ndarray
     regularised: bool
     Mo_eff: np.ndarray
+
+
+_F64 = np.dtype(np.float64)
+_cat = pin.computeAllTerms
+_jjtv = pin.computeJointJacobiansTimeVariation
+
+
+def _f64(x) -> np.ndarray:
+    """x as a float64 array without a copy when it already is one (the tick's inputs)."""
+    if type(x) is np.ndarray and x.dtype is _F64:
+        return x
+    return np.ascontiguousarray(x, dtype=np.float64)
+
+
+def _valid(x) -> np.ndarray:
+    if type(x) is np.ndarray and x.dtype == np.bool_:
+        return x
+    return np.asarray(x, dtype=bool)
 
 
 def controller_model(robot, cfg: RunConfig) -> pin.Model:
@@ -87,11 +107,6 @@ class Controller:
                                     cfg.robot.task_space, damping)
         except ModelError as e:
             raise ConfigError(f"controller.spheres: {e}") from None
-        # the ideal-mode policy's own model and buffers: evaluating it inside the integrator
-        # must not overwrite what this tick computed (built now: not on the first paced tick)
-        self._policy_model_args = (controller_model(robot, cfg), ee, [point_spec(s) for s in c.spheres],
-                                   cfg.robot.task_space, damping)
-        self._policy_model = RobotModel(*self._policy_model_args) if c.acceleration == "ideal" else None
         m, l = self.model.m, self.model.l
         self.m, self.l, self.lp = m, l, self.model.lp
         if c.kind == "robust" and l != self.lp:
@@ -123,14 +138,28 @@ class Controller:
         self._qdd = np.zeros(m)
         self._next_control = -np.inf
         self._held: TorqueCommand | None = None
-        self.out: TickOutput | None = None
-        #: ideal mode: the last control tick's torque, affine in θ̈ and F_ext (else None)
-        self.affine: AffineTorque | None = None
+        self.out_reference: TickOutput | None = None
         self.min_eig = 0.0
         #: the object fade factor the last :meth:`step` was given (an input of each step)
         self.fade = 1.0
+        #: ideal mode: the last control tick's torque, affine in θ̈ and F_ext (else None)
+        self.affine: AffineTorque | None = None
         #: object sample period [s] the estimators were started with (an input of :meth:`start`)
         self.object_dt = self.dt
+        # the compiled tick (ncic.kernel): one for step, one for the pure ideal-mode policy
+        announce_compile()
+        self._tk = TickKernel(self.model, self.spheres, self.ee_index, robust=c.kind == "robust", own_data=False)
+        self._pk = TickKernel(self.model, self.spheres, self.ee_index)
+        self._sens = c.acceleration == "ideal" and c.kind != "robust"
+        self._mode = 2 if c.acceleration == "ideal" else 0
+        self._zero_m = np.zeros(m)
+        self._zero_obj = np.zeros((0, 3))
+        self._out: TickOutput | None = None
+        self._out_fresh = False
+        self._oe_in_kernel = False
+        #: the per-tick record row (ncic.record.layout) and its layout, set by :meth:`start`
+        self.layout: TickLayout | None = None
+        self.row: np.ndarray | None = None
 
     # --- construction ---------------------------------------------------------------------
     def _sphere_set(self, spheres: list[SphereCfg]) -> SphereSet:
@@ -213,7 +242,47 @@ class Controller:
         self._prev_dq = v.copy()
         self._next_control = -np.inf
         self._held = None
+        self.layout = TickLayout(m=self.m, k=len(self.sphere_names), p=int(objects.positions.shape[0]),
+                                 robust=self._robust is not None)
+        self._reg_off = self.layout.offsets["regularised"][0]
+        self._out_fresh = False
+        Rd = self.ref.Rd
+        for tk, law in ((self._tk, self._robust), (self._pk, None)):
+            main = tk is self._tk
+            qdd_buf = self._joint_est._y2 if (main and self._joint_est is not None) else None
+            tk.pack(self.gains, self.trajectory, self.ref.theta_d, Rd, self.dt, law, self.layout if main else None,
+                    mode=((1 if qdd_buf is not None else 0) | self._mode) if main else 2,
+                    sens=self._sens if main else True, qdd_buffer=qdd_buf)
+            tk._planes_src = None
+            tk.views["prev_dq"][:] = v
+        if self._robust is not None:
+            self._bind_robust_state()
+        from ncic.filters import FirObjectEstimator
+
+        self._zero_pos = np.zeros((int(objects.positions.shape[0]), 3))
+        self._oe_in_kernel = isinstance(self._obj_est, FirObjectEstimator) and self._obj_est.n_objects > 0
+        if self._oe_in_kernel:
+            self._tk.bind_object_estimator(self._obj_est)
+        self._prev_dq = self._tk.views["prev_dq"]
+        self.row = self._tk.row
+        self._cmds = [TorqueCommand(tau) for tau, _T, _S, _f in self._tk.slots]
+        #: ideal mode: per output slot, the same torque affine in θ̈ and F_ext (closed-loop simulator)
+        self._affs = [AffineTorque(tau, T, S, f, 0.0) for tau, T, S, f in self._tk.slots] if self._sens else None
         self.affine = None
+        self._pcmds = [AffineTorque(tau, T, S, f, 0.0) for tau, T, S, f in self._pk.slots]
+        # load (or, once, compile) the kernel now, not inside the first tick of the loop
+        Controller.policy(self, state.t, q, v, objects, np.zeros(3))
+
+    def _bind_robust_state(self) -> None:
+        """The robust law's filter/integrator state lives in the kernel's workspace (views)."""
+        from ncic.robust import RobustState
+
+        vw, l, law = self._tk.views, self.l, self._robust
+        rx = vw["rx"]
+        rx[:] = law._x
+        law._x = rx
+        law.state = RobustState(rx[:l], rx[l:], vw["integral"], vw["Xv"], vw["Xvd"], vw["e"], vw["EV"],
+                                law.state.calls)
 
     # --- the tick -------------------------------------------------------------------------
     def _reference(self, t: float, theta_d: np.ndarray) -> Reference:
@@ -221,6 +290,7 @@ class Controller:
         return Reference(Xd, Xdd, Xddd, theta_d, self.ref.Rd)
 
     def _objects_task(self, obj: ObjectReading, estimate: bool):
+        """The reference (numpy) path's object data in task coordinates (see ncic.kernel for the tick)."""
         model = self.model
         pos = model.to_task(obj.positions)
         if obj.velocities is not None and obj.accelerations is not None and self._obj_est is None:
@@ -255,17 +325,10 @@ class Controller:
     def _os(self, kin: Kinematics) -> OperationalSpace:
         return operational_space(kin.M, kin.J, self.min_eig)
 
-    def policy(self, t: float, q: np.ndarray, v: np.ndarray, objects: ObjectReading,
-               f_ext3: np.ndarray, fade: float = 1.0) -> AffineTorque:
-        """Ideal mode: the law at (t, q, v) with exact object kinematics, affine in θ̈ and F_ext,
-        the virtual forces scaled by ``fade``.
-
-        Pure in its arguments (no estimator or filter state advances, its own model buffers);
-        the closed-loop simulator calls it at every integrator stage.
-        """
-        if self._policy_model is None:
-            self._policy_model = RobotModel(*self._policy_model_args)
-        model = self._policy_model
+    def policy_reference(self, t: float, q: np.ndarray, v: np.ndarray, objects: ObjectReading,
+                         f_ext3: np.ndarray, fade: float = 1.0) -> AffineTorque:
+        """:meth:`policy` from the per-equation numpy functions (the oracle of the compiled tick)."""
+        model = self.model
         kin = model.update(q, v, rates=False)
         os = self._os(kin)
         sf = self._forces(kin, self._objects_task(objects, estimate=False), model)
@@ -274,22 +337,159 @@ class Controller:
                           np.zeros(self.m), scale=fade, sensitivities=True)
         S3 = np.zeros((self.m, 3))
         S3[:, : self.lp] = res.S
-        return AffineTorque(res.tau.copy(), res.T.copy(), S3, np.asarray(f_ext3, dtype=float).copy(), t)
+        return AffineTorque(res.tau, res.T, S3, np.asarray(f_ext3, dtype=float).copy(), t)
+
+    def policy(self, t: float, q: np.ndarray, v: np.ndarray, objects: ObjectReading,
+               f_ext3: np.ndarray, fade: float = 1.0) -> AffineTorque:
+        """Ideal mode: the law at (t, q, v) with exact object kinematics, affine in θ̈ and F_ext,
+        the virtual forces scaled by ``fade``.
+
+        Pure in its arguments (no estimator or filter state advances; its own Pinocchio data and
+        buffers, so the last :meth:`step`'s results stay as they were); the simulator calls it at
+        every integrator stage. The result's arrays are output slots of the kernel (no copies):
+        valid for the next ``ncic.kernel.N_SLOTS − 1`` calls; copy what you keep longer.
+        """
+        pk = self._pk
+        q = _f64(q)
+        v = _f64(v)
+        pos, vel, acc = objects.positions, objects.velocities, objects.accelerations
+        if vel is None or acc is None:
+            vel = acc = np.zeros_like(pos)
+        f3 = _f64(f_ext3)
+        pk.pinocchio(q, v)
+        if pk.traj_kind == 2:
+            self._external_reference(pk, t)
+        if objects.planes or pk._planes_src is not None:
+            self._planes_of(objects, pk)
+        pk.next_slot()
+        ok = _tick(t, q, v, pos, vel, acc, _valid(objects.valid), f3, fade, self.min_eig, pk.slot, 0.0,
+                   pk.iaddr)
+        if not ok:
+            raise np.linalg.LinAlgError("control law: M or J M^-1 J^T is not positive definite")
+        res = self._pcmds[pk.slot]
+        res.t = t
+        return res
 
     def step(self, state: JointState, objects: ObjectReading, fade: float = 1.0) -> TorqueCommand:
-        """One control tick (measured or ideal mode), the virtual forces scaled by ``fade`` (the
-        object data's freshness, :class:`ncic.safety.ObjectFade`); the result is also in
-        :attr:`out`, and in ideal mode the torque affine in θ̈ and F_ext in :attr:`affine`."""
+        """One control tick (measured or ideal mode): the compiled kernel (:mod:`ncic.kernel`), the
+        virtual forces scaled by ``fade`` (the object data's freshness, :class:`ncic.safety.ObjectFade`);
+        in ideal mode the torque affine in θ̈ and F_ext is also in :attr:`affine`.
+
+        The record fields of the tick are written into :attr:`row` (see :attr:`layout`);
+        :attr:`out` gives them as a :class:`TickOutput`. The command's arrays are output slots of
+        the kernel (no copies), valid for the next ``ncic.kernel.N_SLOTS − 1`` control ticks.
+        """
         self.fade = fade
+        t = state.t
+        q = _f64(state.q)
+        tk = self._tk
+        je = self._joint_est
+        if je is not None:
+            dq = je.update_buffers(q)[0]  # (θ̈: the kernel reads the estimator's buffer)
+        else:
+            dq = self._zero_m if state.dq is None else _f64(state.dq)
+        # an object estimator must see every sample, even on the ticks that only hold the torque
+        # (the FIR's update runs inside the kernel on the control ticks)
+        oe = self._obj_est
+        held = t + 1e-12 < self._next_control and self._held is not None
+        if oe is not None and (held or not self._oe_in_kernel):
+            pos, vel, acc = oe.update_buffers(objects.stamp, objects.positions, objects.valid)
+        if held:
+            if je is None:  # keep the backward difference one loop period wide
+                self._prev_dq[:] = dq
+            return self._held  # multi-rate: torque held between control ticks
+        if oe is None or self._oe_in_kernel:
+            pos, vel, acc = objects.positions, objects.velocities, objects.accelerations
+            if vel is None or acc is None:
+                vel = acc = self._zero_pos if pos.shape == self._zero_pos.shape else np.zeros_like(pos)
+            if self._oe_in_kernel and (type(pos) is not np.ndarray or pos.dtype != np.float64):
+                pos = np.ascontiguousarray(pos, dtype=np.float64)
+        # absolute control schedule: on average exactly one control period apart
+        nc = self._next_control
+        if nc == -np.inf:
+            nc = t
+        while nc <= t + 1e-12:
+            nc += self.control_period
+        self._next_control = nc
+        f3 = _f64(state.f_ext)
+        model, data = tk.model, tk.data
+        _cat(model, data, q, dq)  # the tick's two Pinocchio calls
+        _jjtv(model, data, q, dq)
+        if tk.traj_kind == 2:
+            self._external_reference(tk, t)
+        if objects.planes or tk._planes_src is not None:
+            self._planes_of(objects, tk)
+        if self.row is not tk.row:
+            tk.bind_row(self.row)
+        j = tk.slot + 1
+        if j == N_SLOTS:
+            j = 0
+        tk.slot = j
+        ok = _tick(t, q, dq, pos, vel, acc, _valid(objects.valid), f3, self.fade, self.min_eig, j,
+                   float(objects.stamp), tk.iaddr)
+        if not ok:
+            raise np.linalg.LinAlgError("control law: M or J M^-1 J^T is not positive definite")
+        if self._robust is not None:
+            self._robust.state.calls += 1
+        cmd = self._cmds[j]  # one command object per output slot: no allocation per tick
+        if self._affs is not None:
+            aff = self._affs[j]
+            aff.t = t
+            self.affine = aff
+        self._held = cmd
+        self._out_fresh = True
+        return cmd
+
+    def _external_reference(self, tk: TickKernel, t: float) -> None:
+        Xd, Xdd, Xddd = self.trajectory(t)
+        vw = tk.views
+        vw["Xd"][:] = Xd
+        vw["Xdd"][:] = Xdd
+        vw["Xddd"][:] = Xddd
+
+    def _planes_of(self, objects: ObjectReading, tk: TickKernel) -> None:
+        pl = objects.planes
+        if pl is not tk._planes_src:  # prepared once per distinct planes tuple
+            tk._planes_src = pl if pl else None
+            tk.set_planes(tk.prepare_planes(pl) if pl else tk._no_planes)
+
+    @property
+    def out(self) -> TickOutput | None:
+        """The last control tick as 3-D world vectors: live views of :attr:`row` (copy what you keep)."""
+        if not self._out_fresh:
+            return None
+        o = self._out
+        lay, row = self.layout, self.row
+        if o is None or o._row is not row:
+            v = lay.views(row)
+            k = lay.k
+            o = TickOutput(t=0.0, X3=v["X"], Xd3=v["Xd"], Xdot3=v["Xdot"], centres3=v["centres"],
+                           forces3=v["forces"], active=np.zeros(k, dtype=bool), distance=v["distance"],
+                           qdd=v["qdd"], tau=v["tau"], f_ext3=np.zeros(3), regularised=False,
+                           Mo_eff=self._tk.views["Moeff"][:k])
+            o._row = row
+            o._active = v["active"]
+            self._out = o
+        o.t = float(row[0])
+        o.regularised = bool(row[self._reg_off])
+        o.f_ext3 = self._tk.slots[self._tk.slot][3]
+        np.not_equal(o._active, 0.0, out=o.active)
+        return o
+
+    def step_reference(self, state: JointState, objects: ObjectReading, fade: float = 1.0) -> TorqueCommand:
+        """:meth:`step` from the per-equation numpy functions (the oracle of the compiled tick).
+
+        Same schedule, estimators (their numpy ``update``) and laws (:func:`ncic.law.ncic_torque`,
+        :meth:`ncic.robust.RobustLaw.torque`); the result is in :attr:`out_reference`. Use either
+        this or :meth:`step` on one controller, not both (they advance the same state).
+        """
         q = np.asarray(state.q, dtype=float)
         dq, qdd = self._joint_rates(state)
-        # an object estimator must see every sample, even on the ticks that only hold the torque
         obj = self._objects_task(objects, estimate=True) if self._obj_est is not None else None
         if state.t + 1e-12 < self._next_control and self._held is not None:
-            return self._held  # multi-rate: torque held between control ticks
+            return self._held
         if obj is None:
             obj = self._objects_task(objects, estimate=True)
-        # absolute control schedule: on average exactly one control period apart
         self._next_control = state.t if not np.isfinite(self._next_control) else self._next_control
         while self._next_control <= state.t + 1e-12:
             self._next_control += self.control_period
@@ -313,7 +513,7 @@ class Controller:
                                        np.asarray(state.f_ext, dtype=float).copy(), state.t)
         self._held = cmd
         model = self.model
-        self.out = TickOutput(
+        self.out_reference = TickOutput(
             t=state.t, X3=kin.X3.copy(), Xd3=model.to_world(ref.Xd), Xdot3=model.to_world(kin.Xdot[: self.lp]),
             centres3=kin.C3.copy(), forces3=model.to_world(res.F), active=sf.active.copy(),
             distance=sf.distance.copy(), qdd=qdd.copy(), tau=res.tau.copy(),
