@@ -113,37 +113,6 @@ class _Timing:
     last_overrun = False
 
 
-def fill_row_from_out(v: dict[str, np.ndarray], t: float, q: np.ndarray, dq: np.ndarray, out, tau: np.ndarray,
-                      saturated: np.ndarray, objects: ObjectReading, contact: np.ndarray, fade: float,
-                      robust, to_world) -> None:
-    """Adapter until the compiled tick writes the row itself (``ctrl.row``): the per-tick record
-    row's fields (views ``v`` of :meth:`ncic.record.layout.TickLayout.views`) from ``ctrl.out``."""
-    v["t"][0] = t
-    v["q"][:] = q
-    v["dq"][:] = dq
-    v["qdd"][:] = out.qdd
-    v["tau"][:] = tau
-    v["saturated"][:] = saturated
-    v["X"][:] = out.X3
-    v["Xd"][:] = out.Xd3
-    v["Xdot"][:] = out.Xdot3
-    if v["obj_pos"].shape == objects.positions.shape:
-        v["obj_pos"][:] = objects.positions
-        v["obj_valid"][:] = objects.valid
-    v["obj_stamp"][0] = objects.stamp
-    v["centres"][:] = out.centres3
-    v["forces"][:] = out.forces3
-    v["active"][:] = out.active
-    v["distance"][:] = out.distance
-    v["contact"][:] = contact
-    v["fade"][0] = fade
-    v["regularised"][0] = out.regularised
-    if robust is not None and "Xv" in v:
-        v["Xv"][:] = to_world(robust.Xv)
-        v["e"][:] = to_world(robust.e)
-        v["EV"][:] = to_world(robust.E_V)
-
-
 class TickPipeline:
     """The control tick of one run (see the module docstring).
 
@@ -190,14 +159,15 @@ class TickPipeline:
         """Register the per-tick row layout (one ``push_tick`` per recorded tick; ``n_objects``
         object points) and the topics with their own push path (``/tf``, ``/scene``)."""
         from ncic.record import TOPIC_SCHEMAS
-        from ncic.record.layout import TickLayout
 
         self.rec = rec
         n_obj = int(n_objects)
-        layout = TickLayout(m=self.m, k=self.k, p=n_obj, robust=self.ctrl.cfg.controller.kind == "robust")
+        layout = self.ctrl.layout  # the compiled tick writes its fields into ctrl.row (ncic.kernel)
+        if layout is None or layout.p != n_obj:
+            raise RuntimeError("attach_recorder: start the pipeline first (the controller's row has the layout)")
         rec.add_tick_layout(layout, self.names, self.radii)
         self._layout = layout
-        self._row = layout.new_row()
+        self._row = self.ctrl.row
         self._views = layout.views(self._row)
         self._h = {t: rec.add_topic(t, TOPIC_SCHEMAS[t]) for t in ("/tf", "/scene")}
 
@@ -297,9 +267,20 @@ class TickPipeline:
         st.regularised = out.regularised
 
     def _push_row(self, fr: TickFrame, contact: np.ndarray) -> None:
-        v, tm = self._views, self.timing
-        fill_row_from_out(v, fr.t, fr.q, fr.dq, fr.out, fr.tau, self.safety.saturated, fr.objects, contact,
-                          fr.fade, self.ctrl.robust_state, self.ctrl.model.to_world)
+        """The row's fields the law does not write (the kernel wrote its own on the control tick):
+        the measured state, the applied (post-safety) torque, the objects, the contact force and
+        the loop's timing; ``t`` is this tick's (a multi-rate hold tick logs the held values)."""
+        v, tm, o = self._views, self.timing, fr.objects
+        v["t"][0] = fr.t
+        v["q"][:] = fr.q
+        v["dq"][:] = fr.dq
+        v["tau"][:] = fr.tau
+        v["saturated"][:] = self.safety.saturated
+        if v["obj_pos"].shape == o.positions.shape:
+            v["obj_pos"][:] = o.positions
+            v["obj_valid"][:] = o.valid
+        v["obj_stamp"][0] = o.stamp
+        v["contact"][:] = contact
         v["period"][0] = tm.last_period_s
         v["compute"][0] = tm.last_compute_s
         v["overrun"][0] = tm.last_overrun
