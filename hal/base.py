@@ -110,6 +110,8 @@ class Backend(ABC):
         self.lifecycle = Lifecycle.UNCONFIGURED
         #: set by :meth:`emergency_stop`; every later write is refused with this reason
         self.estop_reason: str | None = None
+        #: what :meth:`emergency_stop` reports when the backend is not active
+        self._inactive_note = "drives not enabled"
 
     # --- lifecycle, enforced here -------------------------------------------------------
     def configure(self) -> None:
@@ -122,9 +124,24 @@ class Backend(ABC):
         """Enable the hardware and return the first measured state (for a bumpless start)."""
         if self.lifecycle is not Lifecycle.INACTIVE:
             raise LifecycleError(f"activate() in state {self.lifecycle.value}")
-        self._on_activate()
+        try:
+            self._on_activate()
+        except BaseException:
+            # some drives may be enabled already (e.g. the first of several refuses): disable
+            # them before reporting, so a failed activation never leaves a drive enabled
+            self._inactive_note = self._disable_best_effort()
+            raise
         self.lifecycle = Lifecycle.ACTIVE
         return self.read()
+
+    def _disable_best_effort(self) -> str:
+        """``_on_emergency_stop`` that never raises (the activation error is the one to raise);
+        returns what :meth:`emergency_stop` reports later."""
+        try:
+            self._on_emergency_stop()
+        except Exception as exc:  # noqa: BLE001 - best effort on the way out of a fault
+            return f"activation failed; disabling what it enabled failed: {exc}"
+        return "activation failed; the drives it had enabled are disabled again"
 
     def read(self) -> JointState:
         if self.lifecycle not in (Lifecycle.INACTIVE, Lifecycle.ACTIVE):
@@ -143,15 +160,26 @@ class Backend(ABC):
             raise LifecycleError(f"write() in state {self.lifecycle.value}: activate first")
         self._on_write(cmd)
 
-    def emergency_stop(self, reason: str) -> None:
-        """Disable torque now, from any thread (the watchdog's path when the loop stalls).
+    def emergency_stop(self, reason: str) -> str:
+        """Disable torque now, from any thread (the watchdog's path when the loop stalls, the
+        loop's first reaction to a :class:`HalError`).
 
         Later writes raise :class:`HalError`; :meth:`deactivate` and :meth:`close` still work.
+        Never raises: a stop that cannot reach the hardware (a bus that is gone) is reported in
+        the returned sentence, one line saying what was done, for the user and ``/events``:
+        ``"drives disabled"``, ``"drives not enabled"`` (not active), ``"activation failed; the
+        drives it had enabled are disabled again"`` (a failed :meth:`activate` disables them) or ``"disable failed: <what
+        could not be reached>"`` (drives then stop by their own command watchdog).
         """
         if self.estop_reason is None:
             self.estop_reason = reason
-        if self.lifecycle is Lifecycle.ACTIVE:
+        if self.lifecycle is not Lifecycle.ACTIVE:
+            return self._inactive_note
+        try:
             self._on_emergency_stop()
+        except Exception as exc:  # noqa: BLE001 - the caller needs a sentence, not a second fault
+            return f"disable failed: {exc}"
+        return "drives disabled"
 
     def _on_emergency_stop(self) -> None:
         """Default: the same as deactivation (zero torque, drives disabled)."""

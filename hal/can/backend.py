@@ -67,6 +67,8 @@ class CanBackend(Backend):
         self._fresh = False
         self._t = 0.0
         self._keepalive: tuple[threading.Event, threading.Thread] | None = None
+        #: what the last deactivation could not send (drive or bus unreachable)
+        self.disable_errors: list[str] = []
         #: simulated world (objects seen by an ideal camera, contact); only with simulate
         self.world = world
         self._faults: list[FaultInjection] = sorted(
@@ -296,10 +298,24 @@ class CanBackend(Backend):
             link.write(tau)
 
     def _on_deactivate(self) -> None:
+        """Zero torque and disable on every link, best effort (never raises: close() calls it);
+        what could not be sent is kept in ``disable_errors``."""
         self._fresh = False
         self._stop_keepalive()
+        self.disable_errors = []
         for link in self.links:
-            link.disable()
+            try:
+                self.disable_errors += link.disable() or []
+            except Exception as exc:  # noqa: BLE001 - one broken link must not spare the others
+                self.disable_errors.append(f"{link}: {exc}")
+
+    def _on_emergency_stop(self) -> None:
+        """Disable every drive; raise :class:`HalError` naming those that could not be reached
+        (a bus that is gone): they stop by their own watchdog (``timing.watchdog``)."""
+        self._on_deactivate()
+        if self.disable_errors:
+            raise HalError(f"{'; '.join(self.disable_errors)} — unreached drives zero their torque by "
+                           f"their own watchdog within timing.watchdog = {self.cfg.timing.watchdog:g} s")
 
     def _on_close(self) -> None:
         self._stop_keepalive()

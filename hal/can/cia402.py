@@ -249,8 +249,9 @@ class Cia402Bus:
         for s in list(self.live):
             self.send_rpdo(s, CW_ENABLE_OPERATION, 0)
 
-    def disable(self) -> None:
-        """Zero torque and shut down every drive; best effort, one dead drive does not stop the rest."""
+    def disable(self) -> list[str]:
+        """Zero torque and shut down every drive; best effort, one dead drive does not stop the rest.
+        Returns what could not be sent (empty when every drive got its shutdown)."""
         self.live = []
         errors = []
         for s, node in zip(self.slots, self.nodes):
@@ -262,6 +263,7 @@ class Cia402Bus:
                 errors.append(f"{s.name}: {exc}")
         if errors:
             log.warning("disable: %s", "; ".join(errors))
+        return errors
 
     def close(self) -> None:
         try:

@@ -87,13 +87,16 @@ class MitBus:
             self._send(m, codec.MIT_ZERO)
         self._receive(time.monotonic() + self.timing.reply_timeout)
 
-    def disable(self) -> None:
+    def disable(self) -> list[str]:
+        """Zero torque and leave motor mode on every motor; returns what could not be sent."""
+        errors = []
         for m in self.motors:
             try:
                 self._send(m, codec.mit_pack_command(m.lim, 0.0, 0.0, 0.0, 0.0, 0.0))
                 self._send(m, codec.MIT_EXIT)
-            except HalError:
-                pass
+            except HalError as exc:
+                errors.append(f"{m.name}: {exc.reason}")
+        return errors
 
     def close(self) -> None:
         self.bus.shutdown()

@@ -107,13 +107,16 @@ class OdrivePort:
         for a in self.axes:
             a.q, a.dq = self._feedback(a)
 
-    def disable(self) -> None:
+    def disable(self) -> list[str]:
+        """Zero torque and IDLE on every axis; returns what could not be sent."""
+        errors = []
         for a in self.axes:
             try:
                 self._tx(f"c {a.axis} 0")
                 self._tx(f"w axis{a.axis}.requested_state {AXIS_STATE_IDLE}")
-            except HalError:
-                pass
+            except HalError as exc:
+                errors.append(f"{a.name}: {exc.reason}")
+        return errors
 
     def close(self) -> None:
         self.ser.close()
