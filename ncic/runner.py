@@ -328,7 +328,11 @@ class Session:
           the drives are disabled (``disabled`` event); exit 1;
         * a stall (no tick for ``loop.watchdog_periods`` periods) — the watchdog thread
           emergency-stops the HAL; the next write fails and the run ends with a ``stall`` fault,
-          exit 1; a :class:`HalError` likewise (kind ``hal``), exit 1;
+          exit 1; a :class:`HalError` likewise (kind ``hal``), exit 1. On any HalError (also one
+          during a safe stop) the first action is :meth:`Backend.emergency_stop` (zero torque,
+          drives disabled); stderr and the ``/events`` record say what it did
+          (``data.emergency_stop``: "drives disabled", or which drives it could not reach: they
+          stop by their own command watchdog);
         * a second signal — the HAL is emergency-stopped at once, exit 128 + signal number
           (130 for SIGINT, 143 for SIGTERM) unless a fault came first (exit 1).
         """
@@ -528,19 +532,27 @@ class Session:
             return summary.ticks < n_ticks
 
         def hal_failed(e: HalError) -> None:
+            # before anything else: torque off at the drives. The safe stop needs a working HAL,
+            # and close() alone cannot reach drives behind a bus that is gone.
+            done = be.emergency_stop(e.reason)
             if self._immediate is not None and not self._fault:
                 self._stop_reason = f"immediate stop by a second {signal.Signals(self._immediate).name}"
                 return
-            if self._fault:
+            if self._fault:  # the safe stop after an earlier fault failed itself
+                sys.stderr.write(f"\nncic: HAL fault during the safe stop: {e.reason} — emergency stop: {done}\n")
+                if rec is not None:
+                    rec.event(summary.sim_time, "emergency_stop", f"safe stop interrupted: {e.reason}",
+                              {"emergency_stop": done})
                 return
             if watchdog is not None and watchdog.fired:
                 kind, reason, self._stop_reason = "stall", str(watchdog.reason), "watchdog"
             else:
                 kind, reason, self._stop_reason = "hal", e.reason, "hardware fault"
             self._fault = f"{kind}: {reason}"
-            sys.stderr.write(f"\nncic: FAULT ({kind}): {reason} — HAL emergency-stopped\n")
+            sys.stderr.write(f"\nncic: FAULT ({kind}): {reason} — emergency stop: {done}\n")
             if rec is not None:
-                rec.event(summary.sim_time, "fault", self._fault, {"kind": kind, "flight_recorder": flight.dump()})
+                rec.event(summary.sim_time, "fault", self._fault, {"kind": kind, "flight_recorder": flight.dump(),
+                                                                   "emergency_stop": done})
 
         def run_loop(max_ticks: int):
             try:
