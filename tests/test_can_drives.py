@@ -277,3 +277,98 @@ def test_no_stale_command_after_reactivation(closing):
         be.activate()
         time.sleep(0.01)
         assert all(abs(d.joint_torque()) < 0.01 for d in be.arm.drives)
+
+
+# --- CiA 402 refusals: a misbehaving simulated drive for each ------------------------------------
+def _misbehaving(closing, spoil, **kw):
+    """A backend whose simulated drives are altered by ``spoil(drives)`` right after they are
+    built (before the master configures them)."""
+    be = make(**kw)
+    closing.append(be)
+    start = be._start_sim
+
+    def start_and_spoil():
+        devs = start()
+        spoil(be.arm.drives)
+        return devs
+    be._start_sim = start_and_spoil
+    return be
+
+
+def _all_off(be) -> bool:
+    """Every simulated drive applies zero torque and is not enabled (its own state)."""
+    return all(d.joint_torque() == 0.0 and d.state != "OPERATION ENABLED" for d in be.arm.drives)
+
+
+def test_refuses_a_drive_whose_rated_torque_differs_from_the_config(closing):
+    import struct
+
+    from hal.can import codec
+
+    def spoil(drives):  # drive 2 reports 3 N·m in 0x6076; the config says RATED = 2 N·m
+        drives[1].node.data_store[codec.RATED_TORQUE][0] = struct.pack("<I", 3000)
+    be = _misbehaving(closing, spoil)
+    with pytest.raises(HalError, match=r"joint2 \(node 2\): rated torque 0x6076 is 3.0 N·m, config says 2.0"):
+        be.configure()
+    assert _all_off(be)
+
+
+def test_refuses_a_drive_that_accepts_no_torque_mode(closing):
+    def spoil(drives):
+        drives[0].supported_modes = {1, 3}  # profile position / velocity only
+    be = _misbehaving(closing, spoil)
+    with pytest.raises(HalError, match=r"joint1 \(node 1\): refuses torque modes \[10, 4\] \(0x6060\)"):
+        be.configure()
+    assert _all_off(be) and be.arm.drives[0].mode == 0
+
+
+def test_refuses_a_drive_without_operational_heartbeat(closing):
+    def spoil(drives):  # drive 3 never produces a heartbeat (0x1017 written, producer broken)
+        drives[2].node.nmt.start_heartbeat = lambda ms: None
+    be = _misbehaving(closing, spoil, timing={"heartbeat_timeout": 0.1})
+    t0 = time.monotonic()
+    with pytest.raises(HalError, match=r"joint3 \(node 3\): no OPERATIONAL heartbeat within 0.1 s"):
+        be.configure()
+    assert 0.1 <= time.monotonic() - t0 < 1.0
+    assert _all_off(be)
+
+
+def test_fault_drive_leaves_nmt_operational(closing):
+    be = _active(timing={"heartbeat_period": 0.01, "heartbeat_timeout": 0.5, "watchdog": 2.0})
+    closing.append(be)
+    be.arm.drives[1].node.nmt.state = "PRE-OPERATIONAL"  # e.g. a drive reset by its own firmware
+    time.sleep(0.05)  # a few heartbeats with the new state
+    with pytest.raises(HalError, match=r"joint2 \(node 2\): left NMT OPERATIONAL \(heartbeat state 127\)"):
+        be.read()
+    assert be.emergency_stop("test") == "drives disabled"
+    assert _all_off(be)
+
+
+def test_fault_drive_leaves_operation_enabled_without_fault_bit(closing):
+    be = _active()
+    closing.append(be)
+    be.write(TorqueCommand(np.array([0.5, 0.5, 0.5])))
+    be.read()
+    be.arm.drives[2].state = "SWITCH ON DISABLED"  # e.g. its STO input opened: no fault bit
+    be.write(TorqueCommand(np.array([0.5, 0.5, 0.5])))
+    with pytest.raises(HalError, match=r"joint3 \(node 3\): not operation enabled \(statusword 0x0240\)"):
+        be.read()
+    assert be.emergency_stop("test") == "drives disabled"
+    assert _all_off(be) and all(d.target == 0 for d in be.arm.drives)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_non_finite_torque_write_is_refused_and_nothing_is_sent(closing, bad):
+    be = _active()
+    closing.append(be)
+    be.write(TorqueCommand(np.array([0.5, -0.5, 0.25])))
+    be.read()
+    before = [d.target for d in be.arm.drives]
+    with pytest.raises(HalError, match=r"torque command must be 3 finite values"):
+        be.write(TorqueCommand(np.array([0.1, bad, 0.1])))
+    with pytest.raises(HalError, match=r"torque command must be 3 finite values"):
+        be.write(TorqueCommand(np.zeros(2)))
+    time.sleep(0.01)
+    assert [d.target for d in be.arm.drives] == before == [250, -250, 125]  # no frame left the master
+    assert be.emergency_stop("refused torque") == "drives disabled"
+    assert _all_off(be)
