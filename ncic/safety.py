@@ -286,6 +286,10 @@ class SafetyLayer:
         is not ``<= 0`` (a violation, NaN or inf) are the checks redone one by one for the message.
         """
         lim = self.limits
+        shape = self._chk_v[0].shape
+        if q.shape != shape or dq.shape != shape or (ddq_est is not None and ddq_est.shape != shape):
+            # a (1,) array would broadcast through the fast path below: name it instead
+            return self._diagnose_state(q, dq, ddq_est, t)
         try:
             v0, v1, v2, v3 = self._chk_v
             np.subtract(q, lim.q_upper, out=v0)
@@ -299,7 +303,7 @@ class SafetyLayer:
                 v3 -= self._ddq_lim
             if self._chk.max() <= 0.0:
                 return None
-        except ValueError:  # wrong shape: the slow path names it
+        except ValueError:  # e.g. a non-numeric reading: the slow path names it
             pass
         return self._diagnose_state(q, dq, ddq_est, t)
 

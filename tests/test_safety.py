@@ -59,6 +59,43 @@ def test_velocity_limit_fault():
     assert f.kind == "velocity_limit" and f.joint == 1 and "-3.01 rad/s" in f.reason
 
 
+@pytest.mark.parametrize("which", ["q", "dq", "ddq"])
+def test_sensor_shape_mismatch_is_a_sensor_fault(which):
+    """A reading of the wrong length (a drive missing from a frame, a mis-sized estimator) is a
+    "sensor" fault naming the signal, never a numpy broadcast error or a silent pass."""
+    layer = SafetyLayer(limits(), DT)
+    x = {"q": np.zeros(3), "dq": np.zeros(3), "ddq": np.zeros(3)}
+    x[which] = np.zeros(2)
+    f = layer.check_state(x["q"], x["dq"], x["ddq"], t=0.7)
+    assert f == Fault("sensor", f"{which} has shape (2,), expected (3,)", 0.7)
+    # one element: broadcasts in numpy, must still be refused
+    x[which] = np.zeros(1)
+    assert layer.check_state(x["q"], x["dq"], x["ddq"]).kind == "sensor"
+
+
+@pytest.mark.parametrize("which", ["tau", "q", "dq"])
+def test_filter_torque_shape_mismatch_raises_a_sensor_fault(which):
+    layer = SafetyLayer(limits(), DT)
+    x = {"tau": np.zeros(3), "q": np.zeros(3), "dq": np.zeros(3)}
+    x[which] = np.zeros(4)
+    with pytest.raises(FaultError) as e:
+        layer.filter_torque(x["tau"], x["q"], x["dq"], t=1.25)
+    assert e.value.fault == Fault("sensor", f"{which} has shape (4,), expected (3,)", 1.25)
+
+
+def test_acceleration_limit_faults_only_when_configured():
+    """ddq_max bounds |θ̈| (kind velocity_limit, "acceleration" in the reason); without it only
+    NaN/inf in ddq_est is a fault — a huge finite acceleration passes."""
+    on = SafetyLayer(limits(ddq_max=[50.0, 50.0, 50.0]), DT)
+    assert on.check_state(np.zeros(3), np.zeros(3), np.array([50.0, -50.0, 0.0])) is None  # on the bound
+    f = on.check_state(np.zeros(3), np.zeros(3), np.array([0.0, 0.0, -50.5]), t=0.3)
+    assert f == Fault("velocity_limit", "joint j3 acceleration -50.5 rad/s^2 beyond limit 50.0", 0.3, 2)
+    off = SafetyLayer(limits(), DT)
+    assert off.check_state(np.zeros(3), np.zeros(3), np.array([1e300, 0.0, 0.0])) is None
+    with pytest.raises(ValueError, match="ddq_max"):
+        limits(ddq_max=[1.0, 0.0, 1.0])
+
+
 # ---------------------------------------------------------------------------------------------
 # torque filter
 # ---------------------------------------------------------------------------------------------
@@ -104,6 +141,39 @@ def test_rate_limit_is_exact_one_newton_metre_per_tick():
     # the step back down is rate limited too
     down = layer.filter_torque(np.zeros(3), z, z)
     np.testing.assert_allclose(down[:2], [99.0, -99.0], atol=1e-9)
+
+
+def test_rate_limited_flag_marks_exactly_the_clipped_joints():
+    """``rate_limited[i]`` is True on the ticks where joint i's step |τ − τ_prev| exceeded
+    tau_rate_max·dt (here 2 N m per tick) and was clipped, False otherwise."""
+    layer = SafetyLayer(limits(tau_max=[100.0] * 3, tau_rate_max=[2000.0] * 3), DT)
+    z = np.zeros(3)
+    layer.filter_torque(np.array([5.0, 1.5, -2.0]), z, z)  # steps 5, 1.5, 2 (on the bound: not clipped)
+    np.testing.assert_array_equal(layer.rate_limited, [True, False, False])
+    out = layer.filter_torque(np.array([5.0, 1.5, -2.0]), z, z)  # joint 1 still 3 N m short
+    np.testing.assert_array_equal(layer.rate_limited, [True, False, False])
+    np.testing.assert_allclose(out, [4.0, 1.5, -2.0], atol=1e-12)
+    layer.filter_torque(np.array([5.0, 1.5, -2.0]), z, z)
+    np.testing.assert_array_equal(layer.rate_limited, [False, False, False])  # the last 1 N m: free
+    layer.filter_torque(np.array([5.0, 1.5, 10.0]), z, z)
+    np.testing.assert_array_equal(layer.rate_limited, [False, False, True])
+
+
+def test_reset_from_measured_torque_is_bumpless():
+    """At activation the rate limiter starts from the drives' measured torque (``reset(tau)``):
+    the first command moves at most tau_rate_max·dt away from it, not from zero; a measured
+    torque beyond tau_max is clipped first (the limiter never starts outside the saturation)."""
+    layer = SafetyLayer(limits(tau_max=[10.0, 20.0, 5.0], tau_rate_max=[1000.0] * 3), DT)  # 1 N m/tick
+    measured = np.array([8.0, -15.0, 7.0])  # joint 3 above its 5 N m limit
+    layer.reset(measured)
+    z = np.zeros(3)
+    out = layer.filter_torque(np.array([8.2, 0.0, 5.0]), z, z).copy()
+    np.testing.assert_allclose(out, [8.2, -14.0, 5.0], atol=1e-12)  # from 8, -15, clip(7) = 5
+    np.testing.assert_array_equal(layer.rate_limited, [False, True, False])
+    fresh = SafetyLayer(limits(tau_max=[10.0, 20.0, 5.0], tau_rate_max=[1000.0] * 3), DT)
+    np.testing.assert_allclose(fresh.filter_torque(np.array([8.2, 0.0, 5.0]), z, z), [1.0, 0.0, 1.0])
+    layer.reset()  # back to zero
+    np.testing.assert_allclose(layer.filter_torque(np.array([8.2, 0.0, 5.0]), z, z), [1.0, 0.0, 1.0])
 
 
 def test_soft_zone_damps_only_when_moving_towards_the_limit():
