@@ -272,6 +272,7 @@ class SafetyCfg(Strict):
     soft_zone: float = Field(0.1, ge=0)
     soft_damping: float = Field(5.0, ge=0)
     dq_max: Vec | None = None
+    ddq_max: Vec | None = None  # joint acceleration bound [rad/s²] (off by default), see config/README.md
     q_lower: Vec | None = None  # overrides the URDF's lower joint limits [rad]
     q_upper: Vec | None = None  # overrides the URDF's upper joint limits [rad]
     object_timeout_s: float = Field(0.2, gt=0)

@@ -142,13 +142,30 @@ def test_guard_refuses_Mo_at_least_Me_with_measured_acceleration(capsys):
     assert ncic_main(["check", str(FIG17), *bad, "--set", "controller.allow_unstable=true"]) == 0
 
 
-def test_guarded_instability_is_real():
+def test_guarded_instability_is_real_and_ddq_max_stops_it():
     """Mo = 2 Me fed back through the delayed 3f3 acceleration: the virtual force blows up
-    (PAPER_NOTES §7.1); Mo = 4 keeps the static 40 N (= Ko (r − 0.2))."""
-    ok = s5.simulate(FIG17, ["loop.duration=1.5"])
-    bad = s5.simulate(FIG17, ["controller.spheres[0].Mo=50", "controller.allow_unstable=true", "loop.duration=1.5"])
+    (PAPER_NOTES §7.1); Mo = 4 keeps the static 40 N (= Ko (r − 0.2)).
+
+    Why ``safety.ddq_max`` exists: this divergence is a fast oscillation that never reaches
+    dq_max (6/8/10 rad/s) in 1.5 s, while its joint acceleration grows from the start (the stable
+    run peaks at 4.8 rad/s², the unstable one at 168 rad/s² by 1.5 s, 1.9 kN of virtual force).
+    An acceleration bound of twice the stable peak ends it with a fault (safe stop) within 0.3 s,
+    and never trips in the stable run."""
+    limit = ["safety.ddq_max=[10, 10, 10]"]
+    ok = s5.simulate(FIG17, ["loop.duration=1.5", *limit])  # raises if the limit tripped
+    unstable = ["controller.spheres[0].Mo=50", "controller.allow_unstable=true", "loop.duration=1.5"]
+    bad = s5.simulate(FIG17, unstable)
     assert np.max(np.linalg.norm(ok.F[:, 0], axis=1)) == pytest.approx(40.0, abs=0.5)
     assert np.max(np.linalg.norm(bad.F[:, 0], axis=1)) > 400.0
+    assert bad.summary.fault is None  # no other check catches it
+    cfg, _ = load_config(FIG17, [*unstable, *limit])
+    s = Session(cfg, progress=False, record=False, fast=True)
+    F = []
+    s.observer = lambda _st, _ob, out: F.append(np.linalg.norm(out.forces3[0]))
+    summary = s.run()
+    assert summary.exit_code == 1 and summary.fault.startswith("velocity_limit: joint j")
+    assert "acceleration" in summary.fault and "beyond limit 10.0" in summary.fault
+    assert len(F) * 1e-3 < 0.3 and max(F) < 400.0  # stopped before the force ran away
 
 
 # --- Figs. 19/20 ------------------------------------------------------------------------------------
