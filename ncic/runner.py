@@ -174,12 +174,16 @@ def safety_limits(cfg: RunConfig, robot: LoadedRobot) -> SafetyLimits:
         key = "safety.q_upper" if s.q_upper is not None else "safety.q_lower"
         raise ConfigError(f"{key}: joint {robot.joint_names[j]}: need q_lower < q_upper "
                           f"({lo[j]:g} >= {hi[j]:g})")
+    ddq_max = None
+    if s.ddq_max is not None:
+        ddq_max = _positive(as_vector(s.ddq_max, m, "safety.ddq_max"), "safety.ddq_max")
     zone = np.minimum(s.soft_zone, 0.5 * (hi - lo))
     rate = None
     if s.tau_rate_max is not None:
         rate = _positive(as_vector(s.tau_rate_max, m, "safety.tau_rate_max"), "safety.tau_rate_max")
     try:
-        return SafetyLimits(tau_max=tau_max, q_lower=lo, q_upper=hi, dq_max=dq_max, tau_rate_max=rate,
+        return SafetyLimits(tau_max=tau_max, q_lower=lo, q_upper=hi, dq_max=dq_max, ddq_max=ddq_max,
+                            tau_rate_max=rate,
                             soft_zone=zone, soft_damping=s.soft_damping, object_timeout_s=s.object_timeout_s,
                             fade_s=s.fade_s, manipulability_min=s.manipulability_min)
     except ValueError as e:  # SafetyLimits' own checks: "name: what"
@@ -360,6 +364,7 @@ class Session:
         watchdog = None
         last_valid: dict[str, Any] = {"stamp": None, "reading": None}
         prev_dq = {"dq": None}
+        ddq_check = self.limits.ddq_max is not None
         t_wall0 = time.monotonic()
 
         def on_signal(signum, _frame):
@@ -480,7 +485,9 @@ class Session:
                 if rec is not None:
                     rec.event(t, "stop", self._stop_reason)
             if not stop.triggered:
-                f = safety.check_state(q, dq, None, t)
+                # safety.ddq_max: the controller's latest joint acceleration (one tick old)
+                ddq = ctrl.out.qdd if ddq_check and ctrl.out is not None else None
+                f = safety.check_state(q, dq, ddq, t)
                 if f is not None:
                     fault(t, f.kind, f.reason)
             if not stop.triggered:
