@@ -60,7 +60,8 @@ def sphere_verdicts(controller) -> list[SphereVerdict]:
         else:
             cands = [(s.Mo[i], s.Bo[i], s.Ko[i])]
         reasons: list[str] = []
-        worst_ratio, worst_poles, omega_T = 0.0, np.zeros(0, dtype=complex), 0.0
+        # -inf: a rotated Mo (rotation_deg > 90) has a negative ratio, and its poles must still show
+        worst_ratio, worst_poles, omega_T = -np.inf, np.zeros(0, dtype=complex), 0.0
         for Mo, Bo, Ko in cands:
             poles = endpoint_poles(Me, Be, Ke, Mo, Bo, Ko)
             ratio = _ratio(Me, Mo)
