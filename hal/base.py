@@ -168,8 +168,9 @@ class Backend(ABC):
         Never raises: a stop that cannot reach the hardware (a bus that is gone) is reported in
         the returned sentence, one line saying what was done, for the user and ``/events``:
         ``"drives disabled"``, ``"drives not enabled"`` (not active), ``"activation failed; the
-        drives it had enabled are disabled again"`` (a failed :meth:`activate` disables them) or ``"disable failed: <what
-        could not be reached>"`` (drives then stop by their own command watchdog).
+        drives it had enabled are disabled again"`` (a failed :meth:`activate` disables them) or
+        ``"disable failed: <what could not be reached>"`` (those drives then stop by their own
+        command watchdog).
         """
         if self.estop_reason is None:
             self.estop_reason = reason
