@@ -11,6 +11,14 @@ Bounded buffer: at most ``buffer_ticks × (number of topics)`` messages (and, in
 ``ring_bytes`` bytes) wait for the writer; beyond that a sample is dropped and counted, the
 writer writes a ``recorder_drop`` event and ``RecorderStats.dropped`` holds the total.
 Events (``event``) use a separate unbounded queue and are never dropped.
+
+Writer failure (the writer process killed, a write refused: disk full, file-size limit) is a
+defined event, not a silent loss: :meth:`Recorder.failure` returns why (``None`` while the writer
+works; cheap enough to poll every few ticks), from then on ``push``/``event`` are no-ops, and
+:meth:`Recorder.close` returns at once with ``RecorderStats.error`` set instead of waiting for a
+writer that is gone. What the run does about it is the runner's policy (README "Recorder
+failure": control continues, stderr and the summary say so, exit 1). The file keeps every chunk
+closed before the failure; ``ncic log recover`` makes it readable.
 """
 
 from __future__ import annotations
@@ -124,6 +132,7 @@ class Recorder:
         self._pushed = 0
         self._last_drop_t = 0.0
         self._closed = False
+        self._failure: str | None = None
         self._stats: RecorderStats | None = None
         self._pack = Packer().dumps
         metadata = metadata or {}
@@ -215,7 +224,11 @@ class Recorder:
             self._q.append(self._pack((handle, t, msg)))
             self._pushed += 1
         else:
-            self._sink.write(handle, t, msg)
+            try:
+                self._sink.write(handle, t, msg)
+            except OSError as e:  # disk full, file-size limit: the writer is this process
+                self._fail(f"{type(e).__name__}: {e}")
+                return
             self._pushed += 1
 
     def add_tick_layout(self, layout, sphere_names: list[str], radii) -> None:
@@ -260,7 +273,41 @@ class Recorder:
         elif self.mode == "thread":
             self._ev.append((float(t), str(kind), str(reason), data))
         else:
-            self._sink.event(t, kind, reason, data)
+            try:
+                self._sink.event(t, kind, reason, data)
+            except OSError as e:
+                self._fail(f"{type(e).__name__}: {e}")
+
+    # ------------------------------------------------------------------ writer failure
+    def _fail(self, why: str) -> None:
+        if self._failure is None:
+            self._failure = why
+        self._closed = True  # push/event are no-ops from now on; close() still collects the stats
+
+    def failure(self) -> str | None:
+        """Why the writer stopped working (killed, a write failed), or ``None`` while it works.
+
+        Process mode: one ``waitpid(WNOHANG)`` (the writer exits on any error, and a killed one
+        is gone); the writer's own error message when it sent one. Thread mode: the thread's
+        exception. Inline: the ``OSError`` a write raised.
+        """
+        if self._failure is not None or self._stats is not None:
+            return self._failure
+        if self.mode == "process":
+            if not self._proc.is_alive():
+                err = None
+                try:
+                    tag, *rest = self._result.get(timeout=0.2)  # what it said before exiting, if anything
+                    if tag == "stats":
+                        self._early_stats = rest
+                        err = rest[1]
+                except (queue.Empty, OSError, EOFError):
+                    pass
+                self._fail(err or f"writer process exited with code {self._proc.exitcode}")
+        elif self.mode == "thread":
+            if self._error is not None or not self._thread.is_alive():
+                self._fail(self._error or "writer thread exited")
+        return self._failure
 
     @property
     def dropped(self) -> int:
@@ -305,27 +352,54 @@ class Recorder:
             return self._stats
         self._closed = True
         if self.mode == "inline":
-            self._sink.report_drops(self._dropped, self._last_drop_t)
-            self._stats = self._sink.close(dropped=self._dropped)
+            try:
+                self._sink.report_drops(self._dropped, self._last_drop_t)
+                self._stats = self._sink.close(dropped=self._dropped, error=self._failure)
+            except OSError as e:
+                self._fail(f"{type(e).__name__}: {e}")
+                size = self.path.stat().st_size if self.path.exists() else 0
+                self._stats = RecorderStats(str(self.path), self._sink.messages, size, self._dropped, {}, 0,
+                                            self._failure)
         elif self.mode == "thread":
             self._stop.set()
             self._thread.join(timeout)
             err = self._error
             if self._thread.is_alive():
                 err = "writer thread did not finish in time"
-            self._stats = self._sink.close(dropped=self._dropped, error=err)
+            err = err or self._failure
+            try:
+                self._stats = self._sink.close(dropped=self._dropped, error=err)
+            except OSError as e:
+                err = err or f"{type(e).__name__}: {e}"
+                size = self.path.stat().st_size if self.path.exists() else 0
+                self._stats = RecorderStats(str(self.path), self._sink.messages, size, self._dropped, {}, 0, err)
         else:
             self._ring.hdr[CLOSING] = 1
             self._ctrl.put(("close",))
             stats, err = None, None
-            try:
-                while True:
-                    tag, *rest = self._result.get(timeout=timeout)
+            early = getattr(self, "_early_stats", None)
+            if early is not None:  # failure() already took the writer's last word
+                stats, err = early
+            else:
+                deadline = time.monotonic() + timeout
+                while True:  # a dead writer sends nothing: do not wait the full timeout for it
+                    try:
+                        tag, *rest = self._result.get(timeout=0.05)
+                    except queue.Empty:
+                        if not self._proc.is_alive():
+                            try:
+                                tag, *rest = self._result.get(timeout=0.2)
+                            except queue.Empty:
+                                err = f"writer process exited with code {self._proc.exitcode}"
+                                break
+                        elif time.monotonic() > deadline:
+                            err = "writer process did not finish in time"
+                            break
+                        else:
+                            continue
                     if tag == "stats":
                         stats, err = rest
                         break
-            except queue.Empty:
-                err = "writer process did not finish in time"
             self._proc.join(timeout)
             if self._proc.is_alive():
                 self._proc.kill()
@@ -334,6 +408,7 @@ class Recorder:
                 size = self.path.stat().st_size if self.path.exists() else 0
                 stats = RecorderStats(str(self.path), 0, size, self._dropped, {}, 0, err or "writer died")
             stats.dropped = self._dropped
+            err = err or self._failure
             if err and not stats.error:
                 stats.error = err
             self._ring.close()
