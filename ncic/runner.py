@@ -54,6 +54,8 @@ class RunSummary:
     stop_reason: str = "duration"
     exit_code: int = 0
     recorder_dropped: int = 0
+    #: the recorder's failure ("at t=… s: why"), None when the log is complete
+    recorder_error: str | None = None
     loop: dict[str, Any] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
 
@@ -77,7 +79,9 @@ class RunSummary:
                      f"{lp.get('lateness_p99_us', 0):.1f} us, max {lp.get('lateness_max_us', 0):.1f} us; compute p50 "
                      f"{lp.get('compute_p50_us', 0):.1f} us, p99 {lp.get('compute_p99_us', 0):.1f} us; "
                      f"overruns {lp.get('overruns', 0)}")
-        if self.recorder_dropped:
+        if self.recorder_error:
+            L.append(f"  recorder         FAILED {self.recorder_error}; the log ends there (ncic log recover)")
+        elif self.recorder_dropped:
             L.append(f"  recorder         {self.recorder_dropped} samples DROPPED")
         L.append(f"  log              {self.log_path or '(recording off)'}")
         return L
@@ -471,12 +475,25 @@ class Session:
                 return False
             return True
 
+        def recorder_failed(t: float | None, why: str) -> None:
+            """Recorder failure policy (README "Recorder failure"): control continues unchanged,
+            stderr says so at once, the summary names it, the exit code becomes 1."""
+            at = f"at t={t:.4f} s" if t is not None else "at close"
+            summary.recorder_error = f"{at}: {why}"
+            sys.stderr.write(f"\nncic: RECORDER FAILED {at}: {why} — control continues, not recorded from here\n")
+
+        rec_every = max(1, int(round(0.1 * cfg.loop.rate_hz)))  # poll the writer every 0.1 s of ticks
+
         def tick(tk) -> bool:
             state = be.read()
             objects = be.read_objects()
             t = state.t
             if watchdog is not None:
                 watchdog.kick()
+            if rec is not None and summary.recorder_error is None and tk.k % rec_every == 0:
+                why = rec.failure()
+                if why is not None:
+                    recorder_failed(t, why)
             q = np.asarray(state.q, dtype=float)
             dq = np.zeros(ctrl.m) if state.dq is None else np.asarray(state.dq, dtype=float)
             if self._signals and not stop.triggered:
@@ -631,6 +648,8 @@ class Session:
                                                                             "ticks": summary.ticks})
                     rstats = rec.close()
                     summary.recorder_dropped = int(getattr(rstats, "dropped", 0))
+                    if rstats.error and summary.recorder_error is None:  # failed late, or at finish
+                        recorder_failed(None, rstats.error)
                 for s, old in old_handlers.items():
                     signal.signal(s, old)
         summary.peak_virtual_force = {names[i]: float(peak_F[i]) for i in range(k)}
@@ -640,7 +659,7 @@ class Session:
             summary.exit_code = 1
         elif self._immediate is not None:
             summary.exit_code = 128 + int(self._immediate)
-        else:
-            summary.exit_code = 0
+        else:  # an incomplete log is not a successful run
+            summary.exit_code = 1 if summary.recorder_error else 0
         summary.wall_time = time.monotonic() - t_wall0
         return summary
