@@ -59,28 +59,90 @@ def test_object_outside_all_spheres_nothing_moves():
 
 @pytest.fixture(scope="module")
 def fig11():
-    a1 = simulate(CFG / "fig11a_alpha1.yaml")[0]
-    a0 = simulate(CFG / "fig11b_alpha0.yaml")[0]
-    return a1, a0
+    """Fig. 11 (a) run once for 12 s (the posture-return test needs the long run; its first 4 s
+    are the 4 s run tick for tick: the simulation is lockstep and deterministic) and (b) for 4 s."""
+    a1, _, _ = simulate(CFG / "fig11a_alpha1.yaml", duration=12.0)
+    a0, _, s0 = simulate(CFG / "fig11b_alpha0.yaml")
+    return a1, a0, s0
+
+
+def _first(tr, t_end: float):
+    """The ticks t < t_end of a trace (the 4 s of the paper's Fig. 11)."""
+    import dataclasses
+
+    n = int(np.searchsorted(tr.t, t_end - 1e-9))
+    return dataclasses.replace(tr, **{f.name: getattr(tr, f.name)[:n] for f in dataclasses.fields(tr)
+                                      if f.name != "sphere_names"})
 
 
 @pytest.mark.slow
 def test_fig11_alpha_one_keeps_end_effector_still(fig11):
-    """§6.4: α = 1 ⇒ max|X − X_d| < 1e-5 while the joints move; α = 0 moves the EE by > 0.1 mm."""
-    a1, a0 = fig11
+    """§6.4: α = 1 ⇒ max|X − X_d| < 1e-5 (pure RK4 error: 2.9e-7 m at 1 ms) while the joints move."""
+    a1 = _first(fig11[0], 4.0)
+    a0 = fig11[1]
+    assert a1.t.shape == a0.t.shape == (4000,)
     assert a1.active.any()
     assert np.max(a1.ee_deviation) < 1e-5
     assert np.max(np.abs(a1.q - a1.q[0])) > 0.5  # the whole arm moved away (paper: up to 1.6 rad)
-    assert np.max(a0.ee_deviation) > 1e-4
     # the null-space motion with α = 1 exceeds that with α = 0
     assert np.max(np.abs(a1.q - a1.q[0])) > np.max(np.abs(a0.q - a0.q[0]))
 
 
 @pytest.mark.slow
-def test_alpha_one_posture_returns_after_object_leaves():
+def test_fig11_alpha_zero_moves_the_end_effector_as_the_other_spheres_push_it(fig11):
+    """α = 0: the spheres i < n act on the EE as well. With (15) the EE then obeys (14) plus the
+    acceleration those torques add, ΔẌ = J M⁻¹ Σ_{i<n} J_iᵀ F_o⁽ⁱ⁾ (PAPER_NOTES §1.4, Mx⁻¹J̄ᵀ = J M⁻¹):
+
+        Me ë + Be ė + Ke e = F_o⁽ⁿ⁾ + Me ΔẌ(t),   e(0) = ė(0) = 0.
+
+    The test rebuilds ΔẌ(t) from the recorded postures and sphere forces with Pinocchio's M and
+    Jacobians (not the law's code) and integrates this 2-D ODE itself (scipy). The recorded forces
+    are evaluated with θ̈ = 0 (ideal mode applies + Mo J_i θ̈ inside the integrator's algebraic
+    loop), so −Mo J_i θ̈ is added back with θ̈ from central differences of the exact θ̇. That
+    difference smears the forcing over ±1 ms at each sphere's activation, where θ̈ jumps: the
+    rebuilt e(t) matches the measured one to 14 µm (0.2 % of its 6.65 mm peak); bound 35 µm.
+    A wrong gain or sign of the α = 0 term is off by millimetres."""
+    import pinocchio as pin
+    from scipy.integrate import solve_ivp
+
+    a0, session = fig11[1], fig11[2]
+    m = session.robot.model
+    d = m.createData()
+    Me, Be, Ke, Mo = 1.0, 20.0, 100.0, 2.0
+    parent = {n: int(n[4]) if n.startswith("link") else int(n[5]) for n in a0.sphere_names[:-1]}
+    qdd = np.gradient(a0.dq, 1e-3, axis=0)
+    acc = np.zeros((len(a0.t), 2))
+    for k, q in enumerate(a0.q):
+        pin.computeJointJacobians(m, d, q)
+        pin.updateFramePlacements(m, d)
+        M = pin.crba(m, d, q)
+        M = np.triu(M) + np.triu(M, 1).T
+        tau = np.zeros(m.nv)
+        for i, name in enumerate(a0.sphere_names[:-1]):
+            j = parent[name]
+            J6 = pin.getJointJacobian(m, d, j, pin.LOCAL_WORLD_ALIGNED)
+            Jp = (J6[:3] - pin.skew(a0.C[k, i] - d.oMi[j].translation) @ J6[3:])[:2]  # point at the centre
+            F = a0.F[k, i, :2] - (Mo * (Jp @ qdd[k]) if a0.active[k, i] else 0.0)
+            tau += Jp.T @ F
+        Jee = pin.getFrameJacobian(m, d, m.getFrameId("ee"), pin.LOCAL_WORLD_ALIGNED)[:2]
+        acc[k] = Jee @ np.linalg.solve(M, tau)
+    force = Me * acc + a0.F[:, -1, :2]
+
+    def rhs(t, y):
+        f = np.array([np.interp(t, a0.t, force[:, 0]), np.interp(t, a0.t, force[:, 1])])
+        return np.concatenate([y[2:], (f - Be * y[2:] - Ke * y[:2]) / Me])
+
+    sol = solve_ivp(rhs, (0.0, a0.t[-1]), np.zeros(4), t_eval=a0.t, rtol=1e-10, atol=1e-13, max_step=1e-3)
+    e = (a0.X - a0.Xd)[:, :2]
+    assert np.max(np.linalg.norm(e, axis=1)) == pytest.approx(6.65e-3, abs=0.01e-3)
+    assert np.max(np.abs(sol.y[:2].T - e)) < 3.5e-5
+
+
+@pytest.mark.slow
+def test_alpha_one_posture_returns_after_object_leaves(fig11):
     """The joint impedance (7) brings the posture back once the object has left; slowly, because
     0.01/0.2/1 joint impedance is weak against 0.8 kg m² links (§6.4: 0.41 rad left at 10 s)."""
-    tr, _, _ = simulate(CFG / "fig11a_alpha1.yaml", duration=12.0)
+    tr = fig11[0]
     dev = np.max(np.abs(tr.q - tr.q[0]), axis=1)
     last_active = tr.t[np.flatnonzero(tr.active.any(axis=1))[-1]]
     assert last_active < 4.0
@@ -104,12 +166,20 @@ def conventional():
 
 @pytest.mark.slow
 def test_contact_conventional_matches_static_formula(conventional):
-    """Steady force Ke(y_s − y_d)·Kw/(Ke + Kw) = 19.80 N (§6.5); at impact (δ ≈ 0) the force is the
-    environment damper's Bw·|ẏ| (eq. 16, physically consistent form), the EE arriving at ≈ 0.37 m/s."""
+    """Steady force Ke(y_s − y_d)·Kw/(Ke + Kw) = 19.80 N (§6.5); at impact (δ = 0) the force is the
+    environment damper's Bw·|ẏ| (eq. 16, physically consistent form).
+
+    Impact speed, exactly: in free space the EE starts on X_d with no force, so the error dynamics
+    (2) are homogeneous with zero initial state and X ≡ X_d (ideal mode: to integration error). The
+    quintic from y = 0.2 to −0.2 in T = 2 s crosses the surface y = 0 at its midpoint t = 1 s, where
+    its speed peaks at 15/8 · 0.4/T = 0.375 m/s, and t = 1 s is a control tick. So v_imp = 0.375
+    to 1e-6 (measured 0.3750000), and the first contact force is Bw · 0.375 = 37.5 N; its 2.4e-5
+    excess is Mw·Ẍ after the first step into the surface (bound 1e-4)."""
     tr, fy, v_imp = conventional
     assert fy[-1] == pytest.approx(100 * 0.2 * 1e4 / (100 + 1e4), rel=0.01)
-    assert v_imp == pytest.approx(0.37, abs=0.03)
-    assert fy.max() == pytest.approx(100.0 * v_imp, rel=0.05)
+    assert v_imp == pytest.approx(15 / 8 * 0.4 / 2.0, abs=1e-6)
+    assert tr.t[np.flatnonzero(fy > 0)[0]] == pytest.approx(1.0, abs=1e-12)
+    assert fy.max() == pytest.approx(100.0 * 0.375, rel=1e-4)
 
 
 @pytest.mark.slow
