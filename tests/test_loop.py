@@ -346,12 +346,36 @@ def test_apply_realtime_never_raises_on_bad_values():
         assert os.sched_getscheduler(0) != os.SCHED_FIFO
 
 
-def test_realtime_guard_restores_the_scheduler():
+@pytest.mark.skipif(not sys.platform.startswith("linux") or os.geteuid() != 0, reason="needs root on Linux")
+def test_realtime_guard_applies_fifo_and_restores_the_scheduler():
+    """Permitted (root): SCHED_FIFO inside, no warning, the previous policy after."""
     before = os.sched_getscheduler(0)
     with RealtimeGuard(LoopConfig(sched_fifo_priority=10)) as g:
         inside = os.sched_getscheduler(0)
+    assert inside == os.SCHED_FIFO and g.warnings == []
     assert os.sched_getscheduler(0) == before
-    assert inside == os.SCHED_FIFO or len(g.warnings) == 1
+
+
+_GUARD_SNIPPET = """
+import json, os
+from ncic.loop import LoopConfig, RealtimeGuard
+os.setgid(65534); os.setuid(65534)
+before = os.sched_getscheduler(0)
+with RealtimeGuard(LoopConfig(sched_fifo_priority=10)) as g:
+    inside = os.sched_getscheduler(0)
+print(json.dumps({"before": before, "inside": inside, "after": os.sched_getscheduler(0), "warnings": g.warnings,
+                  "fifo": os.SCHED_FIFO}))
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux") or os.geteuid() != 0, reason="needs root to drop to nobody")
+def test_realtime_guard_refused_warns_once_and_changes_nothing():
+    """Not permitted (nobody): the scheduler never changes and exactly one warning says why."""
+    out = subprocess.run([sys.executable, "-c", _GUARD_SNIPPET], capture_output=True, text=True, timeout=60,
+                         check=True)
+    r = json.loads(out.stdout)
+    assert r["before"] == r["inside"] == r["after"] != r["fifo"]
+    assert len(r["warnings"]) == 1 and r["warnings"][0].startswith("sched_fifo_priority=10: refused (EPERM")
 
 
 # ---------------------------------------------------------------------------------------------
