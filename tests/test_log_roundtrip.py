@@ -41,10 +41,18 @@ def _session(out: Path, sets=(), duration: float = 3.0, observer=None, config: P
                    observer=observer)
 
 
-# ------------------------------------------------------------------ 60 s at 1 kHz
+# ------------------------------------------------------------------ 5 s at 1 kHz
+#: 5 s = 50 chunks of 100 ms and 152 /tf, /scene frames: every assertion below (each tick's sample
+#: and time, the 30 Hz decimation, the schema of every message, a clean summary section) is about
+#: the sequence of chunks, which repeats every 100 ms; a 60 s run (35 s of suite time) checked the
+#: same things 12 times more often. The recorder's sustained throughput is tools/bench_record.py's.
+ROUND_TRIP_S = 5.0
+
+
 @pytest.mark.slow
-def test_sixty_seconds_round_trip(tmp_path):
+def test_round_trip_every_sample(tmp_path):
     out = tmp_path / "long.mcap"
+    n_ticks = int(ROUND_TRIP_S * 1000)
     got: dict[str, list] = {"t": [], "q": [], "tau": []}
 
     def observe(state, _objects, o):
@@ -52,9 +60,9 @@ def test_sixty_seconds_round_trip(tmp_path):
         got["q"].append(np.array(state.q, dtype=float))
         got["tau"].append(np.array(o.tau, dtype=float))
 
-    summary = _session(out, CHEAP, duration=60.0, observer=observe).run()
-    assert summary.fault is None and summary.recorder_dropped == 0
-    assert summary.ticks == 60_000 == len(got["t"])
+    summary = _session(out, CHEAP, duration=ROUND_TRIP_S, observer=observe).run()
+    assert summary.fault is None and summary.recorder_dropped == 0 and summary.recorder_error is None
+    assert summary.ticks == n_ticks == len(got["t"])
     s = scan(out)
     assert not s.truncated and s.error is None
     js = [(ns, m) for _t, ns, m in s.decoded("/joint_state")]
@@ -80,8 +88,8 @@ def test_sixty_seconds_round_trip(tmp_path):
         r = make_reader(f)
         summ = r.get_summary()
         counts = {summ.channels[c].topic: n for c, n in summ.statistics.channel_message_counts.items()}
-        assert counts["/joint_state"] == counts["/loop"] == counts["/objects"] == 60_000
-        assert counts["/tf"] == counts["/scene"] == len(range(0, 60_000, 33))  # every 33rd tick (30 Hz)
+        assert counts["/joint_state"] == counts["/loop"] == counts["/objects"] == n_ticks
+        assert counts["/tf"] == counts["/scene"] == len(range(0, n_ticks, 33))  # every 33rd tick (30 Hz)
         checks, n = {}, 0
         for schema, channel, message in r.iter_messages(log_time_order=False):
             if channel.id not in checks:
