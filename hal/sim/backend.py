@@ -139,7 +139,13 @@ class SimBackend(Backend):
         cam = self.cfg.camera
         if cam.ideal:
             return self.exact_objects(t)
-        if t + 1e-12 >= self._cam_next:  # a new frame, of the world as it was latency_s ago
+        period = 1.0 / cam.rate_hz if cam.rate_hz else self.period
+        # t and the frame schedule are both sums of float steps: after ~6000 frames they differ by
+        # more than 1e-12 s, a frame was skipped and the next came 2 periods late — which restarts
+        # the FIR object estimator (a ~100 N virtual-force spike). A tolerance of 1e-6 period is
+        # robust for any run length and far below any real frame spacing.
+        tol = 1e-6 * period
+        if t + tol >= self._cam_next:  # a new frame, of the world as it was latency_s ago
             stamp = max(0.0, t - cam.latency_s)
             r = self.exact_objects(stamp)
             n = r.positions.shape[0]
@@ -153,9 +159,8 @@ class SimBackend(Backend):
             dropped = any(a <= t < b for a, b in cam.dropouts)
             valid = r.valid & (not dropped)  # stays a bool array (~ on a Python bool is an int)
             self._cam_reading = ObjectReading(stamp, r.positions, valid, None, None, r.planes)
-            period = 1.0 / cam.rate_hz if cam.rate_hz else self.period
             self._cam_next = (self._cam_next if self._cam_next > 0 else t) + period
-            while self._cam_next <= t + 1e-12:
+            while self._cam_next <= t + tol:
                 self._cam_next += period
         return self._cam_reading
 
