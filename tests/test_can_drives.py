@@ -187,11 +187,22 @@ def test_fault_missing_mit_reply(closing):
 
 
 def test_fault_drive_fault_and_emcy(closing):
+    """A drive fault with its EMCY: the EMCY (asynchronous, checked first) names the code."""
     be = _active()
     closing.append(be)
     be.arm.drives[0].inject_fault(0x2310)
-    time.sleep(0.02)
-    with pytest.raises(HalError, match=r"joint1 .*(EMCY 0x2310|statusword)"):
+    time.sleep(0.02)  # the EMCY reaches the master's receive thread
+    with pytest.raises(HalError, match=r"joint1 \(node 1\): EMCY 0x2310"):
+        be.read()
+
+
+def test_fault_bit_in_the_statusword_without_emcy(closing):
+    """A drive that enters FAULT without sending EMCY (or whose EMCY was lost): the fault bit of
+    the cyclic statusword alone stops the run."""
+    be = _active()
+    closing.append(be)
+    be.arm.drives[1].state = "FAULT"  # no EMCY on the bus
+    with pytest.raises(HalError, match=r"joint2 \(node 2\): drive fault \(statusword 0x0218\)"):
         be.read()
 
 
