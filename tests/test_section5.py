@@ -2,7 +2,8 @@
 
 Realistic set-up (PAPER_NOTES §4.4): viscous friction in the plant only, 15 % lighter model,
 3f3 derivatives at 1 ms, control at 2.6 ms with the torque held, quantised encoders. The
-numbers asserted come from the paper's claims made quantitative (errors < 4 mm, the robust term
+numbers asserted come from the paper's claims made quantitative (Fig. 17(b)'s errors < 4 mm — the
+paper gives no error for Fig. 21, see docs/fig21.md — the robust term
 reducing them, posture return under the joint impedance, α = 1 keeping the end-effector still)
 and from closed forms (steady displacement −Ko·0.1/(Ke + Ko), second-order overshoot, the
 3f3 noise gains).
@@ -32,12 +33,23 @@ EXACT_MODEL = ["robot.model_error.mass_scale=1", "robot.model_error.inertia_scal
                "robot.model_error.friction=known"]
 
 
+#: twice the stable runs' peak joint acceleration (4.8 rad/s²): s5.simulate raises if it trips
+DDQ_LIMIT = ["safety.ddq_max=[10, 10, 10]"]
+#: Fig. 17 runs for 3 s (the paper plots 4 s): the slowest mode (Bo = 200: 29 s² + 400 s + 800, pole
+#: −2.43 /s) has decayed to e^(−2.43·2.7) = 0.14 % of the 50 mm step by the last 0.3 s that the
+#: steady value averages, 0.07 mm against its 1 mm tolerance; the peaks come before 1 s
+FIG17_S = 3.0
+
+
 @pytest.fixture(scope="module")
 def fig17():
+    """The six Fig. 17 runs, shared by every test that needs a Fig. 17 step response; with the
+    acceleration limit of the instability test in force (it must never trip in a stable run)."""
     out = {}
     for Bo in s5.BO_VALUES:
         for ev in (True, False):
-            tr = s5.simulate(FIG17, [f"controller.spheres[0].Bo={Bo}", f"controller.robust.enabled={str(ev).lower()}"])
+            tr = s5.simulate(FIG17, [f"controller.spheres[0].Bo={Bo}", f"controller.robust.enabled={str(ev).lower()}",
+                                     *DDQ_LIMIT, f"loop.duration={FIG17_S}"])
             out[(Bo, ev)] = (tr, s5.fig17_metrics(tr))
     return out
 
@@ -70,7 +82,7 @@ def test_multirate_control_and_held_torque(fig17):
     # 2.6 ms control on a 1 ms loop: ticks 2 or 3 ms apart, exactly 2.6 ms on average
     assert set(np.round(dt * 1e3).astype(int)) == {2, 3}
     assert (tr.t[-1] - tr.t[0]) / (len(tr.t) - 1) == pytest.approx(0.0026, abs=1e-5)
-    assert len(tr.t) == int(np.ceil(4.0 / 0.0026))
+    assert len(tr.t) == int(np.ceil(FIG17_S / 0.0026))
     # the torque written every 1 ms changes only at control ticks
     changed = np.any(np.diff(tr.tau_loop, axis=0) != 0.0, axis=1)
     t_change = tr.t_loop[1:][changed]
@@ -132,6 +144,30 @@ def test_camera_noise_sphere_force_bound():
     assert np.mean(noisy.X[noisy.t > 2.2, 1] - noisy.Xd[0, 1]) == pytest.approx(-0.05, abs=1e-3)
 
 
+@pytest.mark.parametrize("rate_hz", [1000, 100])
+def test_camera_frames_stay_uniform_over_long_runs(rate_hz):
+    """Every camera period one frame, stamps exactly one period apart, for 8 s (8000 loop ticks).
+    The frame schedule and the plant's clock are both sums of float steps; with an absolute
+    1e-12 s tolerance they drifted apart at t = 6.062 s (1 kHz): one frame repeated, the next came
+    2 ms late, and the FIR object estimator restarted — a 146 N virtual-force spike in Fig. 21
+    with the object at half speed (docs/fig21.md)."""
+    from hal.base import TorqueCommand
+
+    cfg, _ = load_config(s5.CONFIG / "fig21_moving_object.yaml", [f"backend.camera.rate_hz={rate_hz}"])
+    be = Session(cfg, progress=False, record=False, fast=True).backend
+    be.configure()
+    be.activate()
+    stamps = []
+    for _ in range(8000):
+        be.read()
+        stamps.append(be.read_objects().stamp)
+        be.write(TorqueCommand(np.zeros(3)))
+    be.close()
+    frames = np.unique(stamps)[1:]  # the first frame's stamp t − latency is clamped at 0
+    assert len(frames) >= 8000 * rate_hz // 1000 - 2  # 1 kHz: the frames of t = 0 and 1 ms both stamp 0
+    np.testing.assert_allclose(np.diff(frames), 1.0 / rate_hz, atol=1e-9)
+
+
 # --- stability guard ------------------------------------------------------------------------------
 def test_guard_refuses_Mo_at_least_Me_with_measured_acceleration(capsys):
     bad = ["--set", "controller.spheres[0].Mo=30"]  # Mo = 30 > Me = 25
@@ -142,7 +178,7 @@ def test_guard_refuses_Mo_at_least_Me_with_measured_acceleration(capsys):
     assert ncic_main(["check", str(FIG17), *bad, "--set", "controller.allow_unstable=true"]) == 0
 
 
-def test_guarded_instability_is_real_and_ddq_max_stops_it():
+def test_guarded_instability_is_real_and_ddq_max_stops_it(fig17):
     """Mo = 2 Me fed back through the delayed 3f3 acceleration: the virtual force blows up
     (PAPER_NOTES §7.1); Mo = 4 keeps the static 40 N (= Ko (r − 0.2)).
 
@@ -150,9 +186,9 @@ def test_guarded_instability_is_real_and_ddq_max_stops_it():
     dq_max (6/8/10 rad/s) in 1.5 s, while its joint acceleration grows from the start (the stable
     run peaks at 4.8 rad/s², the unstable one at 168 rad/s² by 1.5 s, 1.9 kN of virtual force).
     An acceleration bound of twice the stable peak ends it with a fault (safe stop) within 0.3 s,
-    and never trips in the stable run."""
-    limit = ["safety.ddq_max=[10, 10, 10]"]
-    ok = s5.simulate(FIG17, ["loop.duration=1.5", *limit])  # raises if the limit tripped
+    and never trips in the six stable Fig. 17 runs (the fixture runs them with it)."""
+    limit = DDQ_LIMIT
+    ok = fig17[(20.0, True)][0]  # FIG17 as shipped (Bo = 20), run with the limit
     unstable = ["controller.spheres[0].Mo=50", "controller.allow_unstable=true", "loop.duration=1.5"]
     bad = s5.simulate(FIG17, unstable)
     assert np.max(np.linalg.norm(ok.F[:, 0], axis=1)) == pytest.approx(40.0, abs=0.5)
@@ -171,8 +207,12 @@ def test_guarded_instability_is_real_and_ddq_max_stops_it():
 # --- Figs. 19/20 ------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def fig1920():
+    """α = 0 and α = 1 for the configs' 8 s (the posture returns within 6 s after the object is
+    removed at 2 s: 0.047 rad of 0.27 still left at 6 s); without the joint impedance 4 s suffice
+    (nothing brings the posture back, friction stops the self-motion by 3 s: 0.559 rad at 4 s as
+    at 8 s)."""
     return {"alpha0": s5.simulate(FIG19), "alpha1": s5.simulate(FIG20),
-            "alpha1_nojoint": s5.simulate(FIG20, ["controller.joint.enabled=false"])}
+            "alpha1_nojoint": s5.simulate(FIG20, ["controller.joint.enabled=false", "loop.duration=4.0"])}
 
 
 @pytest.mark.slow
@@ -182,7 +222,7 @@ def test_fig19_20_posture_returns_with_joint_impedance(fig1920):
         assert m["joint_disp_at_removal_rad"] > 0.2  # the joint-2 circle moved the arm
         assert m["final_joint_err_rad"] < 0.1 * m["joint_disp_at_removal_rad"]  # 6 s after removal
         assert m["final_ee_err_mm"] < 0.1
-    m = s5.posture_metrics(fig1920["alpha1_nojoint"])
+    m = s5.posture_metrics(fig1920["alpha1_nojoint"])  # 4 s: friction has stopped the self-motion by then
     assert m["joint_disp_at_removal_rad"] > 0.2
     # no null-space restoring torque: the self-motion stays where friction stopped it
     assert m["final_joint_err_rad"] > 0.9 * m["max_joint_disp_rad"]
@@ -195,8 +235,9 @@ def test_fig19_20_alpha1_moves_ee_less(fig1920):
     d1 = s5.posture_metrics(fig1920["alpha1"])["max_ee_disp_mm"]
     assert d1 < d0
     # with an exact model Γ is the true null-space projector: α = 1 keeps the EE (almost) still
-    ex0 = s5.simulate(FIG19, [*EXACT_MODEL, "loop.duration=3.0"])
-    ex1 = s5.simulate(FIG20, [*EXACT_MODEL, "loop.duration=3.0"])
+    # the push lasts until the object is removed at 2 s: the EE's largest motion is inside it
+    ex0 = s5.simulate(FIG19, [*EXACT_MODEL, "loop.duration=2.0"])
+    ex1 = s5.simulate(FIG20, [*EXACT_MODEL, "loop.duration=2.0"])
     e0 = s5.posture_metrics(ex0)["max_ee_disp_mm"]
     e1 = s5.posture_metrics(ex1)["max_ee_disp_mm"]
     assert e0 > 0.2
@@ -205,10 +246,40 @@ def test_fig19_20_alpha1_moves_ee_less(fig1920):
 
 
 # --- Fig. 21 -------------------------------------------------------------------------------------
-def test_fig21_moving_object_is_avoided():
-    m, tr = s5.run_fig21()
-    assert m["min_object_ee_distance_m"] > 0.12  # the EE backs away from the 0.12 m pass
-    assert 0.02 < m["max_ee_disp_mm"] / 1e3 < 0.15
-    assert m["max_joint_disp_rad"] > 0.3  # the posture changes with the object
-    assert m["max_err_mm"] < 10.0
-    assert m["peak_force_N"] < 2.0 * 400 * (0.2 - 0.12)  # no spike beyond twice the quasi-static push
+@pytest.fixture(scope="module")
+def fig21():
+    return s5.run_fig21()
+
+
+def test_fig21_moving_object_is_avoided(fig21):
+    """The paper claims for Fig. 21 only that "the posture of the robot changes according to the
+    motion of the object" (docs/fig21.md). Made quantitative on the path of the config: the EE
+    backs away from the 0.12 m pass (closest centre distance > 0.12 m), the push is the dynamic
+    response to the passing object (71.1 mm, against the 40 mm quasi-static estimate
+    Ko (r − 0.12)/(Ke + Ko)), the posture changes by > 0.3 rad, and the force never spikes beyond
+    twice the quasi-static push (41.5 N measured). Deterministic run: the values are pinned to
+    1 %, far below what a change of the law, the gains or the plant moves them by."""
+    m, _ = fig21
+    assert m["min_object_ee_distance_m"] > 0.12
+    assert m["max_ee_disp_mm"] == pytest.approx(71.06, abs=0.7)
+    assert m["max_ee_disp_mm"] / 1e3 > 400 * (0.2 - 0.12) / (400 + 400)  # beyond the quasi-static push
+    assert m["max_joint_disp_rad"] > 0.3
+    assert m["peak_force_N"] == pytest.approx(41.54, abs=0.4)
+    assert m["peak_force_N"] < 2.0 * 400 * (0.2 - 0.12)
+
+
+def test_fig21_tracking_error_is_the_unmodelled_friction(fig21):
+    """max |X − X_v| = 5.63 mm (docs/fig21.md). The paper's "< 4 mm" is said of Fig. 17(b)'s step
+    responses (tested there), not of Fig. 21, for which it gives no number. The source, by
+    tools/fig21_sources.py: the friction the controller's model lacks (Table I's 2.69/1.88/0.063
+    N m s/rad) as the posture sweeps, left over by the robust loop's −6 poles — with the friction
+    known (the 15 % mass error kept) it is 0.53 mm; camera latency, 2.6 ms control, the 3f3
+    estimators and the object's acceleration term change it by < 0.15 mm. Pinned to ±0.05 mm
+    (1 %): the run is deterministic, and what the error depends on moves it by far more (robust
+    poles at −12 instead of −6: 1.20 mm; the object at half speed: 2.01 mm)."""
+    m, _ = fig21
+    assert m["max_err_mm"] == pytest.approx(5.63, abs=0.05)
+    known = s5.simulate(s5.CONFIG / "fig21_moving_object.yaml", ["robot.model_error.friction=known"])
+    err_known = 1e3 * float(np.max(np.linalg.norm(known.e, axis=1)))
+    assert err_known == pytest.approx(0.53, abs=0.02)
+    assert err_known < 0.1 * m["max_err_mm"]  # the friction is ≥ 90 % of the error
