@@ -74,9 +74,11 @@ def test_killed_writer_control_continues_and_the_run_says_so(tmp_path, capsys):
     _, q_ref, _ = _run(None, duration=1.5)
     np.testing.assert_array_equal(q, q_ref)
     assert wall < 20.0  # close() did not wait its 30 s timeout for a dead writer
-    # the file: truncated at the kill, everything up to the last closed chunk (< 100 ms) readable
+    # the file: truncated at the kill, its closed chunks readable. (How much is lost is the paced
+    # SIGKILL tests' subject, test_log_roundtrip.py: a --fast run outruns its writer, so what was
+    # written by the kill lags the control by a load-dependent amount.)
     r = check(out)
-    assert r.truncated and r.last_t is not None and 0.5 - 0.1 - 1e-9 <= r.last_t <= 0.5
+    assert r.truncated and r.last_t is not None and 0.0 < r.last_t <= 0.5
     rep = recover(out, tmp_path / "recovered.mcap")
     assert rep.messages == r.messages and check(tmp_path / "recovered.mcap").ok
 

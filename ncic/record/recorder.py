@@ -297,7 +297,9 @@ class Recorder:
             if not self._proc.is_alive():
                 err = None
                 try:
-                    tag, *rest = self._result.get(timeout=0.2)  # what it said before exiting, if anything
+                    # what it said before exiting, if anything: already in the pipe (an exited
+                    # process has flushed its queue), so no wait on the control path
+                    tag, *rest = self._result.get_nowait()
                     if tag == "stats":
                         self._early_stats = rest
                         err = rest[1]
