@@ -91,7 +91,7 @@ def test_fig11_alpha_one_keeps_end_effector_still(fig11):
 @pytest.mark.slow
 def test_fig11_alpha_zero_moves_the_end_effector_as_the_other_spheres_push_it(fig11):
     """α = 0: the spheres i < n act on the EE as well. With (15) the EE then obeys (14) plus the
-    acceleration those torques add, ΔẌ = J M⁻¹ Σ_{i<n} J_iᵀ F_o⁽ⁱ⁾ (PAPER_NOTES §1.4, Mx⁻¹J̄ᵀ = J M⁻¹):
+    acceleration those torques add, ΔẌ = J M⁻¹ Σ_{i<n} J_iᵀ F_o⁽ⁱ⁾ (docs/paper.md §1.4, Mx⁻¹J̄ᵀ = J M⁻¹):
 
         Me ë + Be ė + Ke e = F_o⁽ⁿ⁾ + Me ΔẌ(t),   e(0) = ė(0) = 0.
 
