@@ -393,6 +393,8 @@ class SafetyCfg(Strict):
     soft_zone: float = Field(0.1, ge=0, le=ANGLE_MAX)
     soft_damping: float = Field(5.0, ge=0, le=GAIN_MAX)
     dq_max: list[Annotated[float, Field(le=DQ_MAX)]] | None = None
+    #: joint acceleration bound [rad/s²] (off by default), see config/README.md
+    ddq_max: list[Annotated[float, Field(gt=0, le=1e7)]] | None = None
     q_lower: AngleVec | None = None  # overrides the URDF's lower joint limits [rad]
     q_upper: AngleVec | None = None  # overrides the URDF's upper joint limits [rad]
     object_timeout_s: float = Field(0.2, gt=0, le=TIME_MAX)

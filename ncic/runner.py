@@ -58,6 +58,8 @@ class RunSummary:
     stop_reason: str = "duration"
     exit_code: int = 0
     recorder_dropped: int = 0
+    #: the recorder's failure ("at t=… s: why"), None when the log is complete
+    recorder_error: str | None = None
     loop: dict[str, Any] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
 
@@ -81,7 +83,9 @@ class RunSummary:
                      f"{lp.get('lateness_p99_us', 0):.1f} us, max {lp.get('lateness_max_us', 0):.1f} us; compute p50 "
                      f"{lp.get('compute_p50_us', 0):.1f} us, p99 {lp.get('compute_p99_us', 0):.1f} us; "
                      f"overruns {lp.get('overruns', 0)}")
-        if self.recorder_dropped:
+        if self.recorder_error:
+            L.append(f"  recorder         FAILED {self.recorder_error}; the log ends there (ncic log recover)")
+        elif self.recorder_dropped:
             L.append(f"  recorder         {self.recorder_dropped} samples DROPPED")
         L.append(f"  log              {self.log_path or '(recording off)'}")
         return L
@@ -180,12 +184,16 @@ def safety_limits(cfg: RunConfig, robot: LoadedRobot) -> SafetyLimits:
         key = "safety.q_upper" if s.q_upper is not None else "safety.q_lower"
         raise ConfigError(f"{key}: joint {robot.joint_names[j]}: need q_lower < q_upper "
                           f"({lo[j]:g} >= {hi[j]:g})")
+    ddq_max = None
+    if s.ddq_max is not None:
+        ddq_max = _positive(as_vector(s.ddq_max, m, "safety.ddq_max"), "safety.ddq_max")
     zone = np.minimum(s.soft_zone, 0.5 * (hi - lo))
     rate = None
     if s.tau_rate_max is not None:
         rate = _positive(as_vector(s.tau_rate_max, m, "safety.tau_rate_max"), "safety.tau_rate_max")
     try:
-        return SafetyLimits(tau_max=tau_max, q_lower=lo, q_upper=hi, dq_max=dq_max, tau_rate_max=rate,
+        return SafetyLimits(tau_max=tau_max, q_lower=lo, q_upper=hi, dq_max=dq_max, ddq_max=ddq_max,
+                            tau_rate_max=rate,
                             soft_zone=zone, soft_damping=s.soft_damping, object_timeout_s=s.object_timeout_s,
                             fade_s=s.fade_s, manipulability_min=s.manipulability_min)
     except ValueError as e:  # SafetyLimits' own checks: "name: what"
@@ -329,7 +337,11 @@ class Session:
           the drives are disabled (``disabled`` event); exit 1;
         * a stall (no tick for ``loop.watchdog_periods`` periods) — the watchdog thread
           emergency-stops the HAL; the next write fails and the run ends with a ``stall`` fault,
-          exit 1; a :class:`HalError` likewise (kind ``hal``), exit 1;
+          exit 1; a :class:`HalError` likewise (kind ``hal``), exit 1. On any HalError (also one
+          during a safe stop) the first action is :meth:`Backend.emergency_stop` (zero torque,
+          drives disabled); stderr and the ``/events`` record say what it did
+          (``data.emergency_stop``: "drives disabled", or which drives it could not reach: they
+          stop by their own command watchdog);
         * a second signal — the HAL is emergency-stopped at once, exit 128 + signal number
           (130 for SIGINT, 143 for SIGTERM) unless a fault came first (exit 1).
         """
@@ -362,9 +374,25 @@ class Session:
                 observer(fr.state, fr.objects, fr.out)
             progress.update(fr.t, loop, fr.out)
 
-        def on_read(_t: float) -> None:
+        rec_every = max(1, int(round(0.1 * cfg.loop.rate_hz)))  # poll the writer every 0.1 s of ticks
+        read_count = [0]
+
+        def recorder_failed(t: float | None, why: str) -> None:
+            """Recorder failure policy (README "Recorder failure"): control continues unchanged,
+            stderr says so at once, the summary names it, the exit code becomes 1."""
+            at = f"at t={t:.4f} s" if t is not None else "at close"
+            summary.recorder_error = f"{at}: {why}"
+            sys.stderr.write(f"\nncic: RECORDER FAILED {at}: {why} — control continues, not recorded from here\n")
+
+        def on_read(t: float) -> None:
             if watchdog is not None:
                 watchdog.kick()
+            n = read_count[0]
+            read_count[0] = n + 1
+            if rec is not None and summary.recorder_error is None and n % rec_every == 0:
+                why = rec.failure()
+                if why is not None:
+                    recorder_failed(t, why)
 
         pipe = TickPipeline(ctrl, safety, stop, be, period=self.period, closed_loop=closed_loop,
                             flight=FlightRecorder(200, {"q": ctrl.m, "dq": ctrl.m, "tau": ctrl.m}), status=status,
@@ -386,19 +414,27 @@ class Session:
                 status.stop_reason = f"stopped by {signal.Signals(signum).name}"
 
         def hal_failed(e: HalError) -> None:
+            # before anything else: torque off at the drives. The safe stop needs a working HAL,
+            # and close() alone cannot reach drives behind a bus that is gone.
+            done = be.emergency_stop(e.reason)
             if status.immediate is not None and not status.fault:
                 status.stop_reason = f"immediate stop by a second {signal.Signals(status.immediate).name}"
                 return
-            if status.fault:
+            if status.fault:  # the safe stop after an earlier fault failed itself
+                sys.stderr.write(f"\nncic: HAL fault during the safe stop: {e.reason} — emergency stop: {done}\n")
+                if rec is not None:
+                    rec.event(stats.sim_time, "emergency_stop", f"safe stop interrupted: {e.reason}",
+                              {"emergency_stop": done})
                 return
             if watchdog is not None and watchdog.fired:
                 kind, reason, status.stop_reason = "stall", str(watchdog.reason), "watchdog"
             else:
                 kind, reason, status.stop_reason = "hal", e.reason, "hardware fault"
             status.fault = f"{kind}: {reason}"
-            sys.stderr.write(f"\nncic: FAULT ({kind}): {reason} — HAL emergency-stopped\n")
+            sys.stderr.write(f"\nncic: FAULT ({kind}): {reason} — emergency stop: {done}\n")
             if rec is not None:
-                rec.event(stats.sim_time, "fault", status.fault, {"kind": kind, "flight_recorder": pipe.flight.dump()})
+                rec.event(stats.sim_time, "fault", status.fault, {"kind": kind, "flight_recorder": pipe.flight.dump(),
+                                                                  "emergency_stop": done})
 
         def run_loop(max_ticks: int):
             try:
@@ -476,6 +512,8 @@ class Session:
                                                                            "objects_source": src.stats()})
                     rstats = rec.close()
                     summary.recorder_dropped = int(getattr(rstats, "dropped", 0))
+                    if rstats.error and summary.recorder_error is None:  # failed late, or at finish
+                        recorder_failed(None, rstats.error)
                 for s, old in old_handlers.items():
                     signal.signal(s, old)
         summary.ticks, summary.sim_time = stats.ticks, stats.sim_time
@@ -489,7 +527,7 @@ class Session:
             summary.exit_code = 1
         elif status.immediate is not None:
             summary.exit_code = 128 + int(status.immediate)
-        else:
-            summary.exit_code = 0
+        else:  # an incomplete log is not a successful run
+            summary.exit_code = 1 if summary.recorder_error else 0
         summary.wall_time = time.monotonic() - t_wall0
         return summary

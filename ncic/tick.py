@@ -149,6 +149,7 @@ class TickPipeline:
         self.safe_stop_s = safe_stop_s
         self.on_compute, self.on_tick, self.on_read = on_compute, on_tick, on_read
         self.timing = _Timing()
+        self._ddq_check = safety.limits.ddq_max is not None
         self._zero = np.zeros(m)
         self.rec = None
         self._h: dict[str, int] = {}
@@ -349,7 +350,12 @@ class TickPipeline:
         """check → estimate → control → safety on a read frame; False after a fault (the safe
         stop has begun; :meth:`fault` reported it)."""
         t = fr.t
-        f = self.safety.check_state(fr.q, fr.dq, None, t)
+        # safety.ddq_max (off by default): the controller's latest joint acceleration, one tick old
+        ddq = None
+        if self._ddq_check:
+            out = self.ctrl.out
+            ddq = out.qdd if out is not None else None
+        f = self.safety.check_state(fr.q, fr.dq, ddq, t)
         if f is not None:
             self.fault(t, f.kind, f.reason)
             return False

@@ -32,6 +32,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import yaml
 from fuzz_support import COUNTS, OUTCOMES, assert_refused, call, hostile_values, report, unknown_keys
@@ -62,8 +63,36 @@ def _base(path: Path) -> dict[str, Any]:
         # simulated drives share two cores with the whole suite: timeouts sized for a loaded CI
         be["timing"] = {**be.get("timing", {}), "reply_timeout": 0.05, "sdo_timeout": 2.0, "enable_timeout": 5.0,
                         "heartbeat_timeout": 2.0, "watchdog": 1.0}
+    src = raw.get("objects", {}).get("source") if isinstance(raw.get("objects"), dict) else None
+    if src and src.get("kind") == "udp":  # loopback only, the OS picks a free port (no clash between cases)
+        src["host"], src["port"] = "127.0.0.1", _free_udp_port()
+    if src and src.get("kind") == "camera" and "device" in src.get("capture", {}):
+        # no camera here: the same tracker on a folder of frames (a dark 640x480 image with an LED)
+        src["capture"] = {"images": str(_frames()), "fps": src["capture"].get("fps", 60), "pace": "controller"}
     raw.setdefault("record", {})["enabled"] = False
     return raw
+
+
+def _free_udp_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _frames() -> Path:
+    """Three 640×480 grey frames with one bright blob (written once per test session)."""
+    d = _WORK / "frames"
+    if not d.exists():
+        d.mkdir()
+        v, u = np.mgrid[0:480, 0:640]
+        img = (255 * np.exp(-((u - 329.9) ** 2 + (v - 233.2) ** 2) / (2 * 3.0**2))).astype(np.uint8)
+        import cv2
+
+        for i in range(3):
+            cv2.imwrite(str(d / f"frame{i:03d}.png"), img)
+    return d
 
 
 BASES = {p.stem: _base(p) for p in SHIPPED}
@@ -200,7 +229,12 @@ def _check_one(name: str, raw: dict, done: list[str], tops: set[str], control: b
             return
         OUTCOMES["config:valid_run"] += 1
     rc, out, err = call(["run", str(f), "--fast", "--quiet", "--no-record", "--duration", "0.05"])
-    assert rc == 0 and "FAULT" not in err, f"{ctx}: a valid config's 50 ms run: exit {rc}: {err[-3000:]}"
+    if rc == 1 and "FAULT (hal)" in err and any("backend.timing" in d for d in done):
+        # a shortened wall-clock timeout (e.g. reply_timeout scaled to 50 µs) is a valid setting
+        # that real drives would miss too: the run must end in the HAL fault's safe path, not pass
+        OUTCOMES["config:timing_fault"] += 1
+        return
+    assert rc == 0 and "FAULT" not in err, f"{ctx}: a valid config's 50 ms run: exit {rc}: {err[-3000:]} {out[-1500:]}"
 
 
 @pytest.mark.parametrize("name", list(BASES))

@@ -53,7 +53,8 @@ _OPLEN = struct.Struct("<BQ")
 
 
 class LogError(Exception):
-    """The file is not an MCAP file at all (missing, empty, wrong magic)."""
+    """The file is not an MCAP file at all (missing, empty, wrong magic), or a message in it does
+    not decode (the readers that need every message stop there; ``ncic log check`` reports it)."""
 
 
 @dataclass
@@ -138,11 +139,26 @@ class LogScan:
             b = cdr.get(m.channel_id)
             if b is not None:
                 b.append(m.data)
+        dec = {}
         with no_gc():
-            dec = {cid: iter(self.cdr_decoder(cid).decode_all(bufs)) for cid, bufs in cdr.items() if bufs}
+            for cid, bufs in cdr.items():
+                if bufs:
+                    try:
+                        dec[cid] = iter(self.cdr_decoder(cid).decode_all(bufs))
+                    except (ValueError, IndexError, struct.error, UnicodeDecodeError) as e:
+                        raise LogError(f"{self.path}: a {self.topic_of(cid)} message does not decode as its "
+                                       f"CDR schema ({e}); `ncic log check` lists the damage") from None
         for m in msgs:
             it = dec.get(m.channel_id)
-            yield self.topic_of(m.channel_id), m.log_time, (next(it) if it is not None else loads(m.data))
+            if it is not None:
+                yield self.topic_of(m.channel_id), m.log_time, next(it)
+                continue
+            try:
+                msg = loads(m.data)
+            except (ValueError, UnicodeDecodeError) as e:
+                raise LogError(f"{self.path}: a {self.topic_of(m.channel_id)} message at log time {m.log_time} ns "
+                               f"is not JSON ({e}); `ncic log check` lists the damage") from None
+            yield self.topic_of(m.channel_id), m.log_time, msg
 
 
 _MSG_HEAD = struct.Struct("<HIQQ")
