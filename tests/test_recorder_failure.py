@@ -42,9 +42,9 @@ def _run(out: Path | None, duration: float, kill_at: float | None = None):
         real_open = s._open_recorder
 
         def open_and_keep():
-            rec, h = real_open()
+            rec = real_open()
             recs.append(rec)
-            return rec, h
+            return rec
         s._open_recorder = open_and_keep
     qs: list = []
 
@@ -95,9 +95,9 @@ def test_full_disk_control_continues_and_the_run_says_so(tmp_path, capsys):
     real_open = s._open_recorder
 
     def open_limited():
-        rec, h = real_open()
+        rec = real_open()
         resource.prlimit(rec._proc.pid, resource.RLIMIT_FSIZE, (limit, limit))
-        return rec, h
+        return rec
     s._open_recorder = open_limited
     summary = s.run()
     err = capsys.readouterr().err

@@ -444,6 +444,10 @@ class Fanout:
             self.rec.event(t, kind, reason, data)
         self.live.event(t, kind, reason, data)
 
+    def failure(self) -> str | None:
+        """The recorder's failure (the runner polls it; the live stream never fails a run)."""
+        return self.rec.failure() if self.rec is not None else None
+
     @property
     def dropped(self) -> int:
         return self.rec.dropped if self.rec is not None else 0
