@@ -24,6 +24,7 @@ from ncic.design import DesignError, common_modes, rotation
 from ncic.impedance import OperationalSpace, operational_space
 from ncic.kernel import N_SLOTS, TickKernel, announce_compile
 from ncic.kernel import tick as _tick
+from ncic.kernel import tick_filtered as _tick_filtered
 from ncic.law import AffineTorque, Gains, Reference, ncic_torque
 from ncic.model import Kinematics, ModelError, PointSpec, RobotModel
 from ncic.record.layout import TickLayout
@@ -62,8 +63,11 @@ def _f64(x) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=np.float64)
 
 
+_BOOL = np.dtype(np.bool_)
+
+
 def _valid(x) -> np.ndarray:
-    if type(x) is np.ndarray and x.dtype == np.bool_:
+    if type(x) is np.ndarray and x.dtype is _BOOL:
         return x
     return np.asarray(x, dtype=bool)
 
@@ -156,6 +160,10 @@ class Controller:
         self._zero_obj = np.zeros((0, 3))
         self._out: TickOutput | None = None
         self._out_fresh = False
+        #: the last :meth:`step` ran the law (False: it held the torque between control ticks)
+        self.recomputed = False
+        #: the last :meth:`step` also ran the safety filter (see its ``filter_addr``)
+        self.filtered = False
         self._oe_in_kernel = False
         #: the per-tick record row (ncic.record.layout) and its layout, set by :meth:`start`
         self.layout: TickLayout | None = None
@@ -242,6 +250,7 @@ class Controller:
         self._prev_dq = v.copy()
         self._next_control = -np.inf
         self._held = None
+        self.recomputed = False
         self.layout = TickLayout(m=self.m, k=len(self.sphere_names), p=int(objects.positions.shape[0]),
                                  robust=self._robust is not None)
         self._reg_off = self.layout.offsets["regularised"][0]
@@ -370,7 +379,8 @@ class Controller:
         res.t = t
         return res
 
-    def step(self, state: JointState, objects: ObjectReading, fade: float = 1.0) -> TorqueCommand:
+    def step(self, state: JointState, objects: ObjectReading, fade: float = 1.0, *,
+             filter_dq: np.ndarray | None = None, filter_addr: tuple | None = None) -> TorqueCommand:
         """One control tick (measured or ideal mode): the compiled kernel (:mod:`ncic.kernel`), the
         virtual forces scaled by ``fade`` (the object data's freshness, :class:`ncic.safety.ObjectFade`);
         in ideal mode the torque affine in θ̈ and F_ext is also in :attr:`affine`.
@@ -378,16 +388,29 @@ class Controller:
         The record fields of the tick are written into :attr:`row` (see :attr:`layout`);
         :attr:`out` gives them as a :class:`TickOutput`. The command's arrays are output slots of
         the kernel (no copies), valid for the next ``ncic.kernel.N_SLOTS − 1`` control ticks.
+
+        ``filter_addr`` (:attr:`ncic.safety.SafetyLayer.kernel_filter`) with ``filter_dq`` (the
+        measured velocity, shape (m,)): on a control tick the kernel also runs the safety layer's
+        ``filter_torque(τ, q, filter_dq)`` in the same compiled call (:func:`ncic.kernel.tick_filtered`)
+        and :attr:`filtered` is True: the filtered torque is in the layer's output buffer. False
+        (a held tick, or the filter refused non-finite inputs): the caller filters as usual.
         """
         self.fade = fade
+        self.filtered = False
         t = state.t
-        q = _f64(state.q)
+        q = state.q
+        if type(q) is not np.ndarray or q.dtype is not _F64:  # = _f64(state.q), inlined
+            q = _f64(q)
         tk = self._tk
         je = self._joint_est
         if je is not None:
             dq = je.update_buffers(q)[0]  # (θ̈: the kernel reads the estimator's buffer)
         else:
-            dq = self._zero_m if state.dq is None else _f64(state.dq)
+            dq = state.dq
+            if dq is None:
+                dq = self._zero_m
+            elif type(dq) is not np.ndarray or dq.dtype is not _F64:
+                dq = _f64(dq)
         # an object estimator must see every sample, even on the ticks that only hold the torque
         # (the FIR's update runs inside the kernel on the control ticks)
         oe = self._obj_est
@@ -397,6 +420,7 @@ class Controller:
         if held:
             if je is None:  # keep the backward difference one loop period wide
                 self._prev_dq[:] = dq
+            self.recomputed = False
             return self._held  # multi-rate: torque held between control ticks
         if oe is None or self._oe_in_kernel:
             pos, vel, acc = objects.positions, objects.velocities, objects.accelerations
@@ -411,7 +435,9 @@ class Controller:
         while nc <= t + 1e-12:
             nc += self.control_period
         self._next_control = nc
-        f3 = _f64(state.f_ext)
+        f3 = state.f_ext
+        if type(f3) is not np.ndarray or f3.dtype is not _F64:
+            f3 = _f64(f3)
         model, data = tk.model, tk.data
         _cat(model, data, q, dq)  # the tick's two Pinocchio calls
         _jjtv(model, data, q, dq)
@@ -425,8 +451,17 @@ class Controller:
         if j == N_SLOTS:
             j = 0
         tk.slot = j
-        ok = _tick(t, q, dq, pos, vel, acc, _valid(objects.valid), f3, self.fade, self.min_eig, j,
-                   float(objects.stamp), tk.iaddr)
+        valid = objects.valid
+        if type(valid) is not np.ndarray or valid.dtype is not _BOOL:
+            valid = _valid(valid)
+        if filter_addr is None:
+            ok = _tick(t, q, dq, pos, vel, acc, valid, f3, self.fade, self.min_eig, j,
+                       float(objects.stamp), tk.iaddr)
+        else:  # law + safety filter in one call; 2: the filter refused (the caller's numpy path faults)
+            r = _tick_filtered(t, q, dq, pos, vel, acc, valid, f3, self.fade, self.min_eig, j,
+                               float(objects.stamp), tk.iaddr, filter_dq, *filter_addr)
+            ok = r != 1
+            self.filtered = r == 0
         if not ok:
             raise np.linalg.LinAlgError("control law: M or J M^-1 J^T is not positive definite")
         if self._robust is not None:
@@ -437,7 +472,7 @@ class Controller:
             aff.t = t
             self.affine = aff
         self._held = cmd
-        self._out_fresh = True
+        self._out_fresh = self.recomputed = True
         return cmd
 
     def _external_reference(self, tk: TickKernel, t: float) -> None:

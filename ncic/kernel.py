@@ -1700,3 +1700,29 @@ def safety_check(q, dq, ddq, has_ddq, C):
         if has_ddq and not (abs(ddq[j]) - C[3, j] <= 0.0):
             return 1
     return 0
+
+
+@njit(cache=True)
+def tick_filtered(t, q, v, pos, vel, acc, valid, f3, fade, min_eig, slot, stamp, iaddr, fdq, aF, nF, aB, aT):
+    """:func:`tick`, then :func:`safety_filter_addr` on the slot's τ with (``q``, ``fdq``): the
+    law and the safety layer's torque filter of one tick in one call (``fdq``: the measured
+    joint velocity the filter damps with, not the estimate ``v`` the law may use). Returns 1 if
+    the law failed (M̂ or J M̂⁻¹Jᵀ not SPD; nothing filtered), 2 if the filter refused non-finite
+    inputs (its state untouched: the caller's numpy path names the fault), else 0."""
+    if not tick(t, q, v, pos, vel, acc, valid, f3, fade, min_eig, slot, stamp, iaddr):
+        return 1
+    I = carray(_voidptr(iaddr), (H_SIZE,), dtype=np.int64)
+    tau = _sv(_mem(I[H_WADDR], 1), I, W_TAU, I[H_M])
+    return 2 if safety_filter_addr(tau, q, fdq, aF, nF, aB, aT) != 0 else 0
+
+
+def compile_tick_filtered() -> None:
+    """Load (or, once, compile) :func:`tick_filtered` for contiguous float64 inputs, before the
+    first tick (what :func:`tick` gets from ``Controller.step``)."""
+    from numba import typeof
+
+    if tick_filtered.signatures:
+        return
+    a1, a2 = typeof(np.zeros(1)), typeof(np.zeros((1, 3)))
+    f, i = types.float64, types.int64
+    tick_filtered.compile((f, a1, a1, a2, a2, a2, typeof(np.zeros(1, dtype=bool)), a1, f, f, i, f, i, a1, i, i, i, i))

@@ -212,7 +212,11 @@ class ObjectFade:
         return max(0.0, 1.0 - (age - self.timeout_s) / self.fade_s)
 
     def __call__(self, t: float, last_valid_stamp: float | None) -> float:
-        tgt = self.target(t, last_valid_stamp)
+        # = self.target(t, last_valid_stamp), inlined for the fresh case (once per tick)
+        if last_valid_stamp is not None and t - last_valid_stamp <= self.timeout_s:
+            tgt = 1.0
+        else:
+            tgt = self.target(t, last_valid_stamp)
         v = self.value
         if v is None or tgt <= v:
             v = tgt  # fading out follows the (continuous) target ramp
@@ -297,6 +301,9 @@ class SafetyLayer:
         # the compiled calls get the state arrays by address (fewer array arguments: cheaper calls)
         self._addr = (_address(self._F), self._F.size, _address(self._B), _address(self.saturation_ticks))
         self._caddr = _address(self._C)
+        #: :meth:`filter_torque`'s compiled state by address, for a kernel that runs the filter
+        #: inside the control tick (:func:`ncic.kernel.tick_filtered`, ``Controller.step``)
+        self.kernel_filter = self._addr
         # load (or, once, compile) the compiled paths now, not in the loop: on scratch state
         z = np.zeros(m)
         _safety_check(z, z, z, False, self._caddr, m)

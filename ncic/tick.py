@@ -41,6 +41,10 @@ from hal.base import Backend, JointState, ObjectReading, TorqueCommand
 from ncic.controller import Controller
 from ncic.safety import FaultError, FlightRecorder, SafeStop, SafetyLayer
 
+_F64 = np.dtype(np.float64)
+_C1 = (8,)  # the strides of a contiguous float64 vector
+_STEP = Controller.step
+
 
 @dataclass
 class RunStatus:
@@ -100,9 +104,24 @@ class TickFrame:
     fade: float = 1.0
     cmd: TorqueCommand | None = None
     tau: np.ndarray | None = None
-    out: Any = None
     #: the controller computed a new torque this tick (False: multi-rate hold)
     recomputed: bool = True
+    #: the controller whose ``out`` :attr:`out` is (set by the control stage)
+    ctrl: Any = None
+    _out: Any = None
+
+    @property
+    def out(self) -> Any:
+        """The controller's :class:`ncic.controller.TickOutput` of this tick, built on first
+        access (the tick itself does not need it: its record stage reads the row views)."""
+        o = self._out
+        if o is None and self.ctrl is not None:
+            o = self._out = self.ctrl.out
+        return o
+
+    @out.setter
+    def out(self, value: Any) -> None:
+        self._out = value
 
 
 class _Timing:
@@ -149,7 +168,11 @@ class TickPipeline:
         self.safe_stop_s = safe_stop_s
         self.on_compute, self.on_tick, self.on_read = on_compute, on_tick, on_read
         self.timing = _Timing()
+        self._fade = safety._fade  # = safety.object_fade, one call less per tick
         self._zero = np.zeros(m)
+        self._shape = (m,)
+        self._fused, self._faddr = False, None
+        self._enable_fused()
         self.rec = None
         self._h: dict[str, int] = {}
         self._row = self._views = None
@@ -180,6 +203,18 @@ class TickPipeline:
             tm = self.safety.limits.tau_max
             self.closed_loop.reset(self._zero if first.tau is None else np.clip(first.tau, -tm, tm))
 
+    def _enable_fused(self) -> None:
+        """The safety filter runs inside the controller's kernel call (one compiled call per
+        control tick, :func:`ncic.kernel.tick_filtered`) when the layer is the compiled one of
+        the controller's m joints; loaded (or, once, compiled) here, not in the first tick."""
+        from ncic.kernel import compile_tick_filtered
+
+        s = self.safety
+        self._fused = type(s) is SafetyLayer and s.m == self.m and isinstance(self.ctrl, Controller)
+        if self._fused:
+            compile_tick_filtered()
+            self._faddr = s.kernel_filter
+
     # --- stages -------------------------------------------------------------------------
     def read(self, k: int | None = None) -> TickFrame:
         be = self.backend
@@ -205,7 +240,7 @@ class TickPipeline:
         that the virtual forces fade out over ``safety.fade_s`` (ObjectFade) instead of jumping
         to zero; the fade factor reaches 0 ``object_timeout_s + fade_s`` after it."""
         objects, st = fr.objects, self.state
-        if objects.valid.any():
+        if np.count_nonzero(objects.valid):  # (= valid.any(), a quarter of its call overhead)
             st.last_valid_stamp = objects.stamp
             st.last_valid_reading = objects
         else:
@@ -216,13 +251,13 @@ class TickPipeline:
                                         None if held.velocities is None else z,
                                         None if held.accelerations is None else z, objects.planes)
         fr.objects = objects
-        fr.fade = self.safety.object_fade(fr.t, st.last_valid_stamp) if objects.positions.shape[0] else 1.0
+        fr.fade = self._fade(fr.t, st.last_valid_stamp) if objects.positions.shape[0] else 1.0
 
     def control(self, fr: TickFrame) -> None:
         ctrl = self.ctrl
         fr.cmd = ctrl.step(fr.state, fr.objects, fr.fade)
-        fr.out = ctrl.out
-        fr.recomputed = ctrl.out is not None and ctrl.out.t == fr.t
+        fr.ctrl = ctrl  # fr.out: ctrl.out, built only when read (hooks, the record stage)
+        fr.recomputed = ctrl.recomputed
 
     def safety_stage(self, fr: TickFrame) -> None:
         fr.tau = self.safety.filter_torque(fr.cmd.tau, fr.q, fr.dq, fr.t).copy()
@@ -348,15 +383,28 @@ class TickPipeline:
     def compute(self, fr: TickFrame) -> bool:
         """check → estimate → control → safety on a read frame; False after a fault (the safe
         stop has begun; :meth:`fault` reported it)."""
-        t = fr.t
-        f = self.safety.check_state(fr.q, fr.dq, None, t)
+        t, q, dq, safety, ctrl = fr.t, fr.q, fr.dq, self.safety, self.ctrl
+        f = safety.check_state(q, dq, None, t)
         if f is not None:
             self.fault(t, f.kind, f.reason)
             return False
         self.estimate(fr)
-        try:
-            self.control(fr)
-            self.safety_stage(fr)
+        try:  # = self.control(fr); self.safety_stage(fr), with the filter inside the kernel's call
+            # (the compiled call's types: a contiguous float64 dq of the m joints, else the two calls)
+            # and Controller's own step (not one a test or tool replaced)
+            step = ctrl.step
+            if (self._fused and dq.shape == self._shape and dq.dtype is _F64 and dq.strides == _C1
+                    and getattr(step, "__func__", None) is _STEP):
+                fr.cmd = cmd = step(fr.state, fr.objects, fr.fade, filter_dq=dq, filter_addr=self._faddr)
+            else:
+                fr.cmd = cmd = step(fr.state, fr.objects, fr.fade)
+                ctrl.filtered = False
+            fr.ctrl = ctrl
+            fr.recomputed = ctrl.recomputed
+            if ctrl.filtered:  # = safety.filter_torque(cmd.tau, q, dq, t), already done
+                fr.tau = safety._out.copy()
+            else:
+                fr.tau = safety.filter_torque(cmd.tau, q, dq, t).copy()
         except FaultError as e:
             self.fault(t, e.fault.kind, e.fault.reason)
             return False

@@ -222,3 +222,39 @@ def test_stage_filter_is_the_safety_filter_relative_to_a_previous_command(rate, 
         seen_band += bool(np.any(np.abs(q) > 0.8))
         seen_clamp += clamped is not None and bool(clamped.any())
     assert seen_band > 10 and seen_clamp > 10
+
+
+def _filtered_run(monkeypatch, path: Path, sets: list[str], fused: bool) -> list[tuple]:
+    from ncic.tick import TickPipeline
+
+    if not fused:
+        monkeypatch.setattr(TickPipeline, "_enable_fused", lambda self: None)
+    cfg, _ = load_config(path, sets)
+    s = Session(cfg, progress=False, record=False, fast=True, duration=0.2)
+    rows = []
+
+    def on_compute(fr):
+        sf = s.pipeline.safety
+        rows.append((fr.tau.copy(), sf.saturated.copy(), sf.rate_limited.copy(), sf.saturation_ticks.copy(),
+                     s.controller.filtered))
+
+    s.on_compute = on_compute
+    assert s.run().exit_code == 0
+    monkeypatch.undo()
+    return rows
+
+
+@pytest.mark.parametrize("path, sets", [
+    (FIG9, ["safety.tau_rate_max=[5, 5, 5, 5]", "safety.tau_max=[0.05, 0.05, 0.05, 0.05]"]),
+    (DEMO, []),
+])
+def test_the_filter_inside_the_kernel_call_is_filter_torque(monkeypatch, path, sets):
+    """The safety filter run inside the controller's compiled call (ncic.kernel.tick_filtered)
+    gives bit for bit the torque, flags and counts of the separate ``filter_torque`` call."""
+    fused = _filtered_run(monkeypatch, path, sets, True)
+    plain = _filtered_run(monkeypatch, path, sets, False)
+    assert len(fused) == len(plain) > 100
+    assert sum(r[4] for r in fused) > 0.9 * len(fused) and not any(r[4] for r in plain)
+    for a, b in zip(fused, plain):
+        for x, y in zip(a[:4], b[:4]):
+            np.testing.assert_array_equal(x, y)
