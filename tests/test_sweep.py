@@ -220,7 +220,9 @@ def test_killed_worker_run_is_retried_once_in_the_table(cluster, tmp_path):
     worker; the table has every run exactly once, the killed one with the serial run's numbers."""
     cl, client = cluster
     out = tmp_path / "killed"
-    dur = "1.0"  # long enough (≥ 1 s wall) that the kill, 0.3 s after the task starts, lands mid-run
+    # long enough that the kill, 0.05 s after the task is seen executing, lands mid-run (the
+    # compiled tick runs this contact scenario at a few times real time: 4 s of it is > 0.5 s wall)
+    dur = "4.0"
     argv = [sys.executable, "-m", "ncic.cli", "sweep", str(FIG5), "--grid", f"{KO}=100,150,200",
             "--duration", dur, "--out", str(out), "--scheduler", cl.scheduler_address, "--quiet"]
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -235,7 +237,7 @@ def test_killed_worker_run_is_retried_once_in_the_table(cluster, tmp_path):
                     break
             time.sleep(0.05)
         assert victim is not None, "no task started"
-        time.sleep(0.3)
+        time.sleep(0.05)
         pid = client.run(os.getpid, workers=[victim])[victim]
         run = key.split("-")[2]
         assert not (out / "runs" / f"{run}.json").exists()  # not finished when killed
