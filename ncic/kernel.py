@@ -415,6 +415,22 @@ def _impedance(P, I, i, depth, lp, Mo, Bo, Ko):
                 Ko[a, b] = P[ok + a * lp + b]
 
 
+@njit(cache=True, inline="always")
+def _object_rho(pos, vel, acc, valid, C3, i, j, lp):
+    """ρ = |X_o − X⁽ⁱ⁾| (eq. 10) of object j from centre i, or −1 when the object is not usable
+    (invalid, or a non-finite position/velocity/acceleration): the distance and force passes agree."""
+    if not valid[j]:
+        return -1.0
+    for a in range(lp):
+        if not (math.isfinite(pos[j, a]) and math.isfinite(vel[j, a]) and math.isfinite(acc[j, a])):
+            return -1.0
+    s = 0.0
+    for a in range(lp):
+        x = pos[j, a] - C3[i, a]
+        s += x * x
+    return math.sqrt(s)
+
+
 @njit(cache=True)
 def _sphere_rates(i, P, I, W, v, Jw, dJw, m, lp, k):
     jnt = _iv(I, I_PTJ, k + 1)[i]
@@ -455,21 +471,9 @@ def _forces(P, I, W, v, Jw, dJw, pos, vel, acc, valid, planes, m, lp, k):
         # distances first: the rates only for the spheres with something inside
         d = np.inf
         for j in range(p):
-            if not valid[j]:
-                continue
-            ok = True
-            for a in range(lp):
-                if not (math.isfinite(pos[j, a]) and math.isfinite(vel[j, a]) and math.isfinite(acc[j, a])):
-                    ok = False
-            if not ok:
-                continue
-            s = 0.0
-            for a in range(lp):
-                x = pos[j, a] - C3[i, a]
-                s += x * x
-            dd = math.sqrt(s) - rad[i]
-            if dd < d:
-                d = dd
+            rho = _object_rho(pos, vel, acc, valid, C3, i, j, lp)
+            if rho >= 0.0 and rho - rad[i] < d:
+                d = rho - rad[i]
         for n in range(npl):
             dd = 0.0
             for a in range(lp):
@@ -489,19 +493,7 @@ def _forces(P, I, W, v, Jw, dJw, pos, vel, acc, valid, planes, m, lp, k):
         _sphere_rates(i, P, I, W, v, Jw, dJw, m, lp, k)
         r = rad[i]
         for j in range(p):
-            if not valid[j]:
-                continue
-            ok = True
-            for a in range(lp):
-                if not (math.isfinite(pos[j, a]) and math.isfinite(vel[j, a]) and math.isfinite(acc[j, a])):
-                    ok = False
-            if not ok:
-                continue
-            s = 0.0
-            for a in range(lp):
-                x = pos[j, a] - C3[i, a]
-                s += x * x
-            rho = math.sqrt(s)
+            rho = _object_rho(pos, vel, acc, valid, C3, i, j, lp)
             if not (rho - r < 0.0 and rho > 0.0):
                 continue
             _impedance(P, I, i, rho - r, lp, Mo, Bo, Ko)
