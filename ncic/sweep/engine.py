@@ -55,6 +55,7 @@ def open_client(workers: int | None = None, scheduler: str | None = None) -> Ite
         try:
             yield client
         finally:
+            _quiet_teardown()
             client.close()
         return
     n = workers or os.cpu_count() or 1
@@ -65,9 +66,17 @@ def open_client(workers: int | None = None, scheduler: str | None = None) -> Ite
     try:
         yield client
     finally:
+        _quiet_teardown()
         client.close()
         with _sigint_ignored():  # a second Ctrl-C while the workers shut down: let them
             cluster.close()
+
+
+def _quiet_teardown() -> None:
+    """Closing a client mid-sweep (Ctrl-C) can make Dask's comm layer log a ``CommClosedError``
+    traceback from its event loop; the sweep reports the interruption itself, in one line."""
+    for name in ("tornado.application", "distributed.batched", "distributed.client", "distributed.comm"):
+        logging.getLogger(name).setLevel(logging.CRITICAL)
 
 
 class Progress:
