@@ -24,6 +24,8 @@ from pydantic import (
     PlainValidator,
     Tag,
     ValidationError,
+    ValidationInfo,
+    field_validator,
     model_validator,
 )
 
@@ -205,6 +207,13 @@ class DesignCfg(Strict):
     M_max: Annotated[float, Field(ge=0, le=GAIN_MAX)] | list[Annotated[float, Field(ge=0, le=GAIN_MAX)]] = 1.0
 
 
+class BoundaryCfg(Strict):
+    """Opt-in boundary layer of a sphere (docs/paper.md §1.3b): the virtual force is blended in
+    over the outer ``width`` [m] of the sphere with a C¹ weight (no force step at the surface)."""
+
+    width: float = Field(gt=0, le=LENGTH_MAX)
+
+
 class SphereCfg(Strict):
     name: Name
     at: Literal["end_effector"] | FrameAt | LinkAt
@@ -214,6 +223,15 @@ class SphereCfg(Strict):
     Ko: Mat = 0.0
     rotation_deg: float = Field(0.0, ge=-DEG_MAX, le=DEG_MAX)
     design: DesignCfg | None = None
+    boundary: BoundaryCfg | None = None  # None: the paper's law (a force step at the surface)
+
+    @field_validator("boundary")
+    @classmethod
+    def _boundary_in_sphere(cls, b: BoundaryCfg | None, info: ValidationInfo) -> BoundaryCfg | None:
+        r = info.data.get("radius")  # absent when the radius itself was refused
+        if b is not None and r is not None and b.width > r:
+            raise ValueError(f"width: must be <= the sphere's radius ({r:g} m), got {b.width:g} m")
+        return b
 
 
 class JointImpedanceCfg(Strict):

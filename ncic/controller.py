@@ -200,7 +200,8 @@ class Controller:
                     raise ConfigError(f"{p}.design: zeta, omega must be > 0 and M_max >= 0")
         return SphereSet(radius=np.array([s.radius for s in spheres], dtype=float), Mo=Mo, Bo=Bo, Ko=Ko,
                          design=design, zeta=zeta, omega=omega, M_max=M_max, Me_modes=Me_m, Be_modes=Be_m,
-                         Ke_modes=Ke_m, T=T, exact_direction=self.cfg.controller.direction == "exact")
+                         Ke_modes=Ke_m, T=T, exact_direction=self.cfg.controller.direction == "exact",
+                         boundary=np.array([s.boundary.width if s.boundary else 0.0 for s in spheres], dtype=float))
 
     # --- lifecycle ------------------------------------------------------------------------
     def start(self, state: JointState, objects: ObjectReading, object_dt: float | None = None) -> None:

@@ -10,7 +10,8 @@ Jacobians, joint placements) and ``computeJointJacobiansTimeVariation`` (J̇) �
   ``pose`` task space the angular rows are J_ang and J̇_ang θ̇ (docs/paper.md §0, §5);
 * the desired trajectory (hold or quintic, docs/paper.md §1.5) and the task error (log₃ for pose);
 * the virtual forces (10)–(13) of every sphere kind (point objects, planes, the end-effector
-  sphere, the design rule (26)–(28), the exact direction derivative), affine in θ̈;
+  sphere, the design rule (26)–(28), the exact direction derivative), affine in θ̈, with the
+  opt-in boundary-layer weight w(δ) (:func:`ncic.virtual.boundary_weight`);
 * the operational space Mx = (J M̂⁻¹ Jᵀ)⁻¹, J̄, Γ (8) with hand-written Cholesky solves, and the
   regularised (eigenvalue-lifted) inverse when ``min_eig`` > 0 (Jacobi eigen-decomposition);
 * the fused NCIC law (15) with its sensitivities T = ∂τ/∂θ̈, S = ∂τ/∂F_ext, or the robust law
@@ -60,10 +61,10 @@ H_POFF = H_ROW + len(ROW_FIELDS)
 
 P_PARTS = ("Me_inv", "MeinvKe", "MeinvBe", "Mj", "Bj", "Kj", "alpha", "damping", "theta_d", "X0", "X1",
            "traj", "Rd", "radius", "Mo", "Bo", "Ko", "zeta", "omega", "Mmax", "Me_m", "Be_m", "Ke_m", "Tm",
-           "pt_off", "Ree", "dt", "Phi", "Gd", "K1", "K2", "K3", "Tc")
+           "pt_off", "Ree", "dt", "Phi", "Gd", "K1", "K2", "K3", "Tc", "bwidth")
 (P_MEINV, P_MEINVKE, P_MEINVBE, P_MJ, P_BJ, P_KJ, P_ALPHA, P_DAMP, P_THD, P_X0, P_X1, P_TRAJ, P_RD, P_RAD,
  P_MO, P_BO, P_KO, P_ZETA, P_OMEGA, P_MMAX, P_MEM, P_BEM, P_KEM, P_TM, P_PTOFF, P_REE, P_DT, P_PHI, P_GD,
- P_K1, P_K2, P_K3, P_TC) = range(len(P_PARTS))
+ P_K1, P_K2, P_K3, P_TC, P_BW) = range(len(P_PARTS))
 H_IOFF = H_POFF + len(P_PARTS)
 
 I_PARTS = ("pt_joint", "support", "design")
@@ -431,6 +432,16 @@ def _object_rho(pos, vel, acc, valid, C3, i, j, lp):
     return math.sqrt(s)
 
 
+@njit(cache=True, inline="always")
+def _blend(depth, width):
+    """Boundary-layer weight w(δ) = 3u² − 2u³, u = clip(δ/W, 0, 1), of a pair at penetration
+    ``depth`` δ = r − ρ; 1 without a layer (W = 0). As :func:`ncic.virtual.boundary_weight`."""
+    if not width > 0.0:
+        return 1.0
+    u = min(max(depth / width, 0.0), 1.0)
+    return u * u * (3.0 - 2.0 * u)
+
+
 @njit(cache=True)
 def _sphere_rates(i, P, I, W, v, Jw, dJw, m, lp, k):
     jnt = _iv(I, I_PTJ, k + 1)[i]
@@ -446,7 +457,11 @@ def _sphere_rates(i, P, I, W, v, Jw, dJw, m, lp, k):
 
 @njit(cache=True)
 def _forces(P, I, W, v, Jw, dJw, pos, vel, acc, valid, planes, m, lp, k):
-    """Eqs. (10)–(12) for every sphere, affine in θ̈ (F = F0 − G J⁽ⁱ⁾θ̈); rates of active spheres."""
+    """Eqs. (10)–(12) for every sphere, affine in θ̈ (F = F0 − G J⁽ⁱ⁾θ̈); rates of active spheres.
+
+    A sphere with a boundary layer (P ``bwidth`` > 0) scales each pair's force — its θ̈-free part
+    (into F0), its θ̈ coefficient (into G, hence T = ∂τ/∂θ̈) and its inertia (Moeff) — by the
+    pair's weight w(δ) (:func:`_blend`): the weight depends on positions only."""
     C3 = _m(W, I, W_C3, max(k, 1), 3)
     Cdot = _m(W, I, W_CDOT, max(k, 1), lp)
     Jcdv = _m(W, I, W_JCDV, max(k, 1), lp)
@@ -456,6 +471,7 @@ def _forces(P, I, W, v, Jw, dJw, pos, vel, acc, valid, planes, m, lp, k):
     act = _v(W, I, W_ACT, max(k, 1))
     dist = _v(W, I, W_DIST, max(k, 1))
     rad = _pv(P, I, P_RAD, k)
+    bw = _pv(P, I, P_BW, max(k, 1))
     Mo = _m(W, I, W_MOS, lp, lp)
     Bo = _m(W, I, W_BOS, lp, lp)
     Ko = _m(W, I, W_KOS, lp, lp)
@@ -540,14 +556,15 @@ def _forces(P, I, W, v, Jw, dJw, pos, vel, acc, valid, planes, m, lp, k):
                 for a in range(lp):
                     for b in range(lp):
                         Gp[a, b] = Mo[a, b]
+            wgt = _blend(r - rho, bw[i])
             for a in range(lp):
                 s = 0.0
                 for b in range(lp):
                     s += Mo[a, b] * v3[9 + b] + Bo[a, b] * v3[6 + b] + Ko[a, b] * v3[3 + b]
-                F0[i, a] += s
+                F0[i, a] += wgt * s
                 for b in range(lp):
-                    G[i, a, b] += Gp[a, b]
-                    Moe[i, a, b] += Mo[a, b]
+                    G[i, a, b] += wgt * Gp[a, b]
+                    Moe[i, a, b] += wgt * Mo[a, b]
         for n in range(npl):
             dd = 0.0
             for a in range(lp):
@@ -565,17 +582,18 @@ def _forces(P, I, W, v, Jw, dJw, pos, vel, acc, valid, planes, m, lp, k):
                 v3[3 + a] = (r - dd) * na  # dX_o, continuous through contact (I10)
                 v3[6 + a] = -na * ncd  # −n nᵀ Ċ
                 v3[9 + a] = -na * ncj  # −n nᵀ J̇θ̇
+            wgt = _blend(r - dd, bw[i])
             for a in range(lp):
                 s = 0.0
                 for b in range(lp):
                     s += Mo[a, b] * v3[9 + b] + Bo[a, b] * v3[6 + b] + Ko[a, b] * v3[3 + b]
-                F0[i, a] += s
+                F0[i, a] += wgt * s
                 for b in range(lp):
                     mn = 0.0
                     for c in range(lp):
                         mn += Mo[a, c] * planes[n, 3 + c]
-                    G[i, a, b] += mn * planes[n, 3 + b]
-                    Moe[i, a, b] += Mo[a, b]
+                    G[i, a, b] += wgt * (mn * planes[n, 3 + b])
+                    Moe[i, a, b] += wgt * Mo[a, b]
 
 
 @njit(cache=True)
@@ -1368,6 +1386,7 @@ class TickKernel:
         else:
             for name in ("Phi", "Gd", "K1", "K2", "K3", "Tc"):
                 P.add(name, [0.0])
+        P.add("bwidth", s.boundary if k else np.zeros(1))
         Iv = _Flat(np.int64)
         joints = [model.frames[f].parentJoint for f in frames]
         Iv.add("pt_joint", joints)

@@ -15,6 +15,16 @@ inside the derivatives (dẊ_o = Ẋ_r, dẌ_o = Ẍ_r; docs/paper.md §7.2b, as
 Planes use the signed distance d = nᵀ(X⁽ⁱ⁾ − X_s) with fixed a = −n (docs/paper.md I10), so
 dX_o = (r − d) n stays continuous through contact.
 
+**Boundary layer (opt-in, docs/paper.md §1.3b).** A sphere with a boundary width W > 0 scales
+each object's force by a C¹ weight of its penetration δ = r − ρ (planes: δ = r − d):
+
+    w(δ) = s(u),  u = clip(δ/W, 0, 1),  s(u) = 3u² − 2u³
+
+so w = 0 at the surface, w = 1 deeper than W, and w' = 0 at both ends: F_o is continuous in
+the object's position (the paper's law (12) steps by Bo dẊ_o + Mo dẌ_o at the surface). The
+weight depends on positions only, so the force stays affine in θ̈: F0, G (and Mo_eff) are scaled
+by the same w. W = 0 (the default) is the paper's law.
+
 Because F_o depends on the arm's own acceleration θ̈, the result is returned *affine* in θ̈:
 ``F = F0 − G (J⁽ⁱ⁾ θ̈)`` per sphere, with F0 evaluated at θ̈ = 0 and G = Σ_j Mo⁽ⁱʲ⁾ P_j
 (l×l). The controller either substitutes a measured θ̈ or hands G to the simulator, which
@@ -38,6 +48,7 @@ class SphereSet:
     bool, True where the impedance follows the rule (26)–(28) instead; its parameters in
     ``zeta``, ``omega``, ``M_max`` (k, l) per mode, and the end-effector impedance modes
     ``Me_modes``, ``Be_modes``, ``Ke_modes`` (l,) with eigenvector rows ``T`` (l, l).
+    ``boundary`` (k,): the width W of each sphere's boundary layer (weight w(δ) above), 0 for none (default).
     """
 
     radius: np.ndarray
@@ -53,9 +64,14 @@ class SphereSet:
     Ke_modes: np.ndarray
     T: np.ndarray
     exact_direction: bool = False
+    boundary: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.any_design = bool(np.any(self.design))
+        if self.boundary is None:
+            self.boundary = np.zeros(len(self.radius))
+        self.boundary = np.asarray(self.boundary, dtype=float)
+        self.any_boundary = bool(np.any(self.boundary > 0.0))
 
 
 @dataclass
@@ -63,7 +79,8 @@ class SphereForces:
     """Result for k spheres: ``F0`` (k, l) at θ̈ = 0, ``G`` (k, l, l) acceleration gain,
     ``active`` (k,) any object inside, ``distance`` (k,) nearest object distance to the
     sphere surface (ρ − r; negative inside, +inf with no object), ``Mo_eff`` (k, l, l) the
-    inertia in force (for logging the variable inertia of eq. 28)."""
+    inertia in force (for logging the variable inertia of eq. 28; times the boundary weight
+    w(δ) where a sphere has a boundary layer)."""
 
     F0: np.ndarray
     G: np.ndarray
@@ -136,6 +153,9 @@ def virtual_forces(
             else:
                 dXo_d, dXo_dd0, Gp = Xr_d, Xr_dd0, Mo
             f = (Mo @ dXo_dd0[:, :, None] + Bo @ dXo_d[:, :, None] + Ko @ dXo[:, :, None])[:, :, 0]
+            if s.any_boundary:  # w(δ): the whole pair force, its θ̈ part G included
+                wgt = boundary_weight(rI - rho_p, s.boundary[I])
+                f, Gp, Mo = wgt[:, None] * f, wgt[:, None, None] * Gp, wgt[:, None, None] * Mo
             if p == 1 or np.all(I[1:] != I[:-1]):  # one object per sphere (I is sorted)
                 F0[I], G[I], Mo_eff[I] = f, Gp, Mo
             else:
@@ -155,12 +175,23 @@ def virtual_forces(
             dXo_d = -nn @ Cdot[i]
             dXo_dd0 = -nn @ Jcdv[i]
             Mo, Bo, Ko = (x[0] for x in _impedances(s, np.array([i]), np.array([d[i] - s.radius[i]])))
-            F0[i] += Mo @ dXo_dd0 + Bo @ dXo_d + Ko @ dXo
-            G[i] += Mo @ nn
-            Mo_eff[i] += Mo
+            wgt = float(boundary_weight(s.radius[i] - d[i], s.boundary[i])) if s.any_boundary else 1.0
+            F0[i] += wgt * (Mo @ dXo_dd0 + Bo @ dXo_d + Ko @ dXo)
+            G[i] += wgt * (Mo @ nn)
+            Mo_eff[i] += wgt * Mo
 
     active = distance < 0.0  # (+inf where no object: never active)
     return SphereForces(F0=F0, G=G, active=active, distance=distance, Mo_eff=Mo_eff)
+
+
+def boundary_weight(depth, width):
+    """The boundary-layer weight w(δ) (docs/paper.md §1.3b): s(u) = 3u² − 2u³, u = clip(depth/W, 0, 1), for the
+    penetration ``depth`` = r − ρ ≥ 0 and the layer width ``width`` W; 1 where W = 0 (no layer:
+    the paper's law). Elementwise over arrays; C¹ in depth (s'(0) = s'(1) = 0)."""
+    depth, width = np.asarray(depth, dtype=float), np.asarray(width, dtype=float)
+    has = width > 0.0
+    u = np.clip(np.divide(depth, width, out=np.ones_like(depth * width), where=has), 0.0, 1.0)
+    return np.where(has, u * u * (3.0 - 2.0 * u), 1.0)
 
 
 def _impedances(s: SphereSet, I: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -1,7 +1,8 @@
 """The compiled tick (ncic.kernel) equals the per-equation numpy functions (the oracle) to 1e-12.
 
 Every task space (planar_xy, translation, pose), every sphere kind (point object, plane,
-end-effector sphere, design rule (26)–(28), exact direction), α ∈ {0, 0.5, 1}, ideal mode (τ and
+end-effector sphere, design rule (26)–(28), exact direction), each also with the boundary layer
+(docs/paper.md §1.3b), α ∈ {0, 0.5, 1}, ideal mode (τ and
 the sensitivities T = ∂τ/∂θ̈, S = ∂τ/∂F_ext, :meth:`Controller.policy`) and measured mode, both
 laws (NCIC eq. 15 and robust eqs. 48–51), through :meth:`Controller.step` against
 :meth:`Controller.step_reference` on random states; the estimators' compiled updates against
@@ -103,6 +104,16 @@ def panda_raw(task="translation", alpha=1.0, direction="held", accel="ideal", ki
     return raw
 
 
+def blended(raw, fractions=(1.0, 0.9, 0.6)):
+    """``raw`` with a boundary layer (docs/paper.md §1.3b) on every sphere, of width
+    fraction × radius (cycling through ``fractions``): objects_near puts the objects 0.3 r to
+    0.86 r deep, so most pairs are inside a layer (weight < 1) and some beyond it."""
+    raw = copy.deepcopy(raw)
+    for i, sp in enumerate(raw["controller"]["spheres"]):
+        sp["boundary"] = {"width": fractions[i % len(fractions)] * sp["radius"]}
+    return raw
+
+
 def build(raw) -> Controller:
     cfg = parse(raw)
     return Controller(cfg, load_robot_for(cfg))
@@ -177,6 +188,11 @@ POLICY_CASES = {
     "panda_pose_a0": panda_raw("pose", 0.0),
     "panda_pose_a05": panda_raw("pose", 0.5),
     "panda_pose_a1_exact": panda_raw("pose", 1.0, "exact"),
+    # the boundary layer on every sphere kind (point objects, planes, EE sphere, design rule)
+    "planar_a05_blend": blended(planar_raw(alpha=0.5)),
+    "planar_a1_exact_blend": blended(planar_raw(alpha=1.0, direction="exact")),
+    "panda_translation_a05_exact_blend": blended(panda_raw("translation", 0.5, "exact")),
+    "panda_pose_a05_blend": blended(panda_raw("pose", 0.5)),
 }
 
 
@@ -261,6 +277,11 @@ STEP_CASES = {
     "panda_pose_ideal": (panda_raw("pose", 0.5, traj={"kind": "quintic", "goal": [0.3, 0.1, 0.5],
                                                       "duration": 0.05}), True),
     "panda_pose_measured_exact": (panda_raw("pose", 1.0, "exact", accel="measured"), True),
+    "planar_ideal_exact_planes_blend": (blended(planar_raw(alpha=1.0, direction="exact")), True),
+    "planar_measured_fir_blend": (blended(planar_raw(alpha=0.5, accel="measured",
+                                                     estimator={"joints": "fir", "objects": "fir"})), False),
+    "dd3_robust_blend": (blended(dd3_raw(alpha=0.5)), True),
+    "panda_pose_measured_exact_blend": (blended(panda_raw("pose", 1.0, "exact", accel="measured")), True),
 }
 
 
