@@ -189,6 +189,8 @@ class TickPipeline:
         layout = self.ctrl.layout  # the compiled tick writes its fields into ctrl.row (ncic.kernel)
         if layout is None or layout.p != n_obj:
             raise RuntimeError("attach_recorder: start the pipeline first (the controller's row has the layout)")
+        # /objects names its source (the row layout is the same)
+        layout = layout.with_source(getattr(self.source, "kind", ""))
         rec.add_tick_layout(layout, self.names, self.radii)
         self._layout = layout
         self._row = self.ctrl.row
@@ -304,8 +306,9 @@ class TickPipeline:
 
     def _push_row(self, fr: TickFrame, contact: np.ndarray) -> None:
         """The row's fields the law does not write (the kernel wrote its own on the control tick):
-        the measured state, the applied (post-safety) torque, the objects, the contact force and
-        the loop's timing; ``t`` is this tick's (a multi-rate hold tick logs the held values)."""
+        the measured state, the applied (post-safety) torque, the objects (and their source's
+        frame latency), the contact force and the loop's timing; ``t`` is this tick's (a
+        multi-rate hold tick logs the held values)."""
         v, tm, o = self._views, self.timing, fr.objects
         v["t"][0] = fr.t
         v["q"][:] = fr.q
@@ -316,6 +319,8 @@ class TickPipeline:
             v["obj_pos"][:] = o.positions
             v["obj_valid"][:] = o.valid
         v["obj_stamp"][0] = o.stamp
+        # the latency of the frame read on this tick (NaN: none yet, or no object source)
+        v["obj_latency"][0] = getattr(self.source, "latency_s", math.nan)
         v["contact"][:] = contact
         v["period"][0] = tm.last_period_s
         v["compute"][0] = tm.last_compute_s

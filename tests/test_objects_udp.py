@@ -335,3 +335,40 @@ def test_replay_of_a_udp_run_reads_the_recorded_objects(tmp_path):
     assert rs.exit_code == 0
     cmp = compare_torques(tmp_path / "run.mcap", tmp_path / "replay.mcap")
     assert cmp["max_abs_diff"] < 1e-6, cmp
+
+
+def test_objects_topic_names_the_source_and_the_frame_latency(tmp_path):
+    """Issue 11 item 6: every /objects message of a udp run says ``source: udp`` and carries the
+    latency (receive − capture) of the frame the tick read: NaN before the first frame, then the
+    sender's 10 ms plus at most one tick of the lockstep clock (the datagram is received at the
+    next tick's time); the per-tick values are the source's own latency samples."""
+    from ncic.logs import check
+    from ncic.logs.reader import scan
+
+    raw = fig21_raw(duration=0.3)
+    summary, _, s, _ = run_udp_lockstep(raw, out=tmp_path / "run.mcap")
+    assert summary.exit_code == 0
+    obs = [m for _, _, m in scan(tmp_path / "run.mcap").decoded("/objects")]
+    assert len(obs) == summary.ticks and {m["source"] for m in obs} == {"udp"}
+    lat = np.array([m["latency"] for m in obs])
+    seen = np.array([any(m["valid"]) for m in obs])
+    assert np.isnan(lat[~seen & (np.cumsum(seen) == 0)]).all()  # before the first frame: unknown
+    known = lat[np.isfinite(lat)]
+    assert known.size > 0.8 * len(obs)
+    assert np.all((known >= 0.01 - 1e-9) & (known <= 0.01 + s.period + 1e-9)), (known.min(), known.max())
+    assert np.median(known) == pytest.approx(s.source.stats()["latency_p50_s"], abs=s.period)
+    assert check(tmp_path / "run.mcap").ok
+
+
+def test_simulated_source_logs_its_camera_latency(tmp_path):
+    """The simulated camera shows the world as it was ``latency_s`` ago: /objects says
+    ``source: simulated`` and that latency on every tick (0 for the ideal camera)."""
+    from ncic.logs.reader import scan
+
+    raw = fig21_raw(duration=0.1)
+    raw["backend"]["camera"] = {"rate_hz": 100, "latency_s": 0.01, "noise": 0.003}
+    raw["record"] = {"enabled": True}
+    out = tmp_path / "sim.mcap"
+    assert Session(parse(raw), fast=True, progress=False, record=True, out=out).run().exit_code == 0
+    obs = [m for _, _, m in scan(out).decoded("/objects")]
+    assert obs and all(m["source"] == "simulated" and m["latency"] == 0.01 for m in obs)

@@ -307,7 +307,9 @@ def test_a_dict_pushed_to_a_binary_topic_is_encoded_as_cdr(tmp_path, mode):
     assert js[-1] == {"t": 0.005, "position": q.tolist(), "velocity": (q * 2).tolist(), "acceleration": [0.0] * 3,
                       "torque": (-q).tolist(), "saturated": [True, False, True]}
     ob = [m for _t, _ns, m in s.decoded("/objects")][-1]
-    assert ob == {"t": 0.005, "positions": [1.0, 2.0, 3.0, 4.0, 5.0, 6.0], "valid": [True, False], "stamp": 0.0}
+    assert math.isnan(ob.pop("latency"))  # not given: unknown, not 0 s
+    assert ob == {"t": 0.005, "positions": [1.0, 2.0, 3.0, 4.0, 5.0, 6.0], "valid": [True, False], "stamp": 0.0,
+                  "source": ""}
     assert check(path).ok
 
 

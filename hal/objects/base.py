@@ -91,6 +91,9 @@ class ObjectSource(ABC):
         self.state = "unconfigured"
         self.frames = 0          # complete frames published
         self.latency = LatencyStats()
+        #: receive − capture [s] of the frame the last :meth:`read` returned (NaN: no frame yet);
+        #: logged per tick on ``/objects``
+        self.latency_s = float("nan")
         self.error: str | None = None  # why the worker stopped
         self._latest: Frame | None = None
         self._pending: collections.deque[Frame] = collections.deque(maxlen=256)  # controller-paced frames
@@ -164,7 +167,9 @@ class ObjectSource(ABC):
         self._check_stale()
         n = len(self.names)
         if f is None:
+            self.latency_s = float("nan")
             return ObjectReading(t, np.zeros((n, 3)), np.zeros(n, dtype=bool), None, None, self.planes)
+        self.latency_s = f.received - f.capture
         if self._seen is None or self._seen[0] != f.index:
             if f.stamp is not None:
                 stamp = f.stamp

@@ -20,6 +20,8 @@ class SimulatedSource(ObjectSource):
         self.backend = backend
         cam = getattr(getattr(backend, "cfg", None), "camera", None)
         self.rate_hz = getattr(cam, "rate_hz", None)
+        # the simulated camera shows the world as it was latency_s ago (0: the ideal camera)
+        self.latency_s = float(getattr(cam, "latency_s", 0.0) or 0.0)
 
     def _on_configure(self) -> None:
         pass

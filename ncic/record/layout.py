@@ -16,6 +16,7 @@ one piece, and the writer process splits it into topics. Booleans are stored as 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,7 +30,7 @@ def _fields(m: int, k: int, p: int, robust: bool) -> list[tuple[str, tuple[int, 
         # /end_effector (3-D world vectors)
         ("X", (3,)), ("Xd", (3,)), ("Xdot", (3,)),
         # /objects
-        ("obj_pos", (p, 3)), ("obj_valid", (p,)), ("obj_stamp", ()),
+        ("obj_pos", (p, 3)), ("obj_valid", (p,)), ("obj_stamp", ()), ("obj_latency", ()),
         # /virtual_spheres
         ("centres", (k, 3)), ("forces", (k, 3)), ("active", (k,)), ("distance", (k,)),
         # /contact
@@ -46,12 +47,17 @@ def _fields(m: int, k: int, p: int, robust: bool) -> list[tuple[str, tuple[int, 
 
 @dataclass(frozen=True)
 class TickLayout:
-    """Offsets of every logged per-tick quantity in one float64 row."""
+    """Offsets of every logged per-tick quantity in one float64 row.
+
+    ``source``: the object source's kind (``objects.source.kind``: ``simulated``, ``udp``,
+    ``camera``; "" unknown), a constant of the run written into every ``/objects`` message (it
+    takes no room in the row; :meth:`with_source`)."""
 
     m: int
     k: int
     p: int
     robust: bool = False
+    source: str = ""
     offsets: dict[str, tuple[int, tuple[int, ...]]] = field(init=False, repr=False, compare=False)
     size: int = field(init=False, compare=False)
 
@@ -62,6 +68,10 @@ class TickLayout:
             o += int(np.prod(shape)) if shape else 1
         object.__setattr__(self, "offsets", off)
         object.__setattr__(self, "size", o)
+
+    def with_source(self, source: str) -> TickLayout:
+        """The same row layout, with the object source's kind for ``/objects``."""
+        return TickLayout(self.m, self.k, self.p, self.robust, str(source))
 
     def new_row(self) -> np.ndarray:
         return np.zeros(self.size)
@@ -92,7 +102,8 @@ def tick_messages(lay: TickLayout, row: np.ndarray, sphere_names: list[str], rad
         ("/end_effector", {"t": t, "position": v["X"].tolist(), "desired": v["Xd"].tolist(),
                            "velocity": v["Xdot"].tolist()}),
         ("/objects", {"t": t, "positions": v["obj_pos"].tolist(), "valid": b(v["obj_valid"]),
-                      "stamp": float(v["obj_stamp"][0])}),
+                      "stamp": float(v["obj_stamp"][0]), "source": lay.source,
+                      "latency": float(v["obj_latency"][0])}),
         ("/virtual_spheres", {"t": t, "spheres": [
             {"name": sphere_names[i], "center": v["centres"][i].tolist(), "radius": float(radii[i]),
              "force": v["forces"][i].tolist(), "active": bool(v["active"][i])} for i in range(lay.k)]}),
@@ -108,7 +119,8 @@ def tick_messages(lay: TickLayout, row: np.ndarray, sphere_names: list[str], rad
 
 def row_from_messages(lay: TickLayout, msgs: dict[str, dict], row: np.ndarray | None = None) -> np.ndarray:
     """The inverse of :func:`tick_messages`: one row from a tick's per-topic dicts (JSON or
-    decoded CDR shape; a missing topic or field leaves zeros). ``distance``, ``fade`` and
+    decoded CDR shape; a missing topic or field leaves zeros, a missing ``/objects`` latency
+    NaN). ``distance``, ``fade`` and
     ``regularised`` are not on any topic and stay 0. Used to convert JSON logs to rows."""
     row = lay.new_row() if row is None else row
     v = lay.views(row)
@@ -131,6 +143,7 @@ def row_from_messages(lay: TickLayout, msgs: dict[str, dict], row: np.ndarray | 
     put("obj_pos", ob.get("positions"))
     put("obj_valid", ob.get("valid"))
     put("obj_stamp", ob.get("stamp", t if ob else None))
+    put("obj_latency", ob.get("latency", math.nan))  # unknown in logs from before it was logged
     sp = vs.get("spheres") or []
     if sp:
         put("centres", [s["center"] for s in sp])

@@ -68,6 +68,11 @@ TOPIC_SCHEMAS: dict[str, dict] = {
             # optional: the time the reading refers to (camera latency makes it older than t);
             # ncic replay feeds it back to the object estimator (t when absent)
             "stamp": {"type": "number"},
+            # optional (logs from before have neither): the object source's kind
+            # (objects.source.kind; "" unknown) and the frame's latency receive - capture [s]
+            # (NaN: no frame yet or unknown; the simulated camera: its modelled latency, 0 ideal)
+            "source": {"type": "string", "description": "objects.source.kind"},
+            "latency": {"type": "number", "description": "frame latency, receive - capture [s]"},
         },
         ["t", "positions", "valid"],
     ),
@@ -422,6 +427,8 @@ float64[3] velocity    # dX/dt [m/s]
 float64[] positions    # object points, world frame [m]: 3 numbers (x, y, z) per point
 bool[] valid           # per point: the reading is valid
 float64 stamp          # time the reading refers to [s] (camera latency: older than t)
+float64 latency        # the frame's receive - capture [s] (NaN: no frame yet / unknown)
+string source          # objects.source.kind: simulated, udp, camera ("" unknown)
 """),
     "/virtual_spheres": ("ncic/msg/VirtualSpheres", """float64 t              # controller time [s]
 ncic/Sphere[] spheres
@@ -455,5 +462,11 @@ def binary_json_schema(ros2msg_name: str) -> dict | None:
     if topic == "/objects":
         s["properties"]["positions"] = {"type": "array", "items": {"type": "number"},
                                         "description": "3 numbers (x, y, z) per object point"}
-    s["required"] = list(s["properties"])  # a CDR message always has every field
+    # a CDR message always has every field of its schema; those added later are optional, for
+    # the logs recorded before them
+    s["required"] = [p for p in s["properties"] if p not in _ADDED_LATER.get(topic, ())]
     return s
+
+
+#: per-tick fields added after the first binary logs (absent from those logs' schemas)
+_ADDED_LATER: dict[str, tuple[str, ...]] = {"/objects": ("latency", "source")}

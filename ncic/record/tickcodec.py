@@ -29,7 +29,8 @@ def tick_topics(layout: TickLayout) -> list[str]:
 
 
 def _prototype(topic: str, lay: TickLayout, names: list[str], radii: np.ndarray) -> tuple[dict, dict]:
-    """(message dict with the run's sizes and constants, {leaf path: (row field, start)})."""
+    """(message dict with the run's sizes and constants (sphere names and radii, the object
+    source's kind), {leaf path: (row field, start)})."""
     m, k, p = lay.m, lay.k, lay.p
     z = lambda n: [0.0] * n  # noqa: E731
     if topic == "/joint_state":
@@ -40,8 +41,9 @@ def _prototype(topic: str, lay: TickLayout, names: list[str], radii: np.ndarray)
         msg = {"position": z(3), "desired": z(3), "velocity": z(3)}
         cols = {"position": ("X", 0), "desired": ("Xd", 0), "velocity": ("Xdot", 0)}
     elif topic == "/objects":
-        msg = {"positions": z(3 * p), "valid": [False] * p, "stamp": 0.0}
-        cols = {"positions": ("obj_pos", 0), "valid": ("obj_valid", 0), "stamp": ("obj_stamp", 0)}
+        msg = {"positions": z(3 * p), "valid": [False] * p, "stamp": 0.0, "latency": 0.0, "source": lay.source}
+        cols = {"positions": ("obj_pos", 0), "valid": ("obj_valid", 0), "stamp": ("obj_stamp", 0),
+                "latency": ("obj_latency", 0)}
     elif topic == "/virtual_spheres":
         msg = {"spheres": [{"name": str(names[i]), "center": z(3), "radius": float(radii[i]), "force": z(3),
                             "active": False} for i in range(k)]}
@@ -77,12 +79,15 @@ class TopicCodec:
     bools: list[tuple[int, int, int]]  # the same for bool leaves (row value != 0)
     paths: dict[int, str]  # row column of a leaf -> its path in the message ("spheres.3.force")
     width: int  # layout.size
+    unknown_nan: tuple[int, ...] = ()  # row columns that are NaN (unknown), not 0, when not given
 
     def encode_dict(self, msg: dict) -> bytes:
         """One message from a dict shaped like the JSON topic (``push`` to a binary topic, e.g.
         a tick the control loop logs outside the row path). Missing fields are 0 / false;
-        nested lists (/objects positions) are flattened; names and radii are the run's."""
+        nested lists (/objects positions) are flattened; names and radii are the run's; a
+        missing /objects latency is NaN (unknown)."""
         row = np.zeros(self.width)
+        row[list(self.unknown_nan)] = np.nan
         for col, path in self.paths.items():
             v = msg
             try:
@@ -127,7 +132,8 @@ def topic_codecs(lay: TickLayout, names: list[str], radii) -> list[TopicCodec]:
             paths[col] = path
             if dt not in ("<f8", "|u1"):
                 raise AssertionError(f"{topic}.{path}: unexpected leaf type {dt}")
-        out.append(TopicCodec(topic, name, text, data, f8, bools, paths, lay.size))
+        nan = (lay.offsets["obj_latency"][0],) if topic == "/objects" else ()
+        out.append(TopicCodec(topic, name, text, data, f8, bools, paths, lay.size, nan))
     return out
 
 
