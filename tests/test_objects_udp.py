@@ -342,7 +342,7 @@ def test_objects_topic_names_the_source_and_the_frame_latency(tmp_path):
     latency (receive − capture) of the frame the tick read: NaN before the first frame, then the
     sender's 10 ms plus at most one tick of the lockstep clock (the datagram is received at the
     next tick's time); the per-tick values are the source's own latency samples."""
-    from ncic.logs import check
+    from ncic.logs import check, stats
     from ncic.logs.reader import scan
 
     raw = fig21_raw(duration=0.3)
@@ -358,6 +358,8 @@ def test_objects_topic_names_the_source_and_the_frame_latency(tmp_path):
     assert np.all((known >= 0.01 - 1e-9) & (known <= 0.01 + s.period + 1e-9)), (known.min(), known.max())
     assert np.median(known) == pytest.approx(s.source.stats()["latency_p50_s"], abs=s.period)
     assert check(tmp_path / "run.mcap").ok
+    st = stats(tmp_path / "run.mcap")["objects"]  # ncic log stats: the source and the latency
+    assert st["source"] == "udp" and st["latency_s"]["p50"] == pytest.approx(np.median(known), abs=1e-12)
 
 
 def test_simulated_source_logs_its_camera_latency(tmp_path):

@@ -104,7 +104,8 @@ def _spheres_vectorised(ts, smsgs, to, omsgs) -> dict | None:
 
 def stats(path: str | Path) -> dict:
     """Loop jitter and overruns, torque saturation, per-sphere minimum object distance and peak
-    virtual force, peak contact force, end-effector tracking error (max and RMS of |x − x_d|)."""
+    virtual force, peak contact force, end-effector tracking error (max and RMS of |x − x_d|),
+    the object source and its frames' latency (per tick, over the ticks with a frame)."""
     s = scan(path)
     out: dict = {"path": str(path)}
     # -------- loop timing: jitter = |period − nominal|, nominal = median period
@@ -137,6 +138,13 @@ def stats(path: str | Path) -> dict:
     if smsgs:
         fast = _spheres_vectorised(ts, smsgs, to, omsgs)
         out["spheres"] = fast if fast is not None else _spheres_loop(ts, smsgs, to, omsgs)
+    if omsgs and any("latency" in m for m in omsgs):  # the object source and its frames' latency
+        lat = np.array([m.get("latency", np.nan) for m in omsgs], dtype=float)
+        lat = lat[np.isfinite(lat)]
+        out["objects"] = {"source": str(omsgs[-1].get("source", "")) or "unknown",
+                          "latency_s": None if not lat.size else {
+                              "p50": float(np.median(lat)), "p95": float(np.percentile(lat, 95)),
+                              "max": float(lat.max())}}
     t, msgs = topic_messages(s, "/contact")
     if msgs:
         out["contact_peak_N"] = float(np.nanmax(np.linalg.norm(stack(msgs, "force", 3), axis=1)))
@@ -169,6 +177,11 @@ def format_stats(d: dict) -> str:
                  f"RMS {e['rms'] * 1e3:.3f} mm")
     if "contact_peak_N" in d:
         L.append(f"contact   peak |F| {d['contact_peak_N']:.3f} N")
+    if "objects" in d:
+        o, lat = d["objects"], d["objects"]["latency_s"]
+        L.append(f"objects   source {o['source']}; frame latency " + (
+            "unknown" if lat is None else
+            f"p50/p95/max {lat['p50'] * 1e3:.2f}/{lat['p95'] * 1e3:.2f}/{lat['max'] * 1e3:.2f} ms"))
     if "spheres" in d:
         L.append(f"{'sphere':<16} {'peak |F| [N]':>12} {'min dist [m]':>13} {'clearance [m]':>14}")
         for n, v in d["spheres"].items():
