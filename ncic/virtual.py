@@ -48,7 +48,8 @@ class SphereSet:
     bool, True where the impedance follows the rule (26)–(28) instead; its parameters in
     ``zeta``, ``omega``, ``M_max`` (k, l) per mode, and the end-effector impedance modes
     ``Me_modes``, ``Be_modes``, ``Ke_modes`` (l,) with eigenvector rows ``T`` (l, l).
-    ``boundary`` (k,): the width W of each sphere's boundary layer (weight w(δ) above), 0 for none (default).
+    ``boundary`` (k,): the width W of each sphere's boundary layer (weight w(δ) above), 0 for
+    none (the default).
     """
 
     radius: np.ndarray
@@ -184,10 +185,10 @@ def virtual_forces(
     return SphereForces(F0=F0, G=G, active=active, distance=distance, Mo_eff=Mo_eff)
 
 
-def boundary_weight(depth, width):
-    """The boundary-layer weight w(δ) (docs/paper.md §1.3b): s(u) = 3u² − 2u³, u = clip(depth/W, 0, 1), for the
-    penetration ``depth`` = r − ρ ≥ 0 and the layer width ``width`` W; 1 where W = 0 (no layer:
-    the paper's law). Elementwise over arrays; C¹ in depth (s'(0) = s'(1) = 0)."""
+def boundary_weight(depth: np.ndarray | float, width: np.ndarray | float) -> np.ndarray:
+    """The boundary-layer weight w(δ) (docs/paper.md §1.3b): s(u) = 3u² − 2u³ with
+    u = clip(δ/W, 0, 1), for the penetration ``depth`` δ = r − ρ and the layer ``width`` W;
+    1 where W = 0 (no layer: the paper's law). Elementwise; C¹ in δ (s'(0) = s'(1) = 0)."""
     depth, width = np.asarray(depth, dtype=float), np.asarray(width, dtype=float)
     has = width > 0.0
     u = np.clip(np.divide(depth, width, out=np.ones_like(depth * width), where=has), 0.0, 1.0)

@@ -463,3 +463,33 @@ def test_stats_spheres_vectorised_equals_the_loop(tmp_path):
     to, om = topic_messages(s, "/objects")
     fast, slow = _spheres_vectorised(ts, sm, to, om), _spheres_loop(ts, sm, to, om)
     assert fast == slow and all(v["min_distance_m"] is not None for v in fast.values())
+
+
+@pytest.mark.parametrize("latency", [0.0125, math.nan])
+def test_objects_source_and_latency_in_both_forms(latency):
+    """/objects carries the run's source kind (a constant of the CDR template) and the frame's
+    latency from the row: CDR float64 (NaN when unknown), JSON number or null (JSON has no NaN);
+    both validate and both convert back to the same row value."""
+    from ncic.logs.validate import compile_schema
+    from ncic.record.layout import row_from_messages, tick_messages
+    from ncic.record.schemas import binary_json_schema
+
+    lay = TickLayout(m=2, k=1, p=2).with_source("camera")
+    row = lay.new_row()
+    lay.views(row)["obj_latency"][0] = latency
+    codec = next(c for c in topic_codecs(lay, ["s"], [0.1]) if c.topic == "/objects")
+    cdr = BatchDecoder(codec.schema_text).decode_all([codec.encode(row)])[0]
+    js = dict(tick_messages(lay, row, ["s"], [0.1]))["/objects"]
+    assert cdr["source"] == js["source"] == "camera"
+    if math.isnan(latency):
+        assert math.isnan(cdr["latency"]) and js["latency"] is None
+    else:
+        assert cdr["latency"] == js["latency"] == latency
+    for schema, msg in ((binary_json_schema(codec.schema_name), cdr), (TOPIC_SCHEMAS["/objects"], js)):
+        errs: list[str] = []
+        compile_schema(schema)(json.loads(json.dumps(msg)), "", errs)
+        assert not errs, errs
+    col = lay.offsets["obj_latency"][0]
+    for msg in (cdr, js):
+        back = row_from_messages(lay, {"/objects": msg})[col]
+        assert back == latency or (math.isnan(back) and math.isnan(latency))

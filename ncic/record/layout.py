@@ -95,6 +95,7 @@ def tick_messages(lay: TickLayout, row: np.ndarray, sphere_names: list[str], rad
     v = lay.views(row)
     t = float(row[0])
     b = lambda a: [bool(x) for x in a]  # noqa: E731
+    lat = float(v["obj_latency"][0])  # JSON has no NaN: an unknown latency is null
     msgs = [
         ("/joint_state", {"t": t, "position": v["q"].tolist(), "velocity": v["dq"].tolist(),
                           "acceleration": v["qdd"].tolist(), "torque": v["tau"].tolist(),
@@ -103,7 +104,7 @@ def tick_messages(lay: TickLayout, row: np.ndarray, sphere_names: list[str], rad
                            "velocity": v["Xdot"].tolist()}),
         ("/objects", {"t": t, "positions": v["obj_pos"].tolist(), "valid": b(v["obj_valid"]),
                       "stamp": float(v["obj_stamp"][0]), "source": lay.source,
-                      "latency": float(v["obj_latency"][0])}),
+                      "latency": lat if math.isfinite(lat) else None}),
         ("/virtual_spheres", {"t": t, "spheres": [
             {"name": sphere_names[i], "center": v["centres"][i].tolist(), "radius": float(radii[i]),
              "force": v["forces"][i].tolist(), "active": bool(v["active"][i])} for i in range(lay.k)]}),
@@ -119,9 +120,9 @@ def tick_messages(lay: TickLayout, row: np.ndarray, sphere_names: list[str], rad
 
 def row_from_messages(lay: TickLayout, msgs: dict[str, dict], row: np.ndarray | None = None) -> np.ndarray:
     """The inverse of :func:`tick_messages`: one row from a tick's per-topic dicts (JSON or
-    decoded CDR shape; a missing topic or field leaves zeros, a missing ``/objects`` latency
-    NaN). ``distance``, ``fade`` and
-    ``regularised`` are not on any topic and stay 0. Used to convert JSON logs to rows."""
+    decoded CDR shape; a missing topic or field leaves zeros, an unknown ``/objects`` latency
+    NaN). ``distance``, ``fade`` and ``regularised`` are not on any topic and stay 0. Used to
+    convert JSON logs to rows."""
     row = lay.new_row() if row is None else row
     v = lay.views(row)
 
@@ -143,7 +144,8 @@ def row_from_messages(lay: TickLayout, msgs: dict[str, dict], row: np.ndarray | 
     put("obj_pos", ob.get("positions"))
     put("obj_valid", ob.get("valid"))
     put("obj_stamp", ob.get("stamp", t if ob else None))
-    put("obj_latency", ob.get("latency", math.nan))  # unknown in logs from before it was logged
+    lat = ob.get("latency")  # null (JSON), NaN (CDR) or absent (logs from before): unknown
+    put("obj_latency", math.nan if lat is None else lat)
     sp = vs.get("spheres") or []
     if sp:
         put("centres", [s["center"] for s in sp])

@@ -70,9 +70,10 @@ TOPIC_SCHEMAS: dict[str, dict] = {
             "stamp": {"type": "number"},
             # optional (logs from before have neither): the object source's kind
             # (objects.source.kind; "" unknown) and the frame's latency receive - capture [s]
-            # (NaN: no frame yet or unknown; the simulated camera: its modelled latency, 0 ideal)
+            # (unknown - no frame yet, no source - is null in JSON and NaN in the CDR topic; the
+            # simulated camera: its modelled latency, 0 for the ideal camera)
             "source": {"type": "string", "description": "objects.source.kind"},
-            "latency": {"type": "number", "description": "frame latency, receive - capture [s]"},
+            "latency": {"type": ["number", "null"], "description": "frame latency, receive - capture [s]"},
         },
         ["t", "positions", "valid"],
     ),
