@@ -22,7 +22,8 @@ controller:
   alpha: 1.0
   joint: {Mj: 0.02, Bj: 0.9, Kj: 2.0}
   estimator: {joints: exact, objects: kalman, kalman_noise_std: 0.003}   # a sensor measures positions only
-  spheres:
+  spheres:                   # add boundary: {width: 0.02} to a sphere to blend its force in over 20 mm:
+    # no force step as a noisy object crosses the surface (opt-in; docs/paper.md §1.3b)
     - {name: ee, at: end_effector, radius: 0.3, Mo: 4, Bo: 100, Ko: 400}
 objects:
   source:
