@@ -61,6 +61,9 @@ def cmd_check(args) -> int:
     s = _session(args, progress=False)
     print(f"# ncic {__version__}: {args.config} is valid\n# resolved config")
     print(dump_yaml(s.cfg).rstrip())
+    print("# runtime settings (ncic.resolve: what the run is built from)")
+    for line in s.run_settings.lines():
+        print(line)
     lim = s.limits
     print("# limits in force")
     print(f"  joints        {', '.join(s.robot.joint_names)}")
@@ -80,7 +83,7 @@ def cmd_check(args) -> int:
     for line in lines:
         print(line)
     if not ok:
-        if s.cfg.controller.allow_unstable:
+        if s.run_settings.controller.allow_unstable:
             print("# design is unstable, but controller.allow_unstable is true")
             return 0
         print(f"ncic: {error}", file=sys.stderr)
@@ -118,7 +121,7 @@ def cmd_run(args) -> int:
     s = _session(args, out=args.out, fast=True if args.fast else None, duration=args.duration,
                  progress=not args.quiet, record=False if args.no_record else None)
     lines, ok, error = _verdicts(s)
-    if not ok and not s.cfg.controller.allow_unstable:
+    if not ok and not s.run_settings.controller.allow_unstable:
         for line in lines:  # the details on stdout; the one error line on stderr
             print(line)
         print(f"ncic: {error}", file=sys.stderr)

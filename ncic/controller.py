@@ -13,23 +13,24 @@ previous tick (a one-sample-delayed acceleration).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
 
 from hal.base import JointState, ObjectReading, TorqueCommand
-from ncic.config import ConfigError, RunConfig, SphereCfg, as_matrix, as_vector
-from ncic.design import DesignError, common_modes, rotation
+from ncic.config import ConfigError, RunConfig
 from ncic.impedance import OperationalSpace, operational_space
 from ncic.kernel import N_SLOTS, TickKernel, announce_compile
 from ncic.kernel import tick as _tick
 from ncic.kernel import tick_filtered as _tick_filtered
-from ncic.law import AffineTorque, Gains, Reference, ncic_torque
-from ncic.model import Kinematics, ModelError, PointSpec, RobotModel
+from ncic.law import AffineTorque, Reference, ncic_torque
+from ncic.model import Kinematics, ModelError, RobotModel
 from ncic.record.layout import TickLayout
+from ncic.resolve import ResolvedRun, RobotSettings, resolve
 from ncic.trajectory import Hold, Quintic
-from ncic.virtual import SphereForces, SphereSet, virtual_forces
+from ncic.virtual import SphereForces, virtual_forces
 
 
 @dataclass
@@ -72,66 +73,46 @@ def _valid(x) -> np.ndarray:
     return np.asarray(x, dtype=bool)
 
 
-def controller_model(robot, cfg: RunConfig) -> pin.Model:
+def controller_model(robot, settings: RobotSettings) -> pin.Model:
     """The controller's model: the true arm with the configured parameter errors
-    (masses × mass_scale, rotational inertias × inertia_scale)."""
-    err = cfg.robot.model_error
+    (masses × mass_scale, rotational inertias × inertia_scale) and gravity."""
     model = robot.model.copy()
-    if err.mass_scale != 1.0 or err.inertia_scale != 1.0:
+    if settings.mass_scale != 1.0 or settings.inertia_scale != 1.0:
         for j in range(1, model.njoints):
-            I = model.inertias[j]
-            model.inertias[j] = pin.Inertia(I.mass * err.mass_scale, I.lever, I.inertia * err.inertia_scale)
-    _apply_gravity(model, cfg)
+            inertia = model.inertias[j]
+            model.inertias[j] = pin.Inertia(inertia.mass * settings.mass_scale, inertia.lever,
+                                            inertia.inertia * settings.inertia_scale)
+    if settings.gravity is not None:
+        model.gravity = pin.Motion(settings.gravity, np.zeros(3))
     return model
-
-
-def _apply_gravity(model: pin.Model, cfg: RunConfig) -> None:
-    if cfg.robot.gravity is not None:
-        model.gravity = pin.Motion(np.asarray(cfg.robot.gravity, dtype=float), np.zeros(3))
-
-
-def point_spec(s: SphereCfg) -> PointSpec:
-    if s.at == "end_effector":
-        return PointSpec("end_effector")
-    if hasattr(s.at, "frame"):
-        return PointSpec("frame", s.at.frame, offset=tuple(s.at.offset))
-    return PointSpec("link", s.at.link, fraction=s.at.fraction, to=s.at.to)
 
 
 class Controller:
     """NCIC (eq. 15) or robust impedance control (eqs. 48–51) over a :class:`RobotModel`."""
 
-    def __init__(self, cfg: RunConfig, robot) -> None:
+    def __init__(self, cfg: RunConfig, robot, run: ResolvedRun | None = None) -> None:
+        """``run``: the resolved settings (:func:`ncic.resolve.resolve`), resolved here when not given."""
+        if run is None:
+            run = resolve(cfg, robot)
         self.cfg = cfg
-        c = cfg.controller
-        damping = robot.damping if cfg.robot.model_error.friction == "known" else np.zeros(robot.model.nv)
-        ee = cfg.robot.end_effector or robot.end_effector
+        #: the resolved run this controller was built from (gains, spheres, estimator, trajectory)
+        self.run = run
+        c = run.controller
+        rs = run.robot
         try:
-            self.model = RobotModel(controller_model(robot, cfg), ee, [point_spec(s) for s in c.spheres],
-                                    cfg.robot.task_space, damping)
+            self.model = RobotModel(controller_model(robot, rs), rs.end_effector, list(run.spheres.points),
+                                    rs.task_space, rs.damping)
         except ModelError as e:
             raise ConfigError(f"controller.spheres: {e}") from None
         m, l = self.model.m, self.model.l
         self.m, self.l, self.lp = m, l, self.model.lp
-        if c.kind == "robust" and l != self.lp:
-            raise ConfigError("controller.kind: the robust law supports the planar_xy and translation task spaces")
-        self.dt = 1.0 / cfg.loop.rate_hz
-        self.control_period = 1.0 / c.rate_hz if c.rate_hz else self.dt
-        self.gains = Gains(
-            Me=as_matrix(c.Me, l, "controller.Me", "spd"),
-            Be=as_matrix(c.Be, l, "controller.Be", "psd"),
-            Ke=as_matrix(c.Ke, l, "controller.Ke", "psd"),
-            Mj=as_matrix(c.joint.Mj, m, "controller.joint.Mj", "psd"),
-            Bj=as_matrix(c.joint.Bj, m, "controller.joint.Bj", "psd"),
-            Kj=as_matrix(c.joint.Kj, m, "controller.joint.Kj", "psd"),
-            alpha=c.alpha,
-            full_compensation=False,
-            joint_impedance=c.joint.enabled,
-        )
-        self.spheres = self._sphere_set(c.spheres)
-        self.sphere_names = [s.name for s in c.spheres]
-        ee_idx = [i for i, s in enumerate(c.spheres) if s.at == "end_effector"]
-        self.ee_index = ee_idx[0] if ee_idx else None
+        self.dt = run.loop.period
+        self.control_period = c.control_period
+        # own copy: start() decides full_compensation from the start posture
+        self.gains = dataclasses.replace(run.gains, full_compensation=False)
+        self.spheres = run.spheres.set
+        self.sphere_names = list(run.spheres.names)
+        self.ee_index = run.spheres.ee_index
         self.q_start: np.ndarray | None = None
         self.ref: Reference | None = None
         self.trajectory = None
@@ -169,80 +150,46 @@ class Controller:
         self.layout: TickLayout | None = None
         self.row: np.ndarray | None = None
 
-    # --- construction ---------------------------------------------------------------------
-    def _sphere_set(self, spheres: list[SphereCfg]) -> SphereSet:
-        """Sphere impedances live in point coordinates (lp); in the ``pose`` task space the
-        design rule uses the translational block of Me, Be, Ke."""
-        l, k = self.lp, len(spheres)
-        Mo, Bo, Ko = np.zeros((k, l, l)), np.zeros((k, l, l)), np.zeros((k, l, l))
-        design = np.zeros(k, dtype=bool)
-        zeta, omega, M_max = np.zeros((k, l)), np.zeros((k, l)), np.zeros((k, l))
-        g = self.gains
-        try:
-            Me_m, Be_m, Ke_m, T = common_modes(g.Me[:l, :l], g.Be[:l, :l], g.Ke[:l, :l])
-        except DesignError:
-            Me_m = Be_m = Ke_m = np.zeros(l)
-            T = np.eye(l)
-        for i, s in enumerate(spheres):
-            p = f"controller.spheres[{i}]"
-            R = rotation(np.deg2rad(s.rotation_deg), l)
-            Mo[i] = as_matrix(s.Mo, l, f"{p}.Mo", "psd") @ R
-            Bo[i] = as_matrix(s.Bo, l, f"{p}.Bo", "psd") @ R
-            Ko[i] = as_matrix(s.Ko, l, f"{p}.Ko", "psd") @ R
-            if s.design is not None:
-                if not np.any(Me_m):
-                    raise ConfigError(f"{p}.design: Me, Be, Ke do not commute: no common modes (eqs. 20-25)")
-                design[i] = True
-                zeta[i] = as_vector(s.design.zeta, l, f"{p}.design.zeta")
-                omega[i] = as_vector(s.design.omega, l, f"{p}.design.omega")
-                M_max[i] = as_vector(s.design.M_max, l, f"{p}.design.M_max")
-                if np.any(M_max[i] < 0) or np.any(omega[i] <= 0) or np.any(zeta[i] <= 0):
-                    raise ConfigError(f"{p}.design: zeta, omega must be > 0 and M_max >= 0")
-        return SphereSet(radius=np.array([s.radius for s in spheres], dtype=float), Mo=Mo, Bo=Bo, Ko=Ko,
-                         design=design, zeta=zeta, omega=omega, M_max=M_max, Me_modes=Me_m, Be_modes=Be_m,
-                         Ke_modes=Ke_m, T=T, exact_direction=self.cfg.controller.direction == "exact")
-
     # --- lifecycle ------------------------------------------------------------------------
     def start(self, state: JointState, objects: ObjectReading, object_dt: float | None = None) -> None:
         """Bumpless start: θ_d and X_d(0) are the measured posture and end-effector position.
 
         ``object_dt``: the object sample period [s] (the camera's frame period), which the
         object estimators assume; default the loop period."""
-        c = self.cfg.controller
+        c, est = self.run.controller, self.run.estimator
         self.object_dt = self.dt if object_dt is None else float(object_dt)
         q = np.asarray(state.q, dtype=float)
         v = np.zeros(self.m) if state.dq is None else np.asarray(state.dq, dtype=float)
         self.q_start = q.copy()
         kin = self.model.update(q, v)
-        if self.cfg.controller.compensation == "auto":
+        if c.compensation == "auto":
             self.gains.full_compensation = bool(np.max(np.abs(kin.g)) > 1e-9)
         else:
             self.gains.full_compensation = c.compensation == "full"
-        X0 = kin.X.copy() if c.trajectory.start is None else as_vector(c.trajectory.start, self.lp,
-                                                                       "controller.trajectory.start")
-        if c.trajectory.kind == "hold":
+        traj = c.trajectory
+        X0 = kin.X.copy() if traj.start is None else traj.start.copy()
+        if traj.kind == "hold":
             self.trajectory = Hold(X0)
         else:
-            X1 = as_vector(c.trajectory.goal, self.lp, "controller.trajectory.goal")
-            self.trajectory = Quintic(X0, X1, c.trajectory.duration, c.trajectory.t0)
+            self.trajectory = Quintic(X0, traj.goal.copy(), traj.duration, traj.t0)
         Xd, Xdd, Xddd = self.trajectory(state.t)
         self.ref = Reference(Xd.copy(), Xdd.copy(), Xddd.copy(), q.copy(),
                              kin.R.copy() if self.model.pose else None)
         self.min_eig = 0.0
-        if c.estimator.joints == "fir":
+        if est.joints == "fir":
             from ncic.filters import JointEstimator
 
-            self._joint_est = JointEstimator(self.m, dt=self.dt, n=c.estimator.n, m=c.estimator.m)
+            self._joint_est = JointEstimator(self.m, dt=self.dt, n=est.n, m=est.m)
             self._joint_est.reset(q)
-        if c.estimator.objects in ("fir", "kalman") and objects.positions.shape[0]:
+        if est.objects in ("fir", "kalman") and objects.positions.shape[0]:
             from ncic.filters import make_object_estimator
 
             params = {}
-            if c.estimator.objects == "kalman":
-                params = {"jerk_psd": c.estimator.kalman_jerk_psd, "meas_std": c.estimator.kalman_noise_std}
-            rate = c.estimator.rate_hz
-            dt = 1.0 / rate if rate else self.object_dt  # the FIR assumes one sample per camera frame
-            self._obj_est = make_object_estimator(c.estimator.objects, objects.positions.shape[0], dt, **params)
+            if est.objects == "kalman":
+                params = {"jerk_psd": est.kalman_jerk_psd, "meas_std": est.kalman_noise_std}
+            # the FIR assumes one sample per camera frame
+            dt = est.object_period if est.object_period else self.object_dt
+            self._obj_est = make_object_estimator(est.objects, objects.positions.shape[0], dt, **params)
         if c.kind == "robust":
             from ncic.robust import RobustLaw
 
@@ -533,7 +480,7 @@ class Controller:
         sf = self._forces(kin, obj)
         ref = self._reference(state.t, self.ref.theta_d)
         f = self.model.to_task(state.f_ext)
-        ideal = self.cfg.controller.acceleration == "ideal"
+        ideal = self.run.controller.acceleration == "ideal"
         qdd_used = np.zeros(self.m) if ideal else qdd
         if self._robust is not None:
             res = self._robust.torque(kin, os, self.gains, ref, sf, self.ee_index, f, qdd_used, fade)

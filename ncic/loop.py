@@ -2,7 +2,8 @@
 
 Usage, libfranka style::
 
-    loop = FixedRateLoop(LoopConfig(rate_hz=1000.0), MonotonicClock(spin_ns=200_000))
+    cfg = run.loop.loop_config(fast=False, duration=5.0)   # run = ncic.resolve.resolve(config, robot)
+    loop = FixedRateLoop(cfg, MonotonicClock(spin_ns=cfg.spin_ns))
     warnings = apply_realtime(cfg)             # before run(); one line per refused option
     stats = loop.run(lambda tick: controller_step(tick), max_ticks=None)
     if stats.stop_reason is StopReason.OVERRUNS: ...   # the caller turns it into a safe stop
@@ -50,6 +51,7 @@ __all__ = [
     "MonotonicClock",
     "Percentiles",
     "RealtimeGuard",
+    "STATS_CAPACITY",
     "SteppedClock",
     "StopReason",
     "Tick",
@@ -127,9 +129,15 @@ class SteppedClock:
 _GC_MODES = ("default", "disable", "freeze")
 
 
-@dataclass
+#: ring size of the per-tick timing buffers (10 min at 1 kHz)
+STATS_CAPACITY = 600_000
+
+
+@dataclass(kw_only=True)
 class LoopConfig:
-    """Loop rate and real-time options.
+    """Loop rate and real-time options. The values come from the run config (``loop.*``, built by
+    :meth:`ncic.resolve.LoopSettings.loop_config`, the one place their defaults are filled in):
+    every option is given, none has a default of its own here.
 
     Give ``rate_hz`` or ``period_ns`` (``period_ns`` wins when both are given and they agree
     to within 1 ns; otherwise ValueError). After construction both are set and consistent.
@@ -148,15 +156,15 @@ class LoopConfig:
       last ``stats_capacity`` ticks; counts and maxima cover the whole run).
     """
 
-    rate_hz: float | None = 1000.0
+    rate_hz: float | None = None
     period_ns: int | None = None
-    spin_ns: int = 200_000
-    max_consecutive_overruns: int | None = 10
-    sched_fifo_priority: int | None = None
-    cpu_affinity: list[int] | None = None
-    mlockall: bool = False
-    gc: str = "default"
-    stats_capacity: int = 600_000
+    spin_ns: int
+    max_consecutive_overruns: int | None
+    sched_fifo_priority: int | None
+    cpu_affinity: list[int] | None
+    mlockall: bool
+    gc: str
+    stats_capacity: int = STATS_CAPACITY
 
     def __post_init__(self) -> None:
         if self.period_ns is None:

@@ -13,7 +13,6 @@ and recorded on ``/events`` with the last ticks of state (the flight recorder).
 from __future__ import annotations
 
 import gc
-import re
 import signal
 import sys
 import threading
@@ -31,11 +30,11 @@ from hal.objects import open_source
 from hal.registry import BackendContext, available_backends, create_backend
 from ncic import __version__
 from ncic.config import ConfigError, RunConfig, as_vector, dump_yaml, validation_to_config_error
-from ncic.controller import Controller, point_spec
-from ncic.loop import FixedRateLoop, LoopConfig, MonotonicClock, SteppedClock, apply_realtime
-from ncic.model import ModelError, RobotModel
+from ncic.controller import Controller
+from ncic.loop import FixedRateLoop, MonotonicClock, SteppedClock, apply_realtime
+from ncic.resolve import resolve
 from ncic.robots import LoadedRobot, RobotLoadError, load_robot
-from ncic.safety import FlightRecorder, SafeStop, SafetyLayer, SafetyLimits
+from ncic.safety import FlightRecorder, SafeStop, SafetyLayer
 from ncic.tick import RunStatus, TickFrame, TickPipeline
 from ncic.watchdog import Watchdog
 
@@ -149,104 +148,18 @@ def load_robot_for(cfg: RunConfig, base_dir: Path | None = None) -> LoadedRobot:
         raise ConfigError(f"{key}: {e}") from None
 
 
-def _positive(x: np.ndarray, path: str) -> np.ndarray:
-    if np.any(x <= 0):
-        j = int(np.flatnonzero(x <= 0)[0])
-        raise ConfigError(f"{path}: must be > 0 (element [{j}] is {x[j]:g})")
-    return x
-
-
-def safety_limits(cfg: RunConfig, robot: LoadedRobot) -> SafetyLimits:
-    """The limits in force: ``safety.*`` where given, else the URDF's (unknown URDF limits ⇒ wide).
-
-    A user value is checked (length = the robot's joints, > 0, q_lower < q_upper) with its key
-    path; only an *unknown* URDF limit (0 or inf) is replaced by a wide default.
-    """
-    s, m = cfg.safety, robot.model.nv
-    if s.tau_max is not None:
-        tau_max = _positive(as_vector(s.tau_max, m, "safety.tau_max"), "safety.tau_max")
-    else:
-        tau_max = robot.effort_limit.copy()
-        tau_max = np.where(np.isfinite(tau_max) & (tau_max > 0), tau_max, 1e6)
-    if s.dq_max is not None:
-        dq_max = _positive(as_vector(s.dq_max, m, "safety.dq_max"), "safety.dq_max")
-    else:
-        dq_max = robot.velocity_limit.copy()
-        dq_max = np.where(np.isfinite(dq_max) & (dq_max > 0), dq_max, 1e3)
-    lo = np.where(np.isfinite(robot.lower), robot.lower, -1e9)
-    hi = np.where(np.isfinite(robot.upper), robot.upper, 1e9)
-    if s.q_lower is not None:
-        lo = as_vector(s.q_lower, m, "safety.q_lower")
-    if s.q_upper is not None:
-        hi = as_vector(s.q_upper, m, "safety.q_upper")
-    if np.any(lo >= hi):
-        j = int(np.flatnonzero(lo >= hi)[0])
-        key = "safety.q_upper" if s.q_upper is not None else "safety.q_lower"
-        raise ConfigError(f"{key}: joint {robot.joint_names[j]}: need q_lower < q_upper "
-                          f"({lo[j]:g} >= {hi[j]:g})")
-    ddq_max = None
-    if s.ddq_max is not None:
-        ddq_max = _positive(as_vector(s.ddq_max, m, "safety.ddq_max"), "safety.ddq_max")
-    zone = np.minimum(s.soft_zone, 0.5 * (hi - lo))
-    rate = None
-    if s.tau_rate_max is not None:
-        rate = _positive(as_vector(s.tau_rate_max, m, "safety.tau_rate_max"), "safety.tau_rate_max")
-    try:
-        return SafetyLimits(tau_max=tau_max, q_lower=lo, q_upper=hi, dq_max=dq_max, ddq_max=ddq_max,
-                            tau_rate_max=rate,
-                            soft_zone=zone, soft_damping=s.soft_damping, object_timeout_s=s.object_timeout_s,
-                            fade_s=s.fade_s, manipulability_min=s.manipulability_min)
-    except ValueError as e:  # SafetyLimits' own checks: "name: what"
-        raise ConfigError(f"safety.{e}") from None
-
-
-def validate_for_robot(cfg: RunConfig, robot: LoadedRobot) -> None:
-    """The checks that need the loaded robot and that the controller would report without the
-    exact key path (or only after activation): ``robot.q0`` and ``robot.end_effector``,
-    each ``controller.spheres[i].at``, and the trajectory's vector lengths."""
-    m = robot.model.nv
-    if cfg.robot.q0 is not None:
-        as_vector(cfg.robot.q0, m, "robot.q0")
-    ee = cfg.robot.end_effector or robot.end_effector
-    if not robot.model.existFrame(ee):
-        raise ConfigError(f"robot.end_effector: frame {ee!r} not in the model of {robot.name!r}")
-    for i, sph in enumerate(cfg.controller.spheres):
-        try:
-            RobotModel(robot.model, ee, [point_spec(sph)], cfg.robot.task_space)
-        except ModelError as e:
-            raise ConfigError(f"controller.spheres[{i}].at: {e}") from None
-
-
-def _validate_after_controller(cfg: RunConfig, ctrl: Controller, limits: SafetyLimits,
-                               joint_names: list[str]) -> None:
-    c = cfg.controller
-    if c.trajectory.start is not None:
-        as_vector(c.trajectory.start, ctrl.l, "controller.trajectory.start")
-    if c.trajectory.goal is not None:
-        as_vector(c.trajectory.goal, ctrl.l, "controller.trajectory.goal")
-    if c.kind == "robust":
-        from ncic.robust import RobustLaw
-
-        try:
-            RobustLaw.from_config(c, ctrl.gains, ctrl.control_period)
-        except ConfigError as e:
-            mm = re.match(r"^controller\.robust: ([A-Za-z_]\w*): (.*)$", str(e), re.S)
-            raise (ConfigError(f"controller.robust.{mm.group(1)}: {mm.group(2)}") if mm else e) from None
-    if cfg.robot.q0 is not None:
-        q0 = np.asarray(cfg.robot.q0, dtype=float)
-        bad = (q0 < limits.q_lower) | (q0 > limits.q_upper)
-        if bad.any():
-            j = int(np.flatnonzero(bad)[0])
-            raise ConfigError(f"robot.q0: joint {joint_names[j]} at {q0[j]:g} rad is outside its limits "
-                              f"[{limits.q_lower[j]:g}, {limits.q_upper[j]:g}]")
+def _check_backend_section(cfg: RunConfig, m: int) -> None:
+    """The sim backend's ``torque_limit`` list against the robot's joints (key path kept)."""
     if str(cfg.backend.get("kind", "sim")) == "sim" and isinstance(cfg.backend.get("torque_limit"), list):
         try:
-            tl = as_vector(cfg.backend["torque_limit"], ctrl.m, "backend.torque_limit")
+            tl = as_vector(cfg.backend["torque_limit"], m, "backend.torque_limit")
         except ConfigError:
             raise
         except (TypeError, ValueError) as e:
             raise ConfigError(f"backend.torque_limit: {e}") from None
-        _positive(tl, "backend.torque_limit")
+        if np.any(tl <= 0):
+            j = int(np.flatnonzero(tl <= 0)[0])
+            raise ConfigError(f"backend.torque_limit: must be > 0 (element [{j}] is {tl[j]:g})")
 
 
 class Session:
@@ -262,16 +175,17 @@ class Session:
         self.live = live
         #: called after every control tick with the measured state and ``controller.out``
         self.observer = observer
-        self.fast = cfg.loop.fast if fast is None else fast
-        self.duration = cfg.loop.duration if duration is None else duration
         self.progress = progress
         self.robot = load_robot_for(cfg, base_dir)
-        validate_for_robot(cfg, self.robot)
-        self.controller = Controller(cfg, self.robot)
-        self.limits = safety_limits(cfg, self.robot)
-        _validate_after_controller(cfg, self.controller, self.limits, list(self.robot.joint_names))
-        self.period = 1.0 / cfg.loop.rate_hz
-        self.backend_kind = str(cfg.backend.get("kind", "sim"))
+        #: the runtime settings of every config key (ncic.resolve): what the run is built from
+        self.run_settings = run = resolve(cfg, self.robot)
+        self.fast = run.loop.fast if fast is None else fast
+        self.duration = run.loop.duration if duration is None else duration
+        self.controller = Controller(cfg, self.robot, run)
+        self.limits = run.safety
+        _check_backend_section(cfg, run.robot.m)
+        self.period = run.loop.period
+        self.backend_kind = run.backend_kind
         if self.backend_kind not in available_backends():
             raise ConfigError(f"backend.kind: unknown backend {self.backend_kind!r}; "
                               f"available: {', '.join(available_backends())}")
@@ -283,28 +197,28 @@ class Session:
             raise validation_to_config_error(e, prefix="backend") from None
         except (ValueError, TypeError, HalError) as e:
             raise ConfigError(f"backend: {' '.join(str(e).split())}") from None
-        ideal = cfg.controller.acceleration == "ideal"
+        ideal = run.controller.acceleration == "ideal"
         if ideal and not self.backend.supports_ideal_mode:
             raise ConfigError("controller.acceleration: 'ideal' needs a simulated backend (use 'measured')")
-        if ideal and cfg.controller.kind == "robust":
+        if ideal and run.controller.kind == "robust":
             raise ConfigError("controller.acceleration: the robust law runs with 'measured' accelerations")
         cam = getattr(getattr(self.backend, "cfg", None), "camera", None)
-        if cam is not None and not cam.ideal and cfg.controller.estimator.objects == "exact" and cfg.objects:
+        if cam is not None and not cam.ideal and run.estimator.objects == "exact" and cfg.objects:
             raise ConfigError("controller.estimator.objects: 'exact' needs an ideal camera; use 'fir' or 'kalman'")
         #: the object sample period [s]: the camera's frame period, else the loop's
         self.object_dt = 1.0 / cam.rate_hz if cam is not None and cam.rate_hz else self.period
         self.source = open_source(cfg, self.backend, self.fast, base_dir)  # objects.source: socket/device opened
         if self.source.kind != "simulated" and self.source.rate_hz:
             self.object_dt = 1.0 / self.source.rate_hz
-        est_rate = cfg.controller.estimator.rate_hz
-        fir = cfg.controller.estimator.objects == "fir"
-        if est_rate and fir and abs(1.0 / est_rate - self.object_dt) > 1e-9:
-            raise ConfigError(f"controller.estimator.rate_hz: {est_rate:g} Hz differs from the object sample rate "
-                              f"{1.0 / self.object_dt:g} Hz (camera frames); leave it unset")
-        do_record = (cfg.record.enabled or out is not None) if record is None else record
+        est_period = run.estimator.object_period
+        fir = run.estimator.objects == "fir"
+        if est_period and fir and abs(est_period - self.object_dt) > 1e-9:
+            raise ConfigError(f"controller.estimator.rate_hz: {1.0 / est_period:g} Hz differs from the object sample "
+                              f"rate {1.0 / self.object_dt:g} Hz (camera frames); leave it unset")
+        do_record = (run.record.enabled or out is not None) if record is None else record
         self.log_path = None
         if do_record:
-            self.log_path = Path(out or cfg.record.path or f"runs/{cfg.name}.mcap")
+            self.log_path = Path(out or run.record.path)
         self.config_text = config_text or dump_yaml(cfg)
         #: stop requests and faults (signal handlers, the tick and the runner write it)
         self.status = RunStatus()
@@ -321,7 +235,7 @@ class Session:
                          "backend": self.backend_kind, "joint_names": ",".join(self.robot.joint_names),
                          "sphere_names": ",".join(self.controller.sphere_names)}}
         att = [(self.robot.urdf_path.name, "application/xml", self.robot.urdf_text.encode())]
-        return Recorder(self.log_path, metadata=meta, attachments=att, mode=self.cfg.record.mode)
+        return Recorder(self.log_path, metadata=meta, attachments=att, mode=self.run_settings.record.mode)
 
     # --- the run --------------------------------------------------------------------------
     def run(self) -> RunSummary:
@@ -346,24 +260,21 @@ class Session:
           (130 for SIGINT, 143 for SIGTERM) unless a fault came first (exit 1).
         """
         cfg, ctrl, be, status, src = self.cfg, self.controller, self.backend, self.status, self.source
+        run = self.run_settings
         summary = RunSummary(log_path=str(self.log_path) if self.log_path else None)
         rec = None
         names = self.controller.sphere_names
         safety = SafetyLayer(self.limits, self.period, self.robot.joint_names)
-        stop = SafeStop(cfg.safety.safe_stop_damping, self.limits.tau_max, cfg.safety.safe_stop_s,
-                        m=self.robot.model.nv)
-        loop_cfg = LoopConfig(rate_hz=cfg.loop.rate_hz, spin_ns=int(cfg.loop.spin_us * 1e3),
-                              max_consecutive_overruns=None if self.fast else cfg.loop.max_consecutive_overruns,
-                              sched_fifo_priority=None if self.fast else cfg.loop.sched_fifo_priority,
-                              cpu_affinity=cfg.loop.cpu_affinity, mlockall=cfg.loop.mlockall, gc=cfg.loop.gc,
-                              stats_capacity=max(1, min(600_000, int(self.duration * cfg.loop.rate_hz) + 10)))
+        stop = SafeStop(run.stop.damping, self.limits.tau_max, run.stop.duration_s, m=run.robot.m)
+        loop_cfg = run.loop.loop_config(fast=self.fast, duration=self.duration)
         loop = FixedRateLoop(loop_cfg, SteppedClock() if self.fast else MonotonicClock(loop_cfg.spin_ns))
-        n_ticks = max(1, int(round(self.duration * cfg.loop.rate_hz)))
-        stop_ticks = int(np.ceil(cfg.safety.safe_stop_s * cfg.loop.rate_hz)) + 2
+        rate_hz = run.loop.rate_hz
+        n_ticks = max(1, int(round(self.duration * rate_hz)))
+        stop_ticks = int(np.ceil(run.stop.duration_s * rate_hz)) + 2
         progress = _Progress(self.duration, self.fast, self.progress)
         watchdog: Watchdog | None = None
         closed_loop = None
-        if cfg.controller.acceleration == "ideal":
+        if run.controller.acceleration == "ideal":
             from ncic.closed_loop import ClosedLoopSim
 
             closed_loop = ClosedLoopSim(be.sim_world(), ctrl.policy, self.limits, self.period)
@@ -374,7 +285,7 @@ class Session:
                 observer(fr.state, fr.objects, fr.out)
             progress.update(fr.t, loop, fr.out)
 
-        rec_every = max(1, int(round(0.1 * cfg.loop.rate_hz)))  # poll the writer every 0.1 s of ticks
+        rec_every = max(1, int(round(0.1 * rate_hz)))  # poll the writer every 0.1 s of ticks
         read_count = [0]
 
         def recorder_failed(t: float | None, why: str) -> None:
@@ -396,8 +307,8 @@ class Session:
 
         pipe = TickPipeline(ctrl, safety, stop, be, period=self.period, closed_loop=closed_loop,
                             flight=FlightRecorder(200, {"q": ctrl.m, "dq": ctrl.m, "tau": ctrl.m}), status=status,
-                            decimate=cfg.record.decimate, scene_every=max(1, int(cfg.loop.rate_hz / 30)),
-                            max_ticks=n_ticks, safe_stop_s=cfg.safety.safe_stop_s, on_compute=self.on_compute,
+                            decimate=run.record.decimate, scene_every=max(1, int(rate_hz / 30)),
+                            max_ticks=n_ticks, safe_stop_s=run.stop.duration_s, on_compute=self.on_compute,
                             on_tick=on_tick, on_read=on_read, source=self.source)
         pipe.timing = loop
         self.pipeline = pipe
@@ -457,7 +368,7 @@ class Session:
                     raise ConfigError(f"record.path: cannot write {self.log_path}: {why}") from None
             if self.live is not None:  # fan out to the live stream; waits for a viewer (--live-wait) here
                 rec, _ = self.live.attach(self, rec)
-            if cfg.loop.gc == "freeze":  # the loop's full gc pass holds the GIL for tens of ms: do it
+            if run.loop.gc == "freeze":  # the loop's full gc pass holds the GIL for tens of ms: do it
                 gc.collect()  # before the drives are enabled, whose watchdogs (e.g. a 20 ms CiA 402
                 gc.freeze()   # RPDO timeout) run from then on; the loop's own pass is then short
             be.configure()
@@ -474,13 +385,13 @@ class Session:
                 summary.warnings = apply_realtime(loop_cfg)
                 for w in summary.warnings:
                     sys.stderr.write(f"ncic: warning: {w}\n")
-                watchdog = Watchdog(self.period, cfg.loop.watchdog_periods, be.emergency_stop)
+                watchdog = Watchdog(self.period, run.loop.watchdog_periods, be.emergency_stop)
                 watchdog.start()
             lstats = run_loop(n_ticks + stop_ticks)
             if lstats is not None and lstats.stop_reason == "overruns" and not status.fault:
                 # the loop cannot keep its period: stop safely (the stop ticks are cheap)
                 pipe.fault(stats.sim_time, "overrun", f"{lstats.stop_detail} (loop.max_consecutive_overruns = "
-                                                      f"{cfg.loop.max_consecutive_overruns})")
+                                                      f"{run.loop.max_consecutive_overruns})")
                 run_loop(stop_ticks)
             if status.immediate is not None and not status.fault:  # the loop saw the stop request first
                 status.stop_reason = f"immediate stop by a second {signal.Signals(status.immediate).name}"

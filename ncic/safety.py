@@ -75,7 +75,7 @@ def _vec(name: str, x, m: int | None) -> np.ndarray:
     return a
 
 
-@dataclass
+@dataclass(kw_only=True)
 class SafetyLimits:
     """Joint-space limits, all SI. Scalars broadcast to every joint; arrays are (m,).
 
@@ -87,19 +87,22 @@ class SafetyLimits:
     ``manipulability_min`` threshold on ``sqrt(det(J Jᵀ))`` for :meth:`SafetyLayer.near_singular`;
     ``task_inertia_max`` [kg] largest task-space inertia the operational-space inverse may
     produce (``None`` = no regularisation), see :meth:`SafetyLayer.task_inertia`.
+
+    Every limit with a ``safety.*`` key is required: :func:`ncic.resolve.safety_limits` builds
+    them from the run config, whose schema holds the one default of each.
     """
 
     tau_max: np.ndarray
     q_lower: np.ndarray
     q_upper: np.ndarray
     dq_max: np.ndarray
-    tau_rate_max: np.ndarray | None = None
-    soft_zone: np.ndarray | float = 0.0
-    soft_damping: np.ndarray | float = 0.0
-    ddq_max: np.ndarray | None = None
-    object_timeout_s: float = 0.1
-    fade_s: float = 0.2
-    manipulability_min: float = 0.0
+    tau_rate_max: np.ndarray | None
+    soft_zone: np.ndarray | float
+    soft_damping: np.ndarray | float
+    ddq_max: np.ndarray | None
+    object_timeout_s: float
+    fade_s: float
+    manipulability_min: float
     task_inertia_max: float | None = None
 
     def __post_init__(self) -> None:

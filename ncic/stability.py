@@ -51,7 +51,7 @@ def sphere_verdicts(controller) -> list[SphereVerdict]:
     g, s = controller.gains, controller.spheres
     lp = controller.lp  # spheres act on positions; pose: the translational block of Me, Be, Ke
     Me, Be, Ke = g.Me[:lp, :lp], g.Be[:lp, :lp], g.Ke[:lp, :lp]
-    measured = controller.cfg.controller.acceleration == "measured"
+    measured = controller.run.controller.acceleration == "measured"
     T = controller.control_period
     out = []
     for i, name in enumerate(controller.sphere_names):

@@ -94,7 +94,7 @@ def test_bumpless_start_under_gravity_commands_the_static_torque():
     """With in-plane gravity the static torque is g(θ): at rest and on the reference the first
     command is exactly the gravity torque of the model (full compensation, eq. 15)."""
     cfg, robot, ctrl, first, cmd = _first_command("robot.gravity=[0, -9.81, 0]")
-    model = controller_model(robot, cfg)
+    model = controller_model(robot, ctrl.run.robot)
     g = pin.computeGeneralizedGravity(model, model.createData(), first.q)
     assert np.max(np.abs(g)) > 1.0  # a real load, not a trivially zero check
     np.testing.assert_allclose(cmd.tau, g, rtol=1e-9, atol=1e-9)

@@ -449,7 +449,8 @@ def _layers(rate=True, soft=True, m=4):
 
     lim = SafetyLimits(tau_max=np.array([5.0, 4.0, 3.0, 2.0])[:m], q_lower=-1.0, q_upper=1.0, dq_max=3.0,
                        tau_rate_max=200.0 if rate else None, soft_zone=0.2 if soft else 0.0,
-                       soft_damping=4.0 if soft else 0.0, ddq_max=50.0)
+                       soft_damping=4.0 if soft else 0.0, ddq_max=50.0, object_timeout_s=0.2, fade_s=0.2,
+                       manipulability_min=0.0)
     return SafetyLayer(lim, 1e-3), SafetyLayer(lim, 1e-3)
 
 

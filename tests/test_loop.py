@@ -34,26 +34,40 @@ from ncic.watchdog import Watchdog
 MS = 1_000_000
 
 
+def loop_config(**options) -> LoopConfig:
+    """A loop configuration with every option given (LoopConfig has no defaults of its own; the
+    run's come from ``loop.*`` through ncic.resolve): 1 kHz, 200 us spin, stop after 10 overruns
+    in a row, no real-time options, unless a test asks for others."""
+    given = dict(rate_hz=1000.0, spin_ns=200_000, max_consecutive_overruns=10, sched_fifo_priority=None,
+                 cpu_affinity=None, mlockall=False, gc="default")
+    given.update(options)
+    return LoopConfig(**given)
+
+
 def _rt_guard() -> RealtimeGuard:
-    return RealtimeGuard(LoopConfig(sched_fifo_priority=50))
+    return RealtimeGuard(loop_config(sched_fifo_priority=50))
 
 
 # ---------------------------------------------------------------------------------------------
 # configuration
 # ---------------------------------------------------------------------------------------------
 def test_config_rate_and_period_resolve_consistently():
-    c = LoopConfig(rate_hz=1000.0)
+    c = loop_config(rate_hz=1000.0)
     assert c.period_ns == 1_000_000 and c.rate_hz == 1000.0
-    c = LoopConfig(rate_hz=None, period_ns=2_600_000)  # the paper's 2.6 ms robust loop
+    c = loop_config(rate_hz=None, period_ns=2_600_000)  # the paper's 2.6 ms robust loop
     assert c.period_ns == 2_600_000 and c.rate_hz == pytest.approx(1e9 / 2.6e6)
     with pytest.raises(ValueError, match="disagree"):
-        LoopConfig(rate_hz=1000.0, period_ns=2_000_000)
+        loop_config(rate_hz=1000.0, period_ns=2_000_000)
     with pytest.raises(ValueError, match="gc"):
-        LoopConfig(gc="sometimes")
+        loop_config(gc="sometimes")
     with pytest.raises(ValueError, match="rate_hz"):
-        LoopConfig(rate_hz=0.0)
+        loop_config(rate_hz=0.0)
     with pytest.raises(ValueError, match="max_consecutive_overruns"):
-        LoopConfig(max_consecutive_overruns=0)
+        loop_config(max_consecutive_overruns=0)
+    # no option has a default of its own here (the run's come from loop.* via ncic.resolve)
+    with pytest.raises(TypeError, match="max_consecutive_overruns"):
+        LoopConfig(rate_hz=1000.0, spin_ns=0, sched_fifo_priority=None, cpu_affinity=None, mlockall=False,
+                   gc="default")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -62,7 +76,7 @@ def test_config_rate_and_period_resolve_consistently():
 def test_stepped_clock_absolute_deadlines_do_not_drift():
     # 3 kHz: P = 333_333 ns is not exact; deadlines are t0 + k*P in integers, so tick k is at
     # exactly k*P and the mean period is exactly P (no accumulated rounding).
-    cfg = LoopConfig(rate_hz=3000.0)
+    cfg = loop_config(rate_hz=3000.0)
     P = cfg.period_ns
     assert P == 333_333
     clock = SteppedClock(start_ns=123)
@@ -99,7 +113,7 @@ class OversleepingClock(SteppedClock):
 
 
 def test_jitter_and_compute_time_do_not_accumulate():
-    cfg = LoopConfig(rate_hz=1000.0, max_consecutive_overruns=None)
+    cfg = loop_config(rate_hz=1000.0, max_consecutive_overruns=None)
     P = cfg.period_ns
     clock = OversleepingClock()
     wakes, lat = [], []
@@ -121,7 +135,7 @@ def test_jitter_and_compute_time_do_not_accumulate():
 
 
 def test_overrun_accounting_is_exact_with_stepped_clock():
-    cfg = LoopConfig(rate_hz=1000.0)
+    cfg = loop_config(rate_hz=1000.0)
     P = cfg.period_ns
     clock = SteppedClock()
     loop = FixedRateLoop(cfg, clock)
@@ -157,7 +171,7 @@ def test_overrun_accounting_is_exact_with_stepped_clock():
 
 
 def test_consecutive_overruns_stop_the_loop_with_a_reason():
-    cfg = LoopConfig(rate_hz=1000.0, max_consecutive_overruns=4)
+    cfg = loop_config(rate_hz=1000.0, max_consecutive_overruns=4)
     clock = SteppedClock()
 
     def always_late(t: Tick) -> bool:
@@ -181,7 +195,7 @@ def test_consecutive_overruns_stop_the_loop_with_a_reason():
 
 
 def test_callback_false_stops_and_ring_buffer_keeps_the_latest_ticks_in_order():
-    cfg = LoopConfig(rate_hz=1000.0, stats_capacity=8)
+    cfg = loop_config(rate_hz=1000.0, stats_capacity=8)
     clock = SteppedClock()
 
     def cb(t: Tick) -> bool:
@@ -197,7 +211,7 @@ def test_callback_false_stops_and_ring_buffer_keeps_the_latest_ticks_in_order():
 
 def test_gc_freeze_mode_during_run_and_restored_after():
     assert gc.isenabled()
-    cfg = LoopConfig(rate_hz=1000.0, gc="freeze")
+    cfg = loop_config(rate_hz=1000.0, gc="freeze")
     seen = []
 
     def cb(t: Tick) -> bool:
@@ -231,7 +245,7 @@ def _run_real(cfg: LoopConfig, cb, max_ticks: int):
 
 
 def test_monotonic_loop_200_ticks_at_1khz_holds_the_rate():
-    cfg = LoopConfig(rate_hz=1000.0, max_consecutive_overruns=None)
+    cfg = loop_config(rate_hz=1000.0, max_consecutive_overruns=None)
     for _attempt in range(2):  # one retry: a VM can steal a few ms once in a while
         st = _run_real(cfg, lambda t: True, 200)
         if st.missed_deadlines == 0:
@@ -244,7 +258,7 @@ def test_monotonic_loop_200_ticks_at_1khz_holds_the_rate():
 
 
 def test_monotonic_overrun_of_three_periods_is_counted_and_the_loop_continues():
-    cfg = LoopConfig(rate_hz=200.0, max_consecutive_overruns=3)  # 5 ms: robust against VM noise
+    cfg = loop_config(rate_hz=200.0, max_consecutive_overruns=3)  # 5 ms: robust against VM noise
     P = cfg.period_ns
 
     def cb(t: Tick) -> bool:
@@ -260,7 +274,7 @@ def test_monotonic_overrun_of_three_periods_is_counted_and_the_loop_continues():
 
 
 def test_stop_from_another_thread_exits_after_the_current_tick():
-    cfg = LoopConfig(rate_hz=1000.0, max_consecutive_overruns=None)
+    cfg = loop_config(rate_hz=1000.0, max_consecutive_overruns=None)
     loop = FixedRateLoop(cfg, MonotonicClock())
     called = []
 
@@ -279,7 +293,7 @@ def test_stop_from_another_thread_exits_after_the_current_tick():
 
 
 def test_stop_before_run_is_not_lost_and_is_consumed():
-    loop = FixedRateLoop(LoopConfig(rate_hz=1000.0), SteppedClock())
+    loop = FixedRateLoop(loop_config(rate_hz=1000.0), SteppedClock())
     loop.stop()
     st = loop.run(lambda t: True, max_ticks=100)
     assert st.stop_reason is StopReason.STOP_REQUESTED and st.ticks == 1
@@ -288,7 +302,7 @@ def test_stop_before_run_is_not_lost_and_is_consumed():
 
 @pytest.mark.skipif(not hasattr(signal, "setitimer"), reason="needs setitimer")
 def test_stop_from_a_signal_handler():
-    cfg = LoopConfig(rate_hz=1000.0, max_consecutive_overruns=None)
+    cfg = loop_config(rate_hz=1000.0, max_consecutive_overruns=None)
     loop = FixedRateLoop(cfg, MonotonicClock())
     old = signal.signal(signal.SIGALRM, lambda *_: loop.stop())
     try:
@@ -308,7 +322,8 @@ import json, os, sys
 from ncic.loop import LoopConfig, apply_realtime
 if sys.argv[1] == 'nobody':
     os.setgid(65534); os.setuid(65534)
-cfg = LoopConfig(sched_fifo_priority=int(sys.argv[2]), cpu_affinity=json.loads(sys.argv[3]), mlockall=True)
+cfg = LoopConfig(rate_hz=1000.0, spin_ns=0, max_consecutive_overruns=None, gc="default",
+                 sched_fifo_priority=int(sys.argv[2]), cpu_affinity=json.loads(sys.argv[3]), mlockall=True)
 w = apply_realtime(cfg)
 print(json.dumps({"warnings": w, "policy": os.sched_getscheduler(0), "fifo": os.SCHED_FIFO,
                   "affinity": sorted(os.sched_getaffinity(0))}))
@@ -339,7 +354,7 @@ def test_apply_realtime_not_permitted_falls_back_with_one_warning_per_option():
 
 
 def test_apply_realtime_never_raises_on_bad_values():
-    cfg = LoopConfig(sched_fifo_priority=1000, cpu_affinity=[10_000])
+    cfg = loop_config(sched_fifo_priority=1000, cpu_affinity=[10_000])
     w = apply_realtime(cfg)  # invalid priority and CPU: refused, nothing changed
     assert len(w) == 2 and w[0].startswith("sched_fifo_priority=1000") and w[1].startswith("cpu_affinity")
     if hasattr(os, "sched_getscheduler"):
@@ -350,7 +365,7 @@ def test_apply_realtime_never_raises_on_bad_values():
 def test_realtime_guard_applies_fifo_and_restores_the_scheduler():
     """Permitted (root): SCHED_FIFO inside, no warning, the previous policy after."""
     before = os.sched_getscheduler(0)
-    with RealtimeGuard(LoopConfig(sched_fifo_priority=10)) as g:
+    with RealtimeGuard(loop_config(sched_fifo_priority=10)) as g:
         inside = os.sched_getscheduler(0)
     assert inside == os.SCHED_FIFO and g.warnings == []
     assert os.sched_getscheduler(0) == before
@@ -361,7 +376,9 @@ import json, os
 from ncic.loop import LoopConfig, RealtimeGuard
 os.setgid(65534); os.setuid(65534)
 before = os.sched_getscheduler(0)
-with RealtimeGuard(LoopConfig(sched_fifo_priority=10)) as g:
+cfg = LoopConfig(rate_hz=1000.0, spin_ns=0, max_consecutive_overruns=None, gc="default", sched_fifo_priority=10,
+                 cpu_affinity=None, mlockall=False)
+with RealtimeGuard(cfg) as g:
     inside = os.sched_getscheduler(0)
 print(json.dumps({"before": before, "inside": inside, "after": os.sched_getscheduler(0), "warnings": g.warnings,
                   "fifo": os.SCHED_FIFO}))
@@ -385,7 +402,7 @@ def test_watchdog_fires_once_on_a_real_stall_within_k_plus_slack_periods():
     period, k = 1e-3, 20
     fired: list[tuple[int, str]] = []
     wd = Watchdog(period, k, lambda reason: fired.append((time.monotonic_ns(), reason)))
-    cfg = LoopConfig(rate_hz=1000.0, max_consecutive_overruns=None)
+    cfg = loop_config(rate_hz=1000.0, max_consecutive_overruns=None)
     stall_at = 60
     marks = {}
 

@@ -205,7 +205,8 @@ def test_stage_filter_is_the_safety_filter_relative_to_a_previous_command(rate, 
     m = 4
     lim = SafetyLimits(tau_max=np.full(m, 2.0), q_lower=np.full(m, -1.0), q_upper=np.full(m, 1.0),
                        dq_max=np.full(m, 10.0), tau_rate_max=None if rate is None else np.full(m, rate),
-                       soft_zone=0.2, soft_damping=3.0)
+                       soft_zone=0.2, soft_damping=3.0, ddq_max=None, object_timeout_s=0.2, fade_s=0.2,
+                       manipulability_min=0.0)
     sf = StageFilter(lim, 1e-3, np.full(m, np.inf))
     ref = SafetyLayer(lim, elapsed)
     rng = np.random.default_rng(1)

@@ -21,8 +21,11 @@ DT = 1e-3
 
 
 def limits(**kw) -> SafetyLimits:
+    # every limit is given (SafetyLimits has no defaults; a run's come from safety.* via ncic.resolve):
+    # no slew or acceleration limit, no soft band, the config's documented object fade
     base = dict(tau_max=[10.0, 20.0, 5.0], q_lower=[-2.0, -2.0, -2.30], q_upper=[2.0, 2.0, 2.30],
-                dq_max=[3.0, 3.0, 3.0])
+                dq_max=[3.0, 3.0, 3.0], tau_rate_max=None, ddq_max=None, soft_zone=0.0, soft_damping=0.0,
+                object_timeout_s=0.2, fade_s=0.2, manipulability_min=0.0)
     base.update(kw)
     return SafetyLimits(**base)
 
@@ -197,8 +200,7 @@ def test_soft_zone_damps_only_when_moving_towards_the_limit():
 def test_soft_zone_damping_dissipates_energy_of_a_joint_coasting_into_the_limit():
     # 1-DoF, inertia 0.1 kg m^2, coasting at 1 rad/s into the band: the damping can only remove
     # kinetic energy (power -b rho dq^2 <= 0); it must slow the joint down before the hard limit.
-    lim = SafetyLimits(tau_max=[50.0], q_lower=[-1.0], q_upper=[1.0], dq_max=[10.0], soft_zone=0.3,
-                       soft_damping=2.0)
+    lim = limits(tau_max=[50.0], q_lower=[-1.0], q_upper=[1.0], dq_max=[10.0], soft_zone=0.3, soft_damping=2.0)
     layer = SafetyLayer(lim, DT)
     inertia, q, dq = 0.1, np.array([0.5]), np.array([1.0])
     e0, energies = 0.5 * inertia * dq[0] ** 2, []

@@ -225,15 +225,17 @@ class TickBench:
         self.zero = np.zeros(self.m)
         self.lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         self.Tc = ctrl.control_period
-        est = session.cfg.controller.estimator
+        run = session.run_settings
+        est = run.estimator
         cam = getattr(getattr(session.backend, "cfg", None), "camera", None)  # None: the camera's frame rate
-        est_rate = getattr(est, "rate_hz", None) or getattr(cam, "rate_hz", None) or session.cfg.loop.rate_hz
-        self.dt_obj = 1.0 / est_rate if est.objects in ("fir", "kalman") else session.period
+        cam_period = 1.0 / cam.rate_hz if getattr(cam, "rate_hz", None) else None
+        obj_period = est.object_period or cam_period or run.loop.period
+        self.dt_obj = obj_period if est.objects in ("fir", "kalman") else session.period
         last = samples[-1]
         self.t = 0.0 if ctrl.out is None else ctrl.out.t
         self.stamp = last.objects.stamp
         self.JointState, self.ObjectReading = JointState, ObjectReading
-        self.ideal = session.cfg.controller.acceleration == "ideal"
+        self.ideal = run.controller.acceleration == "ideal"
         self.safety.reset(last.tau)
         self._i = 0
 
@@ -323,9 +325,9 @@ class TickBench:
                "floor_frames_us": f2, "ratio_frames": ts["median"] / f2["median"], "n": n,
                "recomputed": recomputed / n,
                "active_spheres": self.active, "spheres": len(self.ctrl.sphere_names), "dof": self.m,
-               "point_frames": len(self.frames), "law": self.session.cfg.controller.kind,
-               "acceleration": self.session.cfg.controller.acceleration,
-               "task_space": self.session.cfg.robot.task_space}
+               "point_frames": len(self.frames), "law": self.session.run_settings.controller.kind,
+               "acceleration": self.session.run_settings.controller.acceleration,
+               "task_space": self.session.run_settings.robot.task_space}
         if do_policy:
             ps = _stats(P)
             out["policy_us"] = ps
@@ -385,7 +387,7 @@ def scaling_raw(k: int) -> dict:
     cfg = parse(raw)
     robot = load_robot_for(cfg)
     ctrl = Controller(cfg, robot)
-    q0 = np.asarray(cfg.robot.q0, dtype=float) if cfg.robot.q0 is not None else robot.q_neutral  # as the sim
+    q0 = ctrl.run.robot.q0  # the simulated arm's start posture
     C = ctrl.model.update(q0, np.zeros(ctrl.m)).C3
     obj = C[len(C) // 2] + np.array([0.05, 0.0, 0.0])  # near a mid-arm point
     d = np.linalg.norm(C - obj, axis=1)

@@ -48,7 +48,7 @@ def _pct(x: np.ndarray) -> dict[str, float]:
 def run_ncic(rate_hz: float, seconds: float, work_ns: int, fifo: bool, spin_ns: int) -> dict:
     n = int(round(seconds * rate_hz))
     cfg = LoopConfig(rate_hz=rate_hz, spin_ns=spin_ns, max_consecutive_overruns=None,
-                     sched_fifo_priority=80 if fifo else None, mlockall=fifo,
+                     sched_fifo_priority=80 if fifo else None, cpu_affinity=None, mlockall=fifo,
                      gc="freeze" if fifo else "default")
     loop = FixedRateLoop(cfg, MonotonicClock(spin_ns))
 

@@ -165,7 +165,7 @@ def bench_sim(name: str, quick: bool) -> dict:
         s = _session(raw, duration, record=True, out=path)
         r = s.run()
         out.update(rtf=r.sim_time / r.wall_time, wall_s=r.wall_time, mcap_mb=os.path.getsize(path) / 1e6,
-                   recorder=s.cfg.record.mode, dropped=r.recorder_dropped, fault=r.fault)
+                   recorder=s.run_settings.record.mode, dropped=r.recorder_dropped, fault=r.fault)
     gc.collect()
     r = _session(raw, duration).run()
     out.update(rtf_no_record=r.sim_time / r.wall_time, wall_s_no_record=r.wall_time)

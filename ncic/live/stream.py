@@ -266,7 +266,7 @@ class LiveStream:
         """
         topics = list(handles) if handles else (
             ["/joint_state", "/end_effector", "/objects", "/virtual_spheres", "/contact", "/loop", "/tf", "/scene"]
-            + (["/robust"] if session.cfg.controller.kind == "robust" else []))
+            + (["/robust"] if session.run_settings.controller.kind == "robust" else []))
         for tp in topics + [EVENTS_TOPIC]:
             self.add_topic(tp, TOPIC_SCHEMAS[tp])
         lay = getattr(rec, "_layout", None)

@@ -126,7 +126,7 @@ def _run(point: Point, log: Path | None, row: dict[str, Any]) -> None:
         session = Session(cfg, base_dir=Path(point.base_dir) if point.base_dir else None, fast=True,
                           progress=False, record=log is not None, out=log)
         _, ok, error = _verdicts(session)
-        if not ok and not cfg.controller.allow_unstable:  # what `ncic run` refuses (exit 2)
+        if not ok and not session.run_settings.controller.allow_unstable:  # what `ncic run` refuses (exit 2)
             row.update(status="unstable", error=error)
             return
         obs = _Observer(session)
