@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ncic.config import ConfigError, parse
+from ncic.config import ConfigError, RobustCfg, parse
 from ncic.controller import Controller
 from ncic.design import rotation
 from ncic.impedance import operational_space
@@ -226,6 +226,8 @@ def test_from_config():
     assert law.Tc == pytest.approx(TC) and not law.enabled
     assert np.diag(law.K1) == pytest.approx([ME * 120] * 2)  # me p1 p2 p3
     assert np.diag(law.K3) == pytest.approx([ME * 15 - BE] * 2)
-    bad = _dd3_controller({"robust": {"poles": [-4, -5, 6]}})
+    bad = ctrl.cfg.controller.model_copy(update={"robust": RobustCfg(poles=[-4, -5, 6])})
     with pytest.raises(ConfigError, match="controller.robust"):
-        RobustLaw.from_config(bad.cfg.controller, bad.gains, bad.control_period)
+        RobustLaw.from_config(bad, ctrl.gains, ctrl.control_period)
+    with pytest.raises(ConfigError, match="^controller.robust.poles: "):  # resolve refuses it before any build
+        _dd3_controller({"robust": {"poles": [-4, -5, 6]}})
