@@ -98,10 +98,10 @@ class Controller:
         #: the resolved run this controller was built from (gains, spheres, estimator, trajectory)
         self.run = run
         c = run.controller
-        rs = run.robot
+        arm = run.robot
         try:
-            self.model = RobotModel(controller_model(robot, rs), rs.end_effector, list(run.spheres.points),
-                                    rs.task_space, rs.damping)
+            self.model = RobotModel(controller_model(robot, arm), arm.end_effector, list(run.spheres.points),
+                                    arm.task_space, arm.damping)
         except ModelError as e:
             raise ConfigError(f"controller.spheres: {e}") from None
         m, l = self.model.m, self.model.l

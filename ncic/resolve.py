@@ -235,9 +235,9 @@ def resolve(cfg: RunConfig, robot: LoadedRobot) -> ResolvedRun:
     loop = _loop(cfg)
     gains = _gains(cfg, robot_s)
     sphere_set = _sphere_set(spheres_cfg, gains, robot_s.lp, cfg.controller.direction == "exact")
-    ee = [i for i, s in enumerate(spheres_cfg) if s.at == "end_effector"]
+    at_ee = [i for i, s in enumerate(spheres_cfg) if s.at == "end_effector"]
     spheres = SphereSettings(names=tuple(s.name for s in spheres_cfg), points=points,
-                             ee_index=ee[0] if ee else None, set=sphere_set)
+                             ee_index=at_ee[0] if at_ee else None, set=sphere_set)
     safety = safety_limits(cfg, robot)
     controller = _controller(cfg, robot_s, loop)
     _check_after(cfg, robot_s, safety, controller, gains)
@@ -266,27 +266,31 @@ def _point_spec(s: SphereCfg) -> PointSpec:
 
 
 def _robot(cfg: RunConfig, robot: LoadedRobot) -> RobotSettings:
-    rc, m = cfg.robot, robot.model.nv
-    ee = rc.end_effector or robot.end_effector
-    if not robot.model.existFrame(ee):
-        raise ConfigError(f"robot.end_effector: frame {ee!r} not in the model of {robot.name!r}")
-    r0, r1 = TASK_ROWS[rc.task_space]
-    q0 = as_vector(rc.q0, m, "robot.q0") if rc.q0 is not None else np.asarray(robot.q_neutral, dtype=float).copy()
-    known = rc.model_error.friction == "known"
-    return RobotSettings(end_effector=ee, task_space=rc.task_space, l=r1 - r0, lp=POINT_ROWS[rc.task_space], m=m,
-                         joint_names=tuple(robot.joint_names), q0=q0,
-                         gravity=None if rc.gravity is None else np.asarray(rc.gravity, dtype=float),
-                         mass_scale=rc.model_error.mass_scale, inertia_scale=rc.model_error.inertia_scale,
-                         damping=np.asarray(robot.damping, dtype=float).copy() if known else np.zeros(m))
+    arm, m = cfg.robot, robot.model.nv
+    ee_frame = arm.end_effector or robot.end_effector
+    if not robot.model.existFrame(ee_frame):
+        raise ConfigError(f"robot.end_effector: frame {ee_frame!r} not in the model of {robot.name!r}")
+    first_row, end_row = TASK_ROWS[arm.task_space]
+    if arm.q0 is not None:
+        q0 = as_vector(arm.q0, m, "robot.q0")
+    else:
+        q0 = np.asarray(robot.q_neutral, dtype=float).copy()
+    err = arm.model_error
+    damping = np.asarray(robot.damping, dtype=float).copy() if err.friction == "known" else np.zeros(m)
+    return RobotSettings(end_effector=ee_frame, task_space=arm.task_space, l=end_row - first_row,
+                         lp=POINT_ROWS[arm.task_space], m=m, joint_names=tuple(robot.joint_names), q0=q0,
+                         gravity=None if arm.gravity is None else np.asarray(arm.gravity, dtype=float),
+                         mass_scale=err.mass_scale, inertia_scale=err.inertia_scale, damping=damping)
 
 
 def _loop(cfg: RunConfig) -> LoopSettings:
-    lc = cfg.loop
-    return LoopSettings(rate_hz=lc.rate_hz, period=1.0 / lc.rate_hz, duration=lc.duration, fast=lc.fast,
-                        spin_ns=int(lc.spin_us * 1e3), max_consecutive_overruns=lc.max_consecutive_overruns,
-                        sched_fifo_priority=lc.sched_fifo_priority,
-                        cpu_affinity=None if lc.cpu_affinity is None else tuple(lc.cpu_affinity),
-                        mlockall=lc.mlockall, gc=lc.gc, watchdog_periods=lc.watchdog_periods)
+    section = cfg.loop
+    return LoopSettings(rate_hz=section.rate_hz, period=1.0 / section.rate_hz, duration=section.duration,
+                        fast=section.fast, spin_ns=int(section.spin_us * 1e3),
+                        max_consecutive_overruns=section.max_consecutive_overruns,
+                        sched_fifo_priority=section.sched_fifo_priority,
+                        cpu_affinity=None if section.cpu_affinity is None else tuple(section.cpu_affinity),
+                        mlockall=section.mlockall, gc=section.gc, watchdog_periods=section.watchdog_periods)
 
 
 def _gains(cfg: RunConfig, r: RobotSettings) -> Gains:
@@ -338,11 +342,11 @@ def _controller(cfg: RunConfig, r: RobotSettings, loop: LoopSettings) -> Control
     c = cfg.controller
     if c.kind == "robust" and r.l != r.lp:
         raise ConfigError("controller.kind: the robust law supports the planar_xy and translation task spaces")
-    tr = c.trajectory
+    traj_cfg = c.trajectory
     traj = TrajectorySettings(
-        kind=tr.kind, t0=tr.t0, duration=tr.duration,
-        start=None if tr.start is None else as_vector(tr.start, r.lp, "controller.trajectory.start"),
-        goal=None if tr.goal is None else as_vector(tr.goal, r.lp, "controller.trajectory.goal"))
+        kind=traj_cfg.kind, t0=traj_cfg.t0, duration=traj_cfg.duration,
+        start=None if traj_cfg.start is None else as_vector(traj_cfg.start, r.lp, "controller.trajectory.start"),
+        goal=None if traj_cfg.goal is None else as_vector(traj_cfg.goal, r.lp, "controller.trajectory.goal"))
     return ControllerSettings(kind=c.kind, acceleration=c.acceleration, compensation=c.compensation,
                               control_period=1.0 / c.rate_hz if c.rate_hz else loop.period,
                               allow_unstable=c.allow_unstable, trajectory=traj,
@@ -361,8 +365,8 @@ def _check_after(cfg: RunConfig, r: RobotSettings, limits: SafetyLimits, c: Cont
         try:
             RobustLaw.from_config(c, gains, c.control_period)
         except ConfigError as e:
-            mm = re.match(r"^controller\.robust: ([A-Za-z_]\w*): (.*)$", str(e), re.S)
-            raise (ConfigError(f"controller.robust.{mm.group(1)}: {mm.group(2)}") if mm else e) from None
+            match = re.match(r"^controller\.robust: ([A-Za-z_]\w*): (.*)$", str(e), re.S)
+            raise (ConfigError(f"controller.robust.{match.group(1)}: {match.group(2)}") if match else e) from None
     if cfg.robot.q0 is not None:
         q0 = r.q0
         bad = (q0 < limits.q_lower) | (q0 > limits.q_upper)
@@ -396,26 +400,26 @@ def safety_limits(cfg: RunConfig, robot: LoadedRobot) -> SafetyLimits:
     else:
         dq_max = robot.velocity_limit.copy()
         dq_max = np.where(np.isfinite(dq_max) & (dq_max > 0), dq_max, UNKNOWN_DQ_MAX)
-    lo = np.where(np.isfinite(robot.lower), robot.lower, -UNKNOWN_Q_LIMIT)
-    hi = np.where(np.isfinite(robot.upper), robot.upper, UNKNOWN_Q_LIMIT)
+    lower = np.where(np.isfinite(robot.lower), robot.lower, -UNKNOWN_Q_LIMIT)
+    upper = np.where(np.isfinite(robot.upper), robot.upper, UNKNOWN_Q_LIMIT)
     if s.q_lower is not None:
-        lo = as_vector(s.q_lower, m, "safety.q_lower")
+        lower = as_vector(s.q_lower, m, "safety.q_lower")
     if s.q_upper is not None:
-        hi = as_vector(s.q_upper, m, "safety.q_upper")
-    if np.any(lo >= hi):
-        j = int(np.flatnonzero(lo >= hi)[0])
+        upper = as_vector(s.q_upper, m, "safety.q_upper")
+    if np.any(lower >= upper):
+        j = int(np.flatnonzero(lower >= upper)[0])
         key = "safety.q_upper" if s.q_upper is not None else "safety.q_lower"
         raise ConfigError(f"{key}: joint {robot.joint_names[j]}: need q_lower < q_upper "
-                          f"({lo[j]:g} >= {hi[j]:g})")
+                          f"({lower[j]:g} >= {upper[j]:g})")
     ddq_max = None
     if s.ddq_max is not None:
         ddq_max = _positive(as_vector(s.ddq_max, m, "safety.ddq_max"), "safety.ddq_max")
-    zone = np.minimum(s.soft_zone, 0.5 * (hi - lo))  # the band fits inside a narrow joint range
+    zone = np.minimum(s.soft_zone, 0.5 * (upper - lower))  # the band fits inside a narrow joint range
     rate = None
     if s.tau_rate_max is not None:
         rate = _positive(as_vector(s.tau_rate_max, m, "safety.tau_rate_max"), "safety.tau_rate_max")
     try:
-        return SafetyLimits(tau_max=tau_max, q_lower=lo, q_upper=hi, dq_max=dq_max, ddq_max=ddq_max,
+        return SafetyLimits(tau_max=tau_max, q_lower=lower, q_upper=upper, dq_max=dq_max, ddq_max=ddq_max,
                             tau_rate_max=rate, soft_zone=zone, soft_damping=s.soft_damping,
                             object_timeout_s=s.object_timeout_s, fade_s=s.fade_s,
                             manipulability_min=s.manipulability_min)

@@ -152,14 +152,14 @@ def _check_backend_section(cfg: RunConfig, m: int) -> None:
     """The sim backend's ``torque_limit`` list against the robot's joints (key path kept)."""
     if str(cfg.backend.get("kind", "sim")) == "sim" and isinstance(cfg.backend.get("torque_limit"), list):
         try:
-            tl = as_vector(cfg.backend["torque_limit"], m, "backend.torque_limit")
+            limit = as_vector(cfg.backend["torque_limit"], m, "backend.torque_limit")
         except ConfigError:
             raise
         except (TypeError, ValueError) as e:
             raise ConfigError(f"backend.torque_limit: {e}") from None
-        if np.any(tl <= 0):
-            j = int(np.flatnonzero(tl <= 0)[0])
-            raise ConfigError(f"backend.torque_limit: must be > 0 (element [{j}] is {tl[j]:g})")
+        if np.any(limit <= 0):
+            j = int(np.flatnonzero(limit <= 0)[0])
+            raise ConfigError(f"backend.torque_limit: must be > 0 (element [{j}] is {limit[j]:g})")
 
 
 class Session:

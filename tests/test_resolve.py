@@ -120,21 +120,21 @@ class Node:
     tagged: bool = False
 
 
-def _strip(tp: Any) -> Any:
-    while typing.get_origin(tp) is typing.Annotated:
-        tp = typing.get_args(tp)[0]
-    return tp
+def _strip(annotation: Any) -> Any:
+    while typing.get_origin(annotation) is typing.Annotated:
+        annotation = typing.get_args(annotation)[0]
+    return annotation
 
 
-def _alternatives(tp: Any) -> list[Any]:
-    tp = _strip(tp)
-    if typing.get_origin(tp) in (typing.Union, types.UnionType):
-        return [a for x in typing.get_args(tp) for a in _alternatives(x) if a is not type(None)]
-    return [tp]
+def _alternatives(annotation: Any) -> list[Any]:
+    annotation = _strip(annotation)
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
+        return [a for x in typing.get_args(annotation) for a in _alternatives(x) if a is not type(None)]
+    return [annotation]
 
 
-def _is_model(tp: Any) -> bool:
-    return isinstance(tp, type) and issubclass(tp, BaseModel)
+def _is_model(annotation: Any) -> bool:
+    return isinstance(annotation, type) and issubclass(annotation, BaseModel)
 
 
 def _kind_of(model: type[BaseModel]) -> str | None:
@@ -153,8 +153,8 @@ _SUBSTITUTE: dict[tuple[type, str], Any] = {
 }
 
 
-def _nodes_of_type(tp: Any, path: str, field: Any) -> Node:
-    alts = _alternatives(tp)
+def _nodes_of_type(annotation: Any, path: str, field: Any) -> Node:
+    alts = _alternatives(annotation)
     if len(alts) == 1 and typing.get_origin(alts[0]) is list:
         elem = _nodes_of_type(typing.get_args(alts[0])[0], f"{path}[i]", field)
         return Node(path, field, elem.children, elem.tagged)
@@ -177,13 +177,13 @@ def model_nodes(model: type[BaseModel], prefix: str = "") -> list[Node]:
     out = []
     for name, f in model.model_fields.items():
         path = f"{prefix}.{name}" if prefix else name
-        tp = _SUBSTITUTE.get((model, name), f.annotation)
+        annotation = _SUBSTITUTE.get((model, name), f.annotation)
         if model is RunConfig and name == "backend":  # only the sim branch is documented here
             node = Node(path, f, [n for n in model_nodes(SimCfg, "backend(sim)") if n.path != "backend(sim).kind"])
             node.children.insert(0, Node("backend.kind", None, []))
             node.tagged = True
         else:
-            node = _nodes_of_type(tp, path, f)
+            node = _nodes_of_type(annotation, path, f)
         out.append(node)
     return out
 
@@ -435,15 +435,15 @@ def _concrete(path: str) -> str:
 
 def _derived_change(path: str, field: Any, raw: dict[str, Any]) -> list[tuple[str, Any]]:
     """From the key's type and default: the other bool, another choice, another number."""
-    tp = _strip(field.annotation)
+    annotation = _strip(field.annotation)
     default = _get(raw, path) if field.is_required() else field.get_default(call_default_factory=True)
-    if tp is bool:
+    if annotation is bool:
         return [(path, not default)]
-    if typing.get_origin(tp) is typing.Literal:
-        return [(path, next(c for c in typing.get_args(tp) if c != default))]
-    if tp in (int, float) and isinstance(default, (int, float)):
+    if typing.get_origin(annotation) is typing.Literal:
+        return [(path, next(c for c in typing.get_args(annotation) if c != default))]
+    if annotation in (int, float) and isinstance(default, (int, float)):
         for value in (default * 2, default + 1, default + 2, default * 0.5, default - 1):
-            value = tp(value)
+            value = annotation(value)
             if value != default and _parses(_changed(raw, [(path, value)])):
                 return [(path, value)]
     raise AssertionError(f"{path}: give its non-default value in CHANGES")
@@ -546,10 +546,9 @@ def test_changing_a_key_changes_the_resolved_run(key):
     where = _concrete(key)
     if key in ROBOT_KEYS:
         cfg0, cfg1 = parse(base), parse(_changed(base, ROBOT_KEYS[key]))
-        r0 = _robot(cfg0.robot.name, cfg0.robot.urdf, tuple(cfg0.robot.locked_joints))
-        r1 = _robot(cfg1.robot.name, cfg1.robot.urdf, tuple(cfg1.robot.locked_joints))
-        assert (r0.name, r0.model.nv, tuple(r0.joint_names)) != (r1.name, r1.model.nv, tuple(r1.joint_names)) \
-            or r0.urdf_sha256 != r1.urdf_sha256
+        before = _robot(cfg0.robot.name, cfg0.robot.urdf, tuple(cfg0.robot.locked_joints))
+        after = _robot(cfg1.robot.name, cfg1.robot.urdf, tuple(cfg1.robot.locked_joints))
+        assert (before.urdf_sha256, before.model.nv) != (after.urdf_sha256, after.model.nv)
         _resolve(_changed(base, ROBOT_KEYS[key]))  # and the run resolves on it
         return
     changes = CHANGES.get(key) or _derived_change(where, fields[key], base)
