@@ -326,6 +326,8 @@ CHANGES: dict[str, list[tuple[str, Any]]] = {
     "controller.spheres[i].Bo": [("controller.spheres[1].Bo", 1.0)],
     "controller.spheres[i].Ko": [("controller.spheres[1].Ko", 1.0)],
     "controller.spheres[i].rotation_deg": [("controller.spheres[1].rotation_deg", 30.0)],
+    "controller.spheres[i].boundary": [("controller.spheres[1].boundary", {"width": 0.01})],
+    "controller.spheres[i].boundary.width": [("controller.spheres[1].boundary", {"width": 0.02})],
     "controller.spheres[i].design": [("controller.spheres[1].design", {})],
     "controller.spheres[i].design.zeta": [("controller.spheres[0].design.zeta", 0.7)],
     "controller.spheres[i].design.omega": [("controller.spheres[0].design.omega", 5.0)],
