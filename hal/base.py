@@ -147,8 +147,15 @@ class Backend(ABC):
         return self._on_read_objects()
 
     def write(self, cmd: TorqueCommand) -> None:
+        """Apply ``cmd`` (active state only). A command that is not one finite value per joint
+        is refused here, for every backend, before it reaches the hardware: :class:`HalError`
+        ``"torque command must be <n> finite values, got ..."``."""
         self.check_writable()
-        self._on_write(cmd)
+        tau = np.asarray(cmd.tau, dtype=float)
+        joints = len(self.joint_names)
+        if (joints and tau.shape != (joints,)) or tau.ndim != 1 or not np.all(np.isfinite(tau)):
+            raise HalError(f"torque command must be {joints or 'one per joint:'} finite values, got {tau!r}")
+        self._on_write(TorqueCommand(tau))
 
     def check_writable(self) -> None:
         """Raise what :meth:`write` would raise now: after an emergency stop :class:`HalError`,

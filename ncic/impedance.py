@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ncic.linalg import spd_inv, spd_solve
+from hal.linalg import spd_inv, spd_solve
 
 
 @dataclass

@@ -15,7 +15,8 @@ Object source (``objects=``):
 * ``"recorded"`` — the default for hardware runs (and available for sim runs): the arm is the
   simulated plant of the recorded robot, started at the first recorded posture, and each tick
   the object reading is the recorded ``/objects`` message at or before the tick's time
-  (:class:`ReplayBackend`). The reading's ``stamp`` is the recorded one when the log has it,
+  (:class:`hal.replay.ReplayBackend`; this module gives it :func:`read_recorded_objects`). The
+  reading's ``stamp`` is the recorded one when the log has it,
   else the message time. Recorded readings carry no velocities, so an ``exact`` object
   estimator sees zero object velocity; a replay of a hardware run reproduces the controller's
   response to the recorded objects, not the recorded arm motion (the plant is a model).
@@ -30,16 +31,17 @@ import argparse
 import copy
 import sys
 import tempfile
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from hal.base import Backend, JointState, ObjectReading, TorqueCommand
-from hal.registry import BackendContext, create_backend, register_backend
+from hal.replay import RecordedObjects, ReplayBackend
 from ncic.config import TIME_MAX, ConfigError, RunConfig, apply_set, dump_yaml, parse, safe_load_text
 from ncic.logs.reader import LogError, LogScan, scan
+
+__all__ = ["RecordedObjects", "ReplayBackend", "ReplayError", "compare_torques", "read_recorded_objects",
+           "recorded_objects", "recorded_torques", "replay", "replay_config"]
 
 
 class ReplayError(ConfigError):
@@ -47,37 +49,18 @@ class ReplayError(ConfigError):
 
 
 # ------------------------------------------------------------------ what the log holds
-@dataclass
-class RecordedObjects:
-    """The ``/objects`` stream of a log: times t [s], positions (p, 3), validity, stamps."""
+def recorded_objects(s: LogScan) -> RecordedObjects:
+    """The ``/objects`` stream of a scanned log, for :class:`hal.replay.ReplayBackend`."""
+    return RecordedObjects.from_messages((ns, m) for _topic, ns, m in s.decoded("/objects"))
 
-    t: np.ndarray
-    positions: list[np.ndarray]
-    valid: list[np.ndarray]
-    stamps: np.ndarray
 
-    @staticmethod
-    def from_scan(s: LogScan) -> RecordedObjects:
-        ts, pos, val, st = [], [], [], []
-        for _topic, ns, m in s.decoded("/objects"):
-            t = float(m.get("t", ns / 1e9))
-            p = np.asarray(m.get("positions", []), dtype=float).reshape(-1, 3)
-            v = np.asarray(m.get("valid", [True] * len(p)), dtype=bool).reshape(-1)
-            ts.append(t)
-            pos.append(p)
-            val.append(v if len(v) == len(p) else np.ones(len(p), dtype=bool))
-            st.append(float(m.get("stamp", t)))
-        order = np.argsort(np.asarray(ts), kind="stable")
-        return RecordedObjects(np.asarray(ts)[order], [pos[i] for i in order], [val[i] for i in order],
-                               np.asarray(st)[order])
-
-    def at(self, t: float, planes: tuple = ()) -> ObjectReading:
-        """The latest recorded reading at or before t (the first one before the recording starts)."""
-        if not len(self.t):
-            return ObjectReading(t, np.zeros((0, 3)), np.zeros(0, dtype=bool), planes=planes)
-        k = max(0, int(np.searchsorted(self.t, t + 1e-9, side="right")) - 1)
-        return ObjectReading(float(self.stamps[k]), self.positions[k].copy(), self.valid[k].copy(), None, None,
-                             planes)
+def read_recorded_objects(path: str | Path) -> RecordedObjects:
+    """``backend.source``'s ``/objects`` (the replay backend's recording reader); a file that
+    is not a readable log is a :class:`ConfigError` naming ``backend.source``."""
+    try:
+        return recorded_objects(scan(path))
+    except LogError as e:
+        raise ConfigError(f"backend.source: {e}") from None
 
 
 def log_metadata(s: LogScan) -> dict[str, str]:
@@ -125,87 +108,6 @@ def _duration(s: LogScan, rate_hz: float) -> float:
     if not cands:
         raise ReplayError(f"{s.path}: no /joint_state and no stop event: nothing to replay")
     return max(cands)
-
-
-# ------------------------------------------------------------------ the replay backend
-class ReplayBackend(Backend):
-    """The simulated plant of the recorded robot, fed the recorded object readings.
-
-    Everything but the objects is the wrapped :class:`hal.sim.backend.SimBackend` (plant, contact
-    planes, torque limits, lockstep time). In ``ideal`` acceleration mode the policy evaluated
-    at every integrator stage (:mod:`ncic.closed_loop`) sees the recorded objects too.
-    """
-
-    def __init__(self, inner: Backend, objects: RecordedObjects) -> None:
-        super().__init__()
-        self.inner = inner
-        self.recorded = objects
-        self.joint_names = inner.joint_names
-        #: the sim options (the Session looks at ``cfg.camera``); replayed readings are exact copies
-        self.cfg = getattr(inner, "cfg", None)
-        self._planes = tuple((pl.point, pl.normal) for pl in getattr(inner, "planes", ()))
-
-    def _now(self) -> float:
-        return float(self.inner.read().t)
-
-    def _on_configure(self) -> None:
-        self.inner.configure()
-
-    def _on_activate(self) -> None:
-        self.inner.activate()
-
-    def _on_read(self) -> JointState:
-        return self.inner.read()
-
-    def _on_read_objects(self) -> ObjectReading:
-        return self.recorded.at(self._now(), self._planes)
-
-    def _on_write(self, cmd: TorqueCommand) -> None:
-        self.inner.write(cmd)
-
-    def _on_deactivate(self) -> None:
-        self.inner.deactivate()
-
-    def _on_emergency_stop(self) -> None:
-        self.inner.emergency_stop(self.estop_reason or "emergency stop")
-
-    def _on_close(self) -> None:
-        self.inner.close()
-
-    @property
-    def supports_ideal_mode(self) -> bool:
-        return self.inner.supports_ideal_mode
-
-    def sim_world(self):
-        """The wrapped simulator's plant, with the recorded object readings for the policy."""
-        import dataclasses
-
-        planes = self._planes
-        return dataclasses.replace(self.inner.sim_world(), objects_at=lambda t: self.recorded.at(t, planes))
-
-    def contact_force(self) -> np.ndarray | None:
-        return self.inner.contact_force()
-
-
-@register_backend("replay")
-def _make_replay(ctx: BackendContext) -> ReplayBackend:
-    """``backend: {kind: replay, source: FILE.mcap, sim: {<sim backend options>}}``."""
-    b = dict(ctx.config.backend)
-    source = b.get("source")
-    if not source:
-        raise ConfigError("backend.source: the recording to take /objects from is required")
-    extra = set(b) - {"kind", "source", "sim"}
-    if extra:
-        raise ConfigError(f"backend.{sorted(extra)[0]}: unknown key")
-    sim = dict(b.get("sim") or {"kind": "sim"})
-    sim.setdefault("kind", "sim")
-    inner_cfg = ctx.config.model_copy(update={"backend": sim})
-    inner = create_backend("sim", BackendContext(inner_cfg, ctx.robot, ctx.period))
-    try:
-        objs = RecordedObjects.from_scan(scan(source))
-    except LogError as e:
-        raise ConfigError(f"backend.source: {e}") from None
-    return ReplayBackend(inner, objs)
 
 
 # ------------------------------------------------------------------ replay()

@@ -28,7 +28,8 @@ from pydantic import ValidationError
 
 from hal.base import Backend, HalError, JointState, ObjectReading
 from hal.objects import open_source
-from hal.registry import BackendContext, available_backends, create_backend
+from hal.registry import BackendContext, create_backend
+from hal.sim.config import SimCfg, torque_limits
 from ncic import __version__
 from ncic.config import ConfigError, RunConfig, as_vector, dump_yaml, validation_to_config_error
 from ncic.controller import Controller, point_spec
@@ -239,14 +240,28 @@ def _validate_after_controller(cfg: RunConfig, ctrl: Controller, limits: SafetyL
             j = int(np.flatnonzero(bad)[0])
             raise ConfigError(f"robot.q0: joint {joint_names[j]} at {q0[j]:g} rad is outside its limits "
                               f"[{limits.q_lower[j]:g}, {limits.q_upper[j]:g}]")
-    if str(cfg.backend.get("kind", "sim")) == "sim" and isinstance(cfg.backend.get("torque_limit"), list):
-        try:
-            tl = as_vector(cfg.backend["torque_limit"], ctrl.m, "backend.torque_limit")
-        except ConfigError:
-            raise
-        except (TypeError, ValueError) as e:
-            raise ConfigError(f"backend.torque_limit: {e}") from None
-        _positive(tl, "backend.torque_limit")
+    if isinstance(cfg.backend, SimCfg):
+        torque_limits(cfg.backend, ctrl.m)  # one limit per joint (backend.torque_limit), before anything compiles
+
+
+def _read_recording(path: str):
+    from ncic.replay import read_recorded_objects
+
+    return read_recorded_objects(path)
+
+
+def backend_context(cfg: RunConfig, robot: LoadedRobot, period: float) -> BackendContext:
+    """What the configured backend's factory gets: its own section ``cfg.backend`` and the
+    resolved arm (initial posture, gravity, end-effector, seed, simulated world)."""
+    from hal.objects.config import source_config, world_objects
+
+    rc = cfg.robot
+    return BackendContext(
+        section=cfg.backend, robot=robot, period=period,
+        q0=None if rc.q0 is None else np.asarray(rc.q0, dtype=float),
+        gravity=None if rc.gravity is None else np.asarray(rc.gravity, dtype=float),
+        end_effector=rc.end_effector or robot.end_effector, seed=cfg.seed, world=world_objects(cfg),
+        sensor_objects=source_config(cfg).kind != "simulated", read_recording=_read_recording)
 
 
 class Session:
@@ -271,15 +286,12 @@ class Session:
         self.limits = safety_limits(cfg, self.robot)
         _validate_after_controller(cfg, self.controller, self.limits, list(self.robot.joint_names))
         self.period = 1.0 / cfg.loop.rate_hz
-        self.backend_kind = str(cfg.backend.get("kind", "sim"))
-        if self.backend_kind not in available_backends():
-            raise ConfigError(f"backend.kind: unknown backend {self.backend_kind!r}; "
-                              f"available: {', '.join(available_backends())}")
+        self.backend_kind = cfg.backend.kind
         try:
-            self.backend: Backend = create_backend(self.backend_kind, BackendContext(cfg, self.robot, self.period))
+            self.backend: Backend = create_backend(backend_context(cfg, self.robot, self.period))
         except ConfigError:
             raise
-        except ValidationError as e:  # the backend's own schema (SimCfg, CanBackendConfig)
+        except ValidationError as e:  # a registered backend validating its own keys
             raise validation_to_config_error(e, prefix="backend") from None
         except (ValueError, TypeError, HalError) as e:
             raise ConfigError(f"backend: {' '.join(str(e).split())}") from None

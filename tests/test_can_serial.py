@@ -40,7 +40,7 @@ def _sim_cluster(channel: str, watchdog_cfg: dict):
     cfg = CanBackendConfig.model_validate({"profile": "cia402", "buses": [
         {"interface": "virtual", "channel": channel, "drives": _drives()}], **watchdog_cfg})
     arm = SimArm(ArmPlant(planar_chain(3), Q0), DT, NAMES)
-    eng = SimDriveEngine(arm, "cia402")
+    eng = SimDriveEngine(arm, canopen=True)
     link = eng.add_bus(channel)
     for d in cfg.buses[0].drives:
         eng.add_cia402(link, d.joint, d.node_id, JointUnits.from_drive(d))

@@ -9,6 +9,7 @@ asserted on what the backend actually received.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 import signal
@@ -21,10 +22,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hal import registry
 from hal.base import Backend, JointState, ObjectReading, TorqueCommand
-from hal.registry import BackendContext
+from hal.registry import BACKENDS, BackendContext
 from hal.sim.backend import _make_sim
+from hal.sim.config import SimCfg
 from ncic.cli import main
 from ncic.config import load_config
 from ncic.controller import Controller
@@ -89,13 +90,13 @@ def inject(monkeypatch):
     made: list[InjectingBackend] = []
 
     def factory(ctx: BackendContext) -> Backend:
-        sim_cfg = ctx.config.model_copy(update={"backend": {"kind": "sim", **params.get("sim", {})}})
-        be = InjectingBackend(_make_sim(BackendContext(sim_cfg, ctx.robot, ctx.period)),
+        sim_section = SimCfg.model_validate(params.get("sim", {}))  # the wrapped simulator's own section
+        be = InjectingBackend(_make_sim(dataclasses.replace(ctx, section=sim_section)),
                               params.get("nan_at"), params.get("joint", 1))
         made.append(be)
         return be
 
-    monkeypatch.setitem(registry._FACTORIES, "test-inject", factory)
+    monkeypatch.setitem(BACKENDS.entries, "test-inject", factory)
     return params, made
 
 

@@ -15,27 +15,28 @@ The run config's ``objects:`` are then seen by an ideal camera and contact surfa
 the simulated arm (:mod:`hal.can.simworld`); ``backend.simulation.faults`` injects drive and
 bus faults at given controller times (:class:`hal.can.config.FaultInjection`).
 
-From a run config (``ncic run``) the factory validates the section, checks that the drives
-match the robot's joints and that every bus stays under ``bus_load_limit`` at the loop rate,
-and raises :class:`ncic.config.ConfigError` with the key path (``backend.buses[0].bitrate: ...``).
+From a run (``ncic run``) the factory gets the validated section (the run config's schema
+validates it: ``backend.buses[0].bitrate: ...``), checks that the drives match the robot's
+joints and that every bus stays under ``bus_load_limit`` at the loop rate, and raises
+:class:`hal.errors.ConfigError` with the key path. What differs between drive protocols is the
+profile's (:mod:`hal.can.profile`): this module names none.
 """
 
 from __future__ import annotations
 
 import logging
-import re
 import threading
 import time
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from pydantic import ValidationError
 
 from hal.base import Backend, HalError, JointState, ObjectReading, TorqueCommand
 from hal.can.busload import BusLoad, bus_load
 from hal.can.config import CanBackendConfig, FaultInjection
-from hal.can.units import JointUnits
+from hal.can.profile import PROFILES, DriveLink
+from hal.errors import ConfigError
 from hal.registry import BackendContext, register_backend
 
 log = logging.getLogger(__name__)
@@ -56,8 +57,11 @@ class CanBackend(Backend):
             raise HalError(f"backend drives {driven} do not match the robot's joints {list(self.joint_names)}"
                            f" (undriven {missing}, unknown {extra})")
         self._plant_factory = plant_factory
-        self.links: list = []
-        self.sim = None  # SimDriveEngine (can) or list[SimOdrive] (serial), for tests
+        #: the drive profile (:mod:`hal.can.profile`): the links, the simulated drives, the checks
+        self.profile = PROFILES.get(cfg.profile)
+        self.links: list[DriveLink] = []
+        #: the running simulated drives (simulate: true; tests look into them)
+        self.sim = None
         self.arm = None  # SimArm
         self._adapters: list = []
         self._n = len(self.joint_names)
@@ -78,47 +82,23 @@ class CanBackend(Backend):
 
     # --- simulated drives -----------------------------------------------------------------
     def _start_sim(self) -> list[str]:
-        """Build the simulated arm and its drives; return each serial port's device name."""
-        from hal.can.simdrive import SimArm, SimDriveEngine
+        """Build the simulated arm and its profile's drives; return the serial devices they answer on."""
+        from hal.can.simdrive import SimArm
 
         if self._plant_factory is None:
             raise HalError("simulate: true needs a plant (plant_factory or the run config's robot)")
         self.arm = SimArm(self._plant_factory(), self.period, self.joint_names)
         if self.world is not None and self.world.contact_planes:
             self.arm.external = self.world.external_torque
-        devices = []
-        if self.cfg.profile == "odrive":
-            from hal.can.odrive import SimOdrive
-
-            self.sim = [SimOdrive(self.arm, p) for p in self.cfg.serial]
-            self._refuse_enable()
-            return [s.device for s in self.sim]
-        eng = SimDriveEngine(self.arm, self.cfg.profile)
-        for b in self.cfg.buses:
-            link = eng.add_bus(b.channel)
-            for d in b.drives:
-                u = JointUnits.from_drive(d)
-                if self.cfg.profile == "cia402":
-                    eng.add_cia402(link, d.joint, d.node_id, u)
-                else:
-                    eng.add_mit(link, d.joint, d.node_id, u, d.mit, self.cfg.master_id, self.cfg.timing.watchdog)
-        self._refuse_enable()
-        self.sim = eng.start()
-        return devices
+        self.sim = self.profile.simulate(self.arm, self.cfg)
+        for f in self.cfg.simulation.faults:
+            if f.kind == "refuse_enable":
+                self._sim_drive(f.joint).inject(f.kind, f.code)
+        self.sim.start()
+        return list(self.sim.devices)
 
     def _sim_drive(self, joint: str):
         return next(d for d in self.arm.drives if d.joint == joint)
-
-    def _refuse_enable(self) -> None:
-        for f in self.cfg.simulation.faults:
-            if f.kind == "refuse_enable":
-                d = self._sim_drive(f.joint)
-                if self.cfg.profile == "cia402":
-                    d.refuse_enable = True
-                elif self.cfg.profile == "mit":
-                    d.mute = True  # an actuator that does not answer "enter motor mode"
-                else:
-                    d.refuse_closed_loop = True
 
     def _inject_due(self, t: float) -> None:
         """Start the injected faults whose time has come (before measuring the cycle at ``t``)."""
@@ -128,69 +108,36 @@ class CanBackend(Backend):
             if f.kind in ("bus_error", "bus_off"):
                 names = [b.name for b in self.cfg.buses]
                 k = names.index(f.bus) if f.bus is not None else 0
-                if f.kind == "bus_error":  # an error frame on the wire (SocketCAN: CAN_ERR_BUSERROR)
-                    import can
-
-                    self.sim.links[k].bus.send(can.Message(arbitration_id=0x20000080, is_extended_id=True,
-                                                           is_error_frame=True, data=bytes(8)))
-                    time.sleep(0.002)  # let the master's receive thread see it
+                if f.kind == "bus_error":  # an error frame on the wire
+                    self.sim.send_error_frame(k)
                 else:  # the master's adapter is gone: every later send fails
                     self.links[k].bus.shutdown()
                 continue
-            d = self._sim_drive(f.joint)
-            if f.kind == "mute":
-                if self.cfg.profile == "cia402":
-                    d.mute_tpdo = True
-                else:
-                    d.mute = True
-            elif f.kind == "heartbeat_lost":
-                d.stop_heartbeat()
-            elif self.cfg.profile == "cia402":  # fault
-                d.inject_fault(f.code)
-                time.sleep(0.002)  # the EMCY reaches the master's receive thread
-            else:  # odrive axis error: the axis drops to IDLE (seen at the next status poll)
-                from hal.can.odrive import AXIS_STATE_IDLE
-
-                d.state, d.error = AXIS_STATE_IDLE, d.error | f.code
+            self._sim_drive(f.joint).inject(f.kind, f.code)
 
     # --- lifecycle hooks ------------------------------------------------------------------
     def _on_configure(self) -> None:
         idx = {j: i for i, j in enumerate(self.joint_names)}
         devices = self._start_sim() if self.cfg.simulate else []
         try:
-            if self.cfg.profile == "cia402":
-                from hal.can.cia402 import Cia402Bus
-
-                for b in self.cfg.buses:
-                    self.links.append(Cia402Bus(b, idx, self.cfg.timing, self.cfg.mode, self.cfg.fault_reset))
-            elif self.cfg.profile == "mit":
-                from hal.can.mit import MitBus
-
-                for b in self.cfg.buses:
-                    self.links.append(MitBus(b, idx, self.cfg.timing, self.cfg.master_id))
-            else:
-                from hal.can.odrive import OdrivePort
-
-                for k, p in enumerate(self.cfg.serial):
-                    self.links.append(OdrivePort(p, devices[k] if devices else p.port, idx, self.cfg.timing))
+            self.links = self.profile.open_links(self.cfg, idx, devices)
             for link in self.links:
-                if hasattr(link, "configure"):
-                    link.configure()
+                link.configure()
         except BaseException:
             self._on_close()
             raise
 
     def _on_activate(self) -> None:
         self._q[:] = self._dq[:] = self._tau[:] = 0.0
-        if self.cfg.profile == "cia402":
+        if self.profile.enable_keepalive:
             self._enable_keeping_alive()
         else:
             for link in self.links:
                 link.enable()
         self._cycles = 0
         self._t0 = time.monotonic()
-        if self.cfg.profile == "cia402":
-            for link in self.links:  # enable-operation + zero torque in the cyclic RPDO before the 1st SYNC
+        if self.profile.first_cycle_after_enable:
+            for link in self.links:  # e.g. CiA 402: enable-operation + zero torque in the RPDO before the 1st SYNC
                 link.write(np.zeros(self._n))
             self._exchange(require_enabled=True)
         else:
@@ -199,7 +146,7 @@ class CanBackend(Backend):
         self._fresh = True
 
     def _enable_keeping_alive(self) -> None:
-        """Enable every CiA 402 drive over SDO while a helper thread sends zero-torque RPDOs to
+        """Enable every drive (CiA 402: over SDO) while a helper thread sends zero-torque RPDOs to
         those already enabled, at a quarter of their watchdog (RPDO timeout 0x1400:05).
 
         Enabling the drives one by one over SDO, and the controller's start-up before its first
@@ -258,11 +205,10 @@ class CanBackend(Backend):
             self._fresh = active
         else:
             for link in self.links:
-                if hasattr(link, "check"):
-                    link.check()
+                link.check()
         t = self._cycles * self.period if self.cfg.simulate else time.monotonic() - self._t0
         self._t = t
-        tau = None if self.cfg.profile == "odrive" else self._tau.copy()
+        tau = self._tau.copy() if self.profile.measures_torque else None
         f_ext = self.contact_force()
         return JointState(t=t, q=self._q.copy(), dq=self._dq.copy(), tau=tau,
                           f_ext=np.zeros(3) if f_ext is None else f_ext)
@@ -288,9 +234,7 @@ class CanBackend(Backend):
         return backend_check_lines(self)
 
     def _on_write(self, cmd: TorqueCommand) -> None:
-        tau = np.asarray(cmd.tau, dtype=float)
-        if tau.shape != (self._n,) or not np.all(np.isfinite(tau)):
-            raise HalError(f"torque command must be {self._n} finite values, got {tau!r}")
+        tau = cmd.tau  # one finite value per joint: checked by Backend.write
         self._fresh = False
         if self._keepalive is not None:
             self._stop_keepalive()
@@ -326,8 +270,7 @@ class CanBackend(Backend):
                 log.exception("closing %s", link)
         self.links = []
         if self.sim is not None:
-            for s in self.sim if isinstance(self.sim, list) else [self.sim]:
-                s.stop()
+            self.sim.stop()
             self.sim = None
 
 
@@ -339,86 +282,49 @@ def build_can_backend(cfg: CanBackendConfig, joint_names, period: float,
     return CanBackend(cfg, joint_names, period, plant_factory)
 
 
-_PATH_MSG = re.compile(r"^([A-Za-z_][\w]*(?:\[\d+\])*(?:\.[A-Za-z_][\w]*(?:\[\d+\])*)*):\s*(.*)$", re.S)
-
-
-def config_error(exc: ValidationError, prefix: str = "backend"):
-    """A pydantic error of :class:`CanBackendConfig` as a one-line ``ncic.config.ConfigError``.
-
-    Field errors carry their location; the cross-field checks of ``CanBackendConfig._check``
-    put the key path at the start of their message. Either way the path gets ``prefix.``.
-    """
-    from ncic.config import ConfigError, format_loc, validation_to_config_error
-
-    errs = exc.errors()
-    best = max(errs, key=lambda x: len(format_loc(x["loc"])))
-    if format_loc(best["loc"]) == "<root>" and best["type"] == "value_error":
-        msg = best["msg"].removeprefix("Value error, ")
-        m = _PATH_MSG.match(msg)
-        if m:
-            return ConfigError(f"{prefix}.{m.group(1)}: {m.group(2)}")
-        return ConfigError(f"{prefix}: {msg}")
-    return validation_to_config_error(exc, prefix=prefix)
-
-
 def _plant_factory(ctx: BackendContext) -> Callable[[], Any]:
     """The simulated arm, exactly as the sim backend builds it: the true model (URDF masses,
-    friction), ``robot.gravity`` if given, ``robot.q0`` else the robot's neutral posture."""
-    import pinocchio as pin
+    friction), the run's gravity, its initial posture (``robot.q0``, else the neutral one)."""
+    from hal.sim.plant import ArmPlant, true_model
 
-    from hal.sim.plant import ArmPlant
-
-    rc, robot = ctx.config.robot, ctx.robot
-    model = robot.model.copy()
-    if rc.gravity is not None:
-        model.gravity = pin.Motion(np.asarray(rc.gravity, dtype=float), np.zeros(3))
-    q0 = np.asarray(rc.q0, dtype=float) if rc.q0 is not None else np.asarray(robot.q_neutral, dtype=float)
+    robot = ctx.robot
+    model = true_model(robot.model, ctx.gravity)
+    q0 = np.asarray(robot.q_neutral if ctx.q0 is None else ctx.q0, dtype=float)
     damping = np.asarray(robot.damping, dtype=float)
     return lambda: ArmPlant(model, q0, damping=damping)
 
 
 def _world(ctx: BackendContext, cfg: CanBackendConfig):
-    """Objects and contact surfaces of the run config, for the simulated arm (None if there are none)."""
-    from hal.objects.config import source_config, world_objects
-    from ncic.config import ConfigError
-
-    objects = world_objects(ctx.config)
-    if not objects:
+    """Objects and contact surfaces of the run, for the simulated arm (None if there are none)."""
+    if not ctx.world:
         return None
-    if not cfg.simulate and source_config(ctx.config).kind != "simulated":
+    if not cfg.simulate and ctx.sensor_objects:
         return None  # a live sensor sees the objects; world planes are geometry for the virtual force only
     if not cfg.simulate:
         raise ConfigError("objects: the CAN/serial backend has no camera; objects are only seen by the "
                           "simulated arm (backend.simulate: true) — remove them to run on hardware")
-    for i, o in enumerate(objects):
+    for i, o in enumerate(ctx.world):
         if o.kind == "plane" and o.contact and o.Mw > 0:
             raise ConfigError(f"objects[{i}].Mw: the simulated drives' arm supports contact with Mw = 0 only")
     from hal.can.simworld import SimWorld
     from hal.sim.environment import build_environment
 
-    points, planes = build_environment(objects)
-    ee = ctx.config.robot.end_effector or ctx.robot.end_effector
+    points, planes = build_environment(ctx.world)
+    ee = ctx.end_effector or ctx.robot.end_effector
     if not ctx.robot.model.existFrame(ee):
         raise ConfigError(f"robot.end_effector: frame {ee!r} not in the model")
     return SimWorld(ctx.robot.model, ee, points, planes)
 
 
+@register_backend("can")
+@register_backend("serial")
 def _from_context(ctx: BackendContext) -> CanBackend:
-    from ncic.config import ConfigError
-
-    section = ctx.config.get("backend") if isinstance(ctx.config, dict) else getattr(ctx.config, "backend", None)
-    if isinstance(section, CanBackendConfig):
-        cfg = section
-    elif isinstance(section, dict):
-        try:
-            cfg = CanBackendConfig.model_validate(section)
-        except ValidationError as e:
-            raise config_error(e) from None
-    else:
-        raise ConfigError("backend: section missing for kind can/serial")
+    """The backend of the validated section ``ctx.section``, checked against the robot's joints
+    and, per bus, the load at the loop rate (:class:`ConfigError` with the key path)."""
+    cfg: CanBackendConfig = ctx.section
     names = tuple(ctx.robot.joint_names)
     driven = [d.joint for d in cfg.drives()]
-    key = "backend.serial" if cfg.profile == "odrive" else "backend.buses"
+    key = f"backend.{'serial' if PROFILES.get(cfg.profile).transport == 'serial' else 'buses'}"
     missing = [j for j in names if j not in driven]
     extra = [j for j in driven if j not in names]
     if missing or extra:
@@ -434,13 +340,3 @@ def _from_context(ctx: BackendContext) -> CanBackend:
     world = _world(ctx, cfg)
     plant_factory = _plant_factory(ctx) if cfg.simulate else None
     return CanBackend(cfg, names, ctx.period, plant_factory, world)
-
-
-@register_backend("can")
-def _make_can(ctx: BackendContext) -> Backend:
-    return _from_context(ctx)
-
-
-@register_backend("serial")
-def _make_serial(ctx: BackendContext) -> Backend:
-    return _from_context(ctx)

@@ -21,8 +21,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from hal.can.codec import TPDO_MAPS_CLASSIC, TPDO_MAPS_FD
 from hal.can.config import CanBackendConfig
+from hal.can.profile import PROFILES
 
 _FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 
@@ -61,25 +61,22 @@ class BusLoad:
 
 
 def bus_load(cfg: CanBackendConfig, rate_hz: float, limit: float | None = None) -> list[BusLoad]:
-    """Utilisation of each configured CAN bus at ``rate_hz`` control cycles per second."""
+    """Utilisation of each configured CAN bus at ``rate_hz`` control cycles per second, from the
+    frames the profile sends per cycle (:meth:`hal.can.profile.DriveProfile.cycle_frames`)."""
     limit = cfg.bus_load_limit if limit is None else limit
+    profile = PROFILES.get(cfg.profile)
     out = []
     for b in cfg.buses:
-        fd = b.fd
         data_rate = b.data_bitrate or b.bitrate
 
-        def t(n: int, fd: bool = fd, data_rate: float = data_rate, b=b) -> float:
-            return fd_frame_time(n, b.bitrate, data_rate) if fd else classic_frame_bits(n) / b.bitrate
+        def frame_time(n: int, b=b, data_rate: float = data_rate) -> float:
+            return fd_frame_time(n, b.bitrate, data_rate) if b.fd else classic_frame_bits(n) / b.bitrate
 
-        k = len(b.drives)
-        if cfg.profile == "cia402":
-            tpdos = [sum(bits for _, bits in m) // 8 for m in (TPDO_MAPS_FD if fd else TPDO_MAPS_CLASSIC)]
-            busy = t(0) + k * (t(4) + sum(t(n) for n in tpdos))
-            frames = 1 + k * (1 + len(tpdos))
-        else:  # mit
-            busy = k * (t(8) + t(6))
-            frames = 2 * k
-        busy += k * t(1) / (rate_hz * cfg.timing.heartbeat_period) if cfg.profile == "cia402" else 0.0
+        drives = len(b.drives)
+        frames = profile.cycle_frames(b, cfg)
+        busy = sum(frame_time(n) for n in frames.per_bus) + drives * sum(frame_time(n) for n in frames.per_drive)
+        busy += drives * sum(frame_time(n) / (rate_hz * every) for n, every in frames.periodic)
+        count = len(frames.per_bus) + drives * len(frames.per_drive)
         load = busy * rate_hz
-        out.append(BusLoad(b.name, k, frames, busy, load, limit, load <= limit))
+        out.append(BusLoad(b.name, drives, count, busy, load, limit, load <= limit))
     return out

@@ -25,8 +25,9 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 from hal.base import HalError
 from hal.can import codec
 from hal.can.codec import PdoLayout
-from hal.can.config import BusConfig, DriveConfig, Timing
-from hal.can.simdrive import EDS_PATH
+from hal.can.config import BusConfig, CanBackendConfig, DriveConfig, Timing
+from hal.can.profile import PROFILES, CycleFrames, DriveLink, DriveProfile
+from hal.can.simdrive import EDS_PATH, SimArm, SimDriveEngine
 from hal.can.transport import BusWatch, open_bus, send
 from hal.can.units import JointUnits
 
@@ -80,7 +81,7 @@ class _Slot:
         return f"drive {self.cfg.joint} (node {self.cfg.node_id})"
 
 
-class Cia402Bus:
+class Cia402Bus(DriveLink):
     """The CiA 402 drives of one bus, in config order; ``index`` maps each to a controller joint."""
 
     def __init__(self, cfg: BusConfig, joint_index: dict[str, int], timing: Timing, mode: str,
@@ -325,3 +326,60 @@ class Cia402Bus:
             q[s.index] = s.units.counts_to_q(v[codec.POSITION_ACTUAL])
             dq[s.index] = s.units.counts_to_dq(v[codec.VELOCITY_ACTUAL])
             tau[s.index] = s.units.permille_to_torque(v[codec.TORQUE_ACTUAL])
+
+
+class Cia402Profile(DriveProfile):
+    """CANopen drives (CiA 402) in cyclic synchronous torque (fallback profile torque) on CAN buses."""
+
+    name = "cia402"
+    transport = "can"
+    faults = frozenset(("mute", "fault", "bus_error", "bus_off", "refuse_enable", "heartbeat_lost"))
+    enable_keepalive = True
+    first_cycle_after_enable = True
+
+    def check_config(self, cfg: CanBackendConfig) -> None:
+        for bus_at, bus in enumerate(cfg.buses):
+            for drive_at, drive in enumerate(bus.drives):
+                at = f"buses[{bus_at}].drives[{drive_at}]"
+                if drive.rated_torque is None:
+                    raise ValueError(f"{at}.rated_torque: required for cia402 (0x6076, N·m)")
+                if (drive.counts_per_rad is None) == (drive.counts_per_rev is None):
+                    raise ValueError(f"{at}: give exactly one of counts_per_rad, counts_per_rev")
+                if not 1 <= drive.node_id <= 127:
+                    raise ValueError(f"{at}.node_id: CANopen node_id must be 1..127")
+
+    def open_links(self, cfg: CanBackendConfig, joint_index: dict[str, int], devices: list[str]) -> list[DriveLink]:
+        return [Cia402Bus(bus, joint_index, cfg.timing, cfg.mode, cfg.fault_reset) for bus in cfg.buses]
+
+    def cycle_frames(self, bus: BusConfig, cfg: CanBackendConfig) -> CycleFrames:
+        """SYNC; per drive the RPDO (4 bytes) and the TPDOs (8 + 4 bytes classic, 12 bytes FD);
+        per drive a 1-byte heartbeat every ``timing.heartbeat_period``."""
+        tpdos = tuple(sum(bits for _, bits in m) // 8 for m in (codec.TPDO_MAPS_FD if bus.fd
+                                                                  else codec.TPDO_MAPS_CLASSIC))
+        return CycleFrames(per_bus=(0,), per_drive=(4, *tpdos), periodic=((1, cfg.timing.heartbeat_period),))
+
+    def mode_text(self, cfg: CanBackendConfig) -> str:
+        return f", 0x6060 mode {'10 cyclic synchronous torque' if cfg.mode == 'cst' else '4 profile torque'}"
+
+    def drive_text(self, drive: DriveConfig) -> str:
+        units = JointUnits.from_drive(drive)
+        dq_step = 1.0 / (units.velocity_counts_per_rad_s * units.gear_ratio)
+        return (f"encoder {units.counts_per_rad:.6g} counts/rad -> "
+                f"{1.0 / (units.counts_per_rad * units.gear_ratio):.3g} rad, velocity step {dq_step:.3g} rad/s; "
+                f"torque step {units.torque_step():.3g} N m (rated {units.rated_torque:g} N m, int16 range "
+                f"±{32.767 * units.gear_ratio * units.rated_torque:.4g} N m)")
+
+    def timing_text(self, timing: Timing) -> str:
+        return (f", heartbeat {timing.heartbeat_period * 1e3:g} ms (lost after "
+                f"{timing.heartbeat_timeout * 1e3:g} ms)")
+
+    def simulate(self, arm: SimArm, cfg: CanBackendConfig) -> SimDriveEngine:
+        engine = SimDriveEngine(arm, canopen=True)
+        for bus in cfg.buses:
+            link = engine.add_bus(bus.channel)
+            for drive in bus.drives:
+                engine.add_cia402(link, drive.joint, drive.node_id, JointUnits.from_drive(drive))
+        return engine
+
+
+PROFILES.add("cia402", Cia402Profile())

@@ -1,10 +1,13 @@
 """The ``backend:`` section of a run config when ``kind: can`` (or ``serial``): buses, drives, units.
 
-One schema for the three drive profiles:
+One schema for every drive profile (:data:`hal.can.profile.PROFILES`), e.g.
 
 * ``cia402`` — CANopen drives (CiA 402, cyclic synchronous torque) on one or more CAN buses;
 * ``mit`` — MIT-protocol actuators (mini-cheetah, CubeMars AK, T-motor) on CAN buses;
 * ``odrive`` — ODrive boards over their ASCII protocol on serial ports (``kind: serial``).
+
+The checks common to all are here; what one profile requires (CiA 402's rated torque, MIT's
+classic CAN) is its profile's :meth:`~hal.can.profile.DriveProfile.check_config`.
 
 Per-joint units (see :mod:`hal.can.units`): the motor angle is
 ``θ_m = direction · gear_ratio · (q − zero_offset)`` and the motor torque is
@@ -18,7 +21,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-Profile = Literal["cia402", "mit", "odrive"]
+#: a drive profile's name (one of :data:`hal.can.profile.PROFILES`, checked by the section)
+Profile = str
 
 
 class _Strict(BaseModel):
@@ -100,15 +104,8 @@ class Timing(_Strict):
     status_every: int = Field(10, ge=1, le=10**6, description="odrive: poll axis error every N cycles")
 
 
+#: the injectable faults; which ones a profile's simulated drives show is its ``faults``
 FaultKind = Literal["mute", "fault", "bus_error", "bus_off", "refuse_enable", "heartbeat_lost"]
-
-#: which injected faults each simulated drive profile can show (MIT has no fault word or heartbeat,
-#: an ODrive no bus)
-FAULTS_BY_PROFILE: dict[str, frozenset[str]] = {
-    "cia402": frozenset(("mute", "fault", "bus_error", "bus_off", "refuse_enable", "heartbeat_lost")),
-    "mit": frozenset(("mute", "bus_error", "bus_off", "refuse_enable")),
-    "odrive": frozenset(("mute", "fault", "refuse_enable")),
-}
 
 
 class FaultInjection(_Strict):
@@ -156,16 +153,21 @@ class CanBackendConfig(_Strict):
 
     @model_validator(mode="after")
     def _check(self) -> CanBackendConfig:
+        from hal.can.profile import PROFILES
+
+        if self.profile not in PROFILES:
+            raise ValueError(f"profile: unknown drive profile {self.profile!r}; available: "
+                             f"{', '.join(PROFILES.names())}")
+        profile = PROFILES.get(self.profile)
         drives = self.drives()
-        if self.kind is not None and (self.kind == "serial") != (self.profile == "odrive"):
-            want = "serial" if self.profile == "odrive" else "can"
-            raise ValueError(f"kind: profile {self.profile} runs with kind {want!r}, not {self.kind!r}")
+        wires = "serial" if profile.transport == "serial" else "buses"
+        if self.kind is not None and self.kind != profile.transport:
+            raise ValueError(f"kind: profile {self.profile} runs with kind {profile.transport!r}, not {self.kind!r}")
         if not drives:
-            key = "serial" if self.profile == "odrive" else "buses"
-            raise ValueError(f"{key}: no drives: give buses (cia402/mit) or serial (odrive)")
-        if self.profile == "odrive":
+            raise ValueError(f"{wires}: no drives: give buses (CAN profiles) or serial (serial profiles)")
+        if profile.transport == "serial":
             if self.buses:
-                raise ValueError("buses: profile odrive uses serial:, not buses:")
+                raise ValueError(f"buses: profile {self.profile} uses serial:, not buses:")
         elif self.serial:
             raise ValueError(f"serial: profile {self.profile} uses buses:, not serial:")
         joints = [d.joint for d in drives]
@@ -181,26 +183,15 @@ class CanBackendConfig(_Strict):
                 raise ValueError(f"buses[{bi}].drives: duplicate node_id on bus {b.name}")
             if self.simulate and b.interface != "virtual":
                 raise ValueError(f"buses[{bi}].interface: simulate: true needs interface 'virtual'")
-            if b.fd and self.profile == "mit":
-                raise ValueError(f"buses[{bi}].fd: MIT actuators speak classic CAN")
-            for di, d in enumerate(b.drives):
-                at = f"buses[{bi}].drives[{di}]"
-                if self.profile == "cia402":
-                    if d.rated_torque is None:
-                        raise ValueError(f"{at}.rated_torque: required for cia402 (0x6076, N·m)")
-                    if (d.counts_per_rad is None) == (d.counts_per_rev is None):
-                        raise ValueError(f"{at}: give exactly one of counts_per_rad, counts_per_rev")
-                    if not 1 <= d.node_id <= 127:
-                        raise ValueError(f"{at}.node_id: CANopen node_id must be 1..127")
-        if self.profile == "mit":
-            for d in drives:
-                if d.mit is None:
-                    d.mit = MitLimits()
-        self._check_faults(joints, names)
+            if b.fd and profile.classic_can_only:
+                raise ValueError(f"buses[{bi}].fd: profile {self.profile} speaks classic CAN only")
+        profile.check_config(self)
+        for d in drives:
+            profile.complete_drive(d)
+        self._check_faults(joints, names, profile.faults)
         return self
 
-    def _check_faults(self, joints: list[str], buses: list[str]) -> None:
-        allowed = FAULTS_BY_PROFILE[self.profile]
+    def _check_faults(self, joints: list[str], buses: list[str], allowed: frozenset[str]) -> None:
         for k, f in enumerate(self.simulation.faults):
             at = f"simulation.faults[{k}]"
             if not self.simulate:

@@ -14,7 +14,9 @@ import can
 
 from hal.base import HalError
 from hal.can import codec
-from hal.can.config import BusConfig, MitLimits, Timing
+from hal.can.config import BusConfig, CanBackendConfig, DriveConfig, MitLimits, Timing
+from hal.can.profile import PROFILES, CycleFrames, DriveLink, DriveProfile
+from hal.can.simdrive import SimArm, SimDriveEngine
 from hal.can.transport import open_bus, send
 from hal.can.units import JointUnits
 
@@ -33,7 +35,9 @@ class _Motor:
         return f"motor {self.cfg.joint} (id {self.cfg.node_id})"
 
 
-class MitBus:
+class MitBus(DriveLink):
+    """The MIT actuators of one bus, in config order; ``joint_index`` maps each to a controller joint."""
+
     def __init__(self, cfg: BusConfig, joint_index: dict[str, int], timing: Timing, master_id: int) -> None:
         self.cfg, self.timing, self.master_id = cfg, timing, master_id
         self.motors = [_Motor(d, joint_index[d.joint]) for d in cfg.drives]
@@ -122,3 +126,44 @@ class MitBus:
             q[m.index] = m.units.joint_angle(m.p)
             dq[m.index] = m.units.joint_velocity(m.v)
             tau[m.index] = m.units.joint_torque(m.t)
+
+
+class MitProfile(DriveProfile):
+    """MIT-protocol actuators on CAN buses, pure torque mode (kp = kd = 0)."""
+
+    name = "mit"
+    transport = "can"
+    faults = frozenset(("mute", "bus_error", "bus_off", "refuse_enable"))
+    classic_can_only = True
+
+    def complete_drive(self, drive: DriveConfig) -> None:
+        if drive.mit is None:
+            drive.mit = MitLimits()
+
+    def open_links(self, cfg: CanBackendConfig, joint_index: dict[str, int], devices: list[str]) -> list[DriveLink]:
+        return [MitBus(bus, joint_index, cfg.timing, cfg.master_id) for bus in cfg.buses]
+
+    def cycle_frames(self, bus: BusConfig, cfg: CanBackendConfig) -> CycleFrames:
+        return CycleFrames(per_drive=(8, 6))  # command 8 B, reply 6 B
+
+    def mode_text(self, cfg: CanBackendConfig) -> str:
+        return f", pure torque (kp = kd = 0), replies on id 0x{cfg.master_id:X}"
+
+    def drive_text(self, drive: DriveConfig) -> str:
+        lim, gear = drive.mit, drive.gear_ratio
+        return (f"position step {codec.quantum(-lim.p_max, lim.p_max, 16) / gear:.3g} rad "
+                f"(±{lim.p_max / gear:g}), velocity step {codec.quantum(-lim.v_max, lim.v_max, 12) / gear:.3g} "
+                f"rad/s, torque step {codec.quantum(-lim.t_max, lim.t_max, 12) * gear:.3g} N m "
+                f"(±{lim.t_max * gear:g})")
+
+    def simulate(self, arm: SimArm, cfg: CanBackendConfig) -> SimDriveEngine:
+        engine = SimDriveEngine(arm, canopen=False)
+        for bus in cfg.buses:
+            link = engine.add_bus(bus.channel)
+            for drive in bus.drives:
+                engine.add_mit(link, drive.joint, drive.node_id, JointUnits.from_drive(drive), drive.mit,
+                               cfg.master_id, cfg.timing.watchdog)
+        return engine
+
+
+PROFILES.add("mit", MitProfile())

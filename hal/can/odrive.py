@@ -19,8 +19,10 @@ import time
 import serial
 
 from hal.base import HalError
-from hal.can.config import SerialPortConfig, Timing
+from hal.can.config import CanBackendConfig, DriveConfig, SerialPortConfig, Timing
+from hal.can.profile import PROFILES, DriveLink, DriveProfile
 from hal.can.pty_lines import pty_lines
+from hal.can.simdrive import SimArm, SimulatedDrive
 from hal.can.units import JointUnits
 
 AXIS_STATE_IDLE, AXIS_STATE_CLOSED_LOOP = 1, 8
@@ -39,7 +41,7 @@ class _Axis:
         return f"odrive axis{self.axis} ({self.cfg.joint})"
 
 
-class OdrivePort:
+class OdrivePort(DriveLink):
     """The axes of one ODrive board; ``channel`` is the device (or pty slave) to open."""
 
     def __init__(self, cfg: SerialPortConfig, channel: str, joint_index: dict[str, int], timing: Timing) -> None:
@@ -158,7 +160,7 @@ class OdrivePort:
 # --- simulated ODrive ----------------------------------------------------------------------
 
 
-class _SimAxis:
+class _SimAxis(SimulatedDrive):
     def __init__(self, arm, joint: str, axis: int, units: JointUnits) -> None:
         self.arm, self.joint, self.axis, self.units = arm, joint, axis, units
         self.joint_index = arm.index(joint)
@@ -174,6 +176,14 @@ class _SimAxis:
 
     def joint_torque(self) -> float:
         return self.units.joint_torque(self.torque) if self.state == AXIS_STATE_CLOSED_LOOP else 0.0
+
+    def inject(self, kind: str, code: int = 0) -> None:
+        if kind == "mute":
+            self.mute = True
+        elif kind == "refuse_enable":
+            self.refuse_closed_loop = True
+        else:  # fault: an axis error drops the axis to IDLE (seen at the next status poll)
+            self.state, self.error = AXIS_STATE_IDLE, self.error | code
 
     def check_watchdog(self, now: float) -> None:
         if (self.state == AXIS_STATE_CLOSED_LOOP and self.watchdog_enabled and self.watchdog_timeout > 0
@@ -271,3 +281,59 @@ class SimOdrive:
         except (KeyError, IndexError, ValueError):
             return "invalid command format" if cmd in ("r", "f") else None
         return None
+
+
+class SimOdriveBoards(list):
+    """The simulated boards of one backend (a list of :class:`SimOdrive`, one per port)."""
+
+    @property
+    def devices(self) -> list[str]:
+        return [board.device for board in self]
+
+    def start(self) -> SimOdriveBoards:
+        return self  # each board's thread runs from its construction
+
+    def stop(self) -> None:
+        for board in self:
+            board.stop()
+
+    def send_error_frame(self, bus: int) -> None:
+        raise NotImplementedError("a serial port has no bus errors")
+
+
+#: bytes per axis and cycle of the ASCII protocol: "c 0 -1.23457\n" + "u 0\n" + "f 0\n" out,
+#: "0.123456789 -0.123456789\n" back (typical lengths)
+LINE_TX, LINE_RX = 13 + 4 + 4, 26
+
+
+class OdriveProfile(DriveProfile):
+    """ODrive boards (firmware 0.5 ASCII protocol) on serial ports, torque control."""
+
+    name = "odrive"
+    transport = "serial"
+    faults = frozenset(("mute", "fault", "refuse_enable"))
+    measures_torque = False
+
+    def open_links(self, cfg: CanBackendConfig, joint_index: dict[str, int], devices: list[str]) -> list[DriveLink]:
+        return [OdrivePort(port, devices[k] if devices else port.port, joint_index, cfg.timing)
+                for k, port in enumerate(cfg.serial)]
+
+    def mode_text(self, cfg: CanBackendConfig) -> str:
+        return ", torque control"
+
+    def drive_text(self, drive: DriveConfig) -> str:
+        return "feedback in turns (9 decimals), torque set-point 6 significant digits"
+
+    def port_text(self, port: SerialPortConfig, rate_hz: float) -> str:
+        axes = len(port.drives)
+        bytes_per_s = port.baudrate / 10.0  # 8N1
+        load = max(LINE_TX, LINE_RX) * axes * rate_hz / bytes_per_s
+        return (f"serial {port.port} at {port.baudrate} baud: {axes} axes, ~{LINE_TX * axes} B out / "
+                f"{LINE_RX * axes} B in per cycle = {100 * load:.0f} % of a UART at this rate "
+                "(USB CDC ignores the baud rate)")
+
+    def simulate(self, arm: SimArm, cfg: CanBackendConfig) -> SimOdriveBoards:
+        return SimOdriveBoards(SimOdrive(arm, port) for port in cfg.serial)
+
+
+PROFILES.add("odrive", OdriveProfile())

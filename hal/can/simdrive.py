@@ -24,8 +24,10 @@ import logging
 import struct
 import threading
 import time
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import can
 import canopen
@@ -67,6 +69,40 @@ def next_state(state: str, cw: int, fault_edge: bool) -> str:
     if state in ("SWITCHED ON", "OPERATION ENABLED", "QUICK STOP ACTIVE"):
         return "OPERATION ENABLED"
     return state
+
+
+class SimulatedDrive(ABC):
+    """One simulated drive of any profile, moving joint ``joint`` (index ``joint_index``) of a
+    :class:`SimArm`: the torque it applies, its own command watchdog, and the faults of
+    ``backend.simulation.faults`` it can show (its profile's ``faults``)."""
+
+    joint: str
+    joint_index: int
+
+    @abstractmethod
+    def joint_torque(self) -> float:
+        """The joint torque [N m] the drive applies now (0 when not enabled)."""
+
+    @abstractmethod
+    def check_watchdog(self, now: float) -> None:
+        """Drop the torque when commands stopped for longer than the drive's watchdog."""
+
+    @abstractmethod
+    def inject(self, kind: str, code: int = 0) -> None:
+        """Show fault ``kind`` (mute, fault, heartbeat_lost, refuse_enable) from now on."""
+
+
+class DriveSimulation(Protocol):
+    """Running simulated drives of one profile (:meth:`hal.can.profile.DriveProfile.simulate`)."""
+
+    #: the serial devices the simulated boards answer on (empty for CAN)
+    devices: list[str]
+
+    def start(self) -> object: ...
+
+    def stop(self) -> None: ...
+
+    def send_error_frame(self, bus: int) -> None: ...
 
 
 class SimArm:
@@ -119,7 +155,7 @@ class SimArm:
 # --- CiA 402 ------------------------------------------------------------------------------
 
 
-class SimCia402Drive:
+class SimCia402Drive(SimulatedDrive):
     """A CiA 402 torque drive: canopen ``LocalNode`` (SDO server, NMT, heartbeat, EMCY) + lean PDOs.
 
     Fault injection for tests: :attr:`mute_tpdo`, :attr:`refuse_enable`, :attr:`supported_modes`,
@@ -223,6 +259,17 @@ class SimCia402Drive:
     def stop_heartbeat(self) -> None:
         self.node.nmt.stop_heartbeat()
 
+    def inject(self, kind: str, code: int = 0x2310) -> None:
+        if kind == "mute":
+            self.mute_tpdo = True
+        elif kind == "refuse_enable":
+            self.refuse_enable = True
+        elif kind == "heartbeat_lost":
+            self.stop_heartbeat()
+        else:  # fault
+            self.inject_fault(code)
+            time.sleep(0.002)  # the EMCY reaches the master's receive thread
+
     @property
     def enabled(self) -> bool:
         return self.state == "OPERATION ENABLED" and self.mode in (4, 10)
@@ -262,7 +309,7 @@ class SimCia402Drive:
 # --- MIT ----------------------------------------------------------------------------------
 
 
-class SimMitMotor:
+class SimMitMotor(SimulatedDrive):
     """An MIT-protocol actuator (its output is the joint side of ``units``' gear).
 
     Torque = kp(p_des − p) + kd(v_des − v) + t_ff, clipped to ±T_MAX, in motor mode only.
@@ -316,6 +363,10 @@ class SimMitMotor:
         p, v = self._pv()
         self.link.send(self.master_id, codec.mit_pack_reply(self.lim, self.motor_id, p, v, self.motor_torque()))
 
+    def inject(self, kind: str, code: int = 0) -> None:
+        """mute: no reply from now on; refuse_enable: never answers "enter motor mode" (mute too)."""
+        self.mute = True
+
     def check_watchdog(self, now: float) -> None:
         if self.motor_mode and self.watchdog > 0 and now - self.last_rx > self.watchdog:
             log.warning("sim motor %s: command timeout, leaving motor mode", self.joint)
@@ -347,10 +398,17 @@ class SimLink:
 
 
 class SimDriveEngine:
-    """Runs the simulated drives of one :class:`SimArm` on one or more virtual channels."""
+    """Runs the simulated drives of one :class:`SimArm` on one or more virtual channels.
 
-    def __init__(self, arm: SimArm, profile: str) -> None:
-        self.arm, self.profile = arm, profile
+    ``canopen``: the drives are CANopen nodes (SDO, NMT, heartbeat; a SYNC closes each period);
+    otherwise every frame is routed by its CAN id to one drive's ``on_frame`` and the arm advances
+    once all drives have their command (MIT-style request/reply).
+    """
+
+    devices: list[str] = []
+
+    def __init__(self, arm: SimArm, canopen: bool) -> None:
+        self.arm, self.canopen = arm, canopen
         self.links: list[SimLink] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -360,7 +418,7 @@ class SimDriveEngine:
     def add_bus(self, channel: str | int) -> SimLink:
         bus = can.Bus(interface="virtual", channel=channel)
         net = None
-        if self.profile == "cia402":
+        if self.canopen:
             net = canopen.Network(bus)  # not connect()ed: the engine thread feeds it
         link = SimLink(bus, net)
         self.links.append(link)
@@ -383,6 +441,12 @@ class SimDriveEngine:
 
     def drive(self, joint: str):
         return next(d for d in self.arm.drives if d.joint == joint)
+
+    def send_error_frame(self, bus: int) -> None:
+        """An error frame on simulated bus ``bus`` (SocketCAN: CAN_ERR_BUSERROR), as a drive sees it."""
+        self.links[bus].bus.send(can.Message(arbitration_id=0x20000080, is_extended_id=True,
+                                             is_error_frame=True, data=bytes(8)))
+        time.sleep(0.002)  # let the master's receive thread see it
 
     def start(self) -> SimDriveEngine:
         self._thread = threading.Thread(target=self._run, name="sim-drives", daemon=True)
@@ -436,7 +500,7 @@ class SimDriveEngine:
         if m.is_error_frame or m.is_remote_frame:
             return
         cid, data = m.arbitration_id, bytes(m.data)
-        if self.profile == "cia402":
+        if self.canopen:
             if cid == 0x80:
                 self._on_sync(link)
             elif cid in link.routes:

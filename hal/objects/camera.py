@@ -51,8 +51,8 @@ class CameraSource(ObjectSource):
         return q
 
     def _on_configure(self) -> None:
+        from hal.errors import ConfigError
         from hal.objects.vision import CameraExtraMissing, HomographyError, cv2, make_tracker
-        from ncic.config import ConfigError
 
         cap_cfg = self.cfg.capture
         try:

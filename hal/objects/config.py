@@ -277,7 +277,7 @@ _TRACKER_MODELS = {"led_plane": LedPlaneCfg, "aruco": ArucoCfg}
 
 
 def _pick(raw: Any, models: dict[str, type[BaseModel]], prefix: str) -> BaseModel:
-    from ncic.config import ConfigError, validation_to_config_error
+    from hal.errors import ConfigError, validation_to_config_error
 
     if not isinstance(raw, dict):
         raise ConfigError(f"{prefix}: expected a mapping")
@@ -311,7 +311,7 @@ def world_objects(cfg: Any) -> list:
 def source_config(cfg: Any) -> SourceCfg:
     """The run config's ``objects.source`` (``simulated`` for the list form), validated; a live
     source cannot share the world with simulated points (the points are the sensor's)."""
-    from ncic.config import ConfigError
+    from hal.errors import ConfigError
 
     o = getattr(cfg, "objects", None)
     raw = getattr(o, "source", None)

@@ -1,4 +1,5 @@
-"""Object sources chosen by ``objects.source.kind`` (after :mod:`hal.registry`'s backends).
+"""Object sources chosen by ``objects.source.kind`` (a :class:`hal.registry.Registry`, as the
+backends and the drive profiles are).
 
 A source module registers a factory::
 
@@ -11,16 +12,12 @@ without a camera never imports OpenCV.
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 from hal.objects.base import ObjectSource
-
-_BUILTIN: dict[str, str] = {"simulated": "hal.objects.simulated", "udp": "hal.objects.udp",
-                            "camera": "hal.objects.camera"}
-_FACTORIES: dict[str, Callable[[SourceContext], ObjectSource]] = {}
+from hal.registry import Registry
 
 
 @dataclass
@@ -35,26 +32,23 @@ class SourceContext:
     base_dir: Any = None  # relative file paths (a video, an image folder) resolve here too
 
 
-def register_source(name: str) -> Callable:
-    def deco(factory: Callable[[SourceContext], ObjectSource]) -> Callable[[SourceContext], ObjectSource]:
-        _FACTORIES[name] = factory
-        return factory
+SourceFactory = Callable[[SourceContext], ObjectSource]
 
-    return deco
+#: every object source: name -> factory
+SOURCES: Registry[SourceFactory] = Registry(
+    "object source", {"simulated": "hal.objects.simulated", "udp": "hal.objects.udp", "camera": "hal.objects.camera"})
+
+
+def register_source(name: str) -> Callable[[SourceFactory], SourceFactory]:
+    return SOURCES.register(name)
 
 
 def available_sources() -> list[str]:
-    return sorted(set(_BUILTIN) | set(_FACTORIES))
+    return SOURCES.names()
 
 
 def create_source(name: str, ctx: SourceContext) -> ObjectSource:
-    if name not in _FACTORIES and name in _BUILTIN:
-        importlib.import_module(_BUILTIN[name])
-    try:
-        factory = _FACTORIES[name]
-    except KeyError:
-        raise ValueError(f"unknown object source {name!r}; available: {', '.join(available_sources())}") from None
-    return factory(ctx)
+    return SOURCES.get(name)(ctx)
 
 
 def world_planes(run_config: Any) -> tuple:
@@ -74,10 +68,10 @@ def world_planes(run_config: Any) -> tuple:
 
 def open_source(run_config: Any, backend: Any = None, fast: bool = False, base_dir: Any = None) -> ObjectSource:
     """The run's object source, configured (socket bound, device or file opened, calibration
-    checked): every problem is a :class:`ncic.config.ConfigError` with its key path, before
+    checked): every problem is a :class:`hal.errors.ConfigError` with its key path, before
     anything moves. Also checks what the source implies for the controller."""
+    from hal.errors import ConfigError
     from hal.objects.config import source_config
-    from ncic.config import ConfigError
 
     cfg = source_config(run_config)
     c = run_config.controller

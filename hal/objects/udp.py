@@ -46,7 +46,7 @@ class UdpSource(ObjectSource):
         self._last_accept = 0.0
 
     def _on_configure(self) -> None:
-        from ncic.config import ConfigError
+        from hal.errors import ConfigError
 
         try:
             info = socket.getaddrinfo(self.cfg.host, self.cfg.port, type=socket.SOCK_DGRAM)

@@ -20,46 +20,16 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Annotated, Literal
 
 import numpy as np
 import pinocchio as pin
-from pydantic import BaseModel, ConfigDict, Field
 
 from hal.base import Backend, HalError, JointState, ObjectReading, TorqueCommand
-from hal.objects.config import world_objects
 from hal.registry import BackendContext, register_backend
+from hal.sim.config import SimCfg, torque_limits
 from hal.sim.dynamics import PlantDynamics
 from hal.sim.environment import Plane, PointObject, build_environment, observe
-from hal.sim.plant import ArmPlant
-
-
-class CameraCfg(BaseModel):
-    """Simulated camera for object points (the paper's PSD camera: error within ±3 mm)."""
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # ranges: config/README.md
-    rate_hz: float | None = Field(None, ge=1.0, le=1e5)
-    latency_s: float = Field(0.0, ge=0, le=10.0)
-    noise: float = Field(0.0, ge=0, le=1.0)
-    noise_kind: Literal["uniform", "gaussian"] = "uniform"
-    dropouts: list[tuple[Annotated[float, Field(ge=0, le=1e7)], Annotated[float, Field(ge=0, le=1e7)]]] = []
-
-    @property
-    def ideal(self) -> bool:
-        return self.rate_hz is None and self.latency_s == 0.0 and self.noise == 0.0 and not self.dropouts
-
-
-class SimCfg(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-    kind: Literal["sim"] = "sim"
-    substeps: int = Field(1, ge=1, le=1000)
-    encoder_cpr: int | None = Field(None, ge=4, le=2**32)
-    measure_velocity: bool = True
-    torque_limit: list[Annotated[float, Field(gt=0, le=1e6)]] | Annotated[float, Field(gt=0, le=1e6)] | None = None
-    #: rk4 (default; closed forms exact), euler (semi-implicit) or ab2 (Adams–Bashforth 2): the
-    #: last two evaluate the dynamics (and in ideal mode the law) once per step
-    integrator: Literal["rk4", "euler", "ab2"] = "rk4"
-    camera: CameraCfg = CameraCfg()
+from hal.sim.plant import ArmPlant, true_model
 
 
 @dataclass
@@ -85,7 +55,7 @@ class SimBackend(Backend):
         super().__init__()
         self.cfg = cfg
         self.period = period
-        self.joint_names = joint_names
+        self.joint_names = joint_names or tuple(model.names[1:])
         self.plant = ArmPlant(model, q0, damping=damping, substeps=cfg.substeps, integrator=cfg.integrator)
         self.model = model
         if not model.existFrame(ee_frame):
@@ -96,10 +66,7 @@ class SimBackend(Backend):
         self._contact = self.dynamics.contact
         self.rng = np.random.default_rng(seed)
         nv = model.nv
-        if cfg.torque_limit is None:
-            self.tau_limit = np.full(nv, np.inf)
-        else:
-            self.tau_limit = np.broadcast_to(np.asarray(cfg.torque_limit, dtype=float), (nv,)).copy()
+        self.tau_limit = torque_limits(cfg, nv)
         self._tau = np.zeros(nv)
         self._f_contact = np.zeros(3)
         self._cam_next = 0.0
@@ -174,10 +141,7 @@ class SimBackend(Backend):
         return self._cam_reading
 
     def _on_write(self, cmd: TorqueCommand) -> None:
-        tau = np.asarray(cmd.tau, dtype=float)
-        if tau.shape != (self.model.nv,) or not np.all(np.isfinite(tau)):
-            raise HalError(f"sim: torque command must be {self.model.nv} finite values")
-        held = np.clip(tau, -self.tau_limit, self.tau_limit)
+        held = np.clip(cmd.tau, -self.tau_limit, self.tau_limit)  # finite, one per joint: Backend.write
         acc = self.dynamics.acceleration
         self.plant.step_policy(lambda t, q, v: acc(q, v, held), self.period)
         self._stepped(held)
@@ -198,13 +162,11 @@ class SimBackend(Backend):
 
 @register_backend("sim")
 def _make_sim(ctx: BackendContext) -> SimBackend:
-    cfg = ctx.config
-    sim_cfg = SimCfg.model_validate(cfg.backend)
+    sim_cfg: SimCfg = ctx.section
     robot = ctx.robot
-    model = robot.model.copy()
-    if cfg.robot.gravity is not None:
-        model.gravity = pin.Motion(np.asarray(cfg.robot.gravity, dtype=float), np.zeros(3))
-    q0 = np.asarray(cfg.robot.q0, dtype=float) if cfg.robot.q0 is not None else robot.q_neutral.copy()
-    points, planes = build_environment(world_objects(cfg))
-    return SimBackend(model, robot.damping, cfg.robot.end_effector or robot.end_effector, q0, ctx.period,
-                      sim_cfg, points, planes, seed=cfg.seed, joint_names=tuple(robot.joint_names))
+    model = true_model(robot.model, ctx.gravity)
+    q0 = robot.q_neutral.copy() if ctx.q0 is None else np.asarray(ctx.q0, dtype=float)
+    torque_limits(sim_cfg, model.nv)
+    points, planes = build_environment(ctx.world)
+    return SimBackend(model, robot.damping, ctx.end_effector or robot.end_effector, q0, ctx.period,
+                      sim_cfg, points, planes, seed=ctx.seed, joint_names=tuple(robot.joint_names))

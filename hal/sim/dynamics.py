@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from ncic.linalg import solve
+from hal.linalg import solve
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 

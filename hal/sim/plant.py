@@ -111,3 +111,12 @@ class ArmPlant:
         self.q = q + (h / 6.0) * (v + 2 * v2 + 2 * v3 + v4)
         self.v = v + (h / 6.0) * (a1 + 2 * a2 + 2 * a3 + a4)
         self.t = t + h
+
+
+def true_model(robot_model: pin.Model, gravity: np.ndarray | None) -> pin.Model:
+    """A copy of the true arm's model with the run's world gravity [m/s²] (``None``: the model's);
+    the simulated backends (sim, simulated drives, replay) all build their plant from it."""
+    model = robot_model.copy()
+    if gravity is not None:
+        model.gravity = pin.Motion(np.asarray(gravity, dtype=float), np.zeros(3))
+    return model
