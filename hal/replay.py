@@ -62,6 +62,12 @@ class RecordedObjects:
         return RecordedObjects(np.asarray(times)[order], [positions[i] for i in order],
                                [valid[i] for i in order], np.asarray(stamps)[order])
 
+    @staticmethod
+    def from_scan(log: Any) -> RecordedObjects:
+        """From a scanned log: anything whose ``decoded("/objects")`` yields (topic, log time
+        [ns], message), e.g. the application's :func:`ncic.logs.reader.scan`."""
+        return RecordedObjects.from_messages((log_ns, msg) for _topic, log_ns, msg in log.decoded("/objects"))
+
     def at(self, t: float, planes: tuple = ()) -> ObjectReading:
         """The latest recorded reading at or before t (the first one before the recording starts)."""
         if not len(self.t):

@@ -41,7 +41,7 @@ from ncic.config import TIME_MAX, ConfigError, RunConfig, apply_set, dump_yaml, 
 from ncic.logs.reader import LogError, LogScan, scan
 
 __all__ = ["RecordedObjects", "ReplayBackend", "ReplayError", "compare_torques", "read_recorded_objects",
-           "recorded_objects", "recorded_torques", "replay", "replay_config"]
+           "recorded_torques", "replay", "replay_config"]
 
 
 class ReplayError(ConfigError):
@@ -49,16 +49,11 @@ class ReplayError(ConfigError):
 
 
 # ------------------------------------------------------------------ what the log holds
-def recorded_objects(s: LogScan) -> RecordedObjects:
-    """The ``/objects`` stream of a scanned log, for :class:`hal.replay.ReplayBackend`."""
-    return RecordedObjects.from_messages((ns, m) for _topic, ns, m in s.decoded("/objects"))
-
-
 def read_recorded_objects(path: str | Path) -> RecordedObjects:
     """``backend.source``'s ``/objects`` (the replay backend's recording reader); a file that
     is not a readable log is a :class:`ConfigError` naming ``backend.source``."""
     try:
-        return recorded_objects(scan(path))
+        return RecordedObjects.from_scan(scan(path))
     except LogError as e:
         raise ConfigError(f"backend.source: {e}") from None
 

@@ -124,7 +124,7 @@ def test_cia402_fault_ends_with_every_drive_at_zero_torque(tmp_path, capsys, fau
             # nothing can be sent: the runner says so, and the drives' watchdogs zero the torque
             assert "emergency stop: disable failed: " in err and "own watchdog" in err
             assert ev[0]["data"]["emergency_stop"].startswith("disable failed")
-            watchdog = s.cfg.backend["timing"]["watchdog"]
+            watchdog = s.cfg.backend.timing.watchdog
             last_rx = max(d.last_rx for d in drives)
             wait_safe(drives, timeout=watchdog + 0.1 - (t_end - last_rx))
             assert all(d.state == "FAULT" and d.error_code == 0x8250 for d in drives)  # RPDO timeout

@@ -168,9 +168,9 @@ def test_replay_of_a_binary_log(recorded, tmp_path):
     np.testing.assert_array_equal(ta, tc)
     assert np.max(np.abs(qa - qc)) <= 1e-9
     # the recorded objects (replay --objects recorded) read back the same
-    from ncic.replay import recorded_objects
+    from ncic.replay import RecordedObjects
 
-    oa, ob = recorded_objects(scan(recorded)), recorded_objects(scan(binary))
+    oa, ob = RecordedObjects.from_scan(scan(recorded)), RecordedObjects.from_scan(scan(binary))
     np.testing.assert_array_equal(oa.t, ob.t)
     np.testing.assert_array_equal(oa.stamps, ob.stamps)
     np.testing.assert_array_equal(np.array(oa.positions), np.array(ob.positions))

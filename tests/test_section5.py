@@ -71,7 +71,7 @@ def test_realistic_robot_setup():
     np.testing.assert_allclose(be.tau_limit, [200, 100, 30])
     be.configure()
     st = be.activate()
-    step = 2 * np.pi / cfg.backend["encoder_cpr"]
+    step = 2 * np.pi / cfg.backend.encoder_cpr
     np.testing.assert_allclose(st.q / step, np.round(st.q / step), atol=1e-9)  # quantised encoders
     assert st.dq is None  # velocities come from the 3f3 filter
 
