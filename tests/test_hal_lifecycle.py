@@ -1,13 +1,22 @@
-"""The HAL lifecycle contract (issue 4, item 2) on the simulated backend.
+"""The HAL lifecycle contract (issue 4, item 2; issue 15, item 3) on every backend.
 
 configure → activate (returns the measured state) → read/write → deactivate → close, enforced
 by :class:`hal.base.Backend`; an emergency stop from any thread latches and refuses every later
 write; the controller starts bumpless from the state ``activate`` returns.
+
+:func:`test_contract_on_every_backend` runs the same contract, through the backend registry, on
+the simulator, on simulated CiA 402 and MIT drives (python-can's ``virtual`` bus), on simulated
+ODrive boards (a pty) and on the replay backend: double activation and writes before activation
+are refused, a non-finite torque is refused before it reaches a drive, and an emergency stop
+leaves every simulated drive applying zero torque.
 """
 
 from __future__ import annotations
 
+import itertools
 import threading
+import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -15,10 +24,14 @@ import pinocchio as pin
 import pytest
 
 from hal.base import HalError, Lifecycle, LifecycleError, ObjectReading, TorqueCommand
+from hal.can.config import CanBackendConfig
+from hal.can.testarm import planar_chain
 from hal.registry import BackendContext, create_backend
+from hal.replay import RecordedObjects, ReplayCfg
+from hal.sim.config import SimCfg
 from ncic.config import load_config
 from ncic.controller import Controller, controller_model
-from ncic.runner import load_robot_for
+from ncic.runner import backend_context, load_robot_for
 
 GOOD = Path(__file__).resolve().parent / "bad_configs" / "assets" / "good.yaml"
 Q0 = np.array([np.pi / 2, -np.pi / 4, -np.pi / 4, -np.pi / 4])
@@ -28,7 +41,7 @@ def _setup(*sets: str, objects: bool = False):
     extra = [] if objects else ["objects=[]"]
     cfg, _ = load_config(GOOD, [*extra, *sets])
     robot = load_robot_for(cfg, GOOD.parent)
-    be = create_backend("sim", BackendContext(cfg, robot, 1.0 / cfg.loop.rate_hz))
+    be = create_backend(backend_context(cfg, robot, 1.0 / cfg.loop.rate_hz))
     return cfg, robot, be
 
 
@@ -162,3 +175,130 @@ def test_objects_readable_once_configured():
     r = be.read_objects()
     assert isinstance(r, ObjectReading) and r.positions.shape == (1, 3) and r.valid.all()
     be.close()
+
+
+# --- the same contract on every backend ----------------------------------------------------
+PERIOD = 1e-3
+ARM_Q0 = np.array([0.3, -0.4, 0.5])
+ARM_JOINTS = ("joint1", "joint2", "joint3")
+_channel = itertools.count()
+
+
+@dataclass
+class _Arm:
+    """The loaded robot a backend factory reads: the true model and its joints."""
+
+    model: pin.Model
+    joint_names: tuple[str, ...]
+    damping: np.ndarray
+    q_neutral: np.ndarray
+    end_effector: str = ""
+
+
+def _drives(profile: str) -> list[dict]:
+    units = {"cia402": {"counts_per_rad": 2**16 / (2 * np.pi), "rated_torque": 2.0}}.get(profile, {})
+    return [{"joint": j, "node_id": k + (profile != "odrive"), **units} for k, j in enumerate(ARM_JOINTS)]
+
+
+def _section(kind: str):
+    if kind == "sim":
+        return SimCfg()
+    if kind == "replay":
+        return ReplayCfg(source="recorded.mcap")
+    # replies may be late on a loaded CI machine: generous timeouts, the contract is not timing
+    timing = {"reply_timeout": 0.2, "sdo_timeout": 2.0, "enable_timeout": 5.0, "heartbeat_timeout": 5.0,
+              "watchdog": 2.0}
+    if kind == "odrive":
+        return CanBackendConfig(kind="serial", profile="odrive", simulate=True, timing=timing,
+                                serial=[{"port": "sim", "drives": _drives("odrive")}])
+    # three drives on one 1 Mbit/s bus at 1 kHz: CiA 402 on CAN FD (5 Mbit/s data) is 38 % loaded,
+    # three MIT actuators (classic CAN only) 75 %, within a limit of 80 %
+    bus = {"name": "can0", "interface": "virtual", "channel": f"life{next(_channel)}", "drives": _drives(kind)}
+    if kind == "cia402":
+        bus.update(fd=True, data_bitrate=5_000_000)
+    return CanBackendConfig(kind="can", profile=kind, simulate=True, timing=timing, bus_load_limit=0.8,
+                            buses=[bus])
+
+
+#: what the replay backend is given as the decoded recording: one object at rest, then moved
+RECORDED = RecordedObjects.from_messages([(0, {"t": 0.0, "positions": [[0.5, 0.2, 0.0]], "valid": [True]}),
+                                          (1_500_000, {"t": 0.0015, "positions": [[0.5, 0.3, 0.0]]})])
+
+
+def _backend(kind: str):
+    arm = planar_chain(3, gravity=True)
+    tip = pin.SE3(np.eye(3), np.array([0.25, 0.0, 0.0]))  # the end of the last 0.25 m link
+    arm.addFrame(pin.Frame("tip", 3, 0, tip, pin.FrameType.OP_FRAME))
+    robot = _Arm(arm, ARM_JOINTS, np.array([0.2, 0.1, 0.05]), np.zeros(3), "tip")
+    ctx = BackendContext(section=_section(kind), robot=robot, period=PERIOD, q0=ARM_Q0.copy(),
+                         read_recording=lambda path: RECORDED)
+    return create_backend(ctx)
+
+
+def _applied_torque(be) -> np.ndarray:
+    """The joint torque the (simulated) actuators apply now: the drives' own state on the CAN and
+    serial backends, the plant's held torque on the simulator (and the replay's simulator)."""
+    arm = getattr(be, "arm", None)
+    if arm is not None:
+        return np.array([d.joint_torque() for d in arm.drives])
+    return np.asarray(be.read().tau, dtype=float)
+
+
+def _eventually_zero(be, timeout: float = 2.0) -> np.ndarray:
+    """The drives act on their disable frames in their own thread: poll for zero torque."""
+    deadline = time.monotonic() + timeout
+    while np.any(tau := _applied_torque(be)) and time.monotonic() < deadline:
+        time.sleep(0.005)
+    return tau
+
+
+@pytest.mark.parametrize("kind", ["sim", "cia402", "mit", "odrive", "replay"])
+def test_contract_on_every_backend(kind):
+    be = _backend(kind)
+    try:
+        assert be.lifecycle is Lifecycle.UNCONFIGURED and be.joint_names == ARM_JOINTS
+        with pytest.raises(LifecycleError):
+            be.write(TorqueCommand(np.zeros(3)))
+        with pytest.raises(LifecycleError):
+            be.activate()  # configure first
+        be.configure()
+        with pytest.raises(LifecycleError):
+            be.configure()
+        with pytest.raises(LifecycleError, match="activate first"):
+            be.write(TorqueCommand(np.zeros(3)))
+        first = be.activate()
+        with pytest.raises(LifecycleError):
+            be.activate()  # twice
+        # the measured start: the plant's initial posture within the encoder step (CiA 402:
+        # 2π/2¹⁶ rad; MIT: 25 rad / 65535 over its ±12.5 rad range; ODrive: 1e-9 turn)
+        np.testing.assert_allclose(first.q, ARM_Q0, atol=4e-4)
+        # lockstep: one accepted write is one period of the simulated arm
+        be.write(TorqueCommand(np.full(3, 0.5)))
+        after = be.read()
+        assert after.t - first.t == pytest.approx(PERIOD, abs=1e-12)
+        assert np.all(_applied_torque(be) != 0.0)  # the command reached every actuator
+        # a non-finite or misshapen command never reaches a drive and does not advance time
+        for bad in (np.array([0.0, np.nan, 0.0]), np.array([np.inf, 0.0, 0.0]), np.zeros(2)):
+            with pytest.raises(HalError, match="torque command must be 3 finite values") as refused:
+                be.write(TorqueCommand(bad))
+            assert not isinstance(refused.value, LifecycleError)
+        assert be.read().t == after.t
+        if kind == "replay":  # the recorded reading at or before the tick's time
+            np.testing.assert_array_equal(be.read_objects().positions, [[0.5, 0.2, 0.0]])
+        # emergency stop from another thread: zero torque on every actuator, writes refused
+        said: list[str] = []
+        stopper = threading.Thread(target=lambda: said.append(be.emergency_stop("contract test")))
+        stopper.start()
+        stopper.join(10.0)
+        assert said == ["drives disabled"]
+        np.testing.assert_array_equal(_eventually_zero(be), np.zeros(3))
+        with pytest.raises(HalError, match="emergency stop: contract test"):
+            be.write(TorqueCommand(np.zeros(3)))
+        be.deactivate()
+        assert be.lifecycle is Lifecycle.INACTIVE
+    finally:
+        be.close()
+        be.close()
+    assert be.lifecycle is Lifecycle.FINALIZED
+    with pytest.raises(LifecycleError):
+        be.read()
