@@ -332,11 +332,12 @@ def _from_context(ctx: BackendContext) -> CanBackend:
                           + (f"; no drive for {missing}" if missing else "")
                           + (f"; not in the robot: {extra}" if extra else ""))
     rate = 1.0 / ctx.period
-    for i, bl in enumerate(bus_load(cfg, rate) if cfg.buses else []):
-        if not bl.ok:
-            raise ConfigError(f"backend.buses[{i}]: bus {bl.bus} would be {100 * bl.load:.1f} % loaded at "
-                              f"{rate:g} Hz ({bl.busy_per_cycle * 1e6:.0f} µs per cycle), over bus_load_limit "
-                              f"{100 * bl.limit:.0f} % — move drives to another bus, use CAN FD or lower loop.rate_hz")
+    for i, load in enumerate(bus_load(cfg, rate) if cfg.buses else []):
+        if not load.ok:
+            raise ConfigError(f"backend.buses[{i}]: bus {load.bus} would be {100 * load.load:.1f} % loaded at "
+                              f"{rate:g} Hz ({load.busy_per_cycle * 1e6:.0f} µs per cycle), over bus_load_limit "
+                              f"{100 * load.limit:.0f} % — move drives to another bus, use CAN FD or lower "
+                              "loop.rate_hz")
     world = _world(ctx, cfg)
     plant_factory = _plant_factory(ctx) if cfg.simulate else None
     return CanBackend(cfg, names, ctx.period, plant_factory, world)

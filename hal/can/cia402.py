@@ -340,13 +340,13 @@ class Cia402Profile(DriveProfile):
     def check_config(self, cfg: CanBackendConfig) -> None:
         for bus_at, bus in enumerate(cfg.buses):
             for drive_at, drive in enumerate(bus.drives):
-                at = f"buses[{bus_at}].drives[{drive_at}]"
+                where = f"buses[{bus_at}].drives[{drive_at}]"
                 if drive.rated_torque is None:
-                    raise ValueError(f"{at}.rated_torque: required for cia402 (0x6076, N·m)")
+                    raise ValueError(f"{where}.rated_torque: required for cia402 (0x6076, N·m)")
                 if (drive.counts_per_rad is None) == (drive.counts_per_rev is None):
-                    raise ValueError(f"{at}: give exactly one of counts_per_rad, counts_per_rev")
+                    raise ValueError(f"{where}: give exactly one of counts_per_rad, counts_per_rev")
                 if not 1 <= drive.node_id <= 127:
-                    raise ValueError(f"{at}.node_id: CANopen node_id must be 1..127")
+                    raise ValueError(f"{where}.node_id: CANopen node_id must be 1..127")
 
     def open_links(self, cfg: CanBackendConfig, joint_index: dict[str, int], devices: list[str]) -> list[DriveLink]:
         return [Cia402Bus(bus, joint_index, cfg.timing, cfg.mode, cfg.fault_reset) for bus in cfg.buses]
