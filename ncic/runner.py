@@ -27,9 +27,10 @@ from pydantic import ValidationError
 
 from hal.base import Backend, HalError, JointState, ObjectReading
 from hal.objects import open_source
-from hal.registry import BackendContext, available_backends, create_backend
+from hal.registry import BackendContext, create_backend
+from hal.sim.config import SimCfg, torque_limits
 from ncic import __version__
-from ncic.config import ConfigError, RunConfig, as_vector, dump_yaml, validation_to_config_error
+from ncic.config import ConfigError, RunConfig, dump_yaml, validation_to_config_error
 from ncic.controller import Controller
 from ncic.loop import FixedRateLoop, MonotonicClock, SteppedClock, apply_realtime
 from ncic.resolve import resolve
@@ -149,17 +150,29 @@ def load_robot_for(cfg: RunConfig, base_dir: Path | None = None) -> LoadedRobot:
 
 
 def _check_backend_section(cfg: RunConfig, m: int) -> None:
-    """The sim backend's ``torque_limit`` list against the robot's joints (key path kept)."""
-    if str(cfg.backend.get("kind", "sim")) == "sim" and isinstance(cfg.backend.get("torque_limit"), list):
-        try:
-            limit = as_vector(cfg.backend["torque_limit"], m, "backend.torque_limit")
-        except ConfigError:
-            raise
-        except (TypeError, ValueError) as e:
-            raise ConfigError(f"backend.torque_limit: {e}") from None
-        if np.any(limit <= 0):
-            j = int(np.flatnonzero(limit <= 0)[0])
-            raise ConfigError(f"backend.torque_limit: must be > 0 (element [{j}] is {limit[j]:g})")
+    """The sim backend's ``torque_limit``: one limit per joint (key path kept), before anything compiles."""
+    if isinstance(cfg.backend, SimCfg):
+        torque_limits(cfg.backend, m)
+
+
+def _read_recording(path: str):
+    from ncic.replay import read_recorded_objects
+
+    return read_recorded_objects(path)
+
+
+def backend_context(cfg: RunConfig, robot: LoadedRobot, period: float) -> BackendContext:
+    """What the configured backend's factory gets: its own section ``cfg.backend`` and the
+    resolved arm (initial posture, gravity, end-effector, seed, simulated world)."""
+    from hal.objects.config import source_config, world_objects
+
+    rc = cfg.robot
+    return BackendContext(
+        section=cfg.backend, robot=robot, period=period,
+        q0=None if rc.q0 is None else np.asarray(rc.q0, dtype=float),
+        gravity=None if rc.gravity is None else np.asarray(rc.gravity, dtype=float),
+        end_effector=rc.end_effector or robot.end_effector, seed=cfg.seed, world=world_objects(cfg),
+        sensor_objects=source_config(cfg).kind != "simulated", read_recording=_read_recording)
 
 
 class Session:
@@ -186,14 +199,11 @@ class Session:
         _check_backend_section(cfg, run.robot.m)
         self.period = run.loop.period
         self.backend_kind = run.backend_kind
-        if self.backend_kind not in available_backends():
-            raise ConfigError(f"backend.kind: unknown backend {self.backend_kind!r}; "
-                              f"available: {', '.join(available_backends())}")
         try:
-            self.backend: Backend = create_backend(self.backend_kind, BackendContext(cfg, self.robot, self.period))
+            self.backend: Backend = create_backend(backend_context(cfg, self.robot, self.period))
         except ConfigError:
             raise
-        except ValidationError as e:  # the backend's own schema (SimCfg, CanBackendConfig)
+        except ValidationError as e:  # a registered backend validating its own keys
             raise validation_to_config_error(e, prefix="backend") from None
         except (ValueError, TypeError, HalError) as e:
             raise ConfigError(f"backend: {' '.join(str(e).split())}") from None
