@@ -25,6 +25,7 @@ import pytest
 from pydantic import BaseModel
 
 from hal.objects.config import CameraSourceCfg, SimulatedSourceCfg, SourceCfg, TrackerCfg, UdpSourceCfg
+from hal.replay import ReplayCfg
 from hal.sim.backend import SimCfg
 from ncic.config import ObjectsCfg, RunConfig, parse
 from ncic.resolve import ResolvedRun, resolve
@@ -54,6 +55,7 @@ _CONTEXTS: list[tuple[str, str | None]] = [
     (r"## backend$", "backend"),
     (r"### `kind: sim`", "backend(sim)"),
     (r"### `kind: can` / `serial`", None),  # documented in hal/can/README.md
+    (r"### `kind: replay`", "backend(replay)"),
     (r"## loop$", "loop"),
     (r"## record$", "record"),
     (r"## safety$", "safety"),
@@ -180,6 +182,9 @@ def model_nodes(model: type[BaseModel], prefix: str = "") -> list[Node]:
         annotation = _SUBSTITUTE.get((model, name), f.annotation)
         if model is RunConfig and name == "backend":  # only the sim branch is documented here
             node = Node(path, f, [n for n in model_nodes(SimCfg, "backend(sim)") if n.path != "backend(sim).kind"])
+            for n in model_nodes(ReplayCfg, "backend(replay)"):  # its `sim` is the sim section (one row)
+                if n.path != "backend(replay).kind":
+                    node.children.append(Node(n.path, n.field, []))
             node.children.insert(0, Node("backend.kind", None, []))
             node.tagged = True
         else:
@@ -382,6 +387,8 @@ CHANGES: dict[str, list[tuple[str, Any]]] = {
                                                            {"translation": [0.0, 0.0, 1.0]})],
     "backend": [("backend", {"kind": "sim", "substeps": 2})],
     "backend(sim).encoder_cpr": [("backend.encoder_cpr", 4096)],
+    "backend(replay).source": [("backend.source", "another.mcap")],
+    "backend(replay).sim": [("backend.sim", {"kind": "sim", "substeps": 2})],
     "backend(sim).torque_limit": [("backend.torque_limit", 50.0)],
     "backend(sim).camera.rate_hz": [("backend.camera.rate_hz", 100.0)],
     "backend(sim).camera.dropouts": [("backend.camera.dropouts", [[1.0, 2.0]])],
@@ -415,6 +422,8 @@ def _base_for(path: str) -> dict[str, Any]:
     if path == "robot.model_error.friction":  # an arm with viscous joint friction (planar4 has none)
         raw["robot"] = {"name": "dd3"}
         raw["controller"]["spheres"] = raw["controller"]["spheres"][1:]
+    if path.startswith("backend(replay)"):  # the factory opens the file; resolve carries the section
+        raw["backend"] = {"kind": "replay", "source": "recorded.mcap"}
     if path.startswith("objects.source(udp)"):
         raw["objects"] = {"source": copy.deepcopy(_UDP), "world": _PLANE_ONLY}
     elif path.startswith("objects.source(camera).tracker(aruco)"):
@@ -428,7 +437,7 @@ def _concrete(path: str) -> str:
     """A documented key path as ``--set`` takes it, in its base config."""
     path = re.sub(r"\(camera\)\.tracker\((led_plane|aruco)\)", ".tracker", path)
     path = re.sub(r"^objects\.source\((udp|camera|simulated)\)", "objects.source", path)
-    path = path.replace("backend(sim)", "backend")
+    path = path.replace("backend(sim)", "backend").replace("backend(replay)", "backend")
     path = path.replace("objects.world[i](point)", "objects.world[0]").replace("objects.world[i](plane)",
                                                                                  "objects.world[1]")
     path = path.replace("objects.world[i]", "objects.world[0]")
@@ -556,7 +565,7 @@ def test_changing_a_key_changes_the_resolved_run(key):
     changes = CHANGES.get(key) or _derived_change(where, fields[key], base)
     _, run0 = _resolve(base)
     _, run1 = _resolve(_changed(base, changes))
-    if key.startswith("backend(sim)."):  # carried through; it acts in the backend's own schema
+    if key.startswith(("backend(sim).", "backend(replay).")):  # carried through; it acts in the backend's own schema
         a, b = fingerprint(_backend_section(run0)), fingerprint(_backend_section(run1))
     else:
         a, b = fingerprint(run0), fingerprint(run1)
