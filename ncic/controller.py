@@ -22,7 +22,7 @@ from hal.base import JointState, ObjectReading, TorqueCommand
 from ncic.config import ConfigError, RunConfig, SphereCfg, as_matrix, as_vector
 from ncic.design import DesignError, common_modes, rotation
 from ncic.impedance import OperationalSpace, operational_space
-from ncic.kernel import N_SLOTS, TickKernel, announce_compile
+from ncic.kernel import F_W, N_SLOTS, TickKernel, announce_compile
 from ncic.kernel import tick as _tick
 from ncic.kernel import tick_filtered as _tick_filtered
 from ncic.law import AffineTorque, Gains, Reference, ncic_torque
@@ -143,7 +143,9 @@ class Controller:
         self._next_control = -np.inf
         self._held: TorqueCommand | None = None
         self.out_reference: TickOutput | None = None
-        self.min_eig = 0.0
+        #: the manipulability w = √det(J Jᵀ) below which the operational space is regularised
+        #: (``safety.manipulability_min``; 0: never), in both the compiled tick and the oracle
+        self.manipulability_min = float(cfg.safety.manipulability_min)
         #: the object fade factor the last :meth:`step` was given (an input of each step)
         self.fade = 1.0
         #: ideal mode: the last control tick's torque, affine in θ̈ and F_ext (else None)
@@ -228,7 +230,6 @@ class Controller:
         Xd, Xdd, Xddd = self.trajectory(state.t)
         self.ref = Reference(Xd.copy(), Xdd.copy(), Xddd.copy(), q.copy(),
                              kin.R.copy() if self.model.pose else None)
-        self.min_eig = 0.0
         if c.estimator.joints == "fir":
             from ncic.filters import JointEstimator
 
@@ -332,7 +333,7 @@ class Controller:
                               rates=(model or self.model).point_rates)
 
     def _os(self, kin: Kinematics) -> OperationalSpace:
-        return operational_space(kin.M, kin.J, self.min_eig)
+        return operational_space(kin.M, kin.J, self.manipulability_min)
 
     def policy_reference(self, t: float, q: np.ndarray, v: np.ndarray, objects: ObjectReading,
                          f_ext3: np.ndarray, fade: float = 1.0) -> AffineTorque:
@@ -371,8 +372,8 @@ class Controller:
         if objects.planes or pk._planes_src is not None:
             self._planes_of(objects, pk)
         pk.next_slot()
-        ok = _tick(t, q, v, pos, vel, acc, _valid(objects.valid), f3, fade, self.min_eig, pk.slot, 0.0,
-                   pk.iaddr)
+        ok = _tick(t, q, v, pos, vel, acc, _valid(objects.valid), f3, fade, self.manipulability_min, pk.slot,
+                   0.0, pk.iaddr)
         if not ok:
             raise np.linalg.LinAlgError("control law: M or J M^-1 J^T is not positive definite")
         res = self._pcmds[pk.slot]
@@ -455,10 +456,10 @@ class Controller:
         if type(valid) is not np.ndarray or valid.dtype is not _BOOL:
             valid = _valid(valid)
         if filter_addr is None:
-            ok = _tick(t, q, dq, pos, vel, acc, valid, f3, self.fade, self.min_eig, j,
+            ok = _tick(t, q, dq, pos, vel, acc, valid, f3, self.fade, self.manipulability_min, j,
                        float(objects.stamp), tk.iaddr)
         else:  # law + safety filter in one call; 2: the filter refused (the caller's numpy path faults)
-            r = _tick_filtered(t, q, dq, pos, vel, acc, valid, f3, self.fade, self.min_eig, j,
+            r = _tick_filtered(t, q, dq, pos, vel, acc, valid, f3, self.fade, self.manipulability_min, j,
                                float(objects.stamp), tk.iaddr, filter_dq, *filter_addr)
             ok = r != 1
             self.filtered = r == 0
@@ -510,6 +511,12 @@ class Controller:
         o.f_ext3 = self._tk.slots[self._tk.slot][3]
         np.not_equal(o._active, 0.0, out=o.active)
         return o
+
+    @property
+    def manipulability(self) -> float:
+        """w = √det(J Jᵀ) at the last control tick of :meth:`step` (computed by the tick while
+        :attr:`manipulability_min` > 0; the region is regularised where w < manipulability_min)."""
+        return float(self._tk.views["flags"][F_W])
 
     def step_reference(self, state: JointState, objects: ObjectReading, fade: float = 1.0) -> TorqueCommand:
         """:meth:`step` from the per-equation numpy functions (the oracle of the compiled tick).

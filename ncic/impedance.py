@@ -3,7 +3,8 @@
 Paper eqs. (2)–(9) and the NCIC law (14)–(15), as corrected in docs/paper.md §1.1–§1.4.
 Pure functions over numpy arrays; m joints, l task dimensions.
 
-* ``operational_space``: Mx = (J M̂⁻¹ Jᵀ)⁻¹, J̄ = M̂⁻¹ Jᵀ Mx, A = M̂⁻¹ Jᵀ.
+* ``operational_space``: Mx = (J M̂⁻¹ Jᵀ)⁻¹, J̄ = M̂⁻¹ Jᵀ Mx, A = M̂⁻¹ Jᵀ; regularised where the
+  manipulability ``manipulability`` (w = √det(J Jᵀ)) is below a threshold (``eigenvalue_floor``).
 * ``null_projector``: Γ = I_m − J̄ J̄⁺ = I_m − A (AᵀA)⁻¹ Aᵀ (eq. 8; cheap form, docs/paper.md §1.2).
 * ``tau_effector``: eq. (4).  ``tau_comp``: eq. (5) or full compensation ĥ.
 * ``tau_joint``: eq. (7).  ``sphere_mixer``: the {(1−α)I + αΓ} of eq. (15).
@@ -26,7 +27,9 @@ from ncic.linalg import spd_inv, spd_solve
 class OperationalSpace:
     """Operational-space quantities of one configuration (docs/paper.md §0).
 
-    ``regularised`` is True when J M̂⁻¹ Jᵀ was near singular and damped (see ``damping``).
+    ``regularised`` is True inside the near-singular region (manipulability below the
+    threshold, see :func:`operational_space`); ``manipulability`` is w = √det(J Jᵀ) (NaN when
+    no threshold was given).
     """
 
     A: np.ndarray
@@ -34,30 +37,55 @@ class OperationalSpace:
     Jbar: np.ndarray
     Gamma: np.ndarray
     regularised: bool = False
+    manipulability: float = float("nan")
 
 
-def operational_space(M: np.ndarray, J: np.ndarray, min_eig: float = 0.0) -> OperationalSpace:
+def manipulability(J: np.ndarray) -> float:
+    """Yoshikawa's manipulability ``w = sqrt(det(J Jᵀ))`` (0 at a singularity).
+
+    w is the product of J's singular values. Planar 2-link with link lengths l1, l2:
+    ``w = l1·l2·|sin θ2|``.
+    """
+    d = float(np.linalg.det(J @ J.T))
+    return float(np.sqrt(d)) if d > 0.0 else 0.0
+
+
+def eigenvalue_floor(w: float, w_min: float, Lam_inv: np.ndarray) -> float:
+    """The floor ε(w) = (1 − w/w_min)² · tr(Λ⁻¹)/l on the eigenvalues of Λ⁻¹ = J M̂⁻¹ Jᵀ inside
+    the near-singular region w < w_min (docs/paper.md §8).
+
+    ε is 0 at the border (no step on entry, and zero slope: the (1 − w/w_min)² of Nakamura and
+    Hanafusa's variable damping) and grows to the mean eigenvalue tr(Λ⁻¹)/l at the singularity,
+    where the floored Λ⁻¹ has a condition number of at most l (λ_max/ε ≤ l λ_max/tr(Λ⁻¹) ≤ l):
+    the task inertia in the singular direction is at most l / tr(Λ⁻¹) ≤ l/λ_max, l times that of
+    the lightest direction. The mean sets the scale in Λ⁻¹'s own units [1/kg], so the threshold
+    needs no inertia of its own.
+    """
+    return (1.0 - w / w_min) ** 2 * float(np.trace(Lam_inv)) / Lam_inv.shape[0]
+
+
+def operational_space(M: np.ndarray, J: np.ndarray, w_min: float = 0.0) -> OperationalSpace:
     """Mx = (J M̂⁻¹ Jᵀ)⁻¹ and J̄ = M̂⁻¹ Jᵀ Mx (the inertia-weighted generalized inverse, J J̄ = I).
 
-    ``min_eig`` > 0 regularises near a kinematic singularity: eigenvalues of the SPD matrix
-    Λ⁻¹ = J M̂⁻¹ Jᵀ below ``min_eig`` are lifted to it before inversion, so Mx stays bounded
-    (Mx ≤ 1/min_eig) and the law cannot blow up; J J̄ = I then holds only off the singularity.
+    ``w_min`` > 0 (``safety.manipulability_min``) regularises near a kinematic singularity: where
+    the manipulability w = √det(J Jᵀ) is below ``w_min``, the eigenvalues λ of the SPD matrix
+    Λ⁻¹ = J M̂⁻¹ Jᵀ are floored at ε(w) (:func:`eigenvalue_floor`) before inversion,
+    Mx = V diag(1/max(λ, ε)) Vᵀ, so Mx stays bounded (‖Mx‖ ≤ 1/max(λ_min, ε)) and is continuous
+    across the border (ε = 0 there); J J̄ = I then holds only in the directions not floored, and
+    Γ is the pseudo-inverse form I − A A⁺. For w ≥ w_min the result is the plain inverse.
     """
     A = spd_solve(M, J.T)  # M̂⁻¹ Jᵀ (M̂ is SPD: one Cholesky solve for all l columns)
     Lam_inv = J @ A
-    regularised = False
-    if min_eig > 0.0:
-        w, V = np.linalg.eigh(Lam_inv)
-        if w[0] < min_eig:
-            regularised = True
-            Mx = (V / np.maximum(w, min_eig)) @ V.T
-        else:
-            Mx = spd_inv(Lam_inv)
+    w = manipulability(J) if w_min > 0.0 else float("nan")
+    regularised = w < w_min  # (False for NaN: no threshold)
+    if regularised:
+        lam, V = np.linalg.eigh(0.5 * (Lam_inv + Lam_inv.T))
+        Mx = (V / np.maximum(lam, eigenvalue_floor(w, w_min, Lam_inv))) @ V.T
     else:
         Mx = spd_inv(Lam_inv)
     Jbar = A @ Mx
     return OperationalSpace(A=A, Mx=Mx, Jbar=Jbar, Gamma=null_projector(A, robust=regularised),
-                            regularised=regularised)
+                            regularised=regularised, manipulability=w)
 
 
 def null_projector(A: np.ndarray, robust: bool = False) -> np.ndarray:

@@ -12,7 +12,8 @@ Jacobians, joint placements) and ``computeJointJacobiansTimeVariation`` (J̇) �
 * the virtual forces (10)–(13) of every sphere kind (point objects, planes, the end-effector
   sphere, the design rule (26)–(28), the exact direction derivative), affine in θ̈;
 * the operational space Mx = (J M̂⁻¹ Jᵀ)⁻¹, J̄, Γ (8) with hand-written Cholesky solves, and the
-  regularised (eigenvalue-lifted) inverse when ``min_eig`` > 0 (Jacobi eigen-decomposition);
+  regularised (eigenvalue-floored) inverse where the manipulability √det(J Jᵀ) is below
+  ``w_min`` = ``safety.manipulability_min`` (docs/paper.md §8; Jacobi eigen-decomposition);
 * the fused NCIC law (15) with its sensitivities T = ∂τ/∂θ̈, S = ∂τ/∂F_ext, or the robust law
   (48)–(51), τ = Jᵀw + ĝ + Γ(...) with w = −Mx(u − Me⁻¹E_V) − F_ext + J̄ᵀ(ĥ − ĝ), including the
   impedance filter and the Kuo–Wang feedback E_V (29)–(47);
@@ -83,7 +84,8 @@ W_PARTS = ("Ms", "Lm", "h", "g", "Jt", "Jdv", "X3", "Xdot", "R", "C3", "Cdot", "
 H_SIZE = H_WOFF + len(W_PARTS)
 
 # W[flags] slots
-F_REG, F_OK = 0, 1
+#: F_W: the manipulability w of the last tick (computed when w_min > 0)
+F_REG, F_OK, F_W = 0, 1, 2
 #: output slots (τ, T, S, F_ext) written in turn, so that the arrays of a returned command stay
 #: valid for the next N_SLOTS − 1 ticks without a copy
 N_SLOTS = 8
@@ -601,8 +603,17 @@ def chol_solve_cols(L, B, n, nc):
 
 
 @njit(cache=True)
-def _opspace(W, I, m, l, min_eig):
-    """Mx = (J M̂⁻¹ Jᵀ)⁻¹, J̄ = A Mx, Γ = I − A(AᵀA)⁻¹Aᵀ (A = M̂⁻¹Jᵀ); eigenvalue lift below min_eig."""
+def _opspace(W, I, m, l, w_min):
+    """Mx = (J M̂⁻¹ Jᵀ)⁻¹, J̄ = A Mx, Γ = I − A(AᵀA)⁻¹Aᵀ (A = M̂⁻¹Jᵀ); regularised where the
+    manipulability w = √det(J Jᵀ) is below ``w_min`` (> 0).
+
+    Outside the region (w ≥ w_min, or w_min = 0) the arithmetic is that of the plain inverse
+    (Cholesky of Λ⁻¹ = J M̂⁻¹ Jᵀ). Inside it (docs/paper.md §8) the eigenvalues λ of Λ⁻¹ are
+    floored at ε(w) = (1 − w/w_min)² tr(Λ⁻¹)/l before inversion, Mx = V diag(1/max(λ, ε)) Vᵀ
+    (:func:`jacobi_eig`), and Γ = I − A A⁺; ε = 0 at the border, so Mx (and the torque) is
+    continuous on entry. w is the product of the diagonal of the Cholesky factor of J Jᵀ
+    (0 when J Jᵀ is not positive definite), written to the flags' slot ``F_W``.
+    """
     Ms = _m(W, I, W_MS, m, m)
     Lm = _m(W, I, W_LM, m + 1, m)
     J = _m(W, I, W_JT, l, m)
@@ -620,6 +631,22 @@ def _opspace(W, I, m, l, min_eig):
     if not chol(Ms, Lm, m):
         flags[F_OK] = 0.0
         return
+    reg = False
+    if w_min > 0.0:
+        # Yoshikawa's w = √det(J Jᵀ) = Π diag(chol(J Jᵀ)) (AtA and Ll are scratch until below)
+        for a in range(l):
+            for b in range(a + 1):
+                x = 0.0
+                for r in range(m):
+                    x += J[a, r] * J[b, r]
+                AtA[a, b] = x
+        manip = 0.0
+        if chol(AtA, Ll, l):
+            manip = 1.0
+            for a in range(l):
+                manip *= Ll[a, a]
+        flags[F_W] = manip
+        reg = manip < w_min
     for r in range(m):
         for c in range(l):
             A[r, c] = J[c, r]
@@ -636,18 +663,19 @@ def _opspace(W, I, m, l, min_eig):
             x = 0.5 * (Lam[a, b] + Lam[b, a])
             Lam[a, b] = x
             Lam[b, a] = x
-    reg = False
-    if min_eig > 0.0:
+    if reg:
+        tr = 0.0
+        for a in range(l):
+            tr += Lam[a, a]
+        floor = (1.0 - flags[F_W] / w_min) ** 2 * tr / l
         jacobi_eig(Lam, l, ew, eV, Ll)
-        if ew[0] < min_eig:
-            reg = True
-            for a in range(l):
-                for b in range(l):
-                    s = 0.0
-                    for c in range(l):
-                        s += eV[a, c] * eV[b, c] / max(ew[c], min_eig)
-                    Mx[a, b] = s
-    if not reg:
+        for a in range(l):
+            for b in range(l):
+                s = 0.0
+                for c in range(l):
+                    s += eV[a, c] * eV[b, c] / max(ew[c], floor)
+                Mx[a, b] = s
+    else:
         if not chol(Lam, Ll, l):
             flags[F_OK] = 0.0
             return
@@ -706,7 +734,7 @@ def _opspace(W, I, m, l, min_eig):
 
 
 @njit(cache=True)
-def tick(t, q, v, pos, vel, acc, valid, f3, fade, min_eig, slot, stamp, iaddr):
+def tick(t, q, v, pos, vel, acc, valid, f3, fade, w_min, slot, stamp, iaddr):
     """One control tick (see module docstring). Returns False if M̂ or J M̂⁻¹Jᵀ is not SPD.
 
     ``iaddr``: address of the kernel's integer parameters I (:class:`TickKernel`), which hold the
@@ -717,7 +745,8 @@ def tick(t, q, v, pos, vel, acc, valid, f3, fade, min_eig, slot, stamp, iaddr):
     ``I[H_SENS]``: also write T = ∂τ/∂θ̈ (m×m) and S = ∂τ/∂F_ext (m×3) (NCIC law only).
     ``I[H_OE]`` = p > 0: the FIR object estimator (:func:`fir_objects`, its packed states by
     address in I) runs first on the reading (``pos``, ``valid``, ``stamp``) and its estimates
-    (NaN rows: never seen, then ignored) replace ``pos``, ``vel``, ``acc``.
+    (NaN rows: never seen, then ignored) replace ``pos``, ``vel``, ``acc``. ``w_min``: the
+    manipulability below which the operational space is regularised (:func:`_opspace`; 0: never).
     """
     I = carray(_voidptr(iaddr), (H_SIZE,), dtype=np.int64)
     I[H_SLOT] = slot
@@ -844,7 +873,7 @@ def tick(t, q, v, pos, vel, acc, valid, f3, fade, min_eig, slot, stamp, iaddr):
     # --- virtual forces (10)–(12)
     _forces(P, I, W, v, Jw, dJw, pos, vel, acc, valid, planes, m, lp, k)
     # --- operational space
-    _opspace(W, I, m, l, min_eig)
+    _opspace(W, I, m, l, w_min)
     if flags[F_OK] == 0.0:
         return False
     _law(t, q, v, qdd, ideal, f3, fade, sens, P, I, W, m, l, lp, k)
@@ -1695,13 +1724,13 @@ def safety_check(q, dq, ddq, has_ddq, C):
 
 
 @njit(cache=True)
-def tick_filtered(t, q, v, pos, vel, acc, valid, f3, fade, min_eig, slot, stamp, iaddr, fdq, aF, nF, aB, aT):
+def tick_filtered(t, q, v, pos, vel, acc, valid, f3, fade, w_min, slot, stamp, iaddr, fdq, aF, nF, aB, aT):
     """:func:`tick`, then :func:`safety_filter_addr` on the slot's τ with (``q``, ``fdq``): the
     law and the safety layer's torque filter of one tick in one call (``fdq``: the measured
     joint velocity the filter damps with, not the estimate ``v`` the law may use). Returns 1 if
     the law failed (M̂ or J M̂⁻¹Jᵀ not SPD; nothing filtered), 2 if the filter refused non-finite
     inputs (its state untouched: the caller's numpy path names the fault), else 0."""
-    if not tick(t, q, v, pos, vel, acc, valid, f3, fade, min_eig, slot, stamp, iaddr):
+    if not tick(t, q, v, pos, vel, acc, valid, f3, fade, w_min, slot, stamp, iaddr):
         return 1
     I = carray(_voidptr(iaddr), (H_SIZE,), dtype=np.int64)
     tau = _sv(_mem(I[H_WADDR], 1), I, W_TAU, I[H_M])

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ncic.impedance import manipulability
 from ncic.kernel import address as _address
 from ncic.kernel import safety_check_addr as _safety_check
 from ncic.kernel import safety_filter_addr as _safety_filter
@@ -84,7 +85,9 @@ class SafetyLimits:
     the damping band inside each hard limit (0 = off); ``soft_damping`` [N m s/rad];
     ``dq_max`` [rad/s] (beyond ⇒ Fault); ``ddq_max`` [rad/s²] (``None`` = only a NaN check);
     ``object_timeout_s`` / ``fade_s`` object data freshness (see :class:`ObjectFade`);
-    ``manipulability_min`` threshold on ``sqrt(det(J Jᵀ))`` for :meth:`SafetyLayer.near_singular`;
+    ``manipulability_min`` threshold on ``sqrt(det(J Jᵀ))`` below which the controller
+    regularises the operational space (:func:`ncic.impedance.operational_space`; the controller
+    reads ``safety.manipulability_min`` from the config);
     ``task_inertia_max`` [kg] largest task-space inertia the operational-space inverse may
     produce (``None`` = no regularisation), see :meth:`SafetyLayer.task_inertia`.
     """
@@ -141,15 +144,6 @@ class SafetyLimits:
 # --------------------------------------------------------------------------------------------
 # singularity helpers
 # --------------------------------------------------------------------------------------------
-def manipulability(J: np.ndarray) -> float:
-    """Yoshikawa's manipulability ``w = sqrt(det(J Jᵀ))`` (0 at a singularity).
-
-    Planar 2-link with link lengths l1, l2: ``w = l1·l2·|sin θ2|``.
-    """
-    d = float(np.linalg.det(J @ J.T))
-    return float(np.sqrt(d)) if d > 0.0 else 0.0
-
-
 def regularised_inverse(A: np.ndarray, sigma_min: float) -> tuple[np.ndarray, bool]:
     """Inverse of a small SPD matrix, bounded near singularity (damped least squares).
 
@@ -487,14 +481,10 @@ class SafetyLayer:
         else:
             np.clip(tau_prev, -self.limits.tau_max, self.limits.tau_max, out=self._prev)
 
-    # ---- objects and singularities -----------------------------------------------------
+    # ---- objects and task inertia ------------------------------------------------------
     def object_fade(self, t: float, last_valid_stamp: float | None) -> float:
         """Scale for the virtual forces (see :class:`ObjectFade`): 1 fresh, then → 0 over fade_s."""
         return self._fade(t, last_valid_stamp)
-
-    def near_singular(self, J: np.ndarray) -> bool:
-        """``manipulability(J) < manipulability_min``."""
-        return manipulability(J) < self.limits.manipulability_min
 
     def task_inertia(self, A: np.ndarray) -> np.ndarray:
         """``Mx = A⁻¹`` for ``A = J M⁻¹ Jᵀ``, eigenvalues capped at ``task_inertia_max`` via

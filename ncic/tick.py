@@ -294,13 +294,27 @@ class TickPipeline:
                                         float(abs(fr.q - self.ctrl.ref.theta_d).max()))
         rec = self.rec
         if rec is not None:
-            if out.regularised and not st.regularised:
-                rec.event(fr.t, "singularity", "operational-space inverse regularised near a singularity")
+            if out.regularised != st.regularised:
+                self._singularity_event(fr.t, out.regularised)
             if fr.k % self.decimate == 0:
                 self._push_row(fr, contact)
                 if fr.k % self.scene_every == 0:
                     self._record_scene(fr.t, out)
         st.regularised = out.regularised
+
+    def _singularity_event(self, t: float, entered: bool) -> None:
+        """One ``/events`` entry per entry into / exit from the near-singular region, where the
+        manipulability w = √det(J Jᵀ) is below ``safety.manipulability_min`` and the operational
+        space is regularised (:func:`ncic.impedance.operational_space`)."""
+        ctrl = self.ctrl
+        w, w_min = ctrl.manipulability, ctrl.manipulability_min
+        data = {"w": w, "manipulability_min": w_min}
+        if entered:
+            self.rec.event(t, "singularity", f"near a singularity (manipulability {w:.3g} < {w_min:.3g}): "
+                                             "operational-space inertia regularised", data)
+        else:
+            self.rec.event(t, "singularity_left", f"left the near-singular region (manipulability {w:.3g} "
+                                                  f">= {w_min:.3g}): exact operational space", data)
 
     def _push_row(self, fr: TickFrame, contact: np.ndarray) -> None:
         """The row's fields the law does not write (the kernel wrote its own on the control tick):

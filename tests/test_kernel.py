@@ -20,6 +20,7 @@ from hal.base import JointState, ObjectReading
 from ncic import kernel as K
 from ncic.config import parse
 from ncic.controller import Controller
+from ncic.impedance import eigenvalue_floor, manipulability
 from ncic.runner import load_robot_for
 
 TOL = 1e-12
@@ -211,21 +212,42 @@ def test_policy_equals_reference(case):
 
 @pytest.mark.parametrize("case", ["planar_a05_exact", "panda_translation_a1", "panda_pose_a05"])
 def test_policy_regularised_equals_reference(case):
-    """min_eig > 0 above the smallest eigenvalue of J M⁻¹Jᵀ: the eigenvalue lift and Γ = I − AA⁺."""
+    """Inside the near-singular region w < w_min (safety.manipulability_min): the eigenvalues of
+    J M⁻¹Jᵀ floored at ε(w) and Γ = I − AA⁺, kernel == oracle to 1e-12, at depths w/w_min from
+    0.9 (ε tiny) to 0.02, and at a singular posture (w = 0 up to round-off). Outside the region
+    (w ≥ w_min) the compiled law is bit for bit the law without a threshold."""
     rng = np.random.default_rng(7)
     ctrl, q0 = started(POLICY_CASES[case])
-    for _ in range(5):
-        q = q0 + 0.2 * rng.standard_normal(ctrl.m)
+    floored = 0
+    singular = np.zeros(ctrl.m)  # planar4 stretched along x; the Panda upright: J loses rank
+    for depth in (0.9, 0.5, 0.2, 0.02, 0.0):
+        q = q0 + 0.2 * rng.standard_normal(ctrl.m) if depth else singular
         v = rng.standard_normal(ctrl.m)
         kin = ctrl.model.update(q, v)
-        w = np.linalg.eigvalsh(kin.J @ np.linalg.solve(kin.M, kin.J.T))
-        ctrl.min_eig = float(np.sqrt(w[0] * w[1]))  # between the two smallest: lifts one or more
+        w = manipulability(kin.J)
+        lam_inv = kin.J @ np.linalg.solve(kin.M, kin.J.T)
+        ctrl.manipulability_min = w_min = w / depth if depth else 0.05
+        floored += int(np.linalg.eigvalsh(lam_inv)[0] < eigenvalue_floor(w, w_min, lam_inv))
         obj = objects_near(ctrl, q, v, rng)
         a = ctrl.policy(0.3, q, v, obj, np.zeros(3))
         b = ctrl.policy_reference(0.3, q, v, obj, np.zeros(3))
         close(a.tau, b.tau)
         close(a.d_tau_d_qdd, b.d_tau_d_qdd)
         close(a.d_tau_d_fext, b.d_tau_d_fext)
+        # the kernel's w (Cholesky of J Jᵀ) is the oracle's √det(J Jᵀ)
+        assert ctrl._pk.views["flags"][K.F_W] == pytest.approx(w, rel=1e-10, abs=1e-7)
+        if depth:  # the same state just outside the region: bit for bit the unregularised law
+            ctrl.manipulability_min = 0.0
+            plain = [np.array(x, copy=True) for x in _affine(ctrl.policy(0.3, q, v, obj, np.zeros(3)))]
+            ctrl.manipulability_min = w * 0.999
+            outside = _affine(ctrl.policy(0.3, q, v, obj, np.zeros(3)))
+            for x, y in zip(outside, plain):
+                np.testing.assert_array_equal(x, y)
+    assert floored >= 2  # the floor engaged (deep inside; near the border ε is below every eigenvalue)
+
+
+def _affine(a):
+    return a.tau, a.d_tau_d_qdd, a.d_tau_d_fext
 
 
 def test_policy_is_pure():

@@ -8,6 +8,7 @@ import pytest
 from ncic.design import common_modes, design_gains, endpoint_poles, variable_impedance
 from ncic.impedance import (
     ee_sphere_gain,
+    manipulability,
     null_projector,
     operational_space,
     sphere_mixer,
@@ -295,18 +296,29 @@ def test_null_projector_cheap_form_equals_qr_form():
 
 
 def test_regularised_operational_space_bounded_at_singularity():
+    """Inside w < w_min the eigenvalues of Λ⁻¹ = J M⁻¹Jᵀ are floored at ε = (1 − w/w_min)² tr(Λ⁻¹)/l:
+    at the stretched posture (w = 0) ‖Mx‖ ≤ l/tr(Λ⁻¹); above the threshold the plain inverse, bit for bit."""
     robot = load_robot(name="planar4")
     model = RobotModel(robot.model, "ee", [], "planar_xy")
     kin = model.update(np.zeros(4), np.zeros(4))  # stretched: J loses rank in x
-    os = operational_space(kin.M, kin.J, min_eig=1e-3)
-    assert os.regularised
-    assert np.max(np.linalg.eigvalsh(os.Mx)) <= 1e3 * (1 + 1e-9)
+    lam_inv = kin.J @ np.linalg.solve(kin.M, kin.J.T)
+    os = operational_space(kin.M, kin.J, w_min=1e-3)
+    assert os.regularised and os.manipulability < 1e-7  # √det of a rank-1 J J^T: round-off only
+    bound = 2 / np.trace(lam_inv)  # l / tr(Λ⁻¹), the floor at w = 0 (rounding of w: relative 1e-4)
+    assert np.max(np.linalg.eigvalsh(os.Mx)) <= bound * (1 + 1e-3)
     assert np.all(np.isfinite(os.Gamma))
+    np.testing.assert_allclose(os.Jbar.T @ os.Gamma, 0.0, atol=1e-9)  # eq. (9) still holds
     kin = model.update(np.array([0.3, 0.5, -0.4, 0.6]), np.zeros(4))
     exact = operational_space(kin.M, kin.J)
-    reg = operational_space(kin.M, kin.J, min_eig=1e-6)
-    assert not reg.regularised
-    np.testing.assert_allclose(reg.Mx, exact.Mx, rtol=1e-12)
+    w = manipulability(kin.J)
+    reg = operational_space(kin.M, kin.J, w_min=w)  # on the border: outside (w ≥ w_min)
+    assert not reg.regularised and reg.manipulability == w
+    np.testing.assert_array_equal(reg.Mx, exact.Mx)
+    np.testing.assert_array_equal(reg.Gamma, exact.Gamma)
+    inside = operational_space(kin.M, kin.J, w_min=w * (1 + 1e-9))  # just inside: ε ≈ 1e-18 tr(Λ⁻¹)
+    assert inside.regularised
+    np.testing.assert_allclose(inside.Mx, exact.Mx, rtol=1e-9)  # continuous on entry
+    np.testing.assert_allclose(inside.Gamma, exact.Gamma, atol=1e-9)
 
 
 @pytest.mark.parametrize("full", [False, True])

@@ -257,8 +257,6 @@ def test_manipulability_closed_form():
         _, J = two_link(0.7, q2)
         # sqrt of det(J J^T): at the singularity round-off in det (1e-16) shows as ~1e-8
         assert manipulability(J) == pytest.approx(L1 * L2 * abs(np.sin(q2)), abs=1e-7)
-    layer = SafetyLayer(limits(manipulability_min=0.05), DT)
-    assert layer.near_singular(two_link(0.1, 0.01)[1]) and not layer.near_singular(two_link(0.1, 1.0)[1])
 
 
 def test_regularised_inverse_exact_away_from_singularity():
