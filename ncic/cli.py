@@ -75,6 +75,11 @@ def cmd_check(args) -> int:
         for line in extra():
             print(line)
     print(f"# objects source\n  {s.source.describe()}")
+    from ncic.reach import manipulability_warning
+
+    warning = manipulability_warning(s.controller, s.q_start)
+    if warning is not None:
+        print(f"ncic: warning: {warning}", file=sys.stderr)
     lines, ok, error = _verdicts(s)
     print("# stability verdicts (eq. 19 at worst-case inertia; measured-acceleration guard; discrete time)")
     for line in lines:

@@ -34,6 +34,7 @@ from ncic.config import ConfigError, RunConfig, as_vector, dump_yaml, validation
 from ncic.controller import Controller, point_spec
 from ncic.loop import FixedRateLoop, LoopConfig, MonotonicClock, SteppedClock, apply_realtime
 from ncic.model import ModelError, RobotModel
+from ncic.reach import check_reach
 from ncic.robots import LoadedRobot, RobotLoadError, load_robot
 from ncic.safety import FlightRecorder, SafeStop, SafetyLayer, SafetyLimits
 from ncic.tick import RunStatus, TickFrame, TickPipeline
@@ -288,6 +289,9 @@ class Session:
             raise ConfigError("controller.acceleration: 'ideal' needs a simulated backend (use 'measured')")
         if ideal and cfg.controller.kind == "robust":
             raise ConfigError("controller.acceleration: the robust law runs with 'measured' accelerations")
+        #: the posture the run starts from, when known before activation (a simulator's plant)
+        self.q_start = self.backend.sim_world().plant.q.copy() if self.backend.supports_ideal_mode else None
+        check_reach(self.controller, self.q_start)  # an unreachable goal: refused before anything moves
         cam = getattr(getattr(self.backend, "cfg", None), "camera", None)
         if cam is not None and not cam.ideal and cfg.controller.estimator.objects == "exact" and cfg.objects:
             raise ConfigError("controller.estimator.objects: 'exact' needs an ideal camera; use 'fir' or 'kalman'")
