@@ -283,6 +283,10 @@ STEP_CASES = {
     "panda_pose_ideal": (panda_raw("pose", 0.5, traj={"kind": "quintic", "goal": [0.3, 0.1, 0.5],
                                                       "duration": 0.05}), True),
     "panda_pose_measured_exact": (panda_raw("pose", 1.0, "exact", accel="measured"), True),
+    # inside the near-singular region on every tick (w < 1 m² for these arms): the floored Mx
+    "planar_measured_regularised": (dict(planar_raw(alpha=0.5, accel="measured"),
+                                         safety={"manipulability_min": 1.0}), True),
+    "dd3_robust_regularised": (dict(dd3_raw(alpha=1.0), safety={"manipulability_min": 1.0}), True),
 }
 
 
@@ -338,7 +342,7 @@ def test_step_equals_reference(case):
             for name in ("X3", "Xd3", "Xdot3", "centres3", "forces3", "distance", "qdd", "tau", "f_ext3"):
                 close(getattr(oa, name), getattr(ob, name))
             np.testing.assert_array_equal(oa.active, ob.active)
-            assert oa.regularised == ob.regularised
+            assert oa.regularised == ob.regularised == ("regularised" in case)
             act = ob.active
             close(oa.Mo_eff[act], ob.Mo_eff[act])
             active += int(act.sum())
