@@ -69,6 +69,7 @@ def cmd_check(args) -> int:
     print(f"  q range       {np.round(lim.q_lower, 4).tolist()} .. {np.round(lim.q_upper, 4).tolist()} rad")
     if lim.tau_rate_max is not None:
         print(f"  tau_rate_max  {np.round(lim.tau_rate_max, 4).tolist()} N m/s")
+    print(f"  manipulability_min {lim.manipulability_min:g} (below it the operational space is regularised)")
     extra = getattr(s.backend, "check_lines", None)
     if callable(extra):
         print("# backend")

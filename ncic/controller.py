@@ -515,8 +515,8 @@ class Controller:
     @property
     def manipulability(self) -> float:
         """w = √det(J Jᵀ) at the last control tick of :meth:`step` (computed by the tick while
-        :attr:`manipulability_min` > 0; the region is regularised where w < manipulability_min)."""
-        return float(self._tk.views["flags"][F_W])
+        :attr:`manipulability_min` > 0, else NaN; the region is regularised where w < manipulability_min)."""
+        return float(self._tk.views["flags"][F_W]) if self.manipulability_min > 0.0 else float("nan")
 
     def step_reference(self, state: JointState, objects: ObjectReading, fade: float = 1.0) -> TorqueCommand:
         """:meth:`step` from the per-equation numpy functions (the oracle of the compiled tick).

@@ -120,6 +120,8 @@ def follow_path(rm: RobotModel, q_start: np.ndarray, t: np.ndarray, X: np.ndarra
             lam_inv = Jp @ A
             mu = 1e-6 * float(np.trace(lam_inv)) / lp
             q = q + A @ np.linalg.solve(lam_inv + mu * np.eye(lp), err)
+            if not np.all(np.isfinite(q)):
+                raise FloatingPointError("follow_path: the predicted posture is not finite")
         kin = rm.update(q, zero, rates=False)
         w = manipulability(kin.J)
         if w < best.w:
@@ -165,7 +167,8 @@ def check_reach(ctrl, q_start: np.ndarray | None) -> None:
         raise ConfigError(f"{key}: {point}{where} is out of the arm's reach: {d:.6g} m from the base (the "
                           f"first joint), the links reach {bound.radius:.6g} m at most")
 
-    for key, value in (("controller.trajectory.start", tr.start), ("controller.trajectory.goal", tr.goal)):
+    goal = tr.goal if tr.kind == "quintic" else None  # (a hold ignores a goal)
+    for key, value in (("controller.trajectory.start", tr.start), ("controller.trajectory.goal", goal)):
         if value is not None:
             X = as_vector(value, lp, key)
             if bound.excess(X) > REACH_SLACK:
@@ -186,8 +189,11 @@ def manipulability_warning(ctrl, q_start: np.ndarray | None) -> str | None:
     if not w_min > 0.0 or traj is None:
         return None
     t, X = path_samples(traj)
-    least = follow_path(ctrl.model, np.asarray(q_start, dtype=float), t, X)
-    if least.w >= w_min:
+    try:
+        least = follow_path(ctrl.model, np.asarray(q_start, dtype=float), t, X)
+    except (np.linalg.LinAlgError, FloatingPointError, ValueError):
+        return None  # a prediction that fails says nothing (the reach check has passed)
+    if not least.w < w_min:
         return None
     return (f"controller.trajectory: the motion passes near a singularity: manipulability {least.w:.3g} < "
             f"safety.manipulability_min {w_min:.3g} at t = {least.t:.3g} s (X_d = {np.round(least.X, 4).tolist()}); "

@@ -87,7 +87,7 @@ class SafetyLimits:
     ``object_timeout_s`` / ``fade_s`` object data freshness (see :class:`ObjectFade`);
     ``manipulability_min`` threshold on ``sqrt(det(J Jᵀ))`` below which the controller
     regularises the operational space (:func:`ncic.impedance.operational_space`; the controller
-    reads ``safety.manipulability_min`` from the config);
+    takes ``safety.manipulability_min`` from the config, ``ncic check`` lists it here);
     ``task_inertia_max`` [kg] largest task-space inertia the operational-space inverse may
     produce (``None`` = no regularisation), see :meth:`SafetyLayer.task_inertia`.
     """
