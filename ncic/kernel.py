@@ -664,10 +664,10 @@ def _opspace(W, I, m, l, w_min):
             Lam[a, b] = x
             Lam[b, a] = x
     if reg:
-        tr = 0.0
+        trace = 0.0
         for a in range(l):
-            tr += Lam[a, a]
-        floor = (1.0 - flags[F_W] / w_min) ** 2 * tr / l
+            trace += Lam[a, a]
+        floor = (1.0 - flags[F_W] / w_min) ** 2 * trace / l
         jacobi_eig(Lam, l, ew, eV, Ll)
         for a in range(l):
             for b in range(l):

@@ -109,10 +109,10 @@ def follow_path(rm: RobotModel, q_start: np.ndarray, t: np.ndarray, X: np.ndarra
     zero = np.zeros(rm.m)
     lp = rm.lp
     best = PathManipulability(np.inf, float(t[0]), X[0].copy())
-    for ti, xd in zip(t, X):
+    for time, target in zip(t, X):
         for _ in range(iterations):
             kin = rm.update(q, zero, rates=False)
-            err = xd - kin.X
+            err = target - kin.X
             if float(np.linalg.norm(err)) < tol:
                 break
             Jp = kin.J[:lp]  # position rows (pose: the orientation is left free)
@@ -125,7 +125,7 @@ def follow_path(rm: RobotModel, q_start: np.ndarray, t: np.ndarray, X: np.ndarra
         kin = rm.update(q, zero, rates=False)
         w = manipulability(kin.J)
         if w < best.w:
-            best = PathManipulability(w, float(ti), xd.copy())
+            best = PathManipulability(w, float(time), target.copy())
     return best
 
 
@@ -135,17 +135,17 @@ def _trajectory(ctrl, q_start: np.ndarray | None):
     from ncic.config import as_vector
     from ncic.trajectory import Hold
 
-    tr = ctrl.cfg.controller.trajectory
+    traj_cfg = ctrl.cfg.controller.trajectory
     lp = ctrl.lp
-    if tr.start is not None:
-        X0 = as_vector(tr.start, lp, "controller.trajectory.start")
+    if traj_cfg.start is not None:
+        X0 = as_vector(traj_cfg.start, lp, "controller.trajectory.start")
     elif q_start is not None:
         X0 = ctrl.model.update(np.asarray(q_start, dtype=float), np.zeros(ctrl.m), rates=False).X.copy()
     else:
         return None
-    if tr.kind == "hold":
+    if traj_cfg.kind == "hold":
         return Hold(X0)
-    return Quintic(X0, as_vector(tr.goal, lp, "controller.trajectory.goal"), tr.duration, tr.t0)
+    return Quintic(X0, as_vector(traj_cfg.goal, lp, "controller.trajectory.goal"), traj_cfg.duration, traj_cfg.t0)
 
 
 def check_reach(ctrl, q_start: np.ndarray | None) -> None:
@@ -156,7 +156,7 @@ def check_reach(ctrl, q_start: np.ndarray | None) -> None:
     from ncic.config import ConfigError, as_vector
 
     bound = reach_bound(ctrl.model)
-    tr = ctrl.cfg.controller.trajectory
+    traj_cfg = ctrl.cfg.controller.trajectory
     if bound is None:
         return
     lp = ctrl.lp
@@ -167,8 +167,8 @@ def check_reach(ctrl, q_start: np.ndarray | None) -> None:
         raise ConfigError(f"{key}: {point}{where} is out of the arm's reach: {d:.6g} m from the base (the "
                           f"first joint), the links reach {bound.radius:.6g} m at most")
 
-    goal = tr.goal if tr.kind == "quintic" else None  # (a hold ignores a goal)
-    for key, value in (("controller.trajectory.start", tr.start), ("controller.trajectory.goal", goal)):
+    goal = traj_cfg.goal if traj_cfg.kind == "quintic" else None  # (a hold ignores a goal)
+    for key, value in (("controller.trajectory.start", traj_cfg.start), ("controller.trajectory.goal", goal)):
         if value is not None:
             X = as_vector(value, lp, key)
             if bound.excess(X) > REACH_SLACK:

@@ -80,21 +80,21 @@ def test_torque_is_continuous_across_the_border_of_the_region():
     no more across w = w_min than anywhere else: |τ(s* + h) − τ(s* − h)| shrinks like h."""
     cfg, _ = load_config(FIG4, ["objects=[]", f"safety.manipulability_min={W_MIN}"])
     ctrl = Controller(cfg, load_robot_for(cfg))
-    qa = np.asarray(cfg.robot.q0)
+    q_bent = np.asarray(cfg.robot.q0)
     none = ObjectReading(0.0, np.zeros((0, 3)), np.zeros(0, dtype=bool))
-    ctrl.start(JointState(0.0, qa, np.zeros(4), None, np.zeros(3)), none)
-    qb = np.array([0.0, 0.05, 0.0, -0.05])
+    ctrl.start(JointState(0.0, q_bent, np.zeros(4), None, np.zeros(3)), none)
+    q_stretched = np.array([0.0, 0.05, 0.0, -0.05])
     v = np.array([0.3, -0.2, 0.1, 0.4])
-    w_of = lambda s: manipulability(ctrl.model.update((1 - s) * qa + s * qb, v, rates=False).J)  # noqa: E731
-    lo, hi = 0.0, 1.0
-    assert w_of(lo) > W_MIN > w_of(hi)
+    w_of = lambda s: manipulability(ctrl.model.update((1 - s) * q_bent + s * q_stretched, v, rates=False).J)  # noq_bent: E731
+    outside, inside = 0.0, 1.0
+    assert w_of(outside) > W_MIN > w_of(inside)
     for _ in range(60):  # bisection for the border s*
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if w_of(mid) > W_MIN else (lo, mid)
-    s_star = 0.5 * (lo + hi)
+        mid = 0.5 * (outside + inside)
+        outside, inside = (mid, inside) if w_of(mid) > W_MIN else (outside, mid)
+    s_star = 0.5 * (outside + inside)
 
     def tau(s):
-        return np.array(ctrl.policy(0.5, (1 - s) * qa + s * qb, v, none, np.zeros(3)).tau, copy=True)
+        return np.array(ctrl.policy(0.5, (1 - s) * q_bent + s * q_stretched, v, none, np.zeros(3)).tau, copy=True)
 
     jumps = {h: float(np.max(np.abs(tau(s_star + h) - tau(s_star - h)))) for h in (1e-3, 1e-5, 1e-7)}
     # Lipschitz: the difference scales with h (a step would stay at its height as h → 0)
@@ -135,12 +135,12 @@ def test_motion_to_the_boundary_runs_through_the_regularised_region(tmp_path):
     events = [m for _, _, m in scan(tmp_path / "run.mcap").decoded("/events")
               if m["kind"] in ("singularity", "singularity_left")]
     assert len(events) == len(changes) >= 1
-    for ev, k in zip(events, changes):
+    for event, k in zip(events, changes):
         entered = reg[k] == 1.0
-        assert ev["kind"] == ("singularity" if entered else "singularity_left")
-        assert ev["t"] == pytest.approx(rows[k, 0], abs=1e-9)
-        assert ev["data"]["manipulability_min"] == W_MIN
-        assert (ev["data"]["w"] < W_MIN) == entered
+        assert event["kind"] == ("singularity" if entered else "singularity_left")
+        assert event["t"] == pytest.approx(rows[k, 0], abs=1e-9)
+        assert event["data"]["manipulability_min"] == W_MIN
+        assert (event["data"]["w"] < W_MIN) == entered
 
 
 BOUNDARY_AVOIDANCE = """
@@ -203,6 +203,6 @@ def test_alpha1_avoidance_next_to_the_boundary_keeps_the_end_effector_error_boun
         assert err.max() <= 1e-9
     else:
         assert inside.sum() > 1000
-        me, ke = 1.0, 100.0
-        bound = 2.0 * me * rows[inside, 4].max() / ke
+        Me, Ke = 1.0, 100.0  # noqa: N806 (the paper's symbols)
+        bound = 2.0 * Me * rows[inside, 4].max() / Ke
         assert 1e-4 < err.max() <= bound, (err.max(), bound)
