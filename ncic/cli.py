@@ -72,12 +72,18 @@ def cmd_check(args) -> int:
     print(f"  q range       {np.round(lim.q_lower, 4).tolist()} .. {np.round(lim.q_upper, 4).tolist()} rad")
     if lim.tau_rate_max is not None:
         print(f"  tau_rate_max  {np.round(lim.tau_rate_max, 4).tolist()} N m/s")
+    print(f"  manipulability_min {lim.manipulability_min:g} (below it the operational space is regularised)")
     extra = getattr(s.backend, "check_lines", None)
     if callable(extra):
         print("# backend")
         for line in extra():
             print(line)
     print(f"# objects source\n  {s.source.describe()}")
+    from ncic.reach import manipulability_warning
+
+    warning = manipulability_warning(s.controller, s.q_start)
+    if warning is not None:
+        print(f"ncic: warning: {warning}", file=sys.stderr)
     lines, ok, error = _verdicts(s)
     print("# stability verdicts (eq. 19 at worst-case inertia; measured-acceleration guard; discrete time)")
     for line in lines:

@@ -33,6 +33,7 @@ from ncic import __version__
 from ncic.config import ConfigError, RunConfig, dump_yaml, validation_to_config_error
 from ncic.controller import Controller
 from ncic.loop import FixedRateLoop, MonotonicClock, SteppedClock, apply_realtime
+from ncic.reach import check_reach
 from ncic.resolve import resolve
 from ncic.robots import LoadedRobot, RobotLoadError, load_robot
 from ncic.safety import FlightRecorder, SafeStop, SafetyLayer
@@ -212,6 +213,9 @@ class Session:
             raise ConfigError("controller.acceleration: 'ideal' needs a simulated backend (use 'measured')")
         if ideal and run.controller.kind == "robust":
             raise ConfigError("controller.acceleration: the robust law runs with 'measured' accelerations")
+        #: the posture the run starts from, when known before activation (a simulator's plant)
+        self.q_start = self.backend.sim_world().plant.q.copy() if self.backend.supports_ideal_mode else None
+        check_reach(self.controller, self.q_start)  # an unreachable goal: refused before anything moves
         cam = getattr(getattr(self.backend, "cfg", None), "camera", None)
         if cam is not None and not cam.ideal and run.estimator.objects == "exact" and cfg.objects:
             raise ConfigError("controller.estimator.objects: 'exact' needs an ideal camera; use 'fir' or 'kalman'")
