@@ -17,6 +17,7 @@ import numpy as np
 
 from ncic import __version__
 from ncic.config import TIME_MAX, ConfigError, dump_yaml, load_config
+from ncic.report import reporter
 
 
 class _Parser(argparse.ArgumentParser):
@@ -59,40 +60,40 @@ def _verdicts(session) -> tuple[list[str], bool, str]:
 
 def cmd_check(args) -> int:
     s = _session(args, progress=False)
-    print(f"# ncic {__version__}: {args.config} is valid\n# resolved config")
-    print(dump_yaml(s.cfg).rstrip())
-    print("# runtime settings (ncic.resolve: what the run is built from)")
+    reporter.out(f"# ncic {__version__}: {args.config} is valid\n# resolved config")
+    reporter.out(dump_yaml(s.cfg).rstrip())
+    reporter.out("# runtime settings (ncic.resolve: what the run is built from)")
     for line in s.run_settings.lines():
-        print(line)
+        reporter.out(line)
     lim = s.limits
-    print("# limits in force")
-    print(f"  joints        {', '.join(s.robot.joint_names)}")
-    print(f"  tau_max       {np.round(lim.tau_max, 4).tolist()} N m")
-    print(f"  dq_max        {np.round(lim.dq_max, 4).tolist()} rad/s")
-    print(f"  q range       {np.round(lim.q_lower, 4).tolist()} .. {np.round(lim.q_upper, 4).tolist()} rad")
+    reporter.out("# limits in force")
+    reporter.out(f"  joints        {', '.join(s.robot.joint_names)}")
+    reporter.out(f"  tau_max       {np.round(lim.tau_max, 4).tolist()} N m")
+    reporter.out(f"  dq_max        {np.round(lim.dq_max, 4).tolist()} rad/s")
+    reporter.out(f"  q range       {np.round(lim.q_lower, 4).tolist()} .. {np.round(lim.q_upper, 4).tolist()} rad")
     if lim.tau_rate_max is not None:
-        print(f"  tau_rate_max  {np.round(lim.tau_rate_max, 4).tolist()} N m/s")
-    print(f"  manipulability_min {lim.manipulability_min:g} (below it the operational space is regularised)")
+        reporter.out(f"  tau_rate_max  {np.round(lim.tau_rate_max, 4).tolist()} N m/s")
+    reporter.out(f"  manipulability_min {lim.manipulability_min:g} (below it the operational space is regularised)")
     extra = getattr(s.backend, "check_lines", None)
     if callable(extra):
-        print("# backend")
+        reporter.out("# backend")
         for line in extra():
-            print(line)
-    print(f"# objects source\n  {s.source.describe()}")
+            reporter.out(line)
+    reporter.out(f"# objects source\n  {s.source.describe()}")
     from ncic.reach import manipulability_warning
 
     warning = manipulability_warning(s.controller, s.q_start)
     if warning is not None:
-        print(f"ncic: warning: {warning}", file=sys.stderr)
+        reporter.warn(warning)
     lines, ok, error = _verdicts(s)
-    print("# stability verdicts (eq. 19 at worst-case inertia; measured-acceleration guard; discrete time)")
+    reporter.out("# stability verdicts (eq. 19 at worst-case inertia; measured-acceleration guard; discrete time)")
     for line in lines:
-        print(line)
+        reporter.out(line)
     if not ok:
         if s.run_settings.controller.allow_unstable:
-            print("# design is unstable, but controller.allow_unstable is true")
+            reporter.out("# design is unstable, but controller.allow_unstable is true")
             return 0
-        print(f"ncic: {error}", file=sys.stderr)
+        reporter.err(f"ncic: {error}")
         return 2
     return 0
 
@@ -129,8 +130,8 @@ def cmd_run(args) -> int:
     lines, ok, error = _verdicts(s)
     if not ok and not s.run_settings.controller.allow_unstable:
         for line in lines:  # the details on stdout; the one error line on stderr
-            print(line)
-        print(f"ncic: {error}", file=sys.stderr)
+            reporter.out(line)
+        reporter.err(f"ncic: {error}")
         return 2
     s.live = open_live(args)
     try:
@@ -139,7 +140,7 @@ def cmd_run(args) -> int:
         if s.live is not None:
             s.live.close()
     for line in summary.lines():
-        print(line)
+        reporter.out(line)
     return summary.exit_code
 
 
@@ -198,18 +199,18 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command == "run" and args.duration is not None and not 0 < args.duration <= TIME_MAX:
         why = "must be > 0" if not args.duration > 0 else f"must be a finite number <= {TIME_MAX:g} s"
-        print(f"ncic: --duration: {why}", file=sys.stderr)
+        reporter.err(f"ncic: --duration: {why}")
         return 2
     if args.command == "run" and args.out is not None and not args.out.strip():
-        print("ncic: --out: empty path", file=sys.stderr)
+        reporter.err("ncic: --out: empty path")
         return 2
     try:
         return int(args.func(args) or 0)
     except ConfigError as e:
-        print(f"ncic: {' '.join(str(e).split())}", file=sys.stderr)  # always one line
+        reporter.err(f"ncic: {' '.join(str(e).split())}")  # always one line
         return 2
     except KeyboardInterrupt:
-        print("ncic: interrupted", file=sys.stderr)
+        reporter.err("ncic: interrupted")
         return 1
 
 

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -39,6 +38,7 @@ import numpy as np
 from hal.replay import RecordedObjects, ReplayBackend
 from ncic.config import TIME_MAX, ConfigError, RunConfig, apply_set, dump_yaml, parse, safe_load_text
 from ncic.logs.reader import LogError, LogScan, scan
+from ncic.report import reporter
 
 __all__ = ["RecordedObjects", "ReplayBackend", "ReplayError", "compare_torques", "read_recorded_objects",
            "recorded_torques", "replay", "replay_config"]
@@ -212,10 +212,10 @@ def replay(path: str | Path, sets: list[str] | tuple[str, ...] = (), out: str | 
 # ------------------------------------------------------------------ CLI
 def _cmd_replay(args) -> int:
     if not Path(args.file).is_file():
-        print(f"ncic replay: {args.file}: no such file", file=sys.stderr)
+        reporter.err(f"ncic replay: {args.file}: no such file")
         return 2
     if args.duration is not None and not 0 < args.duration <= TIME_MAX:
-        print(f"ncic replay: --duration: must be a finite number in (0, {TIME_MAX:g}] s", file=sys.stderr)
+        reporter.err(f"ncic replay: --duration: must be a finite number in (0, {TIME_MAX:g}] s")
         return 2
     from ncic.cli import open_live
 
@@ -227,24 +227,24 @@ def _cmd_replay(args) -> int:
     except ConfigError:
         raise  # ncic.cli: exit 2 with its one line
     except LogError as e:
-        print(f"ncic replay: {e}", file=sys.stderr)
+        reporter.err(f"ncic replay: {e}")
         return 2
     finally:
         if live is not None:
             live.close()
     for w in summary.warnings:
-        print(f"ncic replay: warning: {w}", file=sys.stderr)
+        reporter.err(f"ncic replay: warning: {w}")
     for line in summary.lines():
-        print(line)
+        reporter.out(line)
     if summary.log_path:
         try:
             c = compare_torques(args.file, summary.log_path)
         except (ValueError, KeyError, TypeError, IndexError, LogError) as e:
-            print(f"  vs source        cannot compare: a /joint_state message is damaged ({type(e).__name__})")
+            reporter.out(f"  vs source        cannot compare: a /joint_state message is damaged ({type(e).__name__})")
             return summary.exit_code
         verdict = ("identical" if c["ticks_differing"] == 0 else
                    f"{c['ticks_differing']} tick(s) differ, first at t = {c['first_difference_t']:.4f} s")
-        print(f"  vs source        {c['ticks']} common ticks; max |Δτ| {c['max_abs_diff']:.3e} N m; {verdict}")
+        reporter.out(f"  vs source        {c['ticks']} common ticks; max |Δτ| {c['max_abs_diff']:.3e} N m; {verdict}")
     return summary.exit_code
 
 

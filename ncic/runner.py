@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import gc
 import signal
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -34,6 +33,7 @@ from ncic.config import ConfigError, RunConfig, dump_yaml, validation_to_config_
 from ncic.controller import Controller
 from ncic.loop import FixedRateLoop, MonotonicClock, SteppedClock, apply_realtime
 from ncic.reach import check_reach
+from ncic.report import reporter
 from ncic.resolve import resolve
 from ncic.robots import LoadedRobot, RobotLoadError, load_robot
 from ncic.safety import FlightRecorder, SafeStop, SafetyLayer
@@ -96,10 +96,10 @@ class _Progress:
     """A progress bar for --fast runs; a one-line status each second for paced runs."""
 
     def __init__(self, duration: float, fast: bool, enabled: bool) -> None:
-        self.duration, self.fast, self.enabled = duration, fast, enabled and sys.stderr is not None
+        self.duration, self.fast, self.enabled = duration, fast, enabled and reporter.has_err
         self.t_wall = time.monotonic()
         self.next = self.t_wall if fast else self.t_wall + 1.0  # the bar shows at once
-        self.tty = enabled and sys.stderr.isatty()
+        self.tty = enabled and reporter.err_is_tty
         self.last_t: float | None = None
 
     def _bar(self, t: float, now: float) -> str:
@@ -123,8 +123,7 @@ class _Progress:
             msg = (f"t={t:8.3f} s  rate {1.0 / max(loop.last_period_s, 1e-9):7.1f} Hz  lateness "
                    f"{loop.last_lateness_s * 1e6:7.1f} us  active spheres {active}  nearest "
                    f"{nearest if np.isfinite(nearest) else float('nan'):.3f} m")
-        sys.stderr.write(("\r" + msg) if (self.fast and self.tty) else (msg + "\n"))
-        sys.stderr.flush()
+        reporter.progress(msg, overwrite=self.fast and self.tty)
 
     def close(self, t_end: float | None = None) -> None:
         """The fast run's bar at its final state (100 % when the duration was reached)."""
@@ -133,10 +132,9 @@ class _Progress:
         t = t_end if t_end is not None else self.last_t
         if t is not None:
             msg = self._bar(t, time.monotonic())
-            sys.stderr.write(("\r" + msg + "\n") if self.tty else (msg + "\n"))
+            reporter.progress(("\r" + msg) if self.tty else msg, overwrite=False)
         elif self.tty:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+            reporter.progress("", overwrite=False)
 
 
 def load_robot_for(cfg: RunConfig, base_dir: Path | None = None) -> LoadedRobot:
@@ -221,7 +219,8 @@ class Session:
             raise ConfigError("controller.estimator.objects: 'exact' needs an ideal camera; use 'fir' or 'kalman'")
         #: the object sample period [s]: the camera's frame period, else the loop's
         self.object_dt = 1.0 / cam.rate_hz if cam is not None and cam.rate_hz else self.period
-        self.source = open_source(cfg, self.backend, self.fast, base_dir)  # objects.source: socket/device opened
+        # objects.source: socket bound / device or file opened
+        self.source = open_source(cfg, self.backend, self.fast, base_dir, warn=reporter.warn)
         if self.source.kind != "simulated" and self.source.rate_hz:
             self.object_dt = 1.0 / self.source.rate_hz
         est_period = run.estimator.object_period
@@ -307,7 +306,7 @@ class Session:
             stderr says so at once, the summary names it, the exit code becomes 1."""
             at = f"at t={t:.4f} s" if t is not None else "at close"
             summary.recorder_error = f"{at}: {why}"
-            sys.stderr.write(f"\nncic: RECORDER FAILED {at}: {why} — control continues, not recorded from here\n")
+            reporter.fault(f"RECORDER FAILED {at}: {why} — control continues, not recorded from here")
 
         def on_read(t: float) -> None:
             if watchdog is not None:
@@ -346,7 +345,7 @@ class Session:
                 status.stop_reason = f"immediate stop by a second {signal.Signals(status.immediate).name}"
                 return
             if status.fault:  # the safe stop after an earlier fault failed itself
-                sys.stderr.write(f"\nncic: HAL fault during the safe stop: {e.reason} — emergency stop: {done}\n")
+                reporter.fault(f"HAL fault during the safe stop: {e.reason} — emergency stop: {done}")
                 if rec is not None:
                     rec.event(stats.sim_time, "emergency_stop", f"safe stop interrupted: {e.reason}",
                               {"emergency_stop": done})
@@ -356,7 +355,7 @@ class Session:
             else:
                 kind, reason, status.stop_reason = "hal", e.reason, "hardware fault"
             status.fault = f"{kind}: {reason}"
-            sys.stderr.write(f"\nncic: FAULT ({kind}): {reason} — emergency stop: {done}\n")
+            reporter.fault(f"FAULT ({kind}): {reason} — emergency stop: {done}")
             if rec is not None:
                 rec.event(stats.sim_time, "fault", status.fault, {"kind": kind, "flight_recorder": pipe.flight.dump(),
                                                                   "emergency_stop": done})
@@ -398,7 +397,7 @@ class Session:
             if not self.fast:
                 summary.warnings = apply_realtime(loop_cfg)
                 for w in summary.warnings:
-                    sys.stderr.write(f"ncic: warning: {w}\n")
+                    reporter.warn(w)
                 watchdog = Watchdog(self.period, run.loop.watchdog_periods, be.emergency_stop)
                 watchdog.start()
             lstats = run_loop(n_ticks + stop_ticks)

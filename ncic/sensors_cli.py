@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
@@ -19,6 +18,7 @@ import numpy as np
 import yaml
 
 from ncic.config import ConfigError, load_config
+from ncic.report import reporter
 
 
 def _fmt_ms(st: dict, key: str) -> str:
@@ -33,13 +33,13 @@ def cmd_sensors_check(args) -> int:
     cfg, _ = load_config(args.config, args.set or [])
     sc = source_config(cfg)
     if sc.kind == "simulated":
-        print("# objects.source.kind simulated: the backend's simulated camera sees objects.world "
-              "(backend.camera); nothing to open — `ncic check` validates it")
+        reporter.out("# objects.source.kind simulated: the backend's simulated camera sees objects.world "
+                     "(backend.camera); nothing to open — `ncic check` validates it")
         return 0
     if not args.seconds > 0:
         raise ConfigError("--seconds: must be > 0")
-    src = open_source(cfg, None, False, Path(args.config).resolve().parent)
-    print(f"# ncic sensors check: {src.describe()} — {args.seconds:g} s")
+    src = open_source(cfg, None, False, Path(args.config).resolve().parent, warn=reporter.warn)
+    reporter.out(f"# ncic sensors check: {src.describe()} — {args.seconds:g} s")
     t0 = time.monotonic()
     try:
         src.activate()
@@ -50,32 +50,33 @@ def cmd_sensors_check(args) -> int:
                 break
             r = src.read(t)
             for kind, msg, _ in src.pop_events():
-                print(f"  event ({kind}): {msg}")
+                reporter.out(f"  event ({kind}): {msg}")
             if t >= next_print:
                 next_print += 0.5
                 pts = ", ".join(f"{n} ({p[0]:.4f}, {p[1]:.4f}, {p[2]:.4f})" if v else f"{n} —"
                                 for n, p, v in zip(src.names, r.positions, r.valid))
                 age = f"age {1e3 * (t - r.stamp):6.1f} ms" if src.frames else "no frame yet"
-                print(f"  t={t:6.2f} s  {pts}  {age}")
+                reporter.out(f"  t={t:6.2f} s  {pts}  {age}")
             time.sleep(0.01)
         st = src.stats()
     finally:
         src.close()
-    print("# stats")
-    print(f"  frames      {st['frames']} ({st['frames'] / args.seconds:.1f} Hz)")
-    print(f"  latency     p50 {_fmt_ms(st, 'latency_p50_s')}, p95 {_fmt_ms(st, 'latency_p95_s')}, "
-          f"max {_fmt_ms(st, 'latency_max_s')}  (receive − capture)")
+    reporter.out("# stats")
+    reporter.out(f"  frames      {st['frames']} ({st['frames'] / args.seconds:.1f} Hz)")
+    reporter.out(f"  latency     p50 {_fmt_ms(st, 'latency_p50_s')}, p95 {_fmt_ms(st, 'latency_p95_s')}, "
+                 f"max {_fmt_ms(st, 'latency_max_s')}  (receive − capture)")
     if src.kind == "udp":
-        print(f"  dropouts    lost {st['lost']}, out of order {st['out_of_order']}, duplicates {st['duplicate']}, "
-              f"malformed {st['malformed']}, wrong frame {st['wrong_frame']}, unknown objects {st['unknown_objects']}")
+        reporter.out(f"  dropouts    lost {st['lost']}, out of order {st['out_of_order']}, "
+                     f"duplicates {st['duplicate']}, malformed {st['malformed']}, "
+                     f"wrong frame {st['wrong_frame']}, unknown objects {st['unknown_objects']}")
         if st["malformed"] and getattr(src, "last_error", None):
-            print(f"  last error  {src.last_error}")
+            reporter.out(f"  last error  {src.last_error}")
     else:
-        print(f"  dropouts    failed grabs {st.get('read_failures', 0)}")
+        reporter.out(f"  dropouts    failed grabs {st.get('read_failures', 0)}")
     if st.get("error"):
-        print(f"  worker      stopped: {st['error']}")
+        reporter.out(f"  worker      stopped: {st['error']}")
     if not st["frames"]:
-        print("ncic: sensors check: no frame received", file=sys.stderr)
+        reporter.err("ncic: sensors check: no frame received")
         return 1
     return 0
 
@@ -114,22 +115,22 @@ def cmd_calibrate_plane(args) -> int:
         raise ConfigError(f"{key}: {e}") from None
     err = Hm.reprojection()
     np.set_printoptions(precision=6, suppress=False)
-    print(f"# plane homography from {len(cs)} correspondences (pixel -> world x, y); DLT conditioning "
-          f"{Hm.conditioning:.3g}")
-    print("H:")
+    reporter.out(f"# plane homography from {len(cs)} correspondences (pixel -> world x, y); DLT conditioning "
+                 f"{Hm.conditioning:.3g}")
+    reporter.out("H:")
     for row in Hm.H:
-        print("  [" + ", ".join(f"{x: .9g}" for x in row) + "]")
-    print("# residuals per correspondence")
+        reporter.out("  [" + ", ".join(f"{x: .9g}" for x in row) + "]")
+    reporter.out("# residuals per correspondence")
     w = Hm.to_plane(Hm.pixels)
     px = Hm.to_pixel(Hm.world)
     for i, c in enumerate(cs):
-        print(f"  [{i}] pixel ({c.pixel[0]:.2f}, {c.pixel[1]:.2f}) -> world ({w[i, 0]:.5f}, {w[i, 1]:.5f}); "
-              f"error {1e3 * np.linalg.norm(w[i] - Hm.world[i]):.3f} mm, "
-              f"{np.linalg.norm(px[i] - Hm.pixels[i]):.3f} px")
-    print(f"# reprojection error  RMS {1e3 * err['rms_m']:.3f} mm (max {1e3 * err['max_m']:.3f} mm); "
-          f"RMS {err['rms_px']:.3f} px (max {err['max_px']:.3f} px)")
+        reporter.out(f"  [{i}] pixel ({c.pixel[0]:.2f}, {c.pixel[1]:.2f}) -> world ({w[i, 0]:.5f}, {w[i, 1]:.5f}); "
+                     f"error {1e3 * np.linalg.norm(w[i] - Hm.world[i]):.3f} mm, "
+                     f"{np.linalg.norm(px[i] - Hm.pixels[i]):.3f} px")
+    reporter.out(f"# reprojection error  RMS {1e3 * err['rms_m']:.3f} mm (max {1e3 * err['max_m']:.3f} mm); "
+                 f"RMS {err['rms_px']:.3f} px (max {err['max_px']:.3f} px)")
     if len(cs) == 4:
-        print("# 4 correspondences fit exactly (zero residual): add more to see the calibration's error")
+        reporter.out("# 4 correspondences fit exactly (zero residual): add more to see the calibration's error")
     return 0
 
 

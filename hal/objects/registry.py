@@ -66,10 +66,12 @@ def world_planes(run_config: Any) -> tuple:
     return tuple(out)
 
 
-def open_source(run_config: Any, backend: Any = None, fast: bool = False, base_dir: Any = None) -> ObjectSource:
+def open_source(run_config: Any, backend: Any = None, fast: bool = False, base_dir: Any = None,
+                warn: Callable[[str], None] | None = None) -> ObjectSource:
     """The run's object source, configured (socket bound, device or file opened, calibration
     checked): every problem is a :class:`hal.errors.ConfigError` with its key path, before
-    anything moves. Also checks what the source implies for the controller."""
+    anything moves. Also checks what the source implies for the controller. ``warn`` receives
+    advice that does not stop the run (the application's reporter; default: :func:`warnings.warn`)."""
     from hal.errors import ConfigError
     from hal.objects.config import source_config
 
@@ -93,8 +95,12 @@ def open_source(run_config: Any, backend: Any = None, fast: bool = False, base_d
         raise
     paced_file = cfg.kind == "camera" and cfg.capture.pace == "controller"
     if fast and cfg.kind != "simulated" and not paced_file:
-        import sys
+        message = (f"objects.source.kind {cfg.kind!r} runs on the wall clock; under --fast the simulated arm "
+                   "runs faster (frames are stamped by their real age)")
+        if warn is not None:
+            warn(message)
+        else:
+            import warnings
 
-        sys.stderr.write(f"ncic: warning: objects.source.kind {cfg.kind!r} runs on the wall clock; under --fast the "
-                         "simulated arm runs faster (frames are stamped by their real age)\n")
+            warnings.warn(message, RuntimeWarning, stacklevel=2)
     return src

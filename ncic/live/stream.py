@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import collections
 import os
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -38,6 +37,7 @@ from ncic.config import ConfigError
 from ncic.record.layout import tick_messages
 from ncic.record.recorder import snapshot
 from ncic.record.schemas import TOPIC_SCHEMAS
+from ncic.report import reporter
 
 from .encoding import ROBOT_DESCRIPTION, ROBOT_DESCRIPTION_SCHEMA, LiveEncoder, LogEncoder
 
@@ -200,8 +200,7 @@ class LiveStream:
         self.url = f"ws://{shown}:{self.port}"
         self.stats = LiveStats(self.url)
         if announce:
-            sys.stderr.write(f"ncic: live: {self.url}\n")
-            sys.stderr.flush()
+            reporter.err(f"ncic: live: {self.url}", flush=True)
         self._thread = threading.Thread(target=self._main, name="ncic-live", daemon=True)
         self._thread.start()
 
@@ -246,15 +245,14 @@ class LiveStream:
                         cancelled: Callable[[], bool] = lambda: False) -> bool:
         """Block until a client has subscribed and sent no new subscription for ``settle`` s,
         ``timeout`` s passed or ``cancelled()`` (a signal). Returns whether a client subscribed."""
-        sys.stderr.write(f"ncic: live: waiting up to {timeout:g} s for a client to subscribe\n")
-        sys.stderr.flush()
+        reporter.err(f"ncic: live: waiting up to {timeout:g} s for a client to subscribe", flush=True)
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline and not cancelled():
             if self._subs > 0 and time.monotonic() - self._last_sub >= settle:
                 return True
             time.sleep(0.01)
         if self._subs == 0 and not cancelled():
-            sys.stderr.write("ncic: live: no client subscribed; running anyway\n")
+            reporter.err("ncic: live: no client subscribed; running anyway")
         return self._subs > 0
 
     def attach(self, session, rec=None, handles: dict | None = None):
@@ -373,7 +371,7 @@ class LiveStream:
             except Exception as e:  # a message that cannot be encoded: report once, go on
                 if self.stats.error is None:
                     self.stats.error = f"{type(e).__name__}: {e}"
-                    sys.stderr.write(f"ncic: live: {self.stats.error}\n")
+                    reporter.err(f"ncic: live: {self.stats.error}")
 
     # ------------------------------------------------------------------ close
     def close(self, timeout: float = 10.0) -> LiveStats:
@@ -395,8 +393,7 @@ class LiveStream:
             self.stats.burst_p99_us, self.stats.burst_max_us = float(np.percentile(b, 99)), float(b.max())
         self.server.stop()
         self._stats_out = self.stats
-        sys.stderr.write(self.stats.line() + "\n")
-        sys.stderr.flush()
+        reporter.err(self.stats.line(), flush=True)
         return self.stats
 
     def __enter__(self) -> LiveStream:

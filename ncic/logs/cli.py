@@ -13,11 +13,13 @@ import os
 import sys
 from pathlib import Path
 
+from ncic.report import reporter
+
 from .reader import LogError
 
 
 def _fail(cmd: str, msg: str, code: int) -> int:
-    print(f"ncic log {cmd}: {msg}", file=sys.stderr)
+    reporter.err(f"ncic log {cmd}: {msg}")
     return code
 
 
@@ -43,7 +45,7 @@ def _info(a) -> int:
     from .info import format_info, info
 
     d = info(a.file)
-    print(json.dumps(d, indent=2, default=str) if a.json else format_info(d))
+    reporter.out(json.dumps(d, indent=2, default=str) if a.json else format_info(d))
     return 0
 
 
@@ -51,7 +53,7 @@ def _check(a) -> int:
     from .check import check, format_check
 
     r = check(a.file)
-    print(format_check(r))
+    reporter.out(format_check(r))
     return r.exit_code
 
 
@@ -62,8 +64,8 @@ def _recover(a) -> int:
     out = a.out or str(Path(a.file).with_suffix("")) + ".recovered.mcap"
     rep = recover(a.file, out)
     verdict = check(out)
-    print(f"{rep.out}: {rep.messages} messages recovered "
-          f"({rep.unreadable_bytes} B of the source unreadable); check: {'OK' if verdict.ok else 'PROBLEMS'}")
+    reporter.out(f"{rep.out}: {rep.messages} messages recovered "
+                 f"({rep.unreadable_bytes} B of the source unreadable); check: {'OK' if verdict.ok else 'PROBLEMS'}")
     return 0
 
 
@@ -72,7 +74,7 @@ def _plot(a) -> int:
 
     out = a.out or str(Path(a.file).with_suffix(".png"))
     plot(a.file, out, topic=a.topic, width_px=a.width, height_px=a.height)
-    print(out)
+    reporter.out(out)
     return 0
 
 
@@ -84,7 +86,7 @@ def _export(a) -> int:
     except ExportError as e:
         return _fail("export", str(e), 2)
     for topic, f in files.items():
-        print(f"{topic} -> {f}")
+        reporter.out(f"{topic} -> {f}")
     return 0
 
 
@@ -92,7 +94,7 @@ def _stats(a) -> int:
     from .stats import format_stats, stats
 
     d = stats(a.file)
-    print(json.dumps(d, indent=2) if a.json else format_stats(d))
+    reporter.out(json.dumps(d, indent=2) if a.json else format_stats(d))
     return 0
 
 

@@ -9,11 +9,11 @@ kept; re-run to resume).
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 from ncic.config import ConfigError
+from ncic.report import reporter
 
 _EPILOG = """examples:
   ncic sweep config/paper/fig05_contact_ncic_Ko.yaml --grid controller.spheres[0].Ko=50,100,200,300 \\
@@ -97,8 +97,7 @@ def cmd_sweep(args) -> int:
     store = RunStore(out)
     rows = {p.key: r for p in points if (r := store.load(p.key)) is not None}
     todo = [p for p in points if p.key not in rows]
-    print(f"ncic sweep: {len(points)} runs of {args.config} ({len(rows)} already in {out}, {len(todo)} to run)",
-          file=sys.stderr)
+    reporter.err(f"ncic sweep: {len(points)} runs of {args.config} ({len(rows)} already in {out}, {len(todo)} to run)")
     interrupted = False
     t0 = time.monotonic()
     if todo:
@@ -108,7 +107,7 @@ def cmd_sweep(args) -> int:
         try:
             with open_client(args.workers, args.scheduler) as client:
                 where = args.scheduler or f"LocalCluster, {len(client.scheduler_info()['workers'])} workers"
-                print(f"ncic sweep: on {where}", file=sys.stderr)
+                reporter.err(f"ncic sweep: on {where}")
                 for job, row, err in run_tasks(client, run_point, jobs, progress=progress,
                                                ok=lambda r: r.get("status") == "ok"):
                     p = by_job[job]
@@ -118,8 +117,7 @@ def cmd_sweep(args) -> int:
                     rows[p.key] = row
         except KeyboardInterrupt:
             interrupted = True
-            print("\nncic sweep: interrupted — unfinished runs cancelled; finished runs kept (re-run to resume)",
-                  file=sys.stderr)
+            reporter.err("\nncic sweep: interrupted — unfinished runs cancelled; finished runs kept (re-run to resume)")
     table = table_rows(points, rows)
     for p, r in zip(points, table):
         r["command"] = p.command()
@@ -129,18 +127,18 @@ def cmd_sweep(args) -> int:
     shown = sort_rows(table, args.sort, args.descending)
     cols = ["run", *params, *[m for m in metrics if m != "fault"], "status"]
     for line in format_table(shown, cols):
-        print(line)
+        reporter.out(line)
     counts = {s: sum(r["status"] == s for r in table) for s in ("ok", "fault", "unstable", "error", "pending")}
-    print(f"# {len(table)} runs: " + ", ".join(f"{n} {s}" for s, n in counts.items() if n) +
-          f"; {len(points) - len(todo)} resumed; {time.monotonic() - t0:.1f} s; results in {csv_path} and "
-          f"{out / 'results.json'}")
+    reporter.out(f"# {len(table)} runs: " + ", ".join(f"{n} {s}" for s, n in counts.items() if n) +
+                 f"; {len(points) - len(todo)} resumed; {time.monotonic() - t0:.1f} s; results in {csv_path} and "
+                 f"{out / 'results.json'}")
     plot = _default_plot(out, params, metrics, args.sort)
     if plot is not None:
-        print(f"# plot {plot}  (others: ncic sweep plot {out} --x KEY --y METRIC [--hue KEY])")
+        reporter.out(f"# plot {plot}  (others: ncic sweep plot {out} --x KEY --y METRIC [--hue KEY])")
     for r in table:
         if r["status"] not in ("ok", "pending"):
             why = r.get("fault") or r.get("error") or ""
-            print(f"#   {r['run']} {r['status']}: {why}")
+            reporter.out(f"#   {r['run']} {r['status']}: {why}")
     if interrupted:
         return 130
     return 0 if all(r["status"] in FINISHED for r in table) else 1
@@ -165,5 +163,5 @@ def cmd_plot(args) -> int:
     from ncic.sweep.plot import plot_sweep
 
     path = plot_sweep(args.dir, args.x, args.y, hue=args.hue, out=args.out, logy=args.logy)
-    print(f"ncic sweep plot: {path}")
+    reporter.out(f"ncic sweep plot: {path}")
     return 0

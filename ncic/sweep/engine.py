@@ -17,11 +17,12 @@ import contextlib
 import logging
 import os
 import signal
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
+
+from ncic.report import reporter
 
 
 @contextlib.contextmanager
@@ -86,8 +87,8 @@ class Progress:
     def __init__(self, total: int, resumed: int = 0, label: str = "runs", enabled: bool = True) -> None:
         self.total, self.resumed, self.label = total, resumed, label
         self.ok = self.failed = 0
-        self.enabled = enabled and sys.stderr is not None
-        self.tty = self.enabled and sys.stderr.isatty()
+        self.enabled = enabled and reporter.has_err
+        self.tty = self.enabled and reporter.err_is_tty
         self.t0 = time.monotonic()
         self._last = 0.0
         self._shown = -1  # runs done at the last line drawn
@@ -125,16 +126,14 @@ class Progress:
         if not force and now - self._last < (0.25 if self.tty else 5.0) and self.done < self.total - self.resumed:
             return
         self._last, self._shown = now, self.done
-        sys.stderr.write(("\r" + self.line()) if self.tty else (self.line() + "\n"))
-        sys.stderr.flush()
+        reporter.progress(self.line(), overwrite=self.tty)
 
     def close(self) -> None:
         if self.enabled:
             if self._shown != self.done:
                 self.draw(force=True)
             if self.tty:
-                sys.stderr.write("\n")
-            sys.stderr.flush()
+                reporter.progress("", overwrite=False)
 
 
 def run_tasks(client, fn: Callable[..., Any], jobs: list[tuple[str, tuple]], *,
