@@ -651,23 +651,23 @@ def as_matrix(value: Mat, n: int, path: str, kind: Literal["spd", "psd", "any"] 
     """Scalar ⇒ s·I, list of n ⇒ diag, n×n ⇒ full. ``spd``/``psd``: symmetric and (semi)definite."""
     a = _array(value, path)
     if a.ndim == 0:
-        A = np.where(np.eye(n, dtype=bool), float(a), 0.0)  # s·I without inf·0 = NaN off the diagonal
+        mat = np.where(np.eye(n, dtype=bool), float(a), 0.0)  # s·I without inf·0 = NaN off the diagonal
     elif a.ndim == 1:
         if a.shape != (n,):
             raise ConfigError(f"{path}: expected {n} diagonal elements or a {n}x{n} matrix, got {a.size}")
-        A = np.diag(a)
+        mat = np.diag(a)
     elif a.shape == (n, n):
-        A = a
+        mat = a
     else:
         raise ConfigError(f"{path}: expected a {n}x{n} matrix, got shape {list(a.shape)}")
-    if not np.all(np.isfinite(A)):
+    if not np.all(np.isfinite(mat)):
         raise ConfigError(f"{path}: must be finite")
     if kind != "any":
-        if not np.allclose(A, A.T, atol=1e-12, rtol=1e-9):
+        if not np.allclose(mat, mat.T, atol=1e-12, rtol=1e-9):
             raise ConfigError(f"{path}: must be symmetric")
-        w = np.linalg.eigvalsh(A)
+        w = np.linalg.eigvalsh(mat)
         if kind == "spd" and w[0] <= 1e-12 * max(1.0, abs(w[-1])):  # 0 within rounding: not invertible
             raise ConfigError(f"{path}: must be positive definite (smallest eigenvalue {w[0]:.3g})")
         if kind == "psd" and w[0] < -1e-12 * max(1.0, abs(w[-1])):
             raise ConfigError(f"{path}: must be positive semi-definite (smallest eigenvalue {w[0]:.3g})")
-    return A
+    return mat

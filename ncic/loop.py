@@ -489,7 +489,7 @@ class FixedRateLoop:
                 gc.freeze()  # survivors move to the permanent generation: never scanned
             gc.disable()
 
-        P = cfg.period_ns
+        period_ns = cfg.period_ns
         max_over = cfg.max_consecutive_overruns
         clock = self.clock
         now = clock.now_ns
@@ -514,15 +514,15 @@ class FixedRateLoop:
         end = t0
         try:
             while True:
-                deadline = t0 + slot * P
+                deadline = t0 + slot * period_ns
                 sleep_until(deadline)
                 wake = now()
                 lateness = wake - deadline
-                period = wake - prev_wake if k else P
+                period = wake - prev_wake if k else period_ns
                 tick.k = k
                 tick.slot = slot
-                tick.t_ns = slot * P
-                tick.dt_ns = (slot - prev_slot) * P if k else P
+                tick.t_ns = slot * period_ns
+                tick.dt_ns = (slot - prev_slot) * period_ns if k else period_ns
                 tick.lateness_ns = lateness
                 tick.period_ns = period
                 tick.last_compute_ns = self.last_compute_ns
@@ -538,9 +538,9 @@ class FixedRateLoop:
                 end = now()
                 compute = end - wake
                 next_slot = slot + 1
-                overrun = end > t0 + next_slot * P
+                overrun = end > t0 + next_slot * period_ns
                 if overrun:
-                    latest = (end - t0) // P  # most recent deadline already passed: serve it now
+                    latest = (end - t0) // period_ns  # most recent deadline already passed: serve it now
                     missed_before = latest - next_slot
                     next_slot = latest
                     n_over += 1
@@ -574,7 +574,7 @@ class FixedRateLoop:
                 if max_over is not None and consecutive >= max_over:
                     reason = StopReason.OVERRUNS
                     detail = (f"{consecutive} consecutive overruns (last compute {compute / 1e3:.1f} us, "
-                              f"lateness {lateness / 1e3:.1f} us, period {P / 1e3:.1f} us)")
+                              f"lateness {lateness / 1e3:.1f} us, period {period_ns / 1e3:.1f} us)")
                     break
                 if max_ticks is not None and k >= max_ticks:
                     reason = StopReason.MAX_TICKS

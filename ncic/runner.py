@@ -65,31 +65,32 @@ class RunSummary:
     warnings: list[str] = field(default_factory=list)
 
     def lines(self) -> list[str]:
-        L = [f"ncic run: {self.stop_reason}" + (f" — FAULT: {self.fault}" if self.fault else ""),
+        out = [f"ncic run: {self.stop_reason}" + (f" — FAULT: {self.fault}" if self.fault else ""),
              f"  duration         {self.sim_time:.3f} s controller time, {self.ticks} ticks, "
              f"{self.wall_time:.2f} s wall ({self.sim_time / max(self.wall_time, 1e-9):.1f}x real time)"]
         if self.peak_virtual_force:
             pk = ", ".join(f"{k} {v:.2f}" for k, v in self.peak_virtual_force.items())
-            L.append(f"  peak |F_o| [N]   {pk}")
-        L.append(f"  min distance     object to sphere centre {self.min_object_distance:.4f} m"
+            out.append(f"  peak |F_o| [N]   {pk}")
+        out.append(f"  min distance     object to sphere centre {self.min_object_distance:.4f} m"
                  if np.isfinite(self.min_object_distance) else "  min distance     no object seen")
-        L.append(f"  peak contact     {self.peak_contact_force:.2f} N")
-        L.append(f"  max |X - X_d|    {self.max_ee_deviation:.3e} m;  max |q - q_d| {self.max_joint_deviation:.3e} rad")
+        out.append(f"  peak contact     {self.peak_contact_force:.2f} N")
+        out.append(f"  max |X - X_d|    {self.max_ee_deviation:.3e} m;  "
+                   f"max |q - q_d| {self.max_joint_deviation:.3e} rad")
         if self.loop.get("fast"):
-            L.append(f"  loop             --fast: not paced (lockstep simulation), "
+            out.append(f"  loop             --fast: not paced (lockstep simulation), "
                      f"{1e6 * self.wall_time / max(self.ticks, 1):.0f} us wall per tick")
         elif self.loop:
             lp = self.loop
-            L.append(f"  loop             lateness p50 {lp.get('lateness_p50_us', 0):.1f} us, p99 "
+            out.append(f"  loop             lateness p50 {lp.get('lateness_p50_us', 0):.1f} us, p99 "
                      f"{lp.get('lateness_p99_us', 0):.1f} us, max {lp.get('lateness_max_us', 0):.1f} us; compute p50 "
                      f"{lp.get('compute_p50_us', 0):.1f} us, p99 {lp.get('compute_p99_us', 0):.1f} us; "
                      f"overruns {lp.get('overruns', 0)}")
         if self.recorder_error:
-            L.append(f"  recorder         FAILED {self.recorder_error}; the log ends there (ncic log recover)")
+            out.append(f"  recorder         FAILED {self.recorder_error}; the log ends there (ncic log recover)")
         elif self.recorder_dropped:
-            L.append(f"  recorder         {self.recorder_dropped} samples DROPPED")
-        L.append(f"  log              {self.log_path or '(recording off)'}")
-        return L
+            out.append(f"  recorder         {self.recorder_dropped} samples DROPPED")
+        out.append(f"  log              {self.log_path or '(recording off)'}")
+        return out
 
 
 class _Progress:

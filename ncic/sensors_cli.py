@@ -110,23 +110,23 @@ def cmd_calibrate_plane(args) -> int:
     except ValidationError as e:
         raise validation_to_config_error(e, prefix=key) from None
     try:
-        Hm = PlaneHomography([c.pixel for c in cs], [c.world for c in cs])
+        homography = PlaneHomography([c.pixel for c in cs], [c.world for c in cs])
     except HomographyError as e:
         raise ConfigError(f"{key}: {e}") from None
-    err = Hm.reprojection()
+    err = homography.reprojection()
     np.set_printoptions(precision=6, suppress=False)
     reporter.out(f"# plane homography from {len(cs)} correspondences (pixel -> world x, y); DLT conditioning "
-                 f"{Hm.conditioning:.3g}")
+                 f"{homography.conditioning:.3g}")
     reporter.out("H:")
-    for row in Hm.H:
+    for row in homography.H:
         reporter.out("  [" + ", ".join(f"{x: .9g}" for x in row) + "]")
     reporter.out("# residuals per correspondence")
-    w = Hm.to_plane(Hm.pixels)
-    px = Hm.to_pixel(Hm.world)
+    w = homography.to_plane(homography.pixels)
+    px = homography.to_pixel(homography.world)
     for i, c in enumerate(cs):
         reporter.out(f"  [{i}] pixel ({c.pixel[0]:.2f}, {c.pixel[1]:.2f}) -> world ({w[i, 0]:.5f}, {w[i, 1]:.5f}); "
-                     f"error {1e3 * np.linalg.norm(w[i] - Hm.world[i]):.3f} mm, "
-                     f"{np.linalg.norm(px[i] - Hm.pixels[i]):.3f} px")
+                     f"error {1e3 * np.linalg.norm(w[i] - homography.world[i]):.3f} mm, "
+                     f"{np.linalg.norm(px[i] - homography.pixels[i]):.3f} px")
     reporter.out(f"# reprojection error  RMS {1e3 * err['rms_m']:.3f} mm (max {1e3 * err['max_m']:.3f} mm); "
                  f"RMS {err['rms_px']:.3f} px (max {err['max_px']:.3f} px)")
     if len(cs) == 4:

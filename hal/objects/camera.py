@@ -52,12 +52,12 @@ class CameraSource(ObjectSource):
 
     def _on_configure(self) -> None:
         from hal.errors import ConfigError
-        from hal.objects.vision import CameraExtraMissing, HomographyError, cv2, make_tracker
+        from hal.objects.vision import CameraExtraMissingError, HomographyError, cv2, make_tracker
 
         cap_cfg = self.cfg.capture
         try:
             c = cv2()
-        except CameraExtraMissing as e:
+        except CameraExtraMissingError as e:
             raise ConfigError(f"objects.source.kind: {e}") from None
         try:
             self.tracker = make_tracker(self.tracker_cfg)
@@ -65,7 +65,7 @@ class CameraSource(ObjectSource):
             raise ConfigError(f"objects.source.tracker.correspondences: {e}") from None
         except ValueError as e:
             raise ConfigError(f"objects.source.tracker.dictionary: {e}") from None
-        except CameraExtraMissing as e:
+        except CameraExtraMissingError as e:
             raise ConfigError(f"objects.source.tracker.kind: {e}") from None
         if cap_cfg.images is not None:
             d = self._path(cap_cfg.images)

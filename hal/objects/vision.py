@@ -24,7 +24,7 @@ import numpy as np
 from hal.objects.config import ArucoCfg, LedPlaneCfg
 
 
-class CameraExtraMissing(ImportError):
+class CameraExtraMissingError(ImportError):
     pass
 
 
@@ -33,7 +33,7 @@ def cv2():
     try:
         import cv2 as _cv2
     except ImportError as e:
-        raise CameraExtraMissing('objects.source.kind camera needs OpenCV: pip install "ncic[camera]" '
+        raise CameraExtraMissingError('objects.source.kind camera needs OpenCV: pip install "ncic[camera]" '
                                  f"(opencv-python-headless) — {e}") from None
     return _cv2
 
@@ -208,7 +208,7 @@ class ArucoTracker:
     def __init__(self, cfg: ArucoCfg) -> None:
         c = cv2()
         if not hasattr(c, "aruco") or not hasattr(c.aruco, "ArucoDetector"):
-            raise CameraExtraMissing("the aruco tracker needs OpenCV >= 4.7 (cv2.aruco.ArucoDetector)")
+            raise CameraExtraMissingError("the aruco tracker needs OpenCV >= 4.7 (cv2.aruco.ArucoDetector)")
         self.cfg = cfg
         self.dictionary = aruco_dictionary(cfg.dictionary)
         params = c.aruco.DetectorParameters()

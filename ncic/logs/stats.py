@@ -84,13 +84,13 @@ def _spheres_vectorised(ts, smsgs, to, omsgs) -> dict | None:
         for o in omsgs:
             v = np.asarray(o.get("valid", [True] * p), dtype=bool)
             val.append(v if len(v) == p else np.ones(p, bool))
-        P, V = np.array(pts).reshape(len(pts), p, 3), np.array(val).reshape(len(pts), p)
+        positions, valid_mask = np.array(pts).reshape(len(pts), p, 3), np.array(val).reshape(len(pts), p)
         j = np.searchsorted(to, ts, side="right") - 1  # latest objects at or before t
         has = j >= 0
         if p and has.any():
             jj = j[has]
-            d = np.linalg.norm(P[jj][:, None, :, :] - c[has][:, :, None, :], axis=3)  # (n, k, p)
-            d = np.where(V[jj][:, None, :], d, np.inf).min(axis=2)  # (n, k); NaN if any valid one is NaN
+            d = np.linalg.norm(positions[jj][:, None, :, :] - c[has][:, :, None, :], axis=3)  # (n, k, p)
+            d = np.where(valid_mask[jj][:, None, :], d, np.inf).min(axis=2)  # (n, k); NaN if any valid one is NaN
             d[np.isnan(d)] = np.inf  # ... and such a tick is skipped, as `d < dmin` skips it
             first = np.argmin(d, axis=0)  # the first tick reaching the minimum
             cols = np.arange(k)
@@ -158,34 +158,34 @@ def stats(path: str | Path) -> dict:
 
 def format_stats(d: dict) -> str:
     us = 1e6
-    L = [f"{d['path']}" + (f"  ({d['duration_s']:.3f} s)" if "duration_s" in d else "")]
+    out = [f"{d['path']}" + (f"  ({d['duration_s']:.3f} s)" if "duration_s" in d else "")]
     if "loop" in d:
         lp = d["loop"]
         j, c = lp["jitter_s"], lp["compute_s"]
-        L.append(f"loop      {lp['ticks']} ticks at {lp['period_s'] * 1e3:.3f} ms; jitter p50/p99/max "
+        out.append(f"loop      {lp['ticks']} ticks at {lp['period_s'] * 1e3:.3f} ms; jitter p50/p99/max "
                  f"{j['p50'] * us:.1f}/{j['p99'] * us:.1f}/{j['max'] * us:.1f} µs; overruns {lp['overruns']}")
-        L.append(f"compute   p50/p99/max {c['p50'] * us:.1f}/{c['p99'] * us:.1f}/{c['max'] * us:.1f} µs")
+        out.append(f"compute   p50/p99/max {c['p50'] * us:.1f}/{c['p99'] * us:.1f}/{c['max'] * us:.1f} µs")
     if "torque_peak" in d:
-        L.append("torque    peak |τ| " + " ".join(f"{x:.3g}" for x in d["torque_peak"]) + " N·m")
+        out.append("torque    peak |τ| " + " ".join(f"{x:.3g}" for x in d["torque_peak"]) + " N·m")
         sat = d.get("saturation_s")
-        L.append("saturated " + ("n/a (no saturated[] in /joint_state)" if sat is None else
+        out.append("saturated " + ("n/a (no saturated[] in /joint_state)" if sat is None else
                                  f"{sat['any']:.3f} s any joint; per joint "
                                  + " ".join(f"{x:.3f}" for x in sat["per_joint"])))
     if "tracking_error_m" in d:
         e = d["tracking_error_m"]
-        L.append(f"tracking  |x − x_d| max {e['max'] * 1e3:.3f} mm (t = {e['t_max']:.3f} s), "
+        out.append(f"tracking  |x − x_d| max {e['max'] * 1e3:.3f} mm (t = {e['t_max']:.3f} s), "
                  f"RMS {e['rms'] * 1e3:.3f} mm")
     if "contact_peak_N" in d:
-        L.append(f"contact   peak |F| {d['contact_peak_N']:.3f} N")
+        out.append(f"contact   peak |F| {d['contact_peak_N']:.3f} N")
     if "objects" in d:
         o, lat = d["objects"], d["objects"]["latency_s"]
-        L.append(f"objects   source {o['source']}; frame latency " + (
+        out.append(f"objects   source {o['source']}; frame latency " + (
             "unknown" if lat is None else
             f"p50/p95/max {lat['p50'] * 1e3:.2f}/{lat['p95'] * 1e3:.2f}/{lat['max'] * 1e3:.2f} ms"))
     if "spheres" in d:
-        L.append(f"{'sphere':<16} {'peak |F| [N]':>12} {'min dist [m]':>13} {'clearance [m]':>14}")
+        out.append(f"{'sphere':<16} {'peak |F| [N]':>12} {'min dist [m]':>13} {'clearance [m]':>14}")
         for n, v in d["spheres"].items():
             md = "—" if v["min_distance_m"] is None else f"{v['min_distance_m']:.4f}"
             mc = "—" if v["min_clearance_m"] is None else f"{v['min_clearance_m']:+.4f}"
-            L.append(f"{n:<16} {v['peak_force_N']:>12.3f} {md:>13} {mc:>14}")
-    return "\n".join(L)
+            out.append(f"{n:<16} {v['peak_force_N']:>12.3f} {md:>13} {mc:>14}")
+    return "\n".join(out)

@@ -64,11 +64,11 @@ class _Observer:
             self.saturated += 1
 
 
-def step_metrics(t: np.ndarray, X: np.ndarray, band: float = SETTLING_BAND) -> tuple[float, float]:
-    """``(overshoot [m], settling_time [s])`` of the path ``X`` (N, 3) about its final value (module doc)."""
+def step_metrics(t: np.ndarray, path: np.ndarray, band: float = SETTLING_BAND) -> tuple[float, float]:
+    """``(overshoot [m], settling_time [s])`` of the end-effector ``path`` X (N, 3) about its end (module doc)."""
     if len(t) < 2:
         return 0.0, 0.0
-    d = X - X[-1]
+    d = path - path[-1]
     n = np.linalg.norm(d, axis=1)
     p = int(np.argmax(n))
     peak = float(n[p])
