@@ -1,16 +1,16 @@
 """Watch a run live: a Foxglove WebSocket stream of the log's topics (issue 13).
 
 >>> live = LiveStream("127.0.0.1", 0)              # binds now; prints ncic: live: ws://127.0.0.1:PORT
->>> rec, h = live.attach(session, rec, h)          # the runner: fan out to recorder + stream
->>> rec.push_tick(row); rec.push(h["/tf"], t, msg)  # throttled, never blocks
+>>> rec, handles = live.attach(session, rec)         # the runner: fan out to recorder + stream
+>>> rec.push_tick(row); rec.push(handles["/tf"], t, msg)  # throttled, never blocks
 >>> rec.close()                                     # closes the recorder, then the stream
 
 The encoding is pluggable (:mod:`ncic.live.encoding`): JSON with the log's JSON Schemas today.
 
 Contract for the tick pipeline and a binary log encoding:
 
-* the runner calls ``rec, h = session.live.attach(session, rec, h)`` once, after opening the
-  recorder and before the drives are enabled (``rec`` may be None, ``h`` the recorder's
+* the runner calls ``rec, handles = session.live.attach(session, rec, handles)`` once, after opening the
+  recorder and before the drives are enabled (``rec`` may be None, ``handles`` the recorder's
   ``{topic: handle}`` or None); the returned :class:`Fanout` has the recorder's interface
   (``add_topic``, ``push(handle, t, msg)``, ``add_tick_layout``, ``push_tick(row)``, ``event``,
   ``close``, ``dropped``, ``topics``) and maps the recorder's int handles back to topics; a tick

@@ -416,10 +416,10 @@ class Fanout:
         self._topic_of: dict = {h: tp for tp, h in (rec.topics.items() if rec is not None else ())}
 
     def add_topic(self, topic: str, schema: dict):
-        h = self.rec.add_topic(topic, schema) if self.rec is not None else topic
-        self._topic_of[h] = topic
+        handle = self.rec.add_topic(topic, schema) if self.rec is not None else topic
+        self._topic_of[handle] = topic
         self.live.add_topic(topic, schema)
-        return h
+        return handle
 
     def push(self, handle, t: float, msg: dict) -> None:
         if self.rec is not None:

@@ -3,8 +3,8 @@
 >>> rec = Recorder(path, metadata={"ncic": {...}}, attachments=[("robot.urdf", "application/xml", b)])
 >>> rec.add_tick_layout(TickLayout(m, k, p), sphere_names, radii)   # the per-tick topics, CDR
 >>> rec.push_tick(row)                               # one float64 row per tick; never blocks
->>> h = rec.add_topic("/tf", TOPIC_SCHEMAS["/tf"])   # a JSON topic
->>> rec.push(h, t, frame_transforms(t, frames))      # never blocks
+>>> tf = rec.add_topic("/tf", TOPIC_SCHEMAS["/tf"])  # a JSON topic
+>>> rec.push(tf, t, frame_transforms(t, frames))     # never blocks
 >>> rec.event(t, "start", "scenario started")
 >>> stats = rec.close()
 """

@@ -259,9 +259,9 @@ class McapSink:
             cids.append(cid)
             self.per_topic.setdefault(c.topic, 0)
             if handles is not None:
-                h = handles[j]
-                self._channels[h], self._topics[h], self._seq[h] = cid, c.topic, 0
-                self._cdr[h] = c
+                handle = handles[j]
+                self._channels[handle], self._topics[handle], self._seq[handle] = cid, c.topic, 0
+                self._cdr[handle] = c
         self._ticks = TickEncoder(codecs, cids)
         self._tick_width = layout.size
 
@@ -356,9 +356,9 @@ class McapSink:
             self._segs.append(raw)
             self._seg_bytes += raw.size
             if self._scene is not None:
-                every, h, lay, names, radii = self._scene
+                every, scene_handle, lay, names, radii = self._scene
                 for j in range(-self._tick_seq % every, k, every):
-                    self.write(h, float(part[j, 0]), scene_from_row(lay, part[j], names, radii), now)
+                    self.write(scene_handle, float(part[j, 0]), scene_from_row(lay, part[j], names, radii), now)
             self._tick_seq += k
             i += k
 
