@@ -1,7 +1,7 @@
 # 3-D demo: Franka Panda (example-robot-data, fingers locked) with virtual spheres on the elbow,
 # the forearm, the wrist and the hand; an object passes the elbow. alpha = 1: the arm makes way
 # in its null space (7 joints, 3-D translation task: 4 redundant DoF) while the hand holds still.
-# Gravity acts, so the law compensates the full h (docs/paper.md §1.1, gravity compensation; DESIGN.md "Gravity").
+# Gravity acts, so the law compensates the full h (docs/paper.md §1.1, gravity compensation).
 name: panda_demo
 robot:
   name: panda

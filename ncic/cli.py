@@ -1,6 +1,6 @@
 """``ncic`` command line: run, check, log, replay, sweep.
 
-Exit codes (DESIGN.md contracts): 0 success (also a run stopped by one SIGINT/SIGTERM: safe
+Exit codes (the CLI's contract, README "Quickstart"): 0 success (also a run stopped by one SIGINT/SIGTERM: safe
 stop, then exit); 2 bad input (config, file, arguments) with one line naming the key path or
 file, before anything moves; 1 a runtime fault, its reason printed and recorded on ``/events``;
 128 + N when a second signal N stopped the run at once (130 SIGINT, 143 SIGTERM).

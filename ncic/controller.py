@@ -1,6 +1,6 @@
 """The controller: config + model + estimators + law, one :meth:`Controller.step` per tick.
 
-It owns no I/O and no clock (DESIGN.md): it gets a :class:`hal.base.JointState` and an
+It owns no I/O and no clock: it gets a :class:`hal.base.JointState` and an
 :class:`hal.base.ObjectReading` and returns a :class:`hal.base.TorqueCommand`. What it
 computed on the last tick is kept in :attr:`Controller.out` for the recorder.
 

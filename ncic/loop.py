@@ -1,4 +1,4 @@
-"""Fixed-rate control loop: owns the clock and nothing else (DESIGN.md, "Data through one tick").
+"""Fixed-rate control loop: owns the clock and nothing else (the tick itself: :mod:`ncic.tick`).
 
 Usage, libfranka style::
 

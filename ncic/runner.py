@@ -255,7 +255,7 @@ class Session:
     def run(self) -> RunSummary:
         """Activate, run the loop until the duration, a signal or a fault, stop safely, close.
 
-        Stop paths (DESIGN.md contracts), all recorded on ``/events``:
+        Stop paths (the run's contract), all recorded on ``/events``:
 
         * duration reached — exit 0;
         * first SIGINT/SIGTERM — a ``stop`` event naming the signal, then the safe stop, exit 0;

@@ -1,6 +1,6 @@
 """Safety layer between the control law and the HAL: pure numpy, preallocated, no I/O.
 
-Per tick (DESIGN.md "Data through one control tick")::
+Per tick (the safety stage of :class:`ncic.tick.TickPipeline`)::
 
     fault = layer.check_state(q, dq, ddq_est, t=t)      # None, or a Fault value
     if fault: -> safe stop

@@ -87,7 +87,7 @@ def test_frame_bits_worst_case_stuffing():
     assert classic_frame_bits(0) == 55   # SYNC
     assert classic_frame_bits(4) == 95
     assert classic_frame_bits(8) == 135
-    # DESIGN.md: 7 x (4-byte RPDO + 8-byte TPDO) + SYNC at 1 Mbit/s is 1.6-1.9 ms
+    # the bit count: 7 x (4-byte RPDO + 8-byte TPDO) + SYNC at 1 Mbit/s is 1.6-1.9 ms
     assert 1.6e-3 <= (7 * (95 + 135) + 55) / 1e6 <= 1.9e-3
 
 

@@ -1,7 +1,7 @@
 """The project explains the paper in its own files (issue 14, item 4).
 
-* No tracked file names a document outside the repository: the working notes the project was
-  built from, or a ``shared`` folder next to the checkout.
+* No tracked file names a document outside the repository: the working notes or the design
+  document the project was built from, or a ``shared`` folder next to the checkout.
 * Every ``docs/paper.md §x`` / ``docs/paper.md Ix`` reference resolves to a section heading /
   a row of the inconsistency table of ``docs/paper.md``.
 """
@@ -17,7 +17,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "docs" / "paper.md"
 # spelled in pieces so that this file does not match itself
-OUTSIDE = re.compile("PAPER" + "_NOTES" + "|" + r"(?<![\w.-])(?:\.\./)*shared" + "/")
+OUTSIDE = re.compile("PAPER" + "_NOTES" + "|" + "DESIGN" + r"\.md" + "|" + r"(?<![\w.-])(?:\.\./)*shared" + "/")
 REF = re.compile(r"docs/paper\.md\s+(§\d+(?:\.\d+[a-z]?)?|I\d+b?)")
 
 

@@ -38,7 +38,7 @@ def test_panda_alpha_zero_moves_hand(avoidance):
 
 def test_panda_gravity_task_compensation_sags_null_space():
     """Eq. (5) cancels only Jᵀ J̄ᵀ ĥ: the rest of the gravity torque drives the self-motion while the
-    hand stays put (DESIGN.md "Gravity"); full compensation holds the posture exactly."""
+    hand stays put (docs/paper.md §1.1, gravity compensation); full compensation holds the posture exactly."""
     far = ["objects[0].motion.start=[2.0, 2.0, 2.0]"]
     sag, _, _ = simulate(DEMO, far + ["controller.compensation=task"], duration=1.0)
     held, _, _ = simulate(DEMO, far + ["controller.compensation=full"], duration=1.0)

@@ -13,7 +13,7 @@ CRC.
 
 Per cycle, CiA 402: one SYNC + per drive one RPDO (4 bytes) + the TPDOs (8 + 4 bytes classic,
 12 bytes FD); MIT: per actuator one 8-byte command + one 6-byte reply; heartbeats add
-``bits(1)·drives·period/heartbeat_period``. DESIGN.md: 7 CiA 402 drives with one 8-byte TPDO
+``bits(1)·drives·period/heartbeat_period``. For example, 7 CiA 402 drives with one 8-byte TPDO
 come to ≈1.7 ms at 1 Mbit/s, i.e. one classic bus carries 2–3 drives at 1 kHz.
 """
 

@@ -1,7 +1,7 @@
 """Lean frame codecs for the cyclic path: CiA 402 PDOs as ``struct`` layouts, and the MIT protocol.
 
-DESIGN.md measured canopen's PDO objects at ≈137 µs per 7-drive cycle against ≈56 µs for a
-plain ``struct`` codec, so canopen configures the PDO mapping (SDO) and the cyclic frames are
+On a 2-core machine canopen's PDO objects cost ≈137 µs per 7-drive cycle against ≈56 µs for a
+plain ``struct`` codec (tools/bench_can.py), so canopen configures the PDO mapping (SDO) and the cyclic frames are
 packed here, from the very mapping that was written to the drive.
 """
 

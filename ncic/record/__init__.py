@@ -1,4 +1,4 @@
-"""MCAP recording off the control hot path (DESIGN.md "Log"; issue 6).
+"""MCAP recording off the control hot path (README "Log (MCAP)").
 
 >>> rec = Recorder(path, metadata={"ncic": {...}}, attachments=[("robot.urdf", "application/xml", b)])
 >>> rec.add_tick_layout(TickLayout(m, k, p), sphere_names, radii)   # the per-tick topics, CDR
