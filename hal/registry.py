@@ -21,11 +21,15 @@ from __future__ import annotations
 import importlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Any, Generic, TypeVar
+from typing import TYPE_CHECKING, Any, Generic, Protocol, TypeVar
 
 import numpy as np
 
 from hal.base import Backend
+
+if TYPE_CHECKING:
+    import pinocchio as pin
+    from pydantic import BaseModel
 
 Entry = TypeVar("Entry")
 
@@ -72,6 +76,19 @@ class Registry(Generic[Entry]):
             raise ValueError(f"unknown {self.what} {name!r}; available: {', '.join(self.names())}") from None
 
 
+class RobotDescription(Protocol):
+    """What a backend needs of the loaded robot (the application's robot type satisfies it;
+    hal names no application type): the true arm's Pinocchio model, its joints in q order,
+    viscous friction per joint and a default posture and end-effector frame."""
+
+    name: str
+    model: pin.Model
+    joint_names: tuple[str, ...]
+    damping: np.ndarray
+    q_neutral: np.ndarray
+    end_effector: str
+
+
 @dataclass
 class BackendContext:
     """What a backend factory gets: its own validated config section and the resolved arm.
@@ -89,8 +106,8 @@ class BackendContext:
     (path -> :class:`hal.replay.RecordedObjects`, for ``kind: replay``).
     """
 
-    section: Any
-    robot: Any
+    section: BaseModel
+    robot: RobotDescription
     period: float
     q0: np.ndarray | None = None
     gravity: np.ndarray | None = None
@@ -98,7 +115,7 @@ class BackendContext:
     seed: int = 0
     world: list = field(default_factory=list)
     sensor_objects: bool = False
-    read_recording: Callable[[str], Any] | None = None
+    read_recording: Callable[[str], Any] | None = None  # path -> hal.replay.RecordedObjects
 
     @property
     def kind(self) -> str:

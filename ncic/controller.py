@@ -29,6 +29,7 @@ from ncic.law import AffineTorque, Reference, ncic_torque
 from ncic.model import Kinematics, ModelError, RobotModel
 from ncic.record.layout import TickLayout
 from ncic.resolve import ResolvedRun, RobotSettings, resolve
+from ncic.robots import LoadedRobot
 from ncic.trajectory import Hold, Quintic
 from ncic.virtual import SphereForces, virtual_forces
 
@@ -90,7 +91,7 @@ def controller_model(robot, settings: RobotSettings) -> pin.Model:
 class Controller:
     """NCIC (eq. 15) or robust impedance control (eqs. 48–51) over a :class:`RobotModel`."""
 
-    def __init__(self, cfg: RunConfig, robot, run: ResolvedRun | None = None) -> None:
+    def __init__(self, cfg: RunConfig, robot: LoadedRobot, run: ResolvedRun | None = None) -> None:
         """``run``: the resolved settings (:func:`ncic.resolve.resolve`), resolved here when not given."""
         if run is None:
             run = resolve(cfg, robot)
