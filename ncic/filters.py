@@ -28,7 +28,6 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 from filterpy.common import Q_continuous_white_noise
-from filterpy.kalman import KalmanFilter
 
 from ncic.kernel import fir_joint as _fir_joint
 from ncic.kernel import fir_objects_addr as _fir_objects
@@ -382,6 +381,10 @@ class KalmanTracker:
         self.init_vel_std = float(init_vel_std)
         self.init_acc_std = float(init_acc_std)
         self.max_coast_s = float(max_coast_s)
+        # imported here: filterpy.kalman imports scipy.stats (~0.7 s per process), which no
+        # other estimator needs (every `ncic run` subprocess and sweep worker would pay it)
+        from filterpy.kalman import KalmanFilter
+
         kf = KalmanFilter(dim_x=9, dim_z=3)
         H = np.zeros((3, 9))
         H[0, 0] = H[1, 3] = H[2, 6] = 1.0

@@ -1051,7 +1051,7 @@ def _law(t, q, v, qdd_meas, ideal, f3, fade, sens, P, I, W, m, l, lp, k):
         for a in range(2 * l):
             rx[a] = xn[a]
     if sens and not robust:
-        _sensitivities(fade, P, I, W, m, l, lp, k, ee_active, n_arm, alpha, jimp)
+        _sensitivities(fade, P, I, W, m, l, lp, k, ee_active, n_arm > 0, alpha, jimp)
 
 
 @njit(cache=True)

@@ -25,6 +25,7 @@ pytest.importorskip("foxglove")
 websockets_sync = pytest.importorskip("websockets.sync.client")
 from websockets.exceptions import ConnectionClosed  # noqa: E402
 
+from ncic.cli import main as ncic_main  # noqa: E402
 from ncic.live import LiveStream  # noqa: E402
 from ncic.live.stream import package_resolver, parse_address  # noqa: E402
 from ncic.logs.reader import scan  # noqa: E402
@@ -207,10 +208,8 @@ def test_run_live_stream_equals_log(tmp_path):
 
 @pytest.mark.slow
 def test_replay_live_stream_equals_log(tmp_path):
-    src = tmp_path / "src.mcap"
-    rc = subprocess.run([sys.executable, "-m", "ncic.cli", "run", str(DEMO), "--fast", "--quiet", "--duration",
-                         "0.3", "--out", str(src), *CHEAP], cwd=ROOT, capture_output=True, timeout=TIMEOUT).returncode
-    assert rc == 0
+    src = tmp_path / "src.mcap"  # the log to replay: written in-process (the replay is what is tested)
+    assert ncic_main(["run", str(DEMO), "--fast", "--quiet", "--duration", "0.3", "--out", str(src), *CHEAP]) == 0
     out_log = tmp_path / "replay.mcap"
     proc = _Proc("replay", str(src), "--fast", "--quiet", "--out", str(out_log), "--live", "127.0.0.1:0",
                  "--live-wait", "60")
@@ -232,19 +231,20 @@ def _summary(out: str) -> list[str]:
 
 
 @pytest.mark.slow
-def test_stalled_client_changes_nothing(tmp_path):
+def test_stalled_client_changes_nothing(tmp_path, capsys):
     common = ["--fast", "--quiet", "--duration", "0.3", *CHEAP]
-    ref = tmp_path / "ref.mcap"
-    r = subprocess.run([sys.executable, "-m", "ncic.cli", "run", str(DEMO), *common, "--out", str(ref)], cwd=ROOT,
-                       capture_output=True, text=True, timeout=TIMEOUT)
-    assert r.returncode == 0, r.stderr
+    ref = tmp_path / "ref.mcap"  # the reference run without a stream, in-process through the same CLI
+    assert ncic_main(["run", str(DEMO), *common, "--out", str(ref)]) == 0
+    ref_out = capsys.readouterr().out
     live = tmp_path / "live.mcap"
     proc = _Proc("run", str(DEMO), *common, "--out", str(live), "--live", "127.0.0.1:0", "--live-wait", "60",
                  "--live-linger", "0")
     try:
         # max_queue=1: the client's reader stops taking frames off the socket at once, so the
-        # server meets a full TCP window; the client subscribes and then never reads
-        with _connect(proc.wait_port(), max_queue=1) as ws:
+        # server meets a full TCP window; the client subscribes and then never reads. Nor does
+        # it read the server's close: leaving the block would wait websockets' default 10 s
+        # close_timeout for it (the server has exited by then, its close is not what is tested)
+        with _connect(proc.wait_port(), max_queue=1, close_timeout=0.5) as ws:
             _info, chans = _handshake(ws, STREAMED)
             _subscribe(ws, chans)
             rc, out, err = proc.finish()
@@ -252,8 +252,8 @@ def test_stalled_client_changes_nothing(tmp_path):
         if proc.p.poll() is None:
             proc.finish()
     assert rc == 0, err
-    assert _summary(out) == _summary(r.stdout)
-    assert "DROPPED" not in out and "DROPPED" not in r.stdout  # the recorder dropped nothing in either
+    assert _summary(out) == _summary(ref_out) and "max |X - X_d|" in ref_out
+    assert "DROPPED" not in out and "DROPPED" not in ref_out  # the recorder dropped nothing in either
     c = compare_torques(ref, live)
     assert c["ticks"] == c["ticks_a"] == c["ticks_b"] > 0 and c["same_times"] and c["ticks_differing"] == 0
     assert not any(m["kind"] == "recorder_drop" for _t, _ns, m in scan(live).decoded("/events"))

@@ -118,7 +118,9 @@ def record_rows(path, lay, rows, mode, names, radii, **kw):
 @pytest.mark.parametrize("mode", ["process", "thread", "inline"])
 @pytest.mark.parametrize("lay", [PLANAR4, PANDA], ids=["planar4", "panda"])
 def test_round_trip_bit_exact(tmp_path, mode, lay):
-    n = 2500
+    # 1 s: ten 100 ms chunks, 31 /tf frames, writer batches of MIN_BATCH = 128 rows cut mid-chunk;
+    # every row is random with the awkward values, so more rows repeat the same checks
+    n = 1000
     names = [f"sphere_{i}" + "x" * i for i in range(lay.k)]  # names of every length: CDR string padding
     radii = np.linspace(0.05, 0.4, lay.k)
     rows = rows_for(lay, n)

@@ -1,0 +1,64 @@
+"""Suite-wide set-up for parallel runs (pytest-xdist, ``-n 2 --dist loadfile``, README).
+
+* The numba kernels are loaded, or on a cold cache (a fresh install: CI) compiled, once, by
+  ``tests/warm_kernels.py`` started from the xdist controller while the workers start and
+  collect; a worker runs its first test only when that is done. Otherwise each worker, and
+  each ``ncic`` subprocess a test starts meanwhile, compiles the same kernels at once (tens of
+  CPU seconds each on two cores). Without xdist nothing changes: the first test compiles.
+* ``--dist loadfile`` keeps a file's tests in one worker (its module fixtures run once: the
+  Section V and Fig. 11 scenarios, the Dask cluster, the benchmark run). The files that take
+  longest are collected first, so that neither worker ends the run alone on a long file.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+_READY = "NCIC_TEST_KERNELS_READY"  # the file tests/warm_kernels.py writes when it has ended
+_WAIT_S = 900.0  # a cold compile on a loaded 2-core machine is ~1.5 min; far beyond that: go on
+
+#: the longest files (measured: ``pytest --durations``), started first; the rest keep their order
+LONGEST_FIRST = ("test_sweep.py", "test_live.py", "test_fuzz_configs.py", "test_section5.py",
+                 "test_record_binary.py", "test_paper_section4.py", "test_log_roundtrip.py", "test_daemon.py")
+
+
+def _is_xdist_controller(config: pytest.Config) -> bool:
+    return bool(getattr(config.option, "numprocesses", None)) and not hasattr(config, "workerinput")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    if not _is_xdist_controller(config):
+        return
+    done = Path(tempfile.mkdtemp(prefix="ncic_kernels_")) / "done"
+    os.environ[_READY] = str(done)  # inherited by the workers xdist starts after this hook
+    config._ncic_warm = subprocess.Popen([sys.executable, str(Path(__file__).with_name("warm_kernels.py")),
+                                          str(done)], cwd=Path(__file__).resolve().parents[1])
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    proc = getattr(config, "_ncic_warm", None)
+    if proc is not None and proc.poll() is None:  # the run ended (or was interrupted) first
+        proc.kill()
+        proc.wait(10)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    # sorted() is stable: within a file, and among the other files, the collection order stays
+    items[:] = sorted(items, key=lambda it: rank.get(it.path.name, len(rank)))
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    ready = os.environ.get(_READY)
+    if not ready or not hasattr(session.config, "workerinput"):
+        return
+    deadline = time.monotonic() + _WAIT_S
+    while not os.path.exists(ready) and time.monotonic() < deadline:
+        time.sleep(0.1)
