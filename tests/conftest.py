@@ -1,4 +1,5 @@
-"""Suite-wide set-up for parallel runs (pytest-xdist, ``-n 2 --dist loadfile``, README).
+"""Suite-wide set-up for parallel runs (pytest-xdist: the README's ``pytest -q -n 2``; pyproject's
+addopts add ``--dist loadfile --no-loadscope-reorder``).
 
 * The numba kernels are loaded, or on a cold cache (a fresh install: CI) compiled, once, by
   ``tests/warm_kernels.py`` started from the xdist controller while the workers start and
@@ -50,6 +51,8 @@ def pytest_unconfigure(config: pytest.Config) -> None:
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if not hasattr(config, "workerinput"):  # a plain run keeps pytest's order
+        return
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     # sorted() is stable: within a file, and among the other files, the collection order stays
     items[:] = sorted(items, key=lambda it: rank.get(it.path.name, len(rank)))

@@ -4,6 +4,8 @@
   built from, or a ``shared`` folder next to the checkout.
 * Every ``docs/paper.md §x`` / ``docs/paper.md Ix`` reference resolves to a section heading /
   a row of the inconsistency table of ``docs/paper.md``.
+* Every ``docs/<file>`` a tracked file names exists (a document folded into ``docs/paper.md``,
+  as the Fig. 21 analysis into §6.7b, leaves no reference to its old file behind).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ PAPER = ROOT / "docs" / "paper.md"
 # spelled in pieces so that this file does not match itself
 OUTSIDE = re.compile("PAPER" + "_NOTES" + "|" + r"(?<![\w.-])(?:\.\./)*shared" + "/")
 REF = re.compile(r"docs/paper\.md\s+(§\d+(?:\.\d+[a-z]?)?|I\d+b?)")
+DOC = re.compile(r"(?<![\w/.-])docs/([\w.-]+\.(?:md|png|svg|json))")
 
 
 def _tracked() -> list[Path]:
@@ -80,3 +83,18 @@ def test_every_reference_resolves():
                 line = text[: m.start()].count("\n") + 1
                 missing.append(f"{f.relative_to(ROOT)}:{line}: docs/paper.md {ref}")
     assert not missing, "references to sections docs/paper.md does not have:\n" + "\n".join(missing)
+
+
+def test_every_docs_file_named_exists():
+    files = _tracked()
+    missing = []
+    for f in files:
+        text = _text(f)
+        if text is None:
+            continue
+        for m in DOC.finditer(text):
+            if not (ROOT / "docs" / m.group(1)).is_file():
+                line = text[: m.start()].count("\n") + 1
+                missing.append(f"{f.relative_to(ROOT)}:{line}: docs/{m.group(1)}")
+    assert not missing, "files under docs/ that do not exist:\n" + "\n".join(missing)
+    assert (ROOT / "docs" / "paper.md") in files

@@ -3,7 +3,7 @@
 Realistic set-up (docs/paper.md §4.4): viscous friction in the plant only, 15 % lighter model,
 3f3 derivatives at 1 ms, control at 2.6 ms with the torque held, quantised encoders. The
 numbers asserted come from the paper's claims made quantitative (Fig. 17(b)'s errors < 4 mm — the
-paper gives no error for Fig. 21, see docs/fig21.md — the robust term
+paper gives no error for Fig. 21, see docs/paper.md §6.7b — the robust term
 reducing them, posture return under the joint impedance, α = 1 keeping the end-effector still)
 and from closed forms (steady displacement −Ko·0.1/(Ke + Ko), second-order overshoot, the
 3f3 noise gains).
@@ -150,7 +150,7 @@ def test_camera_frames_stay_uniform_over_long_runs(rate_hz):
     The frame schedule and the plant's clock are both sums of float steps; with an absolute
     1e-12 s tolerance they drifted apart at t = 6.062 s (1 kHz): one frame repeated, the next came
     2 ms late, and the FIR object estimator restarted — a 146 N virtual-force spike in Fig. 21
-    with the object at half speed (docs/fig21.md)."""
+    with the object at half speed (docs/paper.md §6.7b)."""
     from hal.base import TorqueCommand
 
     cfg, _ = load_config(s5.CONFIG / "fig21_moving_object.yaml", [f"backend.camera.rate_hz={rate_hz}"])
@@ -253,7 +253,7 @@ def fig21():
 
 def test_fig21_moving_object_is_avoided(fig21):
     """The paper claims for Fig. 21 only that "the posture of the robot changes according to the
-    motion of the object" (docs/fig21.md). Made quantitative on the path of the config: the EE
+    motion of the object" (docs/paper.md §6.7b). Made quantitative on the path of the config: the EE
     backs away from the 0.12 m pass (closest centre distance > 0.12 m), the push is the dynamic
     response to the passing object (71.1 mm, against the 40 mm quasi-static estimate
     Ko (r − 0.12)/(Ke + Ko)), the posture changes by > 0.3 rad, and the force never spikes beyond
@@ -269,7 +269,7 @@ def test_fig21_moving_object_is_avoided(fig21):
 
 
 def test_fig21_tracking_error_is_the_unmodelled_friction(fig21):
-    """max |X − X_v| = 5.63 mm (docs/fig21.md). The paper's "< 4 mm" is said of Fig. 17(b)'s step
+    """max |X − X_v| = 5.63 mm (docs/paper.md §6.7b). The paper's "< 4 mm" is said of Fig. 17(b)'s step
     responses (tested there), not of Fig. 21, for which it gives no number. The source, by
     tools/fig21_sources.py: the friction the controller's model lacks (Table I's 2.69/1.88/0.063
     N m s/rad) as the posture sweeps, left over by the robust loop's −6 poles — with the friction

@@ -4,7 +4,7 @@ The error is e = X − X_v, the end-effector against the ideal trajectory of the
 (eqs. 29–30), in the moving-object scenario config/paper/fig21_moving_object.yaml. Each case
 re-runs it with one change (model error, camera, control rate, estimators, robust gains, the
 object's speed, its virtual inertia) and prints max |e|, so the dominant source is read off the
-table (docs/fig21.md).
+table (docs/paper.md §6.7b).
 
     python tools/fig21_sources.py [--out fig21_sources.json] [case ...]
 """
