@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-_READY = "NCIC_TEST_KERNELS_READY"  # the file tests/warm_kernels.py writes when it has ended
+_READY = "NCIC_TEST_KERNELS_READY"  # the files tests/warm_kernels.py writes when it has ended
 _WAIT_S = 900.0  # a cold compile on a loaded 2-core machine is ~1.5 min; far beyond that: go on
 
 #: the longest files (measured: ``pytest --durations``), started first; the rest keep their order
@@ -34,20 +34,44 @@ def _is_xdist_controller(config: pytest.Config) -> bool:
     return bool(getattr(config.option, "numprocesses", None)) and not hasattr(config, "workerinput")
 
 
+def _ncic_copies() -> list[Path]:
+    """The ncic package directories the run imports, each with its own numba cache: the one on
+    this sys.path (the workers', with the working directory first under ``python -m pytest``) and
+    the installed one that scripts and the ``ncic`` console script import. They differ after a
+    non-editable install (CI): without warming both, the suite compiles the kernels twice."""
+    from importlib.machinery import PathFinder
+
+    here = {"", os.getcwd()}
+    out: list[Path] = []
+    for path in (sys.path, [p for p in sys.path if p not in here]):
+        spec = PathFinder.find_spec("ncic", path)
+        if spec is not None and spec.submodule_search_locations:
+            d = Path(next(iter(spec.submodule_search_locations))).resolve()
+            if d not in out:
+                out.append(d)
+    return out
+
+
 def pytest_configure(config: pytest.Config) -> None:
     if not _is_xdist_controller(config):
         return
-    done = Path(tempfile.mkdtemp(prefix="ncic_kernels_")) / "done"
-    os.environ[_READY] = str(done)  # inherited by the workers xdist starts after this hook
-    config._ncic_warm = subprocess.Popen([sys.executable, str(Path(__file__).with_name("warm_kernels.py")),
-                                          str(done)], cwd=Path(__file__).resolve().parents[1])
+    tmp = Path(tempfile.mkdtemp(prefix="ncic_kernels_"))
+    script = Path(__file__).with_name("warm_kernels.py")
+    done, config._ncic_warm = [], []
+    for i, pkg in enumerate(_ncic_copies()):  # in parallel: two copies, two cores
+        done.append(str(tmp / f"done{i}"))
+        path = [str(pkg.parent), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))]
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(path)}
+        config._ncic_warm.append(subprocess.Popen([sys.executable, str(script), done[-1], str(pkg)], env=env,
+                                                  cwd=script.parents[1]))
+    os.environ[_READY] = os.pathsep.join(done)  # inherited by the workers xdist starts after this hook
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
-    proc = getattr(config, "_ncic_warm", None)
-    if proc is not None and proc.poll() is None:  # the run ended (or was interrupted) first
-        proc.kill()
-        proc.wait(10)
+    for proc in getattr(config, "_ncic_warm", ()):
+        if proc.poll() is None:  # the run ended (or was interrupted) first
+            proc.kill()
+            proc.wait(10)
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -63,5 +87,5 @@ def pytest_collection_finish(session: pytest.Session) -> None:
     if not ready or not hasattr(session.config, "workerinput"):
         return
     deadline = time.monotonic() + _WAIT_S
-    while not os.path.exists(ready) and time.monotonic() < deadline:
+    while not all(os.path.exists(f) for f in ready.split(os.pathsep)) and time.monotonic() < deadline:
         time.sleep(0.1)

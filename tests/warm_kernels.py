@@ -6,7 +6,10 @@ without it every worker, and every ``ncic`` subprocess started meanwhile, would 
 kernels at once. The workers wait for the file named on the command line (written when this ends,
 also on failure: a broken kernel then fails in the tests that use it, with their message).
 
-    python tests/warm_kernels.py DONE_FILE
+    PYTHONPATH=DIR python tests/warm_kernels.py DONE_FILE DIR/ncic
+
+The second argument is the copy of ncic to warm (``tests/conftest.py`` warms each the suite
+imports); importing another one is an error, written to DONE_FILE.
 """
 
 from __future__ import annotations
@@ -21,9 +24,13 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ("config/paper/fig21_moving_object.yaml",)
 
 
-def warm() -> None:
+def warm(pkg: Path) -> None:
+    import ncic
     from ncic.config import load_config
     from ncic.runner import Session
+
+    if Path(ncic.__file__).resolve().parent != pkg.resolve():
+        raise RuntimeError(f"imported {ncic.__file__}, not the copy in {pkg}")
 
     for name in CONFIGS:
         cfg, _ = load_config(ROOT / name)
@@ -33,7 +40,7 @@ def warm() -> None:
 if __name__ == "__main__":
     done = Path(sys.argv[1])
     try:
-        warm()
+        warm(Path(sys.argv[2]))
         done.write_text("ok\n")
     except BaseException:  # noqa: B036 - the workers must never wait for a file that does not come
         done.write_text(traceback.format_exc())
