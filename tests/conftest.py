@@ -1,14 +1,15 @@
-"""Suite-wide set-up for parallel runs (pytest-xdist: the README's ``pytest -q -n 2``; pyproject's
-addopts add ``--dist loadfile --no-loadscope-reorder``).
+"""Suite-wide set-up for parallel runs (pytest-xdist: the README's ``pytest -q -n 2``).
 
 * The numba kernels are loaded, or on a cold cache (a fresh install: CI) compiled, once, by
   ``tests/warm_kernels.py`` started from the xdist controller while the workers start and
   collect; a worker runs its first test only when that is done. Otherwise each worker, and
   each ``ncic`` subprocess a test starts meanwhile, compiles the same kernels at once (tens of
   CPU seconds each on two cores). Without xdist nothing changes: the first test compiles.
-* ``--dist loadfile`` keeps a file's tests in one worker (its module fixtures run once: the
-  Section V and Fig. 11 scenarios, the Dask cluster, the benchmark run). The files that take
-  longest are collected first, so that neither worker ends the run alone on a long file.
+* ``-n`` without ``--dist`` means ``--dist loadfile`` here: a file's tests stay in one worker (its
+  module fixtures run once: the Section V and Fig. 11 scenarios, the Dask cluster, the benchmark
+  run), and the files are handed out in the order collected, with the longest first (not xdist's
+  reorder by test count), so that neither worker ends the run alone on a long file. Set here,
+  not in pyproject's addopts, so that a venv without pytest-xdist still runs ``pytest``.
 """
 
 from __future__ import annotations
@@ -25,9 +26,10 @@ import pytest
 _READY = "NCIC_TEST_KERNELS_READY"  # the files tests/warm_kernels.py writes when it has ended
 _WAIT_S = 900.0  # a cold compile on a loaded 2-core machine is ~1.5 min; far beyond that: go on
 
-#: the longest files (measured: ``pytest --durations``), started first; the rest keep their order
-LONGEST_FIRST = ("test_sweep.py", "test_live.py", "test_fuzz_configs.py", "test_section5.py",
-                 "test_record_binary.py", "test_paper_section4.py", "test_log_roundtrip.py", "test_daemon.py")
+#: the longest files (measured with -n 2, ``--durations``), handed out first; the rest keep their order
+LONGEST_FIRST = ("test_sweep.py", "test_fuzz_configs.py", "test_live.py", "test_section5.py", "test_kernel.py",
+                 "test_record.py", "test_pipeline.py", "test_fuzz_logs.py", "test_panda.py", "test_replay.py",
+                 "test_log_roundtrip.py", "test_objects_udp.py", "test_paper_section4.py", "test_daemon.py")
 
 
 def _is_xdist_controller(config: pytest.Config) -> bool:
@@ -55,6 +57,9 @@ def _ncic_copies() -> list[Path]:
 def pytest_configure(config: pytest.Config) -> None:
     if not _is_xdist_controller(config):
         return
+    if config.option.dist == "load":  # xdist's default for -n (an explicit --dist other than load stays)
+        config.option.dist = "loadfile"
+    config.option.loadscopereorder = False
     tmp = Path(tempfile.mkdtemp(prefix="ncic_kernels_"))
     script = Path(__file__).with_name("warm_kernels.py")
     done, config._ncic_warm = [], []
