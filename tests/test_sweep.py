@@ -260,11 +260,18 @@ def test_killed_worker_run_is_retried_once_in_the_table(cluster, tmp_path):
 @pytest.mark.slow
 def test_ctrl_c_cancels_and_keeps_what_is_done(cluster, tmp_path):
     """SIGINT after the first run finished: exit 130, the finished runs in the table and stored,
-    the others ``pending``; the re-run runs only those."""
+    the others ``pending``; the re-run runs only those.
+
+    Two short runs (0.3 s of the scenario) and two long ones (3 s, ~1 s of wall time even on a
+    quiet machine): the SIGINT, sent when the first result is stored, lands while the long runs
+    are still running. With five equal 1 s runs the compiled tick finished them all within the
+    sweep's result polling: the first result file appeared with four others, and the fifth
+    could be done before the signal."""
     cl, client = cluster
     out = tmp_path / "interrupted"
-    argv = [sys.executable, "-m", "ncic.cli", "sweep", str(FIG5), "--grid", f"{KO}=100,150,200,250,300",
-            "--duration", "1.0", "--out", str(out), "--scheduler", cl.scheduler_address, "--quiet"]
+    argv = [sys.executable, "-m", "ncic.cli", "sweep", str(FIG5), "--grid", f"{KO}=100,150,200,250",
+            "--grid", "loop.duration=0.3,0.3,3.0,3.0", "--zip", "--out", str(out),
+            "--scheduler", cl.scheduler_address, "--quiet"]
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 120
@@ -279,7 +286,7 @@ def test_ctrl_c_cancels_and_keeps_what_is_done(cluster, tmp_path):
     assert "interrupted" in stderr and "Traceback" not in stderr
     rows = results(out)["rows"]
     done = {r["run"] for r in rows if r["status"] == "ok"}
-    assert len(rows) == 5 and 1 <= len(done) < 5
+    assert len(rows) == 4 and 1 <= len(done) < 4
     assert {r["status"] for r in rows} == {"ok", "pending"}
     assert done == {p.stem for p in (out / "runs").glob("*.json")}
     # nothing of the cancelled sweep is left on the cluster
@@ -289,5 +296,5 @@ def test_ctrl_c_cancels_and_keeps_what_is_done(cluster, tmp_path):
     assert not any(client.processing().values())
     rerun = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0, rerun.stderr
-    assert f"{len(done)} already in" in rerun.stderr and f"{5 - len(done)} to run" in rerun.stderr
+    assert f"{len(done)} already in" in rerun.stderr and f"{4 - len(done)} to run" in rerun.stderr
     assert all(r["status"] == "ok" for r in results(out)["rows"])
