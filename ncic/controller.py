@@ -22,9 +22,16 @@ from hal.base import JointState, ObjectReading, TorqueCommand
 from ncic.config import ConfigError, RunConfig, SphereCfg, as_matrix, as_vector
 from ncic.design import DesignError, common_modes, rotation
 from ncic.impedance import OperationalSpace, operational_space
+from ncic.kernel import H_SLOT as _H_SLOT
 from ncic.kernel import N_SLOTS, TickKernel, announce_compile
 from ncic.kernel import tick as _tick
 from ncic.kernel import tick_filtered as _tick_filtered
+from ncic.kernel_loop import R_FILTER as _R_FILTER
+from ncic.kernel_loop import S_ALL as _S_ALL
+from ncic.kernel_loop import S_DDQ as _S_DDQ
+from ncic.kernel_loop import S_LAW as _S_LAW
+from ncic.kernel_loop import S_PRE as _S_PRE
+from ncic.kernel_loop import tick_loop as _tick_loop
 from ncic.law import AffineTorque, Gains, Reference, ncic_torque
 from ncic.model import Kinematics, ModelError, PointSpec, RobotModel
 from ncic.record.layout import TickLayout
@@ -165,6 +172,7 @@ class Controller:
         #: the last :meth:`step` also ran the safety filter (see its ``filter_addr``)
         self.filtered = False
         self._oe_in_kernel = False
+        self._oe_outside = False
         #: the per-tick record row (ncic.record.layout) and its layout, set by :meth:`start`
         self.layout: TickLayout | None = None
         self.row: np.ndarray | None = None
@@ -272,6 +280,8 @@ class Controller:
         self._oe_in_kernel = isinstance(self._obj_est, FirObjectEstimator) and self._obj_est.n_objects > 0
         if self._oe_in_kernel:
             self._tk.bind_object_estimator(self._obj_est)
+        #: an object estimator outside the compiled tick (step_loop defers to step)
+        self._oe_outside = self._obj_est is not None and not self._oe_in_kernel
         self._prev_dq = self._tk.views["prev_dq"]
         self.row = self._tk.row
         self._cmds = [TorqueCommand(tau) for tau, _T, _S, _f in self._tk.slots]
@@ -474,6 +484,82 @@ class Controller:
         self._held = cmd
         self._out_fresh = self.recomputed = True
         return cmd
+
+    def step_loop(self, state: JointState, objects: ObjectReading, q: np.ndarray, dq: np.ndarray, ddq: bool,
+                  lk) -> int | None:
+        """:meth:`step` with the pipeline's state check, fade and safety filter in the same compiled
+        call (:func:`ncic.kernel_loop.tick_loop`, state ``lk``: a :class:`ncic.kernel_loop.LoopKernel`).
+
+        ``q``, ``dq``: the measured joint position and velocity (shape (m,)), which the check and
+        the filter use; ``ddq``: also check the previous tick's θ̈. Returns the output slot (the
+        filtered torque is ``lk.tau_slots[slot]``), a negative ``ncic.kernel_loop.R_*`` code
+        (R_STATE, R_DROPOUT: nothing advanced, the caller takes the numpy path; R_LAW: the law
+        failed; R_FILTER: the filter refused the torque, bookkeeping done as by :meth:`step`), or
+        None when this tick needs :meth:`step` (a held multi-rate tick, an object estimator
+        outside the kernel, inputs of other types than the compiled call's:
+        :func:`ncic.kernel_loop.compile_tick_loop`)."""
+        t = state.t
+        if (t + 1e-12 < self._next_control and self._held is not None) or self._oe_outside:
+            return None
+        # (no type checks here: the compiled call has one signature and refuses others)
+        pos, vel, acc = objects.positions, objects.velocities, objects.accelerations
+        if vel is None or acc is None:
+            vel = acc = self._zero_pos if pos.shape == self._zero_pos.shape else np.zeros_like(pos)
+        valid, f3 = objects.valid, state.f_ext
+        tk = self._tk
+        stamp = float(objects.stamp)
+        chk = _S_DDQ if ddq else 0
+        je = self._joint_est
+        if je is not None:  # check + joint FIR first: Pinocchio needs the estimated θ̇
+            try:
+                r = _tick_loop(t, q, dq, pos, vel, acc, valid, f3, stamp, self.min_eig, _S_PRE | chk, tk.iaddr,
+                               lk.laddr)
+            except TypeError:
+                return None
+            if r < 0:
+                return r
+            v = je._y1
+            stage = _S_LAW
+        else:
+            v = dq
+            stage = _S_ALL | chk
+        model, data = tk.model, tk.data
+        _cat(model, data, q, v)  # the tick's two Pinocchio calls
+        _jjtv(model, data, q, v)
+        if tk.traj_kind == 2:
+            self._external_reference(tk, t)
+        if objects.planes or tk._planes_src is not None:
+            self._planes_of(objects, tk)
+        if self.row is not tk.row:
+            tk.bind_row(self.row)
+        try:
+            r = _tick_loop(t, q, dq, pos, vel, acc, valid, f3, stamp, self.min_eig, stage, tk.iaddr, lk.laddr)
+        except TypeError:  # (the pre-stage took the same types: only without the joint FIR)
+            return None
+        if r < 0:
+            if r != _R_FILTER:
+                return r
+            j = int(tk.I[_H_SLOT])
+        else:
+            j = r
+        tk.slot = j
+        nc = self._next_control  # absolute control schedule (as in step)
+        if nc == -np.inf:
+            nc = t
+        while nc <= t + 1e-12:
+            nc += self.control_period
+        self._next_control = nc
+        self.fade = lk.fade_state[lk.FADE_OUT]
+        if self._robust is not None:
+            self._robust.state.calls += 1
+        if self._affs is not None:
+            aff = self._affs[j]
+            aff.t = t
+            self.affine = aff
+        self._held = self._cmds[j]
+        self._out_fresh = self.recomputed = True
+        self.filtered = r >= 0
+        return r
 
     def _external_reference(self, tk: TickKernel, t: float) -> None:
         Xd, Xdd, Xddd = self.trajectory(t)

@@ -44,6 +44,7 @@ from ncic.safety import FaultError, FlightRecorder, SafeStop, SafetyLayer
 _F64 = np.dtype(np.float64)
 _C1 = (8,)  # the strides of a contiguous float64 vector
 _STEP = Controller.step
+_R_LAW, _R_FILTER = -1, -2  # = ncic.kernel_loop.R_LAW, R_FILTER (its module imports numba: at start)
 
 
 @dataclass
@@ -174,6 +175,11 @@ class TickPipeline:
         self._shape = (m,)
         self._fused, self._faddr = False, None
         self._enable_fused()
+        #: the whole tick in one compiled call (ncic.kernel_loop), bound by :meth:`start` (or
+        #: here, for a controller already started)
+        self._loop = None
+        if ctrl.layout is not None:
+            self._bind_loop(ctrl.layout.p)
         self.rec = None
         self._h: dict[str, int] = {}
         self._row = self._views = None
@@ -200,6 +206,7 @@ class TickPipeline:
         camera's frame period) and of the safety layer's rate limiter."""
         self.ctrl.start(first, objects, object_dt=object_dt)
         self.safety.reset(first.tau)
+        self._bind_loop(int(objects.positions.shape[0]))
         if self.closed_loop is not None:
             tm = self.safety.limits.tau_max
             self.closed_loop.reset(self._zero if first.tau is None else np.clip(first.tau, -tm, tm))
@@ -215,6 +222,17 @@ class TickPipeline:
         if self._fused:
             compile_tick_filtered()
             self._faddr = s.kernel_filter
+
+    def _bind_loop(self, n_objects: int) -> None:
+        """The compiled whole tick (:func:`ncic.kernel_loop.tick_loop`: check, fade, estimators,
+        law, filter) when the safety layer and the controller are the compiled ones."""
+        self._loop = None
+        ctrl = self.ctrl
+        if not self._fused or type(ctrl) is not Controller:
+            return
+        from ncic.kernel_loop import LoopKernel
+
+        self._loop = LoopKernel(self.m, self.safety, self._fade, ctrl._joint_est, n_objects)
 
     # --- stages -------------------------------------------------------------------------
     def read(self, k: int | None = None) -> TickFrame:
@@ -384,6 +402,55 @@ class TickPipeline:
     def compute(self, fr: TickFrame) -> bool:
         """check → estimate → control → safety on a read frame; False after a fault (the safe
         stop has begun; :meth:`fault` reported it)."""
+        dq, ctrl = fr.dq, self.ctrl
+        lk = self._loop
+        if lk is not None and lk.joint_est is not ctrl._joint_est:  # the controller was restarted
+            self._bind_loop(ctrl.layout.p)
+            lk = self._loop
+        if lk is None:
+            return self._compute(fr)
+        # the compiled whole tick: Controller's own step (not one a test or tool replaced), q and
+        # dq of the m joints (their types: the compiled call checks them)
+        r = None
+        q = fr.q
+        if q.shape == dq.shape == self._shape and Controller.step is _STEP and "step" not in ctrl.__dict__:
+            r = ctrl.step_loop(fr.state, fr.objects, q, dq, self._ddq_check and ctrl._out_fresh, lk)
+        if r is not None and r >= 0:
+            st = self.state
+            fr.fade = ctrl.fade
+            fr.cmd = ctrl._cmds[r]
+            fr.ctrl = ctrl
+            fr.tau = lk.tau_slots[r]  # (valid for N_SLOTS - 1 ticks; TickFrame: during the hooks)
+            o = fr.objects
+            st.last_valid_stamp = o.stamp  # (the kernel ran: a point was valid, or there are none)
+            st.last_valid_reading = o
+            return True
+        if r == _R_LAW:
+            self.fault(fr.t, "law", "control law failed: control law: M or J M^-1 J^T is not positive definite")
+            return False
+        if r == _R_FILTER:  # the numpy filter names the fault
+            o = fr.objects
+            self.state.last_valid_stamp = o.stamp
+            self.state.last_valid_reading = o
+            fr.fade = ctrl.fade
+            fr.cmd = cmd = ctrl._held
+            fr.ctrl = ctrl
+            try:
+                fr.tau = self.safety.filter_torque(cmd.tau, q, dq, fr.t).copy()
+            except FaultError as e:
+                self.fault(fr.t, e.fault.kind, e.fault.reason)
+                return False
+            return True
+        # nothing advanced (a state fault, a camera dropout, a held tick, ...): the numpy path,
+        # with the fade's state
+        lk.fade_to_python()
+        try:
+            return self._compute(fr)
+        finally:
+            lk.fade_from_python()
+
+    def _compute(self, fr: TickFrame) -> bool:
+        """:meth:`compute` on the numpy path (stage by stage)."""
         t, q, dq, safety, ctrl = fr.t, fr.q, fr.dq, self.safety, self.ctrl
         # safety.ddq_max (off by default): the controller's latest joint acceleration, one tick old
         ddq = None
