@@ -34,10 +34,13 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+import pinocchio as pin
 
 from hal.base import HalError, ObjectReading
 from ncic.law import AffineTorque
 from ncic.safety import FaultError, SafetyLayer, SafetyLimits
+
+_cat = pin.computeAllTerms
 
 #: policy(t, q, v, exact objects, contact force at θ̈ = 0 (3,), fade) -> AffineTorque
 Policy = Callable[[float, np.ndarray, np.ndarray, ObjectReading, np.ndarray, float], AffineTorque]
@@ -110,6 +113,9 @@ class ClosedLoopSim:
         self._prev = np.zeros(limits.m)  # the last tick's filtered command
         self._obj_t: float | None = None
         self._obj: ObjectReading | None = None
+        #: the compiled stages (ncic.sim_kernel), bound at the first step when they apply
+        self._ck = None
+        self._ck_tried = False
 
     def _objects(self, t: float) -> ObjectReading:
         """The exact objects at t (RK4's two midpoint stages share one time: one reading)."""
@@ -121,8 +127,119 @@ class ClosedLoopSim:
         """The command before the first tick (the safety layer's rate-limiter start)."""
         np.copyto(self._prev, tau_prev)
 
+    def _bind_compiled(self) -> None:
+        """The compiled stages (:mod:`ncic.sim_kernel`) for a policy that is a controller's own
+        :meth:`ncic.controller.Controller.policy` and a plant without contact surfaces; the law's M
+        and nle are used for the plant's when the two models give the same ones, bit for bit."""
+        self._ck_tried = True
+        from ncic.controller import Controller
+
+        ctrl = getattr(self.policy, "__self__", None)
+        w = self.world
+        dyn, plant = w.dynamics, w.plant
+        if (type(ctrl) is not Controller or getattr(self.policy, "__func__", None) is not Controller.policy
+                or dyn.contact or ctrl._pk.I.size == 0 or plant.model.nq != plant.model.nv
+                or ctrl.m != plant.model.nv):
+            return
+        import pinocchio as pin
+
+        from ncic.sim_kernel import ClosedLoopKernel
+
+        lm, pm = ctrl._pk.model, dyn.model
+        ld, pd = lm.createData(), pm.createData()
+        rng = np.random.default_rng(0)
+        shared = True
+        for _ in range(2):  # the same M and nle at a random state: the same model
+            q, v = rng.uniform(-1, 1, pm.nv), rng.uniform(-1, 1, pm.nv)
+            pin.computeAllTerms(lm, ld, q, v)
+            pin.computeAllTerms(pm, pd, q, v)
+            shared = shared and np.array_equal(ld.M, pd.M) and np.array_equal(ld.nle, pd.nle)
+        self._shared = shared
+        self._shared_tick = shared and ctrl._joint_est is None  # the tick's Pinocchio ran at the plant's state
+        self._ctrl = ctrl
+        self._ck = ClosedLoopKernel(ctrl.m, self.filter.limits, self.dt, w.tau_limit, dyn.damping, dyn.data, ctrl._tk,
+                                    ctrl._pk, plant.integrator)
+        self._f0 = np.zeros(3)
+
+    def _step_compiled(self, ck, first: AffineTorque | None, tau_first: np.ndarray, clamped_first: np.ndarray,
+                       fade: float, dt: float) -> None:
+        """:meth:`step` with the compiled stages (same stages, same order, same arithmetic)."""
+        from ncic.sim_kernel import E_NONFINITE, MS_PLANT, MS_POLICY, MS_TICK, OK, RK4, SRC_FIRST, SRC_POLICY
+        from ncic.sim_kernel import cl_begin as _begin
+        from ncic.sim_kernel import cl_stage as _stage
+
+        w = self.world
+        plant = w.plant
+        t_k = plant.t
+        ctrl = self._ctrl
+        reuse = first is not None and w.exact_state and first.t == t_k
+        tk_slot = ctrl._tk.slot
+        if reuse and first is not ctrl._affs[tk_slot]:
+            reuse = False
+        saddr = ck.saddr
+        ck.views["prev"][:] = self._prev
+        _begin(plant.q, plant.v, tau_first, clamped_first, t_k, self.dt, saddr)
+        h = dt / plant.substeps
+        integ = ck.SI[1]
+        n_st = 4 if integ == RK4 else 1
+        cs = (0.0, 0.5, 0.5, 1.0)
+        qs, vs = ck.q_stage, ck.v_stage
+        pd = w.dynamics.data
+        pmodel = w.dynamics.model
+        shared = self._shared
+        pk = ctrl._pk
+        policy = self.policy
+        f0 = self._f0
+        t = t_k
+        first_stage = reuse
+        a1 = None
+        for _ in range(plant.substeps):
+            use_prev = False
+            if integ == 2:
+                prev = plant._ab2_prev
+                use_prev = prev is not None and abs(t - h - prev[0]) <= 1e-12 * max(1.0, abs(t))
+                if use_prev:  # (the multistep formula's previous (v, θ̈): the plant's)
+                    ck.views["vold"][:] = prev[1]
+                    ck.views["aold"][:] = prev[2]
+                v_before = plant.v if _ == 0 else ck.views["v0"].copy()
+            for k in range(n_st):
+                ts = t + cs[k] * h if k else t
+                if first_stage:
+                    first_stage = False
+                    src, slot = SRC_FIRST, tk_slot
+                    msrc = MS_TICK if self._shared_tick else MS_PLANT
+                else:
+                    self.evaluations += 1
+                    policy(ts, qs, vs, self._objects(ts), f0, fade)
+                    src, slot = SRC_POLICY, pk.slot
+                    msrc = MS_POLICY if shared else MS_PLANT
+                if msrc == MS_PLANT:
+                    _cat(pmodel, pd, qs, vs)
+                r = _stage(k, h, ts, src, slot, msrc, use_prev, saddr)
+                if r != OK:
+                    if r == E_NONFINITE:
+                        raise HalError("sim: the law returned a non-finite torque inside the integrator")
+                    raise np.linalg.LinAlgError("singular matrix (closed-loop solve)")
+                if k == 0:
+                    a1 = ck.views["a1"].copy()
+            if integ == 2:
+                plant._ab2_prev = (t, np.array(v_before, dtype=float), a1)
+            t = t + h
+        plant.last_qdd = a1
+        plant.q = ck.views["q0"].copy()
+        plant.v = ck.views["v0"].copy()
+        plant.t = t
+        tf = ck.views["tau_first"].copy()
+        np.copyto(self._prev, tf)
+        w.stepped(tf)
+
     def step(self, first: AffineTorque | None, tau_first: np.ndarray, clamped_first: np.ndarray,
              fade: float, dt: float) -> None:
+        if not self._ck_tried:
+            self._bind_compiled()
+        ck = self._ck
+        if ck is not None:
+            return self._step_compiled(ck, first, tau_first, clamped_first, fade, dt)
         w = self.world
         plant, dyn = w.plant, w.dynamics
         ee = dyn.contact

@@ -1,0 +1,286 @@
+"""The closed-loop simulator's integrator stage, compiled (:class:`ncic.closed_loop.ClosedLoopSim`).
+
+At every integrator stage the ideal-mode simulator filters the law's affine torque
+τ(θ̈, F) = τ0 + T θ̈ + S (F − f_used) (:class:`ncic.closed_loop.StageFilter`), zeroes the rows
+of T and S of the clamped joints, solves the plant's algebraic loop without a contact surface
+
+    (M − T) θ̈ = τ0 − (nle + D θ̇) − S f_used                   (hal.sim.dynamics, eq. 1)
+
+and advances the integrator (RK4, semi-implicit Euler or AB2, the arithmetic of
+:class:`hal.sim.plant.ArmPlant`). :func:`cl_stage` does all of it in one call on packed state
+(M and nle read by address from the Pinocchio data that computed them), so that a simulated
+step is, per stage, the law's Pinocchio calls and kernel, the plant's ``computeAllTerms`` (or
+none: when the controller's model is the plant's, the law's M and nle at the stage's state are
+the plant's, bit for bit) and this call.
+
+The stage filter is the safety layer's (:func:`ncic.kernel.safety_filter`: soft-zone damping,
+the rate limit as a slew bound ``tau_rate_max · elapsed`` from the previous command,
+saturation), then the actuator's own limit; it gives the same results as StageFilter's fast
+path (its soft-zone damping of zero and its clip are exact no-ops and the same clip).
+The solve is Gaussian elimination with partial pivoting (the LU of LAPACK's dgesv, same pivots;
+rounding may differ in the last bits).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import carray, njit
+
+from ncic.kernel import _mem, _voidptr, address
+from ncic.kernel import safety_filter as _safety_filter
+
+# SI (int64): sizes, flags and addresses
+(SI_M, SI_INTEG, SI_NV, SI_AX, SI_AF, SI_NF, SI_AB, SI_AT, SI_RATE, SI_AMT, SI_ANT, SI_AMP, SI_ANP, SI_AMO, SI_ANO,
+ SI_TTAU, SI_TT, SI_TS, SI_TF, SI_PTAU, SI_PT, SI_PS, SI_PF) = range(23)
+SI_SIZE = 23
+#: X parts (each (m,) unless noted), in this order
+X_PARTS = ("q0", "v0", "qs", "vs", "v2", "v3", "v4", "a1", "a2", "a3", "a4", "tau_first", "clamped_first", "prev",
+           "damping", "tau_limit", "rate", "tau", "clamped", "rhs", "vold", "aold", "piv", "A")  # A: (m, m)
+(X_Q0, X_V0, X_QS, X_VS, X_V2, X_V3, X_V4, X_A1, X_A2, X_A3, X_A4, X_TF, X_CF, X_PREV, X_DAMP, X_TLIM, X_RATE,
+ X_TAU, X_CL, X_RHS, X_VOLD, X_AOLD, X_PIV, X_A) = range(len(X_PARTS))
+#: scalars at the end of X: t_k, dt
+#: integrators
+RK4, EULER, AB2 = 0, 1, 2
+#: the stage's torque: the tick's own (filtered by the tick), or the policy kernel's slot
+SRC_FIRST, SRC_POLICY = 0, 1
+#: where the stage's M, nle come from: the tick's kernel data, the policy's, the plant's own
+MS_TICK, MS_POLICY, MS_PLANT = 0, 1, 2
+#: returns of :func:`cl_stage`
+OK, E_NONFINITE, E_SINGULAR = 0, 1, 2
+
+
+@njit(cache=True, inline="always")
+def _x(xa, m, part):
+    return carray(_voidptr(xa + 8 * part * m), (m,), dtype=np.float64)
+
+
+@njit(cache=True)
+def cl_begin(q, v, tau_first, clamped_first, t_k, dt, saddr):
+    """Start a step at (q, v): the tick's filtered torque (actuator limit applied here) and its
+    clamped joints. Returns whether the actuator limit clamped more joints (as ``clamp_actuator``)."""
+    SI = carray(_voidptr(saddr), (SI_SIZE,), dtype=np.int64)
+    m = SI[SI_M]
+    xa = SI[SI_AX]
+    X = _mem(xa, len(X_PARTS) * m + m * m + 2)
+    q0, v0, qs, vs = _x(xa, m, X_Q0), _x(xa, m, X_V0), _x(xa, m, X_QS), _x(xa, m, X_VS)
+    tf, cf, tl = _x(xa, m, X_TF), _x(xa, m, X_CF), _x(xa, m, X_TLIM)
+    for r in range(m):
+        q0[r] = q[r]
+        v0[r] = v[r]
+        qs[r] = q[r]
+        vs[r] = v[r]
+        x = tau_first[r]
+        c = clamped_first[r]
+        if abs(x) > tl[r]:
+            x = min(max(x, -tl[r]), tl[r])
+            c = True
+        tf[r] = x
+        cf[r] = 1.0 if c else 0.0
+    n = len(X_PARTS) * m + m * m
+    X[n] = t_k
+    X[n + 1] = dt
+
+
+@njit(cache=True)
+def cl_stage(k, h, ts, src, slot, msrc, use_prev, saddr):
+    """Integrator stage ``k`` (0-based) of a sub-step of width ``h`` at time ``ts`` on the state
+    in X[qs], X[vs]: θ̈ from the stage's torque (``src``, policy ``slot``) and M, nle (``msrc``),
+    then the next stage's state in X[qs], X[vs] (after the last stage: the sub-step's end, also in
+    X[q0], X[v0]). ``use_prev`` (AB2): the previous sub-step's (v, θ̈) continue the multistep
+    formula. Returns OK, E_NONFINITE (the law's torque) or E_SINGULAR (the loop's matrix)."""
+    SI = carray(_voidptr(saddr), (SI_SIZE,), dtype=np.int64)
+    m = SI[SI_M]
+    nv = SI[SI_NV]
+    xa = SI[SI_AX]
+    X = _mem(xa, len(X_PARTS) * m + m * m + 2)
+    n = len(X_PARTS) * m + m * m
+    t_k, dt = X[n], X[n + 1]
+    qs, vs = _x(xa, m, X_QS), _x(xa, m, X_VS)
+    tau, cl = _x(xa, m, X_TAU), _x(xa, m, X_CL)
+    if src == SRC_FIRST:
+        tf, cf = _x(xa, m, X_TF), _x(xa, m, X_CF)
+        for r in range(m):
+            tau[r] = tf[r]
+            cl[r] = cf[r]
+        Tm = carray(_voidptr(SI[SI_TT] + 8 * slot * m * m), (m, m), dtype=np.float64)
+        Sm = carray(_voidptr(SI[SI_TS] + 8 * slot * m * 3), (m, 3), dtype=np.float64)
+        fu = carray(_voidptr(SI[SI_TF] + 8 * slot * 3), (3,), dtype=np.float64)
+    else:
+        t0 = carray(_voidptr(SI[SI_PTAU] + 8 * slot * m), (m,), dtype=np.float64)
+        Tm = carray(_voidptr(SI[SI_PT] + 8 * slot * m * m), (m, m), dtype=np.float64)
+        Sm = carray(_voidptr(SI[SI_PS] + 8 * slot * m * 3), (m, 3), dtype=np.float64)
+        fu = carray(_voidptr(SI[SI_PF] + 8 * slot * 3), (3,), dtype=np.float64)
+        # the stage filter: slew bound from the tick's command (a stage at the tick's own time:
+        # from the previous tick's, over one period), as ClosedLoopSim does
+        elapsed = ts - t_k
+        prev = _x(xa, m, X_TF) if elapsed > 0.0 else _x(xa, m, X_PREV)
+        el = round(elapsed if elapsed > 0.0 else dt, 12)
+        F = _mem(SI[SI_AF], SI[SI_NF])
+        B = carray(_voidptr(SI[SI_AB]), (3, m), dtype=np.bool_)
+        ticks = carray(_voidptr(SI[SI_AT]), (m,), dtype=np.int64)
+        dmax, pv, out = 3 + 4 * m, 3 + 6 * m, 3 + 7 * m
+        rate = _x(xa, m, X_RATE)
+        for r in range(m):
+            F[pv + r] = prev[r]
+            if SI[SI_RATE] != 0:
+                F[dmax + r] = rate[r] * el
+        if _safety_filter(t0, qs, vs, F, B, ticks) != 0:
+            return E_NONFINITE
+        tl = _x(xa, m, X_TLIM)
+        for r in range(m):
+            x = F[out + r]
+            c = B[0, r] or B[1, r]
+            if abs(x) > tl[r]:
+                x = min(max(x, -tl[r]), tl[r])
+                c = True
+            tau[r] = x
+            cl[r] = 1.0 if c else 0.0
+    if msrc == MS_TICK:
+        Mp, nle = _mem(SI[SI_AMT], nv * nv), _mem(SI[SI_ANT], nv)
+    elif msrc == MS_POLICY:
+        Mp, nle = _mem(SI[SI_AMP], nv * nv), _mem(SI[SI_ANP], nv)
+    else:
+        Mp, nle = _mem(SI[SI_AMO], nv * nv), _mem(SI[SI_ANO], nv)
+    # (M − T) θ̈ = (τ0 − h) − S f_used, the clamped joints' rows of T and S zeroed
+    A = carray(_voidptr(xa + 8 * len(X_PARTS) * m), (m, m), dtype=np.float64)
+    rhs = _x(xa, m, X_RHS)
+    damp = _x(xa, m, X_DAMP)
+    for r in range(m):
+        free = cl[r] == 0.0
+        for c in range(m):
+            x = Mp[r + c * nv] if r <= c else Mp[c + r * nv]  # the upper triangle (CRBA's)
+            A[r, c] = x - Tm[r, c] if free else x
+        y = tau[r] - (nle[r] + damp[r] * vs[r])
+        if free:
+            y = y - (Sm[r, 0] * fu[0] + Sm[r, 1] * fu[1] + Sm[r, 2] * fu[2])
+        rhs[r] = y
+    # Gaussian elimination with partial pivoting
+    for c in range(m):
+        p = c
+        big = abs(A[c, c])
+        for r in range(c + 1, m):
+            if abs(A[r, c]) > big:
+                big = abs(A[r, c])
+                p = r
+        if big == 0.0 or big != big:
+            return E_SINGULAR
+        if p != c:
+            for cc in range(m):
+                x = A[c, cc]
+                A[c, cc] = A[p, cc]
+                A[p, cc] = x
+            x = rhs[c]
+            rhs[c] = rhs[p]
+            rhs[p] = x
+        d = A[c, c]
+        for r in range(c + 1, m):
+            f = A[r, c] / d
+            if f != 0.0:
+                for cc in range(c + 1, m):
+                    A[r, cc] -= f * A[c, cc]
+                rhs[r] -= f * rhs[c]
+    integ = SI[SI_INTEG]
+    a = _x(xa, m, X_A1 + (k if integ == RK4 else 0))
+    for r in range(m - 1, -1, -1):
+        s = rhs[r]
+        for c in range(r + 1, m):
+            s -= A[r, c] * a[c]
+        a[r] = s / A[r, r]
+    q, v = _x(xa, m, X_Q0), _x(xa, m, X_V0)
+    if integ == RK4:  # the arithmetic of ArmPlant._rk4_acc
+        hh = 0.5 * h
+        if k == 0:
+            v2 = _x(xa, m, X_V2)
+            for r in range(m):
+                qs[r] = q[r] + hh * v[r]
+                v2[r] = v[r] + hh * a[r]
+                vs[r] = v2[r]
+        elif k == 1:
+            v2, v3 = _x(xa, m, X_V2), _x(xa, m, X_V3)
+            for r in range(m):
+                qs[r] = q[r] + hh * v2[r]
+                v3[r] = v[r] + hh * a[r]
+                vs[r] = v3[r]
+        elif k == 2:
+            v3, v4 = _x(xa, m, X_V3), _x(xa, m, X_V4)
+            for r in range(m):
+                qs[r] = q[r] + h * v3[r]
+                v4[r] = v[r] + h * a[r]
+                vs[r] = v4[r]
+        else:
+            v2, v3, v4 = _x(xa, m, X_V2), _x(xa, m, X_V3), _x(xa, m, X_V4)
+            a1, a2, a3 = _x(xa, m, X_A1), _x(xa, m, X_A2), _x(xa, m, X_A3)
+            h6 = h / 6.0
+            for r in range(m):
+                qn = q[r] + h6 * (v[r] + 2 * v2[r] + 2 * v3[r] + v4[r])
+                vn = v[r] + h6 * (a1[r] + 2 * a2[r] + 2 * a3[r] + a[r])
+                q[r] = qn
+                v[r] = vn
+                qs[r] = qn
+                vs[r] = vn
+    elif integ == EULER:  # ArmPlant._euler_acc
+        for r in range(m):
+            vn = v[r] + h * a[r]
+            q[r] = q[r] + h * vn
+            v[r] = vn
+            qs[r] = q[r]
+            vs[r] = vn
+    else:  # ArmPlant._ab2_acc
+        vold, aold = _x(xa, m, X_VOLD), _x(xa, m, X_AOLD)
+        for r in range(m):
+            if use_prev:
+                qn = q[r] + h * (1.5 * v[r] - 0.5 * vold[r])
+                vn = v[r] + h * (1.5 * a[r] - 0.5 * aold[r])
+            else:
+                qn = q[r] + h * v[r]
+                vn = v[r] + h * a[r]
+            vold[r] = v[r]
+            aold[r] = a[r]
+            q[r] = qn
+            v[r] = vn
+            qs[r] = qn
+            vs[r] = vn
+    return OK
+
+
+class ClosedLoopKernel:
+    """Packed state of :func:`cl_stage` for one closed-loop simulator and one controller.
+
+    ``plant_data``: the plant's own Pinocchio data (``PlantDynamics.data``); ``tk``, ``pk``: the
+    controller's tick and policy kernels (:class:`ncic.kernel.TickKernel`), whose output slots
+    hold the stages' affine torques; ``shared``: the law's M and nle are the plant's (then the
+    plant's ``computeAllTerms`` is skipped); ``integrator``: ``rk4``, ``euler`` or ``ab2``."""
+
+    def __init__(self, m: int, limits, dt: float, tau_limit: np.ndarray, damping: np.ndarray, plant_data, tk, pk,
+                 integrator: str) -> None:
+        from ncic.safety import SafetyLayer
+
+        self.m = m
+        self.layer = SafetyLayer(limits, dt)  # its F (parameters), B, ticks: scratch for the stages
+        self.layer.reset(np.zeros(m))
+        nx = len(X_PARTS) * m + m * m + 2
+        self.X = np.zeros(nx)
+        X = self.X
+        self.views = {name: X[i * m:(i + 1) * m] for i, name in enumerate(X_PARTS[:-1])}
+        vw = self.views
+        vw["damping"][:] = damping
+        vw["tau_limit"][:] = tau_limit
+        if limits.tau_rate_max is not None:
+            vw["rate"][:] = limits.tau_rate_max
+        SI = np.zeros(SI_SIZE, dtype=np.int64)
+        SI[SI_M], SI[SI_NV] = m, m
+        SI[SI_INTEG] = {"rk4": RK4, "euler": EULER, "ab2": AB2}[integrator]
+        SI[SI_AX] = address(X)
+        SI[SI_AF], SI[SI_NF], SI[SI_AB], SI[SI_AT] = self.layer.kernel_filter
+        SI[SI_RATE] = int(limits.tau_rate_max is not None)
+        SI[SI_AMT], SI[SI_ANT] = tk.addr[0], tk.addr[1]
+        SI[SI_AMP], SI[SI_ANP] = pk.addr[0], pk.addr[1]
+        self._plant_M, self._plant_nle = plant_data.M, plant_data.nle  # (fixed buffers of the plant's data)
+        SI[SI_AMO], SI[SI_ANO] = address(self._plant_M), address(self._plant_nle)
+        for base, kern in ((SI_TTAU, tk), (SI_PTAU, pk)):
+            tau, T, S, f = kern.slots[0]
+            SI[base], SI[base + 1], SI[base + 2], SI[base + 3] = address(tau), address(T), address(S), address(f)
+        self.SI = SI
+        self.saddr = address(SI)
+        self.q_stage, self.v_stage = vw["qs"], vw["vs"]
+        self._keep = (tk, pk, plant_data)
