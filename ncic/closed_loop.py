@@ -41,6 +41,15 @@ from ncic.law import AffineTorque
 from ncic.safety import FaultError, SafetyLayer, SafetyLimits
 
 _cat = pin.computeAllTerms
+_jjtv = pin.computeJointJacobiansTimeVariation
+# ncic.sim_kernel's constants (its compiled functions are imported when first used: numba)
+_SRC_FIRST, _SRC_POLICY = 0, 1
+_MS_TICK, _MS_POLICY, _MS_PLANT = 0, 1, 2
+_E_NONFINITE = 1
+_AB2 = 2
+_C = (0.0, 0.5, 0.5, 1.0)  # RK4's stage times
+N_SLOTS = 8  # = ncic.kernel.N_SLOTS (checked when the compiled stages are bound)
+_begin = _stage = _tick = None
 
 #: policy(t, q, v, exact objects, contact force at θ̈ = 0 (3,), fade) -> AffineTorque
 Policy = Callable[[float, np.ndarray, np.ndarray, ObjectReading, np.ndarray, float], AffineTorque]
@@ -160,76 +169,102 @@ class ClosedLoopSim:
         self._ck = ClosedLoopKernel(ctrl.m, self.filter.limits, self.dt, w.tau_limit, dyn.damping, dyn.data, ctrl._tk,
                                     ctrl._pk, plant.integrator)
         self._f0 = np.zeros(3)
+        from ncic.sim_kernel import RK4
+
+        self._integ = int(self._ck.SI[1])
+        self._stages = range(4 if self._integ == RK4 else 1)
+        from ncic import kernel, sim_kernel
+
+        assert kernel.N_SLOTS == N_SLOTS and sim_kernel.MS_PLANT == _MS_PLANT and sim_kernel.AB2 == _AB2
+        global _begin, _stage, _tick
+        from ncic.kernel import tick as _tick
+        from ncic.sim_kernel import cl_begin as _begin
+        from ncic.sim_kernel import cl_stage as _stage
+
+    def _law_at(self, ctrl, pk, t: float, q: np.ndarray, v: np.ndarray, objects: ObjectReading, fade: float) -> int:
+        """= ``ctrl.policy(t, q, v, objects, 0, fade)`` (no contact surface: F_ext = 0) without
+        building its result: the law's affine torque stays in the policy kernel's slot, returned."""
+        pos, vel, acc = objects.positions, objects.velocities, objects.accelerations
+        if vel is None or acc is None:
+            vel = acc = np.zeros_like(pos)
+        _cat(pk.model, pk.data, q, v)  # = pk.pinocchio(q, v)
+        _jjtv(pk.model, pk.data, q, v)
+        if pk.traj_kind == 2:
+            ctrl._external_reference(pk, t)
+        if objects.planes or pk._planes_src is not None:
+            ctrl._planes_of(objects, pk)
+        j = pk.slot + 1
+        if j == N_SLOTS:
+            j = 0
+        pk.slot = j
+        valid = objects.valid
+        if type(valid) is not np.ndarray or valid.dtype != np.bool_:
+            valid = np.asarray(valid, dtype=bool)
+        if not _tick(t, q, v, pos, vel, acc, valid, self._f0, fade, ctrl.min_eig, j, 0.0, pk.iaddr):
+            raise np.linalg.LinAlgError("control law: M or J M^-1 J^T is not positive definite")
+        ctrl._pcmds[j].t = t
+        return j
 
     def _step_compiled(self, ck, first: AffineTorque | None, tau_first: np.ndarray, clamped_first: np.ndarray,
                        fade: float, dt: float) -> None:
         """:meth:`step` with the compiled stages (same stages, same order, same arithmetic)."""
-        from ncic.sim_kernel import E_NONFINITE, MS_PLANT, MS_POLICY, MS_TICK, OK, RK4, SRC_FIRST, SRC_POLICY
-        from ncic.sim_kernel import cl_begin as _begin
-        from ncic.sim_kernel import cl_stage as _stage
-
         w = self.world
         plant = w.plant
         t_k = plant.t
         ctrl = self._ctrl
-        reuse = first is not None and w.exact_state and first.t == t_k
         tk_slot = ctrl._tk.slot
-        if reuse and first is not ctrl._affs[tk_slot]:
-            reuse = False
+        reuse = first is not None and w.exact_state and first.t == t_k and first is ctrl._affs[tk_slot]
         saddr = ck.saddr
-        ck.views["prev"][:] = self._prev
+        vw = ck.views
+        vw["prev"][:] = self._prev
         _begin(plant.q, plant.v, tau_first, clamped_first, t_k, self.dt, saddr)
-        h = dt / plant.substeps
-        integ = ck.SI[1]
-        n_st = 4 if integ == RK4 else 1
-        cs = (0.0, 0.5, 0.5, 1.0)
+        substeps = plant.substeps
+        h = dt / substeps
+        integ = self._integ
         qs, vs = ck.q_stage, ck.v_stage
-        pd = w.dynamics.data
-        pmodel = w.dynamics.model
-        shared = self._shared
+        pd, pmodel = w.dynamics.data, w.dynamics.model
+        ms_stage = _MS_POLICY if self._shared else _MS_PLANT
         pk = ctrl._pk
-        policy = self.policy
-        f0 = self._f0
+        law_at, objects_at = self._law_at, self._objects
         t = t_k
         first_stage = reuse
         a1 = None
-        for _ in range(plant.substeps):
+        for sub in range(substeps):
             use_prev = False
-            if integ == 2:
+            if integ == _AB2:
                 prev = plant._ab2_prev
                 use_prev = prev is not None and abs(t - h - prev[0]) <= 1e-12 * max(1.0, abs(t))
                 if use_prev:  # (the multistep formula's previous (v, θ̈): the plant's)
-                    ck.views["vold"][:] = prev[1]
-                    ck.views["aold"][:] = prev[2]
-                v_before = plant.v if _ == 0 else ck.views["v0"].copy()
-            for k in range(n_st):
-                ts = t + cs[k] * h if k else t
+                    vw["vold"][:] = prev[1]
+                    vw["aold"][:] = prev[2]
+                v_before = plant.v if sub == 0 else vw["v0"].copy()
+            for k in self._stages:
+                ts = t + _C[k] * h if k else t
                 if first_stage:
                     first_stage = False
-                    src, slot = SRC_FIRST, tk_slot
-                    msrc = MS_TICK if self._shared_tick else MS_PLANT
+                    src, slot = _SRC_FIRST, tk_slot
+                    msrc = _MS_TICK if self._shared_tick else _MS_PLANT
                 else:
                     self.evaluations += 1
-                    policy(ts, qs, vs, self._objects(ts), f0, fade)
-                    src, slot = SRC_POLICY, pk.slot
-                    msrc = MS_POLICY if shared else MS_PLANT
-                if msrc == MS_PLANT:
+                    src, slot = _SRC_POLICY, law_at(ctrl, pk, ts, qs, vs, objects_at(ts), fade)
+                    msrc = ms_stage
+                if msrc == _MS_PLANT:
                     _cat(pmodel, pd, qs, vs)
                 r = _stage(k, h, ts, src, slot, msrc, use_prev, saddr)
-                if r != OK:
-                    if r == E_NONFINITE:
+                if r != 0:
+                    if r == _E_NONFINITE:
                         raise HalError("sim: the law returned a non-finite torque inside the integrator")
                     raise np.linalg.LinAlgError("singular matrix (closed-loop solve)")
-                if k == 0:
-                    a1 = ck.views["a1"].copy()
-            if integ == 2:
+                if k == 0 and sub == substeps - 1 or integ == _AB2:
+                    a1 = vw["a1"].copy()
+            if integ == _AB2:
                 plant._ab2_prev = (t, np.array(v_before, dtype=float), a1)
             t = t + h
         plant.last_qdd = a1
-        plant.q = ck.views["q0"].copy()
-        plant.v = ck.views["v0"].copy()
+        plant.q = vw["q0"].copy()
+        plant.v = vw["v0"].copy()
         plant.t = t
-        tf = ck.views["tau_first"].copy()
+        tf = vw["tau_first"].copy()
         np.copyto(self._prev, tf)
         w.stepped(tf)
 
