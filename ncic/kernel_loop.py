@@ -32,7 +32,27 @@ from __future__ import annotations
 import numpy as np
 from numba import carray, njit
 
-from ncic.kernel import H_M, H_SIZE, H_SLOT, H_WADDR, N_SLOTS, W_QDD, W_TAU, _mem, _sv, _v, _voidptr, address, fir_joint
+from ncic.kernel import (
+    H_K,
+    H_M,
+    H_PADDR,
+    H_ROW,
+    H_ROWADDR,
+    H_SIZE,
+    H_SLOT,
+    H_WADDR,
+    N_SLOTS,
+    P_THD,
+    W_QDD,
+    W_TAU,
+    _mem,
+    _pv,
+    _sv,
+    _v,
+    _voidptr,
+    address,
+    fir_joint,
+)
 from ncic.kernel import safety_check as _safety_check
 from ncic.kernel import safety_filter as _safety_filter
 from ncic.kernel import tick as _tick
@@ -178,6 +198,61 @@ class LoopKernel:
 
     #: index of the last fade in :attr:`fade_state`
     FADE_OUT = FD_OUT
+
+
+# run statistics (float64): min object distance, max end-effector deviation, max joint
+# deviation, then per sphere the peak |F_o|² (k) and the radius (k)
+ST_DMIN, ST_EE, ST_JOINT, ST_F2 = 0, 1, 2, 3
+
+
+def stats_state(radii: np.ndarray) -> np.ndarray:
+    k = radii.size
+    A = np.zeros(3 + 2 * k)
+    A[ST_DMIN] = np.inf
+    A[3 + k:] = radii
+    return A
+
+
+@njit(cache=True)
+def tick_stats(q, iaddr, saddr):
+    """The run statistics of ``TickPipeline.record`` from the kernel's record row (its last control
+    tick: forces, distances, X, X_d) and the measured θ against θ_d: peak |F_o|² per sphere,
+    min over spheres of (distance + radius), max |X − X_d|, max over joints of |θ − θ_d|."""
+    I = carray(_voidptr(iaddr), (H_SIZE,), dtype=np.int64)
+    m, k = I[H_M], I[H_K]
+    A = _mem(saddr, 3 + 2 * k)
+    row = _mem(I[H_ROWADDR], 1)
+    of, od = I[H_ROW + 7], I[H_ROW + 9]
+    if k:
+        dmin = np.inf
+        for i in range(k):
+            f2 = 0.0
+            for a in range(3):
+                x = row[of + 3 * i + a]
+                f2 += x * x
+            if f2 > A[ST_F2 + i]:
+                A[ST_F2 + i] = f2
+            d = row[od + i] + A[ST_F2 + k + i]
+            if d < dmin:
+                dmin = d
+        if dmin < A[ST_DMIN]:
+            A[ST_DMIN] = dmin
+    oX, oXd = I[H_ROW + 3], I[H_ROW + 4]
+    s = 0.0
+    for a in range(3):
+        d = row[oX + a] - row[oXd + a]
+        s += d * d
+    s = np.sqrt(s)
+    if s > A[ST_EE]:
+        A[ST_EE] = s
+    thd = _pv(_mem(I[H_PADDR], 1), I, P_THD, m)
+    j = 0.0
+    for r in range(m):
+        x = abs(q[r] - thd[r])
+        if x > j:
+            j = x
+    if j > A[ST_JOINT]:
+        A[ST_JOINT] = j
 
 
 def compile_tick_loop() -> None:

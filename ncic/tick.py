@@ -81,6 +81,50 @@ class RunStats:
         return np.sqrt(self.peak_F2)
 
 
+def _stats_state(radii: np.ndarray) -> np.ndarray:
+    """= ncic.kernel_loop.stats_state (without importing numba here): [min distance, max
+    end-effector deviation, max joint deviation, peak |F_o|² (k), radii (k)]."""
+    k = radii.size
+    A = np.zeros(3 + 2 * k)
+    A[0] = np.inf
+    A[3 + k:] = radii
+    return A
+
+
+def _acc_field(i: int, doc: str) -> property:
+    def get(self) -> float:
+        return float(self._acc[i])
+
+    def put(self, value: float) -> None:
+        self._acc[i] = value
+
+    return property(get, put, doc=doc)
+
+
+class _AccumulatedStats(RunStats):
+    """:class:`RunStats` whose per-tick maxima live in one float array (``_acc``, the layout of
+    :func:`ncic.kernel_loop.stats_state`), updated by the compiled record stage or through
+    these properties."""
+
+    min_object_distance = _acc_field(0, "min over ticks and spheres of (distance + radius) [m]")
+    max_ee_deviation = _acc_field(1, "max |X − X_d| [m]")
+    max_joint_deviation = _acc_field(2, "max over joints of |θ − θ_d| [rad]")
+
+    def __init__(self, k: int, acc: np.ndarray) -> None:
+        object.__setattr__(self, "_acc", acc)
+        super().__init__(k)
+
+    @property
+    def peak_F2(self) -> np.ndarray:  # type: ignore[override]
+        """Peak |F_o|² per sphere (a view of the accumulator)."""
+        return self._acc[3:3 + self.k]
+
+    @peak_F2.setter
+    def peak_F2(self, value) -> None:
+        if value is not None:
+            self._acc[3:3 + self.k] = value
+
+
 @dataclass
 class TickState:
     """Carried from one tick to the next."""
@@ -161,7 +205,11 @@ class TickPipeline:
         self.names = list(ctrl.sphere_names)
         self.k = len(self.names)
         self.radii = np.asarray(ctrl.spheres.radius, dtype=float)
-        self.stats = RunStats(self.k)
+        #: the run statistics, their per-tick maxima in one array that the compiled record stage
+        #: updates (ncic.kernel_loop.tick_stats)
+        self._sacc = _stats_state(self.radii)
+        self._sacc_addr = self._sacc.__array_interface__["data"][0]
+        self.stats = self._stats = _AccumulatedStats(self.k, self._sacc)
         self.state = TickState()
         self.decimate = max(1, int(decimate))
         self.scene_every = max(1, int(scene_every))
@@ -233,6 +281,9 @@ class TickPipeline:
         from ncic.kernel_loop import LoopKernel
 
         self._loop = LoopKernel(self.m, self.safety, self._fade, ctrl._joint_est, n_objects)
+        from ncic.kernel_loop import tick_stats
+
+        self._tick_stats = tick_stats
 
     # --- stages -------------------------------------------------------------------------
     def read(self, k: int | None = None) -> TickFrame:
@@ -252,7 +303,7 @@ class TickPipeline:
             self.on_read(t)
         q = np.asarray(state.q, dtype=float)
         dq = self._zero if state.dq is None else np.asarray(state.dq, dtype=float)
-        return TickFrame(self.stats.ticks if k is None else k, t, state, objects, q, dq)
+        return TickFrame(self._stats.ticks if k is None else k, t, state, objects, q, dq)
 
     def estimate(self, fr: TickFrame) -> None:
         """Camera dropout (no point valid): hold the last valid frame, its points at rest, so
@@ -291,10 +342,34 @@ class TickPipeline:
         cl.step(self.ctrl.affine, fr.tau, s.saturated | s.rate_limited, fr.fade, self.period)
 
     def record(self, fr: TickFrame) -> None:
-        st, stats, out, k = self.state, self.stats, fr.out, self.k
+        st, stats = self.state, self._stats
         self.flight.push(fr.t, q=fr.q, dq=fr.dq, tau=fr.tau)
         st.prev_dq = fr.dq
         st.objects = fr.objects
+        ctrl = self.ctrl
+        if self._loop is not None:  # the statistics in one compiled call
+            self._tick_stats(fr.q, ctrl._tk.iaddr, self._sacc_addr)
+            reg = ctrl.row[ctrl._reg_off] != 0.0
+        else:
+            reg = self._record_stats(fr, stats)
+        fc = self.backend.contact_force()  # simulators: the true environment force; else the force sensor
+        contact = fc if fc is not None else np.asarray(fr.state.f_ext, dtype=float)
+        if fc is not None:
+            stats.peak_contact_force = max(stats.peak_contact_force, math.sqrt(float(fc @ fc)))
+        rec = self.rec
+        if rec is not None:
+            if reg and not st.regularised:
+                rec.event(fr.t, "singularity", "operational-space inverse regularised near a singularity")
+            if fr.k % self.decimate == 0:
+                self._push_row(fr, contact)
+                if fr.k % self.scene_every == 0:
+                    self._record_scene(fr.t, fr.out)
+        st.regularised = reg
+
+    def _record_stats(self, fr: TickFrame, stats: RunStats) -> bool:
+        """The run statistics of one tick from the controller's output (numpy); returns whether
+        the operational-space inverse was regularised."""
+        out, k = fr.out, self.k
         # (ndarray methods and math on floats: the numpy module functions cost a wrapper each)
         if k:
             F = out.forces3
@@ -302,23 +377,11 @@ class TickPipeline:
             dmin = float((out.distance + self.radii).min())
             if dmin < stats.min_object_distance:
                 stats.min_object_distance = dmin
-        fc = self.backend.contact_force()  # simulators: the true environment force; else the force sensor
-        contact = fc if fc is not None else np.asarray(fr.state.f_ext, dtype=float)
-        if fc is not None:
-            stats.peak_contact_force = max(stats.peak_contact_force, math.sqrt(float(fc @ fc)))
         d = out.X3 - out.Xd3
         stats.max_ee_deviation = max(stats.max_ee_deviation, math.sqrt(float(d @ d)))
         stats.max_joint_deviation = max(stats.max_joint_deviation,
                                         float(abs(fr.q - self.ctrl.ref.theta_d).max()))
-        rec = self.rec
-        if rec is not None:
-            if out.regularised and not st.regularised:
-                rec.event(fr.t, "singularity", "operational-space inverse regularised near a singularity")
-            if fr.k % self.decimate == 0:
-                self._push_row(fr, contact)
-                if fr.k % self.scene_every == 0:
-                    self._record_scene(fr.t, out)
-        st.regularised = out.regularised
+        return bool(out.regularised)
 
     def _push_row(self, fr: TickFrame, contact: np.ndarray) -> None:
         """The row's fields the law does not write (the kernel wrote its own on the control tick):
@@ -388,8 +451,8 @@ class TickPipeline:
             v["overrun"][0] = tm.last_overrun
             self.rec.push_tick(self._row)
         self.state.prev_dq = dq
-        self.stats.ticks += 1
-        self.stats.sim_time = t + self.period
+        self._stats.ticks += 1
+        self._stats.sim_time = t + self.period
         if self.stop.done(t):
             self.backend.deactivate()
             if self.rec is not None:
@@ -506,7 +569,7 @@ class TickPipeline:
         self.record(fr)
         if self.on_tick is not None:
             self.on_tick(fr)
-        stats = self.stats
+        stats = self._stats
         stats.ticks += 1
         stats.sim_time = fr.t + self.period
         return self.max_ticks is None or stats.ticks < self.max_ticks
