@@ -32,6 +32,7 @@ from ncic.kernel_loop import S_DDQ as _S_DDQ
 from ncic.kernel_loop import S_LAW as _S_LAW
 from ncic.kernel_loop import S_PRE as _S_PRE
 from ncic.kernel_loop import tick_loop as _tick_loop
+from ncic.kernel_loop import tick_pre as _tick_pre
 from ncic.law import AffineTorque, Gains, Reference, ncic_torque
 from ncic.model import Kinematics, ModelError, PointSpec, RobotModel
 from ncic.record.layout import TickLayout
@@ -512,8 +513,7 @@ class Controller:
         je = self._joint_est
         if je is not None:  # check + joint FIR first: Pinocchio needs the estimated θ̇
             try:
-                r = _tick_loop(t, q, dq, pos, vel, acc, valid, f3, stamp, self.min_eig, _S_PRE | chk, tk.iaddr,
-                               lk.laddr)
+                r = _tick_pre(q, dq, valid, _S_PRE | chk, tk.iaddr, lk.laddr)
             except TypeError:
                 return None
             if r < 0:

@@ -19,7 +19,7 @@ all in one call, in the pipeline's order:
    :data:`ncic.kernel.N_SLOTS` torques, so a returned torque stays valid for N_SLOTS − 1 ticks.
 
 When the joint FIR is on, θ̇ for Pinocchio comes out of step 2, so the tick splits in two calls
-around the Pinocchio calls: ``stage`` :data:`S_PRE` (1, 2) then :data:`S_LAW` (3–5). Otherwise
+around the Pinocchio calls: :func:`tick_pre` (1, 2) then ``stage`` :data:`S_LAW` (3–5). Otherwise
 the Pinocchio calls come first (they only read θ, θ̇: no state advances) and ``stage``
 :data:`S_ALL` does 1–5 at once.
 
@@ -94,6 +94,14 @@ def fade_step(FS, t, lvs):
     return v
 
 
+@njit(cache=True, inline="always")
+def _any(valid):
+    for i in range(valid.shape[0]):
+        if valid[i]:
+            return True
+    return False
+
+
 @njit(cache=True)
 def tick_loop(t, q, dq, pos, vel, acc, valid, f3, stamp, min_eig, stage, iaddr, laddr):
     """One tick of the pipeline (module docstring); returns the output slot (≥ 0) or
@@ -111,13 +119,8 @@ def tick_loop(t, q, dq, pos, vel, acc, valid, f3, stamp, min_eig, stage, iaddr, 
     m = I[H_M]
     W = _mem(I[H_WADDR], 1)
     FS = _mem(L[L_AFADE], 7)
-    if FS[FD_ON] != 0.0:
-        seen = False
-        for i in range(valid.shape[0]):
-            if valid[i]:
-                seen = True
-        if not seen:
-            return R_DROPOUT
+    if FS[FD_ON] != 0.0 and not _any(valid):
+        return R_DROPOUT
     if stage & S_CHECK:
         C = carray(_voidptr(L[L_AC]), (4, m), dtype=np.float64)
         if _safety_check(q, dq, _v(W, I, W_QDD, m), (stage & S_DDQ) != 0, C) != 0:
@@ -145,6 +148,27 @@ def tick_loop(t, q, dq, pos, vel, acc, valid, f3, stamp, min_eig, stage, iaddr, 
     for r in range(m):
         out[r] = F[o + r]
     return j
+
+
+@njit(cache=True)
+def tick_pre(q, dq, valid, stage, iaddr, laddr):
+    """The first half of :func:`tick_loop` with the joint FIR (the dropout rule, stage bits
+    :data:`S_CHECK`, :data:`S_DDQ`, :data:`S_FIR`) in a call with only the arrays it reads
+    (dispatch cost grows per argument). Returns 0, :data:`R_DROPOUT` or :data:`R_STATE`
+    (nothing advanced)."""
+    L = carray(_voidptr(laddr), (L_SIZE,), dtype=np.int64)
+    I = carray(_voidptr(iaddr), (H_SIZE,), dtype=np.int64)
+    m = I[H_M]
+    W = _mem(I[H_WADDR], 1)
+    if _mem(L[L_AFADE], 7)[FD_ON] != 0.0 and not _any(valid):
+        return R_DROPOUT
+    if stage & S_CHECK:
+        C = carray(_voidptr(L[L_AC]), (4, m), dtype=np.float64)
+        if _safety_check(q, dq, _v(W, I, W_QDD, m), (stage & S_DDQ) != 0, C) != 0:
+            return R_STATE
+    if stage & S_FIR:
+        fir_joint(q, L[L_A1], L[L_N1], L[L_A2], L[L_N2])
+    return 0
 
 
 class LoopKernel:
@@ -259,7 +283,7 @@ def compile_tick_loop() -> None:
     """Load (or, once, compile) :func:`tick_loop` for its one signature (contiguous float64
     arrays, a bool ``valid``) and refuse any other: an input of another type raises TypeError
     (the caller takes the numpy path) instead of compiling inside the loop."""
-    if tick_loop.signatures:
+    if tick_loop.signatures and tick_pre.signatures:
         return
     from numba import typeof, types
 
@@ -267,3 +291,5 @@ def compile_tick_loop() -> None:
     f, i = types.float64, types.int64
     tick_loop.compile((f, a1, a1, a2, a2, a2, typeof(np.zeros(1, dtype=bool)), a1, f, f, i, i, i))
     tick_loop.disable_compile()
+    tick_pre.compile((a1, a1, typeof(np.zeros(1, dtype=bool)), i, i, i))
+    tick_pre.disable_compile()
