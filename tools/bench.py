@@ -6,9 +6,10 @@
 Measured side by side in one process (medians and p99 over per-call samples, µs):
 
 * ``tick.<case>``: ``tick_us`` — one full control tick without I/O, the runner's own
-  :meth:`ncic.tick.TickPipeline.compute`: ``safety.check_state`` → ``safety.object_fade`` → ``controller.step``
-  (estimators, the two Pinocchio calls, the compiled kernel of ncic.kernel) →
-  ``safety.filter_torque``; ``floor_us`` — **the bare Pinocchio calls the tick makes**:
+  :meth:`ncic.tick.TickPipeline.compute`: state check → fade → estimators → the two Pinocchio
+  calls → law → ``safety.filter_torque``, all after the Pinocchio calls in one compiled call
+  (:func:`ncic.kernel_loop.tick_loop`; with the joint FIR, its check-and-FIR half before them,
+  :func:`ncic.kernel_loop.tick_pre`); ``floor_us`` — **the bare Pinocchio calls the tick makes**:
   ``computeAllTerms`` + ``computeJointJacobiansTimeVariation`` on the same (q, v), on a Data of
   their own, timed call-by-call interleaved with the tick; ``ratio`` = median tick / median
   floor; ``p99_over_median`` = tick p99 / tick median. ``floor_frames_us`` — the previous
