@@ -27,6 +27,12 @@ its rows of T and S are zeroed and the loop stays exact; the soft-zone damping i
 Integrators (``backend.integrator``): ``rk4`` (default; four law evaluations per step, the
 closed forms of the paper hold to 1e-10 m) or ``euler`` (semi-implicit Euler: one law
 evaluation per step, the loop still solved exactly; Fig. 9 within 0.1 mm at 1 kHz).
+
+Compiled stages: with the controller's own policy and no contact surface, each stage after the
+law's kernel is one call of :func:`ncic.sim_kernel.cl_stage` (the stage filter, the solve and the
+integrator update above, on packed state), and when the controller's model gives the plant's M
+and nle bit for bit (no model error) the plant's own ``computeAllTerms`` is skipped: the law's
+Pinocchio data at the stage's state holds them. Otherwise the numpy stages below run.
 """
 
 from __future__ import annotations

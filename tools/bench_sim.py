@@ -16,7 +16,7 @@ pipeline as ``ncic run --fast``):
   (``computeAllTerms``, and the end-effector frame terms only with a contact surface), times the
   integrator's stages (4 for ``rk4``, 1 for ``euler`` / ``ab2``); ``ratio`` = step / floor;
 * ``profile`` — µs per step spent in each part (timers around the pipeline's calls): the
-  tick's law (``Controller.step``), the law inside the integrator (``Controller.policy``), the
+  tick's law (``Controller.step_loop``), the law inside the integrator (``ClosedLoopSim._law_at``), the
   plant side (model pass and algebraic-loop solve), and the rest (safety, bookkeeping, loop);
 * ``fig11_fast`` — Fig. 11 with ``backend.integrator`` = ``ab2`` (one law evaluation per
   step, the algebraic loop solved exactly), with ``fig9_error_m``: its max deviation from the
@@ -78,17 +78,31 @@ class _Timer:
 
 
 def profile_run(raw: dict, duration: float) -> tuple[dict, list[tuple[np.ndarray, np.ndarray]]]:
-    """µs per simulated step in each part of a no-record run, and a sample of its states."""
+    """µs per simulated step in each part of a no-record run, and a sample of its states.
+
+    The timers wrap the parts where the run calls them (so that the compiled paths stay the ones
+    taken): the tick's law (``Controller.step_loop``), the law inside the
+    integrator (``ClosedLoopSim._law_at``, the compiled stages' law) and the plant's numpy model
+    pass and solve (only on the numpy stages); the rest is the object readings, the compiled
+    stages, the pipeline and the loop."""
+    from ncic.closed_loop import ClosedLoopSim
+
     s = _session(raw, duration)
     ctrl, dyn = s.controller, s.backend.dynamics
-    timers = {"law_tick": _Timer(ctrl.step), "law_in_integrator": _Timer(ctrl.policy),
-              "plant_model_pass": _Timer(dyn.terms), "plant_solve": _Timer(dyn.solve)}
-    ctrl.step, ctrl.policy = timers["law_tick"], timers["law_in_integrator"]
+    timers = {"law_tick": _Timer(ctrl.step_loop), "law_in_integrator": _Timer(ClosedLoopSim._law_at),
+              "plant_model_pass": _Timer(dyn.terms),
+              "plant_solve": _Timer(dyn.solve)}
+    ctrl.step_loop = timers["law_tick"]  # (an instance attribute: the pipeline still takes step_loop)
     dyn.terms, dyn.solve = timers["plant_model_pass"], timers["plant_solve"]
+    law_at = ClosedLoopSim._law_at
+    ClosedLoopSim._law_at = lambda self, *a: timers["law_in_integrator"](self, *a)
     states: list[tuple[np.ndarray, np.ndarray]] = []
     s.observer = lambda st, _o, _out: states.append((np.array(st.q), np.array(st.dq)))
     gc.collect()
-    r = s.run()
+    try:
+        r = s.run()
+    finally:
+        ClosedLoopSim._law_at = law_at
     n = max(r.ticks, 1)
     prof = {name: tm.ns / 1e3 / n for name, tm in timers.items()}
     prof["calls_per_step"] = {name: tm.calls / n for name, tm in timers.items()}
@@ -203,7 +217,7 @@ def lines(sims: dict) -> list[str]:
         L.append(f"{'':15}per step: tick law {p['law_tick']:.0f} µs, law in integrator {p['law_in_integrator']:.0f} "
                  f"µs ({p['calls_per_step']['law_in_integrator']:.0f} calls), plant model pass "
                  f"{p['plant_model_pass']:.0f} µs + solve {p['plant_solve']:.0f} µs, rest {p['rest_us']:.0f} µs "
-                 f"(safety, pipeline, loop)")
+                 f"(objects, stages, safety, pipeline, loop)")
         if "fig9_error_m" in r:
             L.append(f"{'':15}Fig. 9 max |x - closed form|: {r['fig9_error_m']:.2e} m ({r['integrator']}), "
                      f"{r['fig9_error_euler_m']:.2e} m (euler)")
