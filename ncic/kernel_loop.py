@@ -32,6 +32,7 @@ from __future__ import annotations
 import numpy as np
 from numba import carray, njit
 
+import ncic.kernel as _kernel
 from ncic.kernel import (
     H_K,
     H_M,
@@ -56,6 +57,29 @@ from ncic.kernel import (
 from ncic.kernel import safety_check as _safety_check
 from ncic.kernel import safety_filter as _safety_filter
 from ncic.kernel import tick as _tick
+
+
+def depend_on_source(functions, *modules) -> None:
+    """Key the numba caches of ``functions`` on the source files of ``modules`` too.
+
+    numba's on-disk cache is keyed on the stamp (mtime, size) of the function's *own* file only,
+    while a compiled caller carries the code of its callees and the constants it read from other
+    modules as they were when it was cached: after an edit of :mod:`ncic.kernel` a cached
+    :func:`tick_loop` would still run the old :func:`ncic.kernel.tick` (or read its workspace at
+    the old offsets). The stamp of each module's file joins the cache's own, so any edit of them
+    recompiles these functions once. (Relies on numba's ``FunctionCache._cache_file``; without
+    it the functions compile as before and only this guard is lost.)"""
+    import os
+
+    extra = []
+    for mod in modules:
+        st = os.stat(mod.__file__)
+        extra.append((mod.__name__, st.st_mtime, st.st_size))
+    for fn in functions:
+        cf = getattr(getattr(fn, "_cache", None), "_cache_file", None)
+        if cf is not None and hasattr(cf, "_source_stamp"):
+            cf._source_stamp = (cf._source_stamp, *extra)
+
 
 # L: addresses and flags
 (L_AF, L_NF, L_AB, L_AT, L_AC, L_FIR, L_A1, L_N1, L_A2, L_N2, L_AY1, L_AFADE, L_ATAU) = range(13)
@@ -277,6 +301,10 @@ def tick_stats(q, iaddr, saddr):
             j = x
     if j > A[ST_JOINT]:
         A[ST_JOINT] = j
+
+
+# (the module whose source the functions above depend on: their callees, their constants)
+depend_on_source((fade_step, tick_loop, tick_pre, tick_stats), _kernel)
 
 
 def compile_tick_loop() -> None:

@@ -26,8 +26,10 @@ from __future__ import annotations
 import numpy as np
 from numba import carray, njit
 
+import ncic.kernel as _kernel
 from ncic.kernel import _mem, _voidptr, address
 from ncic.kernel import safety_filter as _safety_filter
+from ncic.kernel_loop import depend_on_source
 
 # SI (int64): sizes, flags and addresses
 (SI_M, SI_INTEG, SI_NV, SI_AX, SI_AF, SI_NF, SI_AB, SI_AT, SI_RATE, SI_AMT, SI_ANT, SI_AMP, SI_ANP, SI_AMO, SI_ANO,
@@ -241,6 +243,9 @@ def cl_stage(k, h, ts, src, slot, msrc, use_prev, saddr):
             qs[r] = qn
             vs[r] = vn
     return OK
+
+
+depend_on_source((cl_begin, cl_stage), _kernel)  # (cl_stage compiles ncic.kernel.safety_filter in)
 
 
 class ClosedLoopKernel:
