@@ -206,7 +206,7 @@ class ClosedLoopSim:
         valid = objects.valid
         if type(valid) is not np.ndarray or valid.dtype != np.bool_:
             valid = np.asarray(valid, dtype=bool)
-        if not _tick(t, q, v, pos, vel, acc, valid, self._f0, fade, ctrl.min_eig, j, 0.0, pk.iaddr):
+        if not _tick(t, q, v, pos, vel, acc, valid, self._f0, fade, ctrl.manipulability_min, j, 0.0, pk.iaddr):
             raise np.linalg.LinAlgError("control law: M or J M^-1 J^T is not positive definite")
         ctrl._pcmds[j].t = t
         return j

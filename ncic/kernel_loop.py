@@ -127,7 +127,7 @@ def _any(valid):
 
 
 @njit(cache=True)
-def tick_loop(t, q, dq, pos, vel, acc, valid, f3, stamp, min_eig, stage, iaddr, laddr):
+def tick_loop(t, q, dq, pos, vel, acc, valid, f3, stamp, w_min, stage, iaddr, laddr):
     """One tick of the pipeline (module docstring); returns the output slot (≥ 0) or
     :data:`R_STATE` (state check failed, nothing advanced), :data:`R_LAW` (M̂ or J M̂⁻¹Jᵀ not
     SPD), :data:`R_FILTER` (the filter refused a non-finite τ, its state untouched),
@@ -159,7 +159,7 @@ def tick_loop(t, q, dq, pos, vel, acc, valid, f3, stamp, min_eig, stage, iaddr, 
     if j == N_SLOTS:
         j = 0
     v = _mem(L[L_AY1], m) if L[L_FIR] != 0 else dq
-    if not _tick(t, q, v, pos, vel, acc, valid, f3, fade, min_eig, j, stamp, iaddr):
+    if not _tick(t, q, v, pos, vel, acc, valid, f3, fade, w_min, j, stamp, iaddr):
         return R_LAW
     tau = _sv(W, I, W_TAU, m)  # the slot's τ (tick set I[H_SLOT] = j)
     F = _mem(L[L_AF], L[L_NF])

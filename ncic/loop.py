@@ -1,8 +1,9 @@
-"""Fixed-rate control loop: owns the clock and nothing else (DESIGN.md, "Data through one tick").
+"""Fixed-rate control loop: owns the clock and nothing else (the tick itself: :mod:`ncic.tick`).
 
 Usage, libfranka style::
 
-    loop = FixedRateLoop(LoopConfig(rate_hz=1000.0), MonotonicClock(spin_ns=200_000))
+    cfg = run.loop.loop_config(fast=False, duration=5.0)   # run = ncic.resolve.resolve(config, robot)
+    loop = FixedRateLoop(cfg, MonotonicClock(spin_ns=cfg.spin_ns))
     warnings = apply_realtime(cfg)             # before run(); one line per refused option
     stats = loop.run(lambda tick: controller_step(tick), max_ticks=None)
     if stats.stop_reason is StopReason.OVERRUNS: ...   # the caller turns it into a safe stop
@@ -50,6 +51,7 @@ __all__ = [
     "MonotonicClock",
     "Percentiles",
     "RealtimeGuard",
+    "STATS_CAPACITY",
     "SteppedClock",
     "StopReason",
     "Tick",
@@ -127,9 +129,15 @@ class SteppedClock:
 _GC_MODES = ("default", "disable", "freeze")
 
 
-@dataclass
+#: ring size of the per-tick timing buffers (10 min at 1 kHz)
+STATS_CAPACITY = 600_000
+
+
+@dataclass(kw_only=True)
 class LoopConfig:
-    """Loop rate and real-time options.
+    """Loop rate and real-time options. The values come from the run config (``loop.*``, built by
+    :meth:`ncic.resolve.LoopSettings.loop_config`, the one place their defaults are filled in):
+    every option is given, none has a default of its own here.
 
     Give ``rate_hz`` or ``period_ns`` (``period_ns`` wins when both are given and they agree
     to within 1 ns; otherwise ValueError). After construction both are set and consistent.
@@ -148,15 +156,15 @@ class LoopConfig:
       last ``stats_capacity`` ticks; counts and maxima cover the whole run).
     """
 
-    rate_hz: float | None = 1000.0
+    rate_hz: float | None = None
     period_ns: int | None = None
-    spin_ns: int = 200_000
-    max_consecutive_overruns: int | None = 10
-    sched_fifo_priority: int | None = None
-    cpu_affinity: list[int] | None = None
-    mlockall: bool = False
-    gc: str = "default"
-    stats_capacity: int = 600_000
+    spin_ns: int
+    max_consecutive_overruns: int | None
+    sched_fifo_priority: int | None
+    cpu_affinity: list[int] | None
+    mlockall: bool
+    gc: str
+    stats_capacity: int = STATS_CAPACITY
 
     def __post_init__(self) -> None:
         if self.period_ns is None:
@@ -481,7 +489,7 @@ class FixedRateLoop:
                 gc.freeze()  # survivors move to the permanent generation: never scanned
             gc.disable()
 
-        P = cfg.period_ns
+        period_ns = cfg.period_ns
         max_over = cfg.max_consecutive_overruns
         clock = self.clock
         now = clock.now_ns
@@ -506,15 +514,15 @@ class FixedRateLoop:
         end = t0
         try:
             while True:
-                deadline = t0 + slot * P
+                deadline = t0 + slot * period_ns
                 sleep_until(deadline)
                 wake = now()
                 lateness = wake - deadline
-                period = wake - prev_wake if k else P
+                period = wake - prev_wake if k else period_ns
                 tick.k = k
                 tick.slot = slot
-                tick.t_ns = slot * P
-                tick.dt_ns = (slot - prev_slot) * P if k else P
+                tick.t_ns = slot * period_ns
+                tick.dt_ns = (slot - prev_slot) * period_ns if k else period_ns
                 tick.lateness_ns = lateness
                 tick.period_ns = period
                 tick.last_compute_ns = self.last_compute_ns
@@ -530,9 +538,9 @@ class FixedRateLoop:
                 end = now()
                 compute = end - wake
                 next_slot = slot + 1
-                overrun = end > t0 + next_slot * P
+                overrun = end > t0 + next_slot * period_ns
                 if overrun:
-                    latest = (end - t0) // P  # most recent deadline already passed: serve it now
+                    latest = (end - t0) // period_ns  # most recent deadline already passed: serve it now
                     missed_before = latest - next_slot
                     next_slot = latest
                     n_over += 1
@@ -566,7 +574,7 @@ class FixedRateLoop:
                 if max_over is not None and consecutive >= max_over:
                     reason = StopReason.OVERRUNS
                     detail = (f"{consecutive} consecutive overruns (last compute {compute / 1e3:.1f} us, "
-                              f"lateness {lateness / 1e3:.1f} us, period {P / 1e3:.1f} us)")
+                              f"lateness {lateness / 1e3:.1f} us, period {period_ns / 1e3:.1f} us)")
                     break
                 if max_ticks is not None and k >= max_ticks:
                     reason = StopReason.MAX_TICKS

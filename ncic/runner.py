@@ -13,9 +13,7 @@ and recorded on ``/events`` with the last ticks of state (the flight recorder).
 from __future__ import annotations
 
 import gc
-import re
 import signal
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -28,14 +26,17 @@ from pydantic import ValidationError
 
 from hal.base import Backend, HalError, JointState, ObjectReading
 from hal.objects import open_source
-from hal.registry import BackendContext, available_backends, create_backend
+from hal.registry import BackendContext, create_backend
+from hal.sim.config import SimCfg, torque_limits
 from ncic import __version__
-from ncic.config import ConfigError, RunConfig, as_vector, dump_yaml, validation_to_config_error
-from ncic.controller import Controller, point_spec
-from ncic.loop import FixedRateLoop, LoopConfig, MonotonicClock, SteppedClock, apply_realtime
-from ncic.model import ModelError, RobotModel
+from ncic.config import ConfigError, RunConfig, dump_yaml, validation_to_config_error
+from ncic.controller import Controller
+from ncic.loop import FixedRateLoop, MonotonicClock, SteppedClock, apply_realtime
+from ncic.reach import check_reach
+from ncic.report import reporter
+from ncic.resolve import resolve
 from ncic.robots import LoadedRobot, RobotLoadError, load_robot
-from ncic.safety import FlightRecorder, SafeStop, SafetyLayer, SafetyLimits
+from ncic.safety import FlightRecorder, SafeStop, SafetyLayer
 from ncic.tick import RunStatus, TickFrame, TickPipeline
 from ncic.watchdog import Watchdog
 
@@ -64,41 +65,42 @@ class RunSummary:
     warnings: list[str] = field(default_factory=list)
 
     def lines(self) -> list[str]:
-        L = [f"ncic run: {self.stop_reason}" + (f" — FAULT: {self.fault}" if self.fault else ""),
+        out = [f"ncic run: {self.stop_reason}" + (f" — FAULT: {self.fault}" if self.fault else ""),
              f"  duration         {self.sim_time:.3f} s controller time, {self.ticks} ticks, "
              f"{self.wall_time:.2f} s wall ({self.sim_time / max(self.wall_time, 1e-9):.1f}x real time)"]
         if self.peak_virtual_force:
             pk = ", ".join(f"{k} {v:.2f}" for k, v in self.peak_virtual_force.items())
-            L.append(f"  peak |F_o| [N]   {pk}")
-        L.append(f"  min distance     object to sphere centre {self.min_object_distance:.4f} m"
+            out.append(f"  peak |F_o| [N]   {pk}")
+        out.append(f"  min distance     object to sphere centre {self.min_object_distance:.4f} m"
                  if np.isfinite(self.min_object_distance) else "  min distance     no object seen")
-        L.append(f"  peak contact     {self.peak_contact_force:.2f} N")
-        L.append(f"  max |X - X_d|    {self.max_ee_deviation:.3e} m;  max |q - q_d| {self.max_joint_deviation:.3e} rad")
+        out.append(f"  peak contact     {self.peak_contact_force:.2f} N")
+        out.append(f"  max |X - X_d|    {self.max_ee_deviation:.3e} m;  "
+                   f"max |q - q_d| {self.max_joint_deviation:.3e} rad")
         if self.loop.get("fast"):
-            L.append(f"  loop             --fast: not paced (lockstep simulation), "
+            out.append(f"  loop             --fast: not paced (lockstep simulation), "
                      f"{1e6 * self.wall_time / max(self.ticks, 1):.0f} us wall per tick")
         elif self.loop:
             lp = self.loop
-            L.append(f"  loop             lateness p50 {lp.get('lateness_p50_us', 0):.1f} us, p99 "
+            out.append(f"  loop             lateness p50 {lp.get('lateness_p50_us', 0):.1f} us, p99 "
                      f"{lp.get('lateness_p99_us', 0):.1f} us, max {lp.get('lateness_max_us', 0):.1f} us; compute p50 "
                      f"{lp.get('compute_p50_us', 0):.1f} us, p99 {lp.get('compute_p99_us', 0):.1f} us; "
                      f"overruns {lp.get('overruns', 0)}")
         if self.recorder_error:
-            L.append(f"  recorder         FAILED {self.recorder_error}; the log ends there (ncic log recover)")
+            out.append(f"  recorder         FAILED {self.recorder_error}; the log ends there (ncic log recover)")
         elif self.recorder_dropped:
-            L.append(f"  recorder         {self.recorder_dropped} samples DROPPED")
-        L.append(f"  log              {self.log_path or '(recording off)'}")
-        return L
+            out.append(f"  recorder         {self.recorder_dropped} samples DROPPED")
+        out.append(f"  log              {self.log_path or '(recording off)'}")
+        return out
 
 
 class _Progress:
     """A progress bar for --fast runs; a one-line status each second for paced runs."""
 
     def __init__(self, duration: float, fast: bool, enabled: bool) -> None:
-        self.duration, self.fast, self.enabled = duration, fast, enabled and sys.stderr is not None
+        self.duration, self.fast, self.enabled = duration, fast, enabled and reporter.has_err
         self.t_wall = time.monotonic()
         self.next = self.t_wall if fast else self.t_wall + 1.0  # the bar shows at once
-        self.tty = enabled and sys.stderr.isatty()
+        self.tty = enabled and reporter.err_is_tty
         self.last_t: float | None = None
 
     def _bar(self, t: float, now: float) -> str:
@@ -122,8 +124,7 @@ class _Progress:
             msg = (f"t={t:8.3f} s  rate {1.0 / max(loop.last_period_s, 1e-9):7.1f} Hz  lateness "
                    f"{loop.last_lateness_s * 1e6:7.1f} us  active spheres {active}  nearest "
                    f"{nearest if np.isfinite(nearest) else float('nan'):.3f} m")
-        sys.stderr.write(("\r" + msg) if (self.fast and self.tty) else (msg + "\n"))
-        sys.stderr.flush()
+        reporter.progress(msg, overwrite=self.fast and self.tty)
 
     def close(self, t_end: float | None = None) -> None:
         """The fast run's bar at its final state (100 % when the duration was reached)."""
@@ -132,10 +133,9 @@ class _Progress:
         t = t_end if t_end is not None else self.last_t
         if t is not None:
             msg = self._bar(t, time.monotonic())
-            sys.stderr.write(("\r" + msg + "\n") if self.tty else (msg + "\n"))
+            reporter.progress(("\r" + msg) if self.tty else msg, overwrite=False)
         elif self.tty:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+            reporter.progress("", overwrite=False)
 
 
 def load_robot_for(cfg: RunConfig, base_dir: Path | None = None) -> LoadedRobot:
@@ -149,104 +149,30 @@ def load_robot_for(cfg: RunConfig, base_dir: Path | None = None) -> LoadedRobot:
         raise ConfigError(f"{key}: {e}") from None
 
 
-def _positive(x: np.ndarray, path: str) -> np.ndarray:
-    if np.any(x <= 0):
-        j = int(np.flatnonzero(x <= 0)[0])
-        raise ConfigError(f"{path}: must be > 0 (element [{j}] is {x[j]:g})")
-    return x
+def _check_backend_section(cfg: RunConfig, m: int) -> None:
+    """The sim backend's ``torque_limit``: one limit per joint (key path kept), before anything compiles."""
+    if isinstance(cfg.backend, SimCfg):
+        torque_limits(cfg.backend, m)
 
 
-def safety_limits(cfg: RunConfig, robot: LoadedRobot) -> SafetyLimits:
-    """The limits in force: ``safety.*`` where given, else the URDF's (unknown URDF limits ⇒ wide).
+def _read_recording(path: str):
+    from ncic.replay import read_recorded_objects
 
-    A user value is checked (length = the robot's joints, > 0, q_lower < q_upper) with its key
-    path; only an *unknown* URDF limit (0 or inf) is replaced by a wide default.
-    """
-    s, m = cfg.safety, robot.model.nv
-    if s.tau_max is not None:
-        tau_max = _positive(as_vector(s.tau_max, m, "safety.tau_max"), "safety.tau_max")
-    else:
-        tau_max = robot.effort_limit.copy()
-        tau_max = np.where(np.isfinite(tau_max) & (tau_max > 0), tau_max, 1e6)
-    if s.dq_max is not None:
-        dq_max = _positive(as_vector(s.dq_max, m, "safety.dq_max"), "safety.dq_max")
-    else:
-        dq_max = robot.velocity_limit.copy()
-        dq_max = np.where(np.isfinite(dq_max) & (dq_max > 0), dq_max, 1e3)
-    lo = np.where(np.isfinite(robot.lower), robot.lower, -1e9)
-    hi = np.where(np.isfinite(robot.upper), robot.upper, 1e9)
-    if s.q_lower is not None:
-        lo = as_vector(s.q_lower, m, "safety.q_lower")
-    if s.q_upper is not None:
-        hi = as_vector(s.q_upper, m, "safety.q_upper")
-    if np.any(lo >= hi):
-        j = int(np.flatnonzero(lo >= hi)[0])
-        key = "safety.q_upper" if s.q_upper is not None else "safety.q_lower"
-        raise ConfigError(f"{key}: joint {robot.joint_names[j]}: need q_lower < q_upper "
-                          f"({lo[j]:g} >= {hi[j]:g})")
-    ddq_max = None
-    if s.ddq_max is not None:
-        ddq_max = _positive(as_vector(s.ddq_max, m, "safety.ddq_max"), "safety.ddq_max")
-    zone = np.minimum(s.soft_zone, 0.5 * (hi - lo))
-    rate = None
-    if s.tau_rate_max is not None:
-        rate = _positive(as_vector(s.tau_rate_max, m, "safety.tau_rate_max"), "safety.tau_rate_max")
-    try:
-        return SafetyLimits(tau_max=tau_max, q_lower=lo, q_upper=hi, dq_max=dq_max, ddq_max=ddq_max,
-                            tau_rate_max=rate,
-                            soft_zone=zone, soft_damping=s.soft_damping, object_timeout_s=s.object_timeout_s,
-                            fade_s=s.fade_s, manipulability_min=s.manipulability_min)
-    except ValueError as e:  # SafetyLimits' own checks: "name: what"
-        raise ConfigError(f"safety.{e}") from None
+    return read_recorded_objects(path)
 
 
-def validate_for_robot(cfg: RunConfig, robot: LoadedRobot) -> None:
-    """The checks that need the loaded robot and that the controller would report without the
-    exact key path (or only after activation): ``robot.q0`` and ``robot.end_effector``,
-    each ``controller.spheres[i].at``, and the trajectory's vector lengths."""
-    m = robot.model.nv
-    if cfg.robot.q0 is not None:
-        as_vector(cfg.robot.q0, m, "robot.q0")
-    ee = cfg.robot.end_effector or robot.end_effector
-    if not robot.model.existFrame(ee):
-        raise ConfigError(f"robot.end_effector: frame {ee!r} not in the model of {robot.name!r}")
-    for i, sph in enumerate(cfg.controller.spheres):
-        try:
-            RobotModel(robot.model, ee, [point_spec(sph)], cfg.robot.task_space)
-        except ModelError as e:
-            raise ConfigError(f"controller.spheres[{i}].at: {e}") from None
+def backend_context(cfg: RunConfig, robot: LoadedRobot, period: float) -> BackendContext:
+    """What the configured backend's factory gets: its own section ``cfg.backend`` and the
+    resolved arm (initial posture, gravity, end-effector, seed, simulated world)."""
+    from hal.objects.config import source_config, world_objects
 
-
-def _validate_after_controller(cfg: RunConfig, ctrl: Controller, limits: SafetyLimits,
-                               joint_names: list[str]) -> None:
-    c = cfg.controller
-    if c.trajectory.start is not None:
-        as_vector(c.trajectory.start, ctrl.l, "controller.trajectory.start")
-    if c.trajectory.goal is not None:
-        as_vector(c.trajectory.goal, ctrl.l, "controller.trajectory.goal")
-    if c.kind == "robust":
-        from ncic.robust import RobustLaw
-
-        try:
-            RobustLaw.from_config(c, ctrl.gains, ctrl.control_period)
-        except ConfigError as e:
-            mm = re.match(r"^controller\.robust: ([A-Za-z_]\w*): (.*)$", str(e), re.S)
-            raise (ConfigError(f"controller.robust.{mm.group(1)}: {mm.group(2)}") if mm else e) from None
-    if cfg.robot.q0 is not None:
-        q0 = np.asarray(cfg.robot.q0, dtype=float)
-        bad = (q0 < limits.q_lower) | (q0 > limits.q_upper)
-        if bad.any():
-            j = int(np.flatnonzero(bad)[0])
-            raise ConfigError(f"robot.q0: joint {joint_names[j]} at {q0[j]:g} rad is outside its limits "
-                              f"[{limits.q_lower[j]:g}, {limits.q_upper[j]:g}]")
-    if str(cfg.backend.get("kind", "sim")) == "sim" and isinstance(cfg.backend.get("torque_limit"), list):
-        try:
-            tl = as_vector(cfg.backend["torque_limit"], ctrl.m, "backend.torque_limit")
-        except ConfigError:
-            raise
-        except (TypeError, ValueError) as e:
-            raise ConfigError(f"backend.torque_limit: {e}") from None
-        _positive(tl, "backend.torque_limit")
+    rc = cfg.robot
+    return BackendContext(
+        section=cfg.backend, robot=robot, period=period,
+        q0=None if rc.q0 is None else np.asarray(rc.q0, dtype=float),
+        gravity=None if rc.gravity is None else np.asarray(rc.gravity, dtype=float),
+        end_effector=rc.end_effector or robot.end_effector, seed=cfg.seed, world=world_objects(cfg),
+        sensor_objects=source_config(cfg).kind != "simulated", read_recording=_read_recording)
 
 
 class Session:
@@ -262,49 +188,51 @@ class Session:
         self.live = live
         #: called after every control tick with the measured state and ``controller.out``
         self.observer = observer
-        self.fast = cfg.loop.fast if fast is None else fast
-        self.duration = cfg.loop.duration if duration is None else duration
         self.progress = progress
         self.robot = load_robot_for(cfg, base_dir)
-        validate_for_robot(cfg, self.robot)
-        self.controller = Controller(cfg, self.robot)
-        self.limits = safety_limits(cfg, self.robot)
-        _validate_after_controller(cfg, self.controller, self.limits, list(self.robot.joint_names))
-        self.period = 1.0 / cfg.loop.rate_hz
-        self.backend_kind = str(cfg.backend.get("kind", "sim"))
-        if self.backend_kind not in available_backends():
-            raise ConfigError(f"backend.kind: unknown backend {self.backend_kind!r}; "
-                              f"available: {', '.join(available_backends())}")
+        #: the runtime settings of every config key (ncic.resolve): what the run is built from
+        self.run_settings = run = resolve(cfg, self.robot)
+        self.fast = run.loop.fast if fast is None else fast
+        self.duration = run.loop.duration if duration is None else duration
+        self.controller = Controller(cfg, self.robot, run)
+        self.limits = run.safety
+        _check_backend_section(cfg, run.robot.m)
+        self.period = run.loop.period
+        self.backend_kind = run.backend_kind
         try:
-            self.backend: Backend = create_backend(self.backend_kind, BackendContext(cfg, self.robot, self.period))
+            self.backend: Backend = create_backend(backend_context(cfg, self.robot, self.period))
         except ConfigError:
             raise
-        except ValidationError as e:  # the backend's own schema (SimCfg, CanBackendConfig)
+        except ValidationError as e:  # a registered backend validating its own keys
             raise validation_to_config_error(e, prefix="backend") from None
         except (ValueError, TypeError, HalError) as e:
             raise ConfigError(f"backend: {' '.join(str(e).split())}") from None
-        ideal = cfg.controller.acceleration == "ideal"
+        ideal = run.controller.acceleration == "ideal"
         if ideal and not self.backend.supports_ideal_mode:
             raise ConfigError("controller.acceleration: 'ideal' needs a simulated backend (use 'measured')")
-        if ideal and cfg.controller.kind == "robust":
+        if ideal and run.controller.kind == "robust":
             raise ConfigError("controller.acceleration: the robust law runs with 'measured' accelerations")
+        #: the posture the run starts from, when known before activation (a simulator's plant)
+        self.q_start = self.backend.sim_world().plant.q.copy() if self.backend.supports_ideal_mode else None
+        check_reach(self.controller, self.q_start)  # an unreachable goal: refused before anything moves
         cam = getattr(getattr(self.backend, "cfg", None), "camera", None)
-        if cam is not None and not cam.ideal and cfg.controller.estimator.objects == "exact" and cfg.objects:
+        if cam is not None and not cam.ideal and run.estimator.objects == "exact" and cfg.objects:
             raise ConfigError("controller.estimator.objects: 'exact' needs an ideal camera; use 'fir' or 'kalman'")
         #: the object sample period [s]: the camera's frame period, else the loop's
         self.object_dt = 1.0 / cam.rate_hz if cam is not None and cam.rate_hz else self.period
-        self.source = open_source(cfg, self.backend, self.fast, base_dir)  # objects.source: socket/device opened
+        # objects.source: socket bound / device or file opened
+        self.source = open_source(cfg, self.backend, self.fast, base_dir, warn=reporter.warn)
         if self.source.kind != "simulated" and self.source.rate_hz:
             self.object_dt = 1.0 / self.source.rate_hz
-        est_rate = cfg.controller.estimator.rate_hz
-        fir = cfg.controller.estimator.objects == "fir"
-        if est_rate and fir and abs(1.0 / est_rate - self.object_dt) > 1e-9:
-            raise ConfigError(f"controller.estimator.rate_hz: {est_rate:g} Hz differs from the object sample rate "
-                              f"{1.0 / self.object_dt:g} Hz (camera frames); leave it unset")
-        do_record = (cfg.record.enabled or out is not None) if record is None else record
+        est_period = run.estimator.object_period
+        fir = run.estimator.objects == "fir"
+        if est_period and fir and abs(est_period - self.object_dt) > 1e-9:
+            raise ConfigError(f"controller.estimator.rate_hz: {1.0 / est_period:g} Hz differs from the object sample "
+                              f"rate {1.0 / self.object_dt:g} Hz (camera frames); leave it unset")
+        do_record = (run.record.enabled or out is not None) if record is None else record
         self.log_path = None
         if do_record:
-            self.log_path = Path(out or cfg.record.path or f"runs/{cfg.name}.mcap")
+            self.log_path = Path(out or run.record.path)
         self.config_text = config_text or dump_yaml(cfg)
         #: stop requests and faults (signal handlers, the tick and the runner write it)
         self.status = RunStatus()
@@ -321,13 +249,13 @@ class Session:
                          "backend": self.backend_kind, "joint_names": ",".join(self.robot.joint_names),
                          "sphere_names": ",".join(self.controller.sphere_names)}}
         att = [(self.robot.urdf_path.name, "application/xml", self.robot.urdf_text.encode())]
-        return Recorder(self.log_path, metadata=meta, attachments=att, mode=self.cfg.record.mode)
+        return Recorder(self.log_path, metadata=meta, attachments=att, mode=self.run_settings.record.mode)
 
     # --- the run --------------------------------------------------------------------------
     def run(self) -> RunSummary:
         """Activate, run the loop until the duration, a signal or a fault, stop safely, close.
 
-        Stop paths (DESIGN.md contracts), all recorded on ``/events``:
+        Stop paths (the run's contract), all recorded on ``/events``:
 
         * duration reached — exit 0;
         * first SIGINT/SIGTERM — a ``stop`` event naming the signal, then the safe stop, exit 0;
@@ -346,24 +274,21 @@ class Session:
           (130 for SIGINT, 143 for SIGTERM) unless a fault came first (exit 1).
         """
         cfg, ctrl, be, status, src = self.cfg, self.controller, self.backend, self.status, self.source
+        run = self.run_settings
         summary = RunSummary(log_path=str(self.log_path) if self.log_path else None)
         rec = None
         names = self.controller.sphere_names
         safety = SafetyLayer(self.limits, self.period, self.robot.joint_names)
-        stop = SafeStop(cfg.safety.safe_stop_damping, self.limits.tau_max, cfg.safety.safe_stop_s,
-                        m=self.robot.model.nv)
-        loop_cfg = LoopConfig(rate_hz=cfg.loop.rate_hz, spin_ns=int(cfg.loop.spin_us * 1e3),
-                              max_consecutive_overruns=None if self.fast else cfg.loop.max_consecutive_overruns,
-                              sched_fifo_priority=None if self.fast else cfg.loop.sched_fifo_priority,
-                              cpu_affinity=cfg.loop.cpu_affinity, mlockall=cfg.loop.mlockall, gc=cfg.loop.gc,
-                              stats_capacity=max(1, min(600_000, int(self.duration * cfg.loop.rate_hz) + 10)))
+        stop = SafeStop(run.stop.damping, self.limits.tau_max, run.stop.duration_s, m=run.robot.m)
+        loop_cfg = run.loop.loop_config(fast=self.fast, duration=self.duration)
         loop = FixedRateLoop(loop_cfg, SteppedClock() if self.fast else MonotonicClock(loop_cfg.spin_ns))
-        n_ticks = max(1, int(round(self.duration * cfg.loop.rate_hz)))
-        stop_ticks = int(np.ceil(cfg.safety.safe_stop_s * cfg.loop.rate_hz)) + 2
+        rate_hz = run.loop.rate_hz
+        n_ticks = max(1, int(round(self.duration * rate_hz)))
+        stop_ticks = int(np.ceil(run.stop.duration_s * rate_hz)) + 2
         progress = _Progress(self.duration, self.fast, self.progress)
         watchdog: Watchdog | None = None
         closed_loop = None
-        if cfg.controller.acceleration == "ideal":
+        if run.controller.acceleration == "ideal":
             from ncic.closed_loop import ClosedLoopSim
 
             closed_loop = ClosedLoopSim(be.sim_world(), ctrl.policy, self.limits, self.period)
@@ -374,7 +299,7 @@ class Session:
                 observer(fr.state, fr.objects, fr.out)
             progress.update(fr.t, loop, fr.out)
 
-        rec_every = max(1, int(round(0.1 * cfg.loop.rate_hz)))  # poll the writer every 0.1 s of ticks
+        rec_every = max(1, int(round(0.1 * rate_hz)))  # poll the writer every 0.1 s of ticks
         read_count = [0]
 
         def recorder_failed(t: float | None, why: str) -> None:
@@ -382,7 +307,7 @@ class Session:
             stderr says so at once, the summary names it, the exit code becomes 1."""
             at = f"at t={t:.4f} s" if t is not None else "at close"
             summary.recorder_error = f"{at}: {why}"
-            sys.stderr.write(f"\nncic: RECORDER FAILED {at}: {why} — control continues, not recorded from here\n")
+            reporter.fault(f"RECORDER FAILED {at}: {why} — control continues, not recorded from here")
 
         def on_read(t: float) -> None:
             if watchdog is not None:
@@ -396,8 +321,8 @@ class Session:
 
         pipe = TickPipeline(ctrl, safety, stop, be, period=self.period, closed_loop=closed_loop,
                             flight=FlightRecorder(200, {"q": ctrl.m, "dq": ctrl.m, "tau": ctrl.m}), status=status,
-                            decimate=cfg.record.decimate, scene_every=max(1, int(cfg.loop.rate_hz / 30)),
-                            max_ticks=n_ticks, safe_stop_s=cfg.safety.safe_stop_s, on_compute=self.on_compute,
+                            decimate=run.record.decimate, scene_every=max(1, int(rate_hz / 30)),
+                            max_ticks=n_ticks, safe_stop_s=run.stop.duration_s, on_compute=self.on_compute,
                             on_tick=on_tick, on_read=on_read, source=self.source)
         pipe.timing = loop
         self.pipeline = pipe
@@ -421,7 +346,7 @@ class Session:
                 status.stop_reason = f"immediate stop by a second {signal.Signals(status.immediate).name}"
                 return
             if status.fault:  # the safe stop after an earlier fault failed itself
-                sys.stderr.write(f"\nncic: HAL fault during the safe stop: {e.reason} — emergency stop: {done}\n")
+                reporter.fault(f"HAL fault during the safe stop: {e.reason} — emergency stop: {done}")
                 if rec is not None:
                     rec.event(stats.sim_time, "emergency_stop", f"safe stop interrupted: {e.reason}",
                               {"emergency_stop": done})
@@ -431,7 +356,7 @@ class Session:
             else:
                 kind, reason, status.stop_reason = "hal", e.reason, "hardware fault"
             status.fault = f"{kind}: {reason}"
-            sys.stderr.write(f"\nncic: FAULT ({kind}): {reason} — emergency stop: {done}\n")
+            reporter.fault(f"FAULT ({kind}): {reason} — emergency stop: {done}")
             if rec is not None:
                 rec.event(stats.sim_time, "fault", status.fault, {"kind": kind, "flight_recorder": pipe.flight.dump(),
                                                                   "emergency_stop": done})
@@ -457,7 +382,7 @@ class Session:
                     raise ConfigError(f"record.path: cannot write {self.log_path}: {why}") from None
             if self.live is not None:  # fan out to the live stream; waits for a viewer (--live-wait) here
                 rec, _ = self.live.attach(self, rec)
-            if cfg.loop.gc == "freeze":  # the loop's full gc pass holds the GIL for tens of ms: do it
+            if run.loop.gc == "freeze":  # the loop's full gc pass holds the GIL for tens of ms: do it
                 gc.collect()  # before the drives are enabled, whose watchdogs (e.g. a 20 ms CiA 402
                 gc.freeze()   # RPDO timeout) run from then on; the loop's own pass is then short
             be.configure()
@@ -473,14 +398,14 @@ class Session:
             if not self.fast:
                 summary.warnings = apply_realtime(loop_cfg)
                 for w in summary.warnings:
-                    sys.stderr.write(f"ncic: warning: {w}\n")
-                watchdog = Watchdog(self.period, cfg.loop.watchdog_periods, be.emergency_stop)
+                    reporter.warn(w)
+                watchdog = Watchdog(self.period, run.loop.watchdog_periods, be.emergency_stop)
                 watchdog.start()
             lstats = run_loop(n_ticks + stop_ticks)
             if lstats is not None and lstats.stop_reason == "overruns" and not status.fault:
                 # the loop cannot keep its period: stop safely (the stop ticks are cheap)
                 pipe.fault(stats.sim_time, "overrun", f"{lstats.stop_detail} (loop.max_consecutive_overruns = "
-                                                      f"{cfg.loop.max_consecutive_overruns})")
+                                                      f"{run.loop.max_consecutive_overruns})")
                 run_loop(stop_ticks)
             if status.immediate is not None and not status.fault:  # the loop saw the stop request first
                 status.stop_reason = f"immediate stop by a second {signal.Signals(status.immediate).name}"

@@ -351,7 +351,7 @@ class TickPipeline:
         ctrl = self.ctrl
         if self._loop is not None:  # the statistics in one compiled call
             self._tick_stats(fr.q, ctrl._tk.iaddr, self._sacc_addr)
-            reg = ctrl.row[ctrl._reg_off] != 0.0
+            reg = bool(ctrl.row[ctrl._reg_off] != 0.0)
         else:
             reg = self._record_stats(fr, stats)
         fc = self.backend.contact_force()  # simulators: the true environment force; else the force sensor
@@ -360,8 +360,8 @@ class TickPipeline:
             stats.peak_contact_force = max(stats.peak_contact_force, math.sqrt(float(fc @ fc)))
         rec = self.rec
         if rec is not None:
-            if reg and not st.regularised:
-                rec.event(fr.t, "singularity", "operational-space inverse regularised near a singularity")
+            if reg != st.regularised:
+                self._singularity_event(fr.t, reg)
             if fr.k % self.decimate == 0:
                 self._push_row(fr, contact)
                 if fr.k % self.scene_every == 0:
@@ -384,6 +384,20 @@ class TickPipeline:
         stats.max_joint_deviation = max(stats.max_joint_deviation,
                                         float(abs(fr.q - self.ctrl.ref.theta_d).max()))
         return bool(out.regularised)
+
+    def _singularity_event(self, t: float, entered: bool) -> None:
+        """One ``/events`` entry per entry into / exit from the near-singular region, where the
+        manipulability w = √det(J Jᵀ) is below ``safety.manipulability_min`` and the operational
+        space is regularised (:func:`ncic.impedance.operational_space`)."""
+        ctrl = self.ctrl
+        w, w_min = ctrl.manipulability, ctrl.manipulability_min
+        data = {"w": w, "manipulability_min": w_min}
+        if entered:
+            self.rec.event(t, "singularity", f"near a singularity (manipulability {w:.3g} < {w_min:.3g}): "
+                                             "operational-space inertia regularised", data)
+        else:
+            self.rec.event(t, "singularity_left", f"left the near-singular region (manipulability {w:.3g} "
+                                                  f">= {w_min:.3g}): exact operational space", data)
 
     def _push_row(self, fr: TickFrame, contact: np.ndarray) -> None:
         """The row's fields the law does not write (the kernel wrote its own on the control tick):

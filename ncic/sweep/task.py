@@ -64,11 +64,11 @@ class _Observer:
             self.saturated += 1
 
 
-def step_metrics(t: np.ndarray, X: np.ndarray, band: float = SETTLING_BAND) -> tuple[float, float]:
-    """``(overshoot [m], settling_time [s])`` of the path ``X`` (N, 3) about its final value (module doc)."""
+def step_metrics(t: np.ndarray, path: np.ndarray, band: float = SETTLING_BAND) -> tuple[float, float]:
+    """``(overshoot [m], settling_time [s])`` of the end-effector ``path`` X (N, 3) about its end (module doc)."""
     if len(t) < 2:
         return 0.0, 0.0
-    d = X - X[-1]
+    d = path - path[-1]
     n = np.linalg.norm(d, axis=1)
     p = int(np.argmax(n))
     peak = float(n[p])
@@ -126,7 +126,7 @@ def _run(point: Point, log: Path | None, row: dict[str, Any]) -> None:
         session = Session(cfg, base_dir=Path(point.base_dir) if point.base_dir else None, fast=True,
                           progress=False, record=log is not None, out=log)
         _, ok, error = _verdicts(session)
-        if not ok and not cfg.controller.allow_unstable:  # what `ncic run` refuses (exit 2)
+        if not ok and not session.run_settings.controller.allow_unstable:  # what `ncic run` refuses (exit 2)
             row.update(status="unstable", error=error)
             return
         obs = _Observer(session)
