@@ -27,6 +27,12 @@ its rows of T and S are zeroed and the loop stays exact; the soft-zone damping i
 Integrators (``backend.integrator``): ``rk4`` (default; four law evaluations per step, the
 closed forms of the paper hold to 1e-10 m) or ``euler`` (semi-implicit Euler: one law
 evaluation per step, the loop still solved exactly; Fig. 9 within 0.1 mm at 1 kHz).
+
+Compiled stages: with the controller's own policy and no contact surface, each stage after the
+law's kernel is one call of :func:`ncic.sim_kernel.cl_stage` (the stage filter, the solve and the
+integrator update above, on packed state), and when the controller's model gives the plant's M
+and nle bit for bit (no model error) the plant's own ``computeAllTerms`` is skipped: the law's
+Pinocchio data at the stage's state holds them. Otherwise the numpy stages below run.
 """
 
 from __future__ import annotations
@@ -34,10 +40,22 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+import pinocchio as pin
 
 from hal.base import HalError, ObjectReading
 from ncic.law import AffineTorque
 from ncic.safety import FaultError, SafetyLayer, SafetyLimits
+
+_cat = pin.computeAllTerms
+_jjtv = pin.computeJointJacobiansTimeVariation
+# ncic.sim_kernel's constants (its compiled functions are imported when first used: numba)
+_SRC_FIRST, _SRC_POLICY = 0, 1
+_MS_TICK, _MS_POLICY, _MS_PLANT = 0, 1, 2
+_E_NONFINITE = 1
+_AB2 = 2
+_C = (0.0, 0.5, 0.5, 1.0)  # RK4's stage times
+N_SLOTS = 8  # = ncic.kernel.N_SLOTS (checked when the compiled stages are bound)
+_begin = _stage = _tick = None
 
 #: policy(t, q, v, exact objects, contact force at θ̈ = 0 (3,), fade) -> AffineTorque
 Policy = Callable[[float, np.ndarray, np.ndarray, ObjectReading, np.ndarray, float], AffineTorque]
@@ -110,6 +128,9 @@ class ClosedLoopSim:
         self._prev = np.zeros(limits.m)  # the last tick's filtered command
         self._obj_t: float | None = None
         self._obj: ObjectReading | None = None
+        #: the compiled stages (ncic.sim_kernel), bound at the first step when they apply
+        self._ck = None
+        self._ck_tried = False
 
     def _objects(self, t: float) -> ObjectReading:
         """The exact objects at t (RK4's two midpoint stages share one time: one reading)."""
@@ -121,8 +142,145 @@ class ClosedLoopSim:
         """The command before the first tick (the safety layer's rate-limiter start)."""
         np.copyto(self._prev, tau_prev)
 
+    def _bind_compiled(self) -> None:
+        """The compiled stages (:mod:`ncic.sim_kernel`) for a policy that is a controller's own
+        :meth:`ncic.controller.Controller.policy` and a plant without contact surfaces; the law's M
+        and nle are used for the plant's when the two models give the same ones, bit for bit."""
+        self._ck_tried = True
+        from ncic.controller import Controller
+
+        ctrl = getattr(self.policy, "__self__", None)
+        w = self.world
+        dyn, plant = w.dynamics, w.plant
+        if (type(ctrl) is not Controller or getattr(self.policy, "__func__", None) is not Controller.policy
+                or dyn.contact or ctrl._pk.I.size == 0 or plant.model.nq != plant.model.nv
+                or ctrl.m != plant.model.nv):
+            return
+        import pinocchio as pin
+
+        from ncic.sim_kernel import ClosedLoopKernel
+
+        lm, pm = ctrl._pk.model, dyn.model
+        ld, pd = lm.createData(), pm.createData()
+        rng = np.random.default_rng(0)
+        shared = True
+        for _ in range(2):  # the same M and nle at a random state: the same model
+            q, v = rng.uniform(-1, 1, pm.nv), rng.uniform(-1, 1, pm.nv)
+            pin.computeAllTerms(lm, ld, q, v)
+            pin.computeAllTerms(pm, pd, q, v)
+            shared = shared and np.array_equal(ld.M, pd.M) and np.array_equal(ld.nle, pd.nle)
+        self._shared = shared
+        self._shared_tick = shared and ctrl._joint_est is None  # the tick's Pinocchio ran at the plant's state
+        self._ctrl = ctrl
+        self._ck = ClosedLoopKernel(ctrl.m, self.filter.limits, self.dt, w.tau_limit, dyn.damping, dyn.data, ctrl._tk,
+                                    ctrl._pk, plant.integrator)
+        self._f0 = np.zeros(3)
+        from ncic.sim_kernel import RK4
+
+        self._integ = int(self._ck.SI[1])
+        self._stages = range(4 if self._integ == RK4 else 1)
+        from ncic import kernel, sim_kernel
+
+        assert kernel.N_SLOTS == N_SLOTS and sim_kernel.MS_PLANT == _MS_PLANT and sim_kernel.AB2 == _AB2
+        global _begin, _stage, _tick
+        from ncic.kernel import tick as _tick
+        from ncic.sim_kernel import cl_begin as _begin
+        from ncic.sim_kernel import cl_stage as _stage
+
+    def _law_at(self, ctrl, pk, t: float, q: np.ndarray, v: np.ndarray, objects: ObjectReading, fade: float) -> int:
+        """= ``ctrl.policy(t, q, v, objects, 0, fade)`` (no contact surface: F_ext = 0) without
+        building its result: the law's affine torque stays in the policy kernel's slot, returned."""
+        pos, vel, acc = objects.positions, objects.velocities, objects.accelerations
+        if vel is None or acc is None:
+            vel = acc = np.zeros_like(pos)
+        _cat(pk.model, pk.data, q, v)  # = pk.pinocchio(q, v)
+        _jjtv(pk.model, pk.data, q, v)
+        if pk.traj_kind == 2:
+            ctrl._external_reference(pk, t)
+        if objects.planes or pk._planes_src is not None:
+            ctrl._planes_of(objects, pk)
+        j = pk.slot + 1
+        if j == N_SLOTS:
+            j = 0
+        pk.slot = j
+        valid = objects.valid
+        if type(valid) is not np.ndarray or valid.dtype != np.bool_:
+            valid = np.asarray(valid, dtype=bool)
+        if not _tick(t, q, v, pos, vel, acc, valid, self._f0, fade, ctrl.manipulability_min, j, 0.0, pk.iaddr):
+            raise np.linalg.LinAlgError("control law: M or J M^-1 J^T is not positive definite")
+        ctrl._pcmds[j].t = t
+        return j
+
+    def _step_compiled(self, ck, first: AffineTorque | None, tau_first: np.ndarray, clamped_first: np.ndarray,
+                       fade: float, dt: float) -> None:
+        """:meth:`step` with the compiled stages (same stages, same order, same arithmetic)."""
+        w = self.world
+        plant = w.plant
+        t_k = plant.t
+        ctrl = self._ctrl
+        tk_slot = ctrl._tk.slot
+        reuse = first is not None and w.exact_state and first.t == t_k and first is ctrl._affs[tk_slot]
+        saddr = ck.saddr
+        vw = ck.views
+        vw["prev"][:] = self._prev
+        _begin(plant.q, plant.v, tau_first, clamped_first, t_k, self.dt, saddr)
+        substeps = plant.substeps
+        h = dt / substeps
+        integ = self._integ
+        qs, vs = ck.q_stage, ck.v_stage
+        pd, pmodel = w.dynamics.data, w.dynamics.model
+        ms_stage = _MS_POLICY if self._shared else _MS_PLANT
+        pk = ctrl._pk
+        law_at, objects_at = self._law_at, self._objects
+        t = t_k
+        first_stage = reuse
+        a1 = None
+        for sub in range(substeps):
+            use_prev = False
+            if integ == _AB2:
+                prev = plant._ab2_prev
+                use_prev = prev is not None and abs(t - h - prev[0]) <= 1e-12 * max(1.0, abs(t))
+                if use_prev:  # (the multistep formula's previous (v, θ̈): the plant's)
+                    vw["vold"][:] = prev[1]
+                    vw["aold"][:] = prev[2]
+                v_before = plant.v if sub == 0 else vw["v0"].copy()
+            for k in self._stages:
+                ts = t + _C[k] * h if k else t
+                if first_stage:
+                    first_stage = False
+                    src, slot = _SRC_FIRST, tk_slot
+                    msrc = _MS_TICK if self._shared_tick else _MS_PLANT
+                else:
+                    self.evaluations += 1
+                    src, slot = _SRC_POLICY, law_at(ctrl, pk, ts, qs, vs, objects_at(ts), fade)
+                    msrc = ms_stage
+                if msrc == _MS_PLANT:
+                    _cat(pmodel, pd, qs, vs)
+                r = _stage(k, h, ts, src, slot, msrc, use_prev, saddr)
+                if r != 0:
+                    if r == _E_NONFINITE:
+                        raise HalError("sim: the law returned a non-finite torque inside the integrator")
+                    raise np.linalg.LinAlgError("singular matrix (closed-loop solve)")
+                if k == 0 and sub == substeps - 1 or integ == _AB2:
+                    a1 = vw["a1"].copy()
+            if integ == _AB2:
+                plant._ab2_prev = (t, np.array(v_before, dtype=float), a1)
+            t = t + h
+        plant.last_qdd = a1
+        plant.q = vw["q0"].copy()
+        plant.v = vw["v0"].copy()
+        plant.t = t
+        tf = vw["tau_first"].copy()
+        np.copyto(self._prev, tf)
+        w.stepped(tf)
+
     def step(self, first: AffineTorque | None, tau_first: np.ndarray, clamped_first: np.ndarray,
              fade: float, dt: float) -> None:
+        if not self._ck_tried:
+            self._bind_compiled()
+        ck = self._ck
+        if ck is not None:
+            return self._step_compiled(ck, first, tau_first, clamped_first, fade, dt)
         w = self.world
         plant, dyn = w.plant, w.dynamics
         ee = dyn.contact

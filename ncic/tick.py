@@ -44,6 +44,7 @@ from ncic.safety import FaultError, FlightRecorder, SafeStop, SafetyLayer
 _F64 = np.dtype(np.float64)
 _C1 = (8,)  # the strides of a contiguous float64 vector
 _STEP = Controller.step
+_R_LAW, _R_FILTER = -1, -2  # = ncic.kernel_loop.R_LAW, R_FILTER (its module imports numba: at start)
 
 
 @dataclass
@@ -78,6 +79,50 @@ class RunStats:
     def peak_F(self) -> np.ndarray:
         """Peak |F_o| per sphere [N]."""
         return np.sqrt(self.peak_F2)
+
+
+def _stats_state(radii: np.ndarray) -> np.ndarray:
+    """= ncic.kernel_loop.stats_state (without importing numba here): [min distance, max
+    end-effector deviation, max joint deviation, peak |F_o|² (k), radii (k)]."""
+    k = radii.size
+    A = np.zeros(3 + 2 * k)
+    A[0] = np.inf
+    A[3 + k:] = radii
+    return A
+
+
+def _acc_field(i: int, doc: str) -> property:
+    def get(self) -> float:
+        return float(self._acc[i])
+
+    def put(self, value: float) -> None:
+        self._acc[i] = value
+
+    return property(get, put, doc=doc)
+
+
+class _AccumulatedStats(RunStats):
+    """:class:`RunStats` whose per-tick maxima live in one float array (``_acc``, the layout of
+    :func:`ncic.kernel_loop.stats_state`), updated by the compiled record stage or through
+    these properties."""
+
+    min_object_distance = _acc_field(0, "min over ticks and spheres of (distance + radius) [m]")
+    max_ee_deviation = _acc_field(1, "max |X − X_d| [m]")
+    max_joint_deviation = _acc_field(2, "max over joints of |θ − θ_d| [rad]")
+
+    def __init__(self, k: int, acc: np.ndarray) -> None:
+        object.__setattr__(self, "_acc", acc)
+        super().__init__(k)
+
+    @property
+    def peak_F2(self) -> np.ndarray:  # type: ignore[override]
+        """Peak |F_o|² per sphere (a view of the accumulator)."""
+        return self._acc[3:3 + self.k]
+
+    @peak_F2.setter
+    def peak_F2(self, value) -> None:
+        if value is not None:
+            self._acc[3:3 + self.k] = value
 
 
 @dataclass
@@ -160,7 +205,11 @@ class TickPipeline:
         self.names = list(ctrl.sphere_names)
         self.k = len(self.names)
         self.radii = np.asarray(ctrl.spheres.radius, dtype=float)
-        self.stats = RunStats(self.k)
+        #: the run statistics, their per-tick maxima in one array that the compiled record stage
+        #: updates (ncic.kernel_loop.tick_stats)
+        self._sacc = _stats_state(self.radii)
+        self._sacc_addr = self._sacc.__array_interface__["data"][0]
+        self.stats = self._stats = _AccumulatedStats(self.k, self._sacc)
         self.state = TickState()
         self.decimate = max(1, int(decimate))
         self.scene_every = max(1, int(scene_every))
@@ -174,6 +223,11 @@ class TickPipeline:
         self._shape = (m,)
         self._fused, self._faddr = False, None
         self._enable_fused()
+        #: the whole tick in one compiled call (ncic.kernel_loop), bound by :meth:`start` (or
+        #: here, for a controller already started)
+        self._loop = None
+        if ctrl.layout is not None:
+            self._bind_loop(ctrl.layout.p)
         self.rec = None
         self._h: dict[str, int] = {}
         self._row = self._views = None
@@ -202,6 +256,7 @@ class TickPipeline:
         camera's frame period) and of the safety layer's rate limiter."""
         self.ctrl.start(first, objects, object_dt=object_dt)
         self.safety.reset(first.tau)
+        self._bind_loop(int(objects.positions.shape[0]))
         if self.closed_loop is not None:
             tm = self.safety.limits.tau_max
             self.closed_loop.reset(self._zero if first.tau is None else np.clip(first.tau, -tm, tm))
@@ -217,6 +272,20 @@ class TickPipeline:
         if self._fused:
             compile_tick_filtered()
             self._faddr = s.kernel_filter
+
+    def _bind_loop(self, n_objects: int) -> None:
+        """The compiled whole tick (:func:`ncic.kernel_loop.tick_loop`: check, fade, estimators,
+        law, filter) when the safety layer and the controller are the compiled ones."""
+        self._loop = None
+        ctrl = self.ctrl
+        if not self._fused or type(ctrl) is not Controller:
+            return
+        from ncic.kernel_loop import LoopKernel
+
+        self._loop = LoopKernel(self.m, self.safety, self._fade, ctrl._joint_est, n_objects)
+        from ncic.kernel_loop import tick_stats
+
+        self._tick_stats = tick_stats
 
     # --- stages -------------------------------------------------------------------------
     def read(self, k: int | None = None) -> TickFrame:
@@ -236,7 +305,7 @@ class TickPipeline:
             self.on_read(t)
         q = np.asarray(state.q, dtype=float)
         dq = self._zero if state.dq is None else np.asarray(state.dq, dtype=float)
-        return TickFrame(self.stats.ticks if k is None else k, t, state, objects, q, dq)
+        return TickFrame(self._stats.ticks if k is None else k, t, state, objects, q, dq)
 
     def estimate(self, fr: TickFrame) -> None:
         """Camera dropout (no point valid): hold the last valid frame, its points at rest, so
@@ -275,10 +344,34 @@ class TickPipeline:
         cl.step(self.ctrl.affine, fr.tau, s.saturated | s.rate_limited, fr.fade, self.period)
 
     def record(self, fr: TickFrame) -> None:
-        st, stats, out, k = self.state, self.stats, fr.out, self.k
+        st, stats = self.state, self._stats
         self.flight.push(fr.t, q=fr.q, dq=fr.dq, tau=fr.tau)
         st.prev_dq = fr.dq
         st.objects = fr.objects
+        ctrl = self.ctrl
+        if self._loop is not None:  # the statistics in one compiled call
+            self._tick_stats(fr.q, ctrl._tk.iaddr, self._sacc_addr)
+            reg = bool(ctrl.row[ctrl._reg_off] != 0.0)
+        else:
+            reg = self._record_stats(fr, stats)
+        fc = self.backend.contact_force()  # simulators: the true environment force; else the force sensor
+        contact = fc if fc is not None else np.asarray(fr.state.f_ext, dtype=float)
+        if fc is not None:
+            stats.peak_contact_force = max(stats.peak_contact_force, math.sqrt(float(fc @ fc)))
+        rec = self.rec
+        if rec is not None:
+            if reg != st.regularised:
+                self._singularity_event(fr.t, reg)
+            if fr.k % self.decimate == 0:
+                self._push_row(fr, contact)
+                if fr.k % self.scene_every == 0:
+                    self._record_scene(fr.t, fr.out)
+        st.regularised = reg
+
+    def _record_stats(self, fr: TickFrame, stats: RunStats) -> bool:
+        """The run statistics of one tick from the controller's output (numpy); returns whether
+        the operational-space inverse was regularised."""
+        out, k = fr.out, self.k
         # (ndarray methods and math on floats: the numpy module functions cost a wrapper each)
         if k:
             F = out.forces3
@@ -286,23 +379,11 @@ class TickPipeline:
             dmin = float((out.distance + self.radii).min())
             if dmin < stats.min_object_distance:
                 stats.min_object_distance = dmin
-        fc = self.backend.contact_force()  # simulators: the true environment force; else the force sensor
-        contact = fc if fc is not None else np.asarray(fr.state.f_ext, dtype=float)
-        if fc is not None:
-            stats.peak_contact_force = max(stats.peak_contact_force, math.sqrt(float(fc @ fc)))
         d = out.X3 - out.Xd3
         stats.max_ee_deviation = max(stats.max_ee_deviation, math.sqrt(float(d @ d)))
         stats.max_joint_deviation = max(stats.max_joint_deviation,
                                         float(abs(fr.q - self.ctrl.ref.theta_d).max()))
-        rec = self.rec
-        if rec is not None:
-            if out.regularised != st.regularised:
-                self._singularity_event(fr.t, out.regularised)
-            if fr.k % self.decimate == 0:
-                self._push_row(fr, contact)
-                if fr.k % self.scene_every == 0:
-                    self._record_scene(fr.t, out)
-        st.regularised = out.regularised
+        return bool(out.regularised)
 
     def _singularity_event(self, t: float, entered: bool) -> None:
         """One ``/events`` entry per entry into / exit from the near-singular region, where the
@@ -389,8 +470,8 @@ class TickPipeline:
             v["overrun"][0] = tm.last_overrun
             self.rec.push_tick(self._row)
         self.state.prev_dq = dq
-        self.stats.ticks += 1
-        self.stats.sim_time = t + self.period
+        self._stats.ticks += 1
+        self._stats.sim_time = t + self.period
         if self.stop.done(t):
             self.backend.deactivate()
             if self.rec is not None:
@@ -403,6 +484,55 @@ class TickPipeline:
     def compute(self, fr: TickFrame) -> bool:
         """check → estimate → control → safety on a read frame; False after a fault (the safe
         stop has begun; :meth:`fault` reported it)."""
+        dq, ctrl = fr.dq, self.ctrl
+        lk = self._loop
+        if lk is not None and lk.joint_est is not ctrl._joint_est:  # the controller was restarted
+            self._bind_loop(ctrl.layout.p)
+            lk = self._loop
+        if lk is None:
+            return self._compute(fr)
+        # the compiled whole tick: Controller's own step (not one a test or tool replaced), q and
+        # dq of the m joints (their types: the compiled call checks them)
+        r = None
+        q = fr.q
+        if q.shape == dq.shape == self._shape and Controller.step is _STEP and "step" not in ctrl.__dict__:
+            r = ctrl.step_loop(fr.state, fr.objects, q, dq, self._ddq_check and ctrl._out_fresh, lk)
+        if r is not None and r >= 0:
+            st = self.state
+            fr.fade = ctrl.fade
+            fr.cmd = ctrl._cmds[r]
+            fr.ctrl = ctrl
+            fr.tau = lk.tau_slots[r]  # (valid for N_SLOTS - 1 ticks; TickFrame: during the hooks)
+            o = fr.objects
+            st.last_valid_stamp = o.stamp  # (the kernel ran: a point was valid, or there are none)
+            st.last_valid_reading = o
+            return True
+        if r == _R_LAW:
+            self.fault(fr.t, "law", "control law failed: control law: M or J M^-1 J^T is not positive definite")
+            return False
+        if r == _R_FILTER:  # the numpy filter names the fault
+            o = fr.objects
+            self.state.last_valid_stamp = o.stamp
+            self.state.last_valid_reading = o
+            fr.fade = ctrl.fade
+            fr.cmd = cmd = ctrl._held
+            fr.ctrl = ctrl
+            try:
+                fr.tau = self.safety.filter_torque(cmd.tau, q, dq, fr.t).copy()
+            except FaultError as e:
+                self.fault(fr.t, e.fault.kind, e.fault.reason)
+                return False
+            return True
+        # nothing advanced (a state fault, a camera dropout, a held tick, ...): the numpy path,
+        # with the fade's state
+        lk.fade_to_python()
+        try:
+            return self._compute(fr)
+        finally:
+            lk.fade_from_python()
+
+    def _compute(self, fr: TickFrame) -> bool:
+        """:meth:`compute` on the numpy path (stage by stage)."""
         t, q, dq, safety, ctrl = fr.t, fr.q, fr.dq, self.safety, self.ctrl
         # safety.ddq_max (off by default): the controller's latest joint acceleration, one tick old
         ddq = None
@@ -458,7 +588,7 @@ class TickPipeline:
         self.record(fr)
         if self.on_tick is not None:
             self.on_tick(fr)
-        stats = self.stats
+        stats = self._stats
         stats.ticks += 1
         stats.sim_time = fr.t + self.period
         return self.max_ticks is None or stats.ticks < self.max_ticks
