@@ -299,10 +299,10 @@ class Controller:
         """:meth:`policy` from the per-equation numpy functions (the oracle of the compiled tick)."""
         model = self.model
         kin = model.update(q, v, rates=False)
-        os = self._os(kin)
+        opspace = self._os(kin)
         sf = self._forces(kin, self._objects_task(objects, estimate=False), model)
         f = model.to_task(f_ext3)
-        res = ncic_torque(kin, os, self.gains, self._reference(t, self.ref.theta_d), sf, self.ee_index, f,
+        res = ncic_torque(kin, opspace, self.gains, self._reference(t, self.ref.theta_d), sf, self.ee_index, f,
                           np.zeros(self.m), scale=fade, sensitivities=True)
         S3 = np.zeros((self.m, 3))
         S3[:, : self.lp] = res.S
@@ -571,16 +571,16 @@ class Controller:
         while self._next_control <= state.t + 1e-12:
             self._next_control += self.control_period
         kin = self.model.update(q, dq, rates=False)
-        os = self._os(kin)
+        opspace = self._os(kin)
         sf = self._forces(kin, obj)
         ref = self._reference(state.t, self.ref.theta_d)
         f = self.model.to_task(state.f_ext)
         ideal = self.run.controller.acceleration == "ideal"
         qdd_used = np.zeros(self.m) if ideal else qdd
         if self._robust is not None:
-            res = self._robust.torque(kin, os, self.gains, ref, sf, self.ee_index, f, qdd_used, fade)
+            res = self._robust.torque(kin, opspace, self.gains, ref, sf, self.ee_index, f, qdd_used, fade)
         else:
-            res = ncic_torque(kin, os, self.gains, ref, sf, self.ee_index, f, qdd_used, scale=fade,
+            res = ncic_torque(kin, opspace, self.gains, ref, sf, self.ee_index, f, qdd_used, scale=fade,
                               sensitivities=ideal)
         cmd = TorqueCommand(res.tau)
         if ideal and res.T is not None:
@@ -594,7 +594,7 @@ class Controller:
             t=state.t, X3=kin.X3.copy(), Xd3=model.to_world(ref.Xd), Xdot3=model.to_world(kin.Xdot[: self.lp]),
             centres3=kin.C3.copy(), forces3=model.to_world(res.F), active=sf.active.copy(),
             distance=sf.distance.copy(), qdd=qdd.copy(), tau=res.tau.copy(),
-            f_ext3=np.asarray(state.f_ext, dtype=float).copy(), regularised=os.regularised,
+            f_ext3=np.asarray(state.f_ext, dtype=float).copy(), regularised=opspace.regularised,
             Mo_eff=sf.Mo_eff.copy(),
         )
         return cmd

@@ -97,7 +97,7 @@ class LawResult:
 
 def ncic_torque(
     kin: Kinematics,
-    os: OperationalSpace,
+    opspace: OperationalSpace,
     g: Gains,
     ref: Reference,
     sf: SphereForces,
@@ -112,7 +112,7 @@ def ncic_torque(
     ``scale`` ∈ [0, 1] multiplies every virtual force (the safety layer's fade on stale
     object data). Spheres other than ``ee_index`` are mixed by {(1−α)I + αΓ}.
     """
-    J, Mx, Gam = kin.J, os.Mx, os.Gamma
+    J, Mx, Gam = kin.J, opspace.Mx, opspace.Gamma
     l, lp = J.shape[0], kin.X.shape[0]
     dX, dXdot, Xdd = task_error(kin, ref)
 
@@ -143,7 +143,7 @@ def ncic_torque(
     if g.full_compensation:
         tau = J.T @ w + kin.h
     else:
-        w += os.Jbar.T @ kin.h
+        w += opspace.Jbar.T @ kin.h
         tau = J.T @ w
     # Eq. (7) and the arm spheres' {(1−α)I + αΓ} Σ J⁽ⁱ⁾ᵀ F_o⁽ⁱ⁾ of eq. (15), sharing one Γ product
     null = np.zeros(kin.q.shape[0])

@@ -192,11 +192,11 @@ class RobustLaw:
         self.state = RobustState(z.copy(), z.copy(), z.copy(), z.copy(), z.copy(), z.copy(), z.copy())
         self._x = np.zeros(2 * self.l)
 
-    def torque(self, kin: Kinematics, os: OperationalSpace, gains: Gains, ref: Reference, sf: SphereForces,
+    def torque(self, kin: Kinematics, opspace: OperationalSpace, gains: Gains, ref: Reference, sf: SphereForces,
                ee_index: int | None, f_ext: np.ndarray, qdd: np.ndarray, fade: float = 1.0) -> LawResult:
         """One control period of eqs. (46)–(51) at measured θ̈ ``qdd``; advances the filter."""
         st, l = self.state, self.l
-        J, Mx = kin.J, os.Mx
+        J, Mx = kin.J, opspace.Mx
         # 3: the ideal trajectory at this step
         xi, xi_dot = self._x[:l], self._x[l:]
         Xv = ref.Xd + xi
@@ -217,13 +217,13 @@ class RobustLaw:
         dXdot = kin.Xdot - ref.Xd_dot
         a_star = ref.Xd_ddot + gains.Me_inv @ (f_ext + F_ee - gains.Be @ dXdot - gains.Ke @ dX + E_V)
         # 8–9: eqs. (48)–(51); μ̂x from ĥ without gravity (I14), ĝ added once
-        mu_x = os.Jbar.T @ (kin.h - kin.g) - Mx @ kin.Jdv
+        mu_x = opspace.Jbar.T @ (kin.h - kin.g) - Mx @ kin.Jdv
         tau = J.T @ (Mx @ a_star + mu_x - f_ext) + kin.g
         if gains.joint_impedance:
-            tau += tau_joint(os.Gamma, gains.Mj, gains.Bj, gains.Kj, qdd, kin.v, kin.q - ref.theta_d)
+            tau += tau_joint(opspace.Gamma, gains.Mj, gains.Bj, gains.Kj, qdd, kin.v, kin.q - ref.theta_d)
         arm = [i for i in range(F.shape[0]) if i != ee_index]
         if arm:
-            tau += sphere_mixer(os.Gamma, gains.alpha) @ np.einsum("kli,kl->i", kin.Jc[arm], F[arm])
+            tau += sphere_mixer(opspace.Gamma, gains.alpha) @ np.einsum("kli,kl->i", kin.Jc[arm], F[arm])
         # 10: filter update with the input held over the period (ZOH)
         self._x = self.Phi @ self._x + self.Gam_d @ (f_ext + F_ee)
         st.xi, st.xi_dot = self._x[:l].copy(), self._x[l:].copy()

@@ -445,7 +445,7 @@ class Session:
         summary.min_object_distance = stats.min_object_distance
         summary.peak_contact_force = stats.peak_contact_force
         summary.max_ee_deviation, summary.max_joint_deviation = stats.max_ee_deviation, stats.max_joint_deviation
-        summary.peak_virtual_force = {names[i]: float(stats.peak_F[i]) for i in range(len(names))}
+        summary.peak_virtual_force = {names[i]: float(stats.peak_force[i]) for i in range(len(names))}
         summary.fault = status.fault
         summary.stop_reason = status.stop_reason if status.signals or status.fault else "duration"
         if status.fault:

@@ -65,30 +65,30 @@ class RunStats:
     k: int
     ticks: int = 0
     sim_time: float = 0.0
-    peak_F2: np.ndarray = field(default=None)  # type: ignore[assignment]  # peak |F_o|² per sphere
+    peak_force_sq: np.ndarray = field(default=None)  # type: ignore[assignment]  # peak |F_o|² per sphere
     min_object_distance: float = float("inf")
     peak_contact_force: float = 0.0
     max_ee_deviation: float = 0.0
     max_joint_deviation: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.peak_F2 is None:
-            self.peak_F2 = np.zeros(self.k)
+        if self.peak_force_sq is None:
+            self.peak_force_sq = np.zeros(self.k)
 
     @property
-    def peak_F(self) -> np.ndarray:
+    def peak_force(self) -> np.ndarray:
         """Peak |F_o| per sphere [N]."""
-        return np.sqrt(self.peak_F2)
+        return np.sqrt(self.peak_force_sq)
 
 
 def _stats_state(radii: np.ndarray) -> np.ndarray:
     """= ncic.kernel_loop.stats_state (without importing numba here): [min distance, max
     end-effector deviation, max joint deviation, peak |F_o|² (k), radii (k)]."""
     k = radii.size
-    A = np.zeros(3 + 2 * k)
-    A[0] = np.inf
-    A[3 + k:] = radii
-    return A
+    acc = np.zeros(3 + 2 * k)
+    acc[0] = np.inf
+    acc[3 + k:] = radii
+    return acc
 
 
 def _acc_field(i: int, doc: str) -> property:
@@ -115,12 +115,12 @@ class _AccumulatedStats(RunStats):
         super().__init__(k)
 
     @property
-    def peak_F2(self) -> np.ndarray:  # type: ignore[override]
+    def peak_force_sq(self) -> np.ndarray:  # type: ignore[override]
         """Peak |F_o|² per sphere (a view of the accumulator)."""
         return self._acc[3:3 + self.k]
 
-    @peak_F2.setter
-    def peak_F2(self, value) -> None:
+    @peak_force_sq.setter
+    def peak_force_sq(self, value) -> None:
         if value is not None:
             self._acc[3:3 + self.k] = value
 
@@ -374,8 +374,9 @@ class TickPipeline:
         out, k = fr.out, self.k
         # (ndarray methods and math on floats: the numpy module functions cost a wrapper each)
         if k:
-            F = out.forces3
-            np.maximum(stats.peak_F2, np.einsum("ij,ij->i", F, F), out=stats.peak_F2)  # |F|², sqrt at the end
+            forces = out.forces3
+            # |F|² per sphere, the square root at the end
+            np.maximum(stats.peak_force_sq, np.einsum("ij,ij->i", forces, forces), out=stats.peak_force_sq)
             dmin = float((out.distance + self.radii).min())
             if dmin < stats.min_object_distance:
                 stats.min_object_distance = dmin
