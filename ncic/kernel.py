@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import math
 import os
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -1266,8 +1265,14 @@ def announce_compile(stream=None) -> None:
         return
     _announced = True
     if not cache_is_warm():
-        (stream or sys.stderr).write("ncic: compiling the control kernels (numba, once; cached for later runs)\n")
-        (stream or sys.stderr).flush()
+        message = "ncic: compiling the control kernels (numba, once; cached for later runs)"
+        if stream is not None:
+            stream.write(message + "\n")
+            stream.flush()
+        else:
+            from ncic.report import reporter
+
+            reporter.err(message, flush=True)
 
 
 # --------------------------------------------------------------------------------------------

@@ -30,7 +30,6 @@ run has seen in :class:`RunStats`, the stop/fault status shared with the runner 
 from __future__ import annotations
 
 import math
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -39,6 +38,7 @@ import numpy as np
 
 from hal.base import Backend, JointState, ObjectReading, TorqueCommand
 from ncic.controller import Controller
+from ncic.report import reporter
 from ncic.safety import FaultError, FlightRecorder, SafeStop, SafetyLayer
 
 _F64 = np.dtype(np.float64)
@@ -298,7 +298,7 @@ class TickPipeline:
         else:
             objects = src.read(t)
             for kind, msg, data in src.pop_events():  # a stale or dead sensor: on /events; the fade acts
-                sys.stderr.write(f"\nncic: {msg}\n")
+                reporter.fault(msg)
                 if self.rec is not None:
                     self.rec.event(t, kind, msg, data)
         if self.on_read is not None:
@@ -449,7 +449,7 @@ class TickPipeline:
         self.begin_stop(t, reason)
         if self.rec is not None:
             self.rec.event(t, "fault", f"{kind}: {reason}", {"kind": kind, "flight_recorder": self.flight.dump()})
-        sys.stderr.write(f"\nncic: FAULT ({kind}) at t={t:.4f} s: {reason} — safe stop\n")
+        reporter.fault(f"FAULT ({kind}) at t={t:.4f} s: {reason} — safe stop")
 
     def _stopping_tick(self, fr: TickFrame) -> bool:
         """Safe stop: zero task torque, joint damping only; then disable the drives."""
@@ -578,7 +578,7 @@ class TickPipeline:
         st, stop = self.status, self.stop
         if st.signals and not stop.triggered:
             self.begin_stop(fr.t, st.stop_reason)
-            sys.stderr.write(f"\nncic: {st.stop_reason} at t={fr.t:.4f} s — safe stop\n")
+            reporter.fault(f"{st.stop_reason} at t={fr.t:.4f} s — safe stop")
             if self.rec is not None:
                 self.rec.event(fr.t, "stop", st.stop_reason)
         if stop.triggered or not self.compute(fr):
