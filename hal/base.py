@@ -241,6 +241,10 @@ class Backend(ABC):
         pass
 
     # --- optional capabilities ----------------------------------------------------------
+    #: where :meth:`read_objects`' frames come from, as ``/objects`` names its source:
+    #: ``simulated`` (a simulated camera on the simulated world), ``recorded`` (a replayed log)
+    objects_origin: str = "simulated"
+
     @property
     def supports_ideal_mode(self) -> bool:
         """True for simulators whose plant the closed-loop simulator can drive (``sim_world()``)."""

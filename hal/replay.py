@@ -85,6 +85,9 @@ class ReplayBackend(Backend):
     at every integrator stage (:meth:`sim_world`) sees the recorded objects too.
     """
 
+    #: /objects of a replay name the recording as their source
+    objects_origin = "recorded"
+
     def __init__(self, inner: Backend, objects: RecordedObjects) -> None:
         super().__init__()
         self.inner = inner

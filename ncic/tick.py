@@ -244,7 +244,10 @@ class TickPipeline:
         if layout is None or layout.p != n_obj:
             raise RuntimeError("attach_recorder: start the pipeline first (the controller's row has the layout)")
         # /objects names its source (the row layout is the same)
-        layout = layout.with_source(getattr(self.source, "kind", ""))
+        kind = getattr(self.source, "kind", "")
+        if kind == "simulated" and self.backend is not None:  # the backend's objects: simulated or replayed
+            kind = self.backend.objects_origin
+        layout = layout.with_source(kind)
         rec.add_tick_layout(layout, self.names, self.radii)
         self._layout = layout
         self._row = self.ctrl.row

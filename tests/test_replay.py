@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from ncic.cli import main
+from ncic.logs._series import topic_messages
 from ncic.logs.reader import scan
 from ncic.replay import compare_torques, recorded_torques, replay
 
@@ -94,6 +95,9 @@ def test_recorded_objects_are_the_input(tmp_path):
     assert compare_torques(src, tmp_path / "bare.mcap")["max_abs_diff"] > 0.1
     cfg = {m.name: dict(m.metadata) for m in scan(out).metadata}["ncic"]["config"]
     assert "kind: replay" in cfg and str(src.resolve()) in cfg
+    # /objects names where its frames came from: the recording, not a simulated camera
+    assert {o["source"] for o in topic_messages(scan(out), "/objects")[1]} == {"recorded"}
+    assert {o["source"] for o in topic_messages(scan(src), "/objects")[1]} == {"simulated"}
 
 
 def test_cli_replay(recorded, tmp_path, capsys):

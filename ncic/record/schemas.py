@@ -429,7 +429,7 @@ float64[] positions    # object points, world frame [m]: 3 numbers (x, y, z) per
 bool[] valid           # per point: the reading is valid
 float64 stamp          # time the reading refers to [s] (camera latency: older than t)
 float64 latency        # the frame's receive - capture [s] (NaN: no frame yet / unknown)
-string source          # objects.source.kind: simulated, udp, camera ("" unknown)
+string source          # objects.source.kind: simulated, udp, camera; recorded in a replay ("" unknown)
 """),
     "/virtual_spheres": ("ncic/msg/VirtualSpheres", """float64 t              # controller time [s]
 ncic/Sphere[] spheres
