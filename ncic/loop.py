@@ -401,11 +401,12 @@ class LoopStats:
         }
 
     def summary(self) -> str:
-        la, co = self.lateness.us(), self.compute.us()
+        lateness, compute = self.lateness.us(), self.compute.us()
         return (f"{self.ticks} ticks, mean period {self.mean_period_ns / 1e3:.3f} us "
                 f"(nominal {self.period_ns / 1e3:.3f}), lateness p50/p99/p99.9/max "
-                f"{la['p50']:.1f}/{la['p99']:.1f}/{la['p999']:.1f}/{la['max']:.1f} us, compute p99 "
-                f"{co['p99']:.1f} us, {self.overruns} overruns, {self.missed_deadlines} missed, "
+                f"{lateness['p50']:.1f}/{lateness['p99']:.1f}/{lateness['p999']:.1f}/{lateness['max']:.1f} us, "
+                f"compute p99 "
+                f"{compute['p99']:.1f} us, {self.overruns} overruns, {self.missed_deadlines} missed, "
                 f"stop: {self.stop_reason}")
 
 

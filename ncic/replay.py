@@ -67,25 +67,25 @@ def log_metadata(s: LogScan) -> dict[str, str]:
 
 def recorded_torques(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """(t [s], torque (n, m)) of a log's ``/joint_state``, in log order."""
-    ts, tau = [], []
-    for _topic, ns, m in scan(path).decoded("/joint_state"):
-        ts.append(float(m.get("t", ns / 1e9)))
+    times, tau = [], []
+    for _topic, stamp_ns, m in scan(path).decoded("/joint_state"):
+        times.append(float(m.get("t", stamp_ns / 1e9)))
         tau.append(m["torque"])
-    return np.asarray(ts, dtype=float), np.asarray(tau, dtype=float).reshape(len(ts), -1)
+    return np.asarray(times, dtype=float), np.asarray(tau, dtype=float).reshape(len(times), -1)
 
 
 def compare_torques(a: str | Path, b: str | Path) -> dict[str, Any]:
     """Message-by-message comparison of two logs' ``/joint_state.torque`` on their common ticks."""
-    ta, qa = recorded_torques(a)
-    tb, qb = recorded_torques(b)
-    n = min(len(ta), len(tb))
-    same_t = bool(np.array_equal(ta[:n], tb[:n]))
-    d = np.abs(qa[:n] - qb[:n]) if n and qa.shape[1] == qb.shape[1] else np.full((n, 1), np.nan)
+    times_a, tau_a = recorded_torques(a)
+    times_b, tau_b = recorded_torques(b)
+    n = min(len(times_a), len(times_b))
+    same_t = bool(np.array_equal(times_a[:n], times_b[:n]))
+    d = np.abs(tau_a[:n] - tau_b[:n]) if n and tau_a.shape[1] == tau_b.shape[1] else np.full((n, 1), np.nan)
     per_tick = d.max(axis=1) if n else np.zeros(0)
-    return {"ticks": n, "ticks_a": len(ta), "ticks_b": len(tb), "same_times": same_t,
+    return {"ticks": n, "ticks_a": len(times_a), "ticks_b": len(times_b), "same_times": same_t,
             "max_abs_diff": float(per_tick.max()) if n else float("nan"),
             "ticks_differing": int(np.sum(per_tick > 1e-9)),
-            "first_difference_t": float(ta[int(np.argmax(per_tick > 1e-9))]) if np.any(per_tick > 1e-9) else None}
+            "first_difference_t": float(times_a[int(np.argmax(per_tick > 1e-9))]) if np.any(per_tick > 1e-9) else None}
 
 
 def _duration(s: LogScan, rate_hz: float) -> float:
@@ -97,8 +97,8 @@ def _duration(s: LogScan, rate_hz: float) -> float:
         if m.get("kind") == "stop":
             t_stop = float(m["t"])
     t_js = None
-    for _topic, ns, m in s.decoded("/joint_state"):
-        t_js = float(m.get("t", ns / 1e9))
+    for _topic, stamp_ns, m in s.decoded("/joint_state"):
+        t_js = float(m.get("t", stamp_ns / 1e9))
     cands = [x for x in (t_stop, None if t_js is None else t_js + period) if x is not None and x > 0]
     if not cands:
         raise ReplayError(f"{s.path}: no /joint_state and no stop event: nothing to replay")
@@ -191,8 +191,9 @@ def replay(path: str | Path, sets: list[str] | tuple[str, ...] = (), out: str | 
     want_sha = meta.get("urdf_sha256", "")
     dur = info["duration"] if duration is None else duration
     with tempfile.TemporaryDirectory(prefix="ncic-replay-") as tmp:
-        kw = dict(out=out, fast=fast, duration=dur, progress=progress, record=True, observer=observer, live=live)
-        session = Session(cfg, config_text=dump_yaml(cfg), base_dir=path.resolve().parent, **kw)
+        session_kwargs = dict(out=out, fast=fast, duration=dur, progress=progress, record=True, observer=observer,
+                              live=live)
+        session = Session(cfg, config_text=dump_yaml(cfg), base_dir=path.resolve().parent, **session_kwargs)
         warnings = []
         if want_sha and session.robot.urdf_sha256 != want_sha and cfg.robot.urdf and s.attachments:
             # the recorded URDF itself, from the attachment
@@ -200,7 +201,7 @@ def replay(path: str | Path, sets: list[str] | tuple[str, ...] = (), out: str | 
             urdf = Path(tmp) / Path(att.name).name
             urdf.write_bytes(att.data)
             cfg = cfg.model_copy(update={"robot": cfg.robot.model_copy(update={"urdf": str(urdf)})})
-            session = Session(cfg, config_text=dump_yaml(cfg), base_dir=path.resolve().parent, **kw)
+            session = Session(cfg, config_text=dump_yaml(cfg), base_dir=path.resolve().parent, **session_kwargs)
         if want_sha and session.robot.urdf_sha256 != want_sha:
             warnings.append(f"the robot's URDF differs from the recorded one (sha256 {want_sha[:12]}… recorded, "
                             f"{session.robot.urdf_sha256[:12]}… now)")

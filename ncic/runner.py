@@ -80,11 +80,12 @@ class RunSummary:
             out.append(f"  loop             --fast: not paced (lockstep simulation), "
                      f"{1e6 * self.wall_time / max(self.ticks, 1):.0f} us wall per tick")
         elif self.loop:
-            lp = self.loop
-            out.append(f"  loop             lateness p50 {lp.get('lateness_p50_us', 0):.1f} us, p99 "
-                     f"{lp.get('lateness_p99_us', 0):.1f} us, max {lp.get('lateness_max_us', 0):.1f} us; compute p50 "
-                     f"{lp.get('compute_p50_us', 0):.1f} us, p99 {lp.get('compute_p99_us', 0):.1f} us; "
-                     f"overruns {lp.get('overruns', 0)}")
+            loop_stats = self.loop
+            out.append(f"  loop             lateness p50 {loop_stats.get('lateness_p50_us', 0):.1f} us, p99 "
+                     f"{loop_stats.get('lateness_p99_us', 0):.1f} us, "
+                     f"max {loop_stats.get('lateness_max_us', 0):.1f} us; compute p50 "
+                     f"{loop_stats.get('compute_p50_us', 0):.1f} us, p99 {loop_stats.get('compute_p99_us', 0):.1f} us; "
+                     f"overruns {loop_stats.get('overruns', 0)}")
         if self.recorder_error:
             out.append(f"  recorder         FAILED {self.recorder_error}; the log ends there (ncic log recover)")
         elif self.recorder_dropped:
@@ -273,7 +274,7 @@ class Session:
         * a second signal — the HAL is emergency-stopped at once, exit 128 + signal number
           (130 for SIGINT, 143 for SIGTERM) unless a fault came first (exit 1).
         """
-        cfg, ctrl, be, status, src = self.cfg, self.controller, self.backend, self.status, self.source
+        cfg, ctrl, backend, status, src = self.cfg, self.controller, self.backend, self.status, self.source
         run = self.run_settings
         summary = RunSummary(log_path=str(self.log_path) if self.log_path else None)
         rec = None
@@ -291,7 +292,7 @@ class Session:
         if run.controller.acceleration == "ideal":
             from ncic.closed_loop import ClosedLoopSim
 
-            closed_loop = ClosedLoopSim(be.sim_world(), ctrl.policy, self.limits, self.period)
+            closed_loop = ClosedLoopSim(backend.sim_world(), ctrl.policy, self.limits, self.period)
         observer = self.observer
 
         def on_tick(fr: TickFrame) -> None:
@@ -305,9 +306,9 @@ class Session:
         def recorder_failed(t: float | None, why: str) -> None:
             """Recorder failure policy (README "Recorder failure"): control continues unchanged,
             stderr says so at once, the summary names it, the exit code becomes 1."""
-            at = f"at t={t:.4f} s" if t is not None else "at close"
-            summary.recorder_error = f"{at}: {why}"
-            reporter.fault(f"RECORDER FAILED {at}: {why} — control continues, not recorded from here")
+            when = f"at t={t:.4f} s" if t is not None else "at close"
+            summary.recorder_error = f"{when}: {why}"
+            reporter.fault(f"RECORDER FAILED {when}: {why} — control continues, not recorded from here")
 
         def on_read(t: float) -> None:
             if watchdog is not None:
@@ -319,7 +320,7 @@ class Session:
                 if why is not None:
                     recorder_failed(t, why)
 
-        pipe = TickPipeline(ctrl, safety, stop, be, period=self.period, closed_loop=closed_loop,
+        pipe = TickPipeline(ctrl, safety, stop, backend, period=self.period, closed_loop=closed_loop,
                             flight=FlightRecorder(200, {"q": ctrl.m, "dq": ctrl.m, "tau": ctrl.m}), status=status,
                             decimate=run.record.decimate, scene_every=max(1, int(rate_hz / 30)),
                             max_ticks=n_ticks, safe_stop_s=run.stop.duration_s, on_compute=self.on_compute,
@@ -334,14 +335,14 @@ class Session:
             if status.signals >= 2:
                 status.immediate = signum
                 loop.stop()  # a second signal: stop at once
-                be.emergency_stop(f"second signal ({signal.Signals(signum).name}): immediate stop")
+                backend.emergency_stop(f"second signal ({signal.Signals(signum).name}): immediate stop")
             else:
                 status.stop_reason = f"stopped by {signal.Signals(signum).name}"
 
         def hal_failed(e: HalError) -> None:
             # before anything else: torque off at the drives. The safe stop needs a working HAL,
             # and close() alone cannot reach drives behind a bus that is gone.
-            done = be.emergency_stop(e.reason)
+            done = backend.emergency_stop(e.reason)
             if status.immediate is not None and not status.fault:
                 status.stop_reason = f"immediate stop by a second {signal.Signals(status.immediate).name}"
                 return
@@ -385,8 +386,8 @@ class Session:
             if run.loop.gc == "freeze":  # the loop's full gc pass holds the GIL for tens of ms: do it
                 gc.collect()  # before the drives are enabled, whose watchdogs (e.g. a 20 ms CiA 402
                 gc.freeze()   # RPDO timeout) run from then on; the loop's own pass is then short
-            be.configure()
-            first = be.activate()  # nothing moves before this returns: drives enabled
+            backend.configure()
+            first = backend.activate()  # nothing moves before this returns: drives enabled
             src.activate()
             objects0 = src.read(first.t)
             pipe.start(first, objects0, object_dt=self.object_dt)
@@ -399,7 +400,7 @@ class Session:
                 summary.warnings = apply_realtime(loop_cfg)
                 for w in summary.warnings:
                     reporter.warn(w)
-                watchdog = Watchdog(self.period, run.loop.watchdog_periods, be.emergency_stop)
+                watchdog = Watchdog(self.period, run.loop.watchdog_periods, backend.emergency_stop)
                 watchdog.start()
             lstats = run_loop(n_ticks + stop_ticks)
             if lstats is not None and lstats.stop_reason == "overruns" and not status.fault:
@@ -416,11 +417,11 @@ class Session:
                     rec.event(stats.sim_time, "fault", status.fault, {"kind": "stall",
                                                                       "flight_recorder": pipe.flight.dump()})
             if lstats is not None:
-                la, co = lstats.lateness.us(), lstats.compute.us()
+                lateness, compute = lstats.lateness.us(), lstats.compute.us()
                 summary.loop = {"fast": self.fast, "ticks": lstats.ticks, "overruns": lstats.overruns,
                                 "missed_deadlines": lstats.missed_deadlines,
-                                **{f"lateness_{k}_us": v for k, v in la.items()},
-                                **{f"compute_{k}_us": v for k, v in co.items()}}
+                                **{f"lateness_{k}_us": v for k, v in lateness.items()},
+                                **{f"compute_{k}_us": v for k, v in compute.items()}}
         except HalError as e:  # configure/activate: a bus that does not open, a drive that does not enable
             hal_failed(e)
         finally:
@@ -428,7 +429,7 @@ class Session:
                 watchdog.stop()
             progress.close(stats.sim_time if stats.ticks else None)
             try:
-                be.close()
+                backend.close()
             finally:
                 src.close()
                 if rec is not None:

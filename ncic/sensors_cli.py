@@ -21,8 +21,8 @@ from ncic.config import ConfigError, load_config
 from ncic.report import reporter
 
 
-def _fmt_ms(st: dict, key: str) -> str:
-    v = st.get(key)
+def _fmt_ms(stats: dict, key: str) -> str:
+    v = stats.get(key)
     return "-" if v is None else f"{v * 1e3:.1f} ms"
 
 
@@ -31,8 +31,8 @@ def cmd_sensors_check(args) -> int:
     from hal.objects.config import source_config
 
     cfg, _ = load_config(args.config, args.set or [])
-    sc = source_config(cfg)
-    if sc.kind == "simulated":
+    source_cfg = source_config(cfg)
+    if source_cfg.kind == "simulated":
         reporter.out("# objects.source.kind simulated: the backend's simulated camera sees objects.world "
                      "(backend.camera); nothing to open — `ncic check` validates it")
         return 0
@@ -58,24 +58,24 @@ def cmd_sensors_check(args) -> int:
                 age = f"age {1e3 * (t - r.stamp):6.1f} ms" if src.frames else "no frame yet"
                 reporter.out(f"  t={t:6.2f} s  {pts}  {age}")
             time.sleep(0.01)
-        st = src.stats()
+        stats = src.stats()
     finally:
         src.close()
     reporter.out("# stats")
-    reporter.out(f"  frames      {st['frames']} ({st['frames'] / args.seconds:.1f} Hz)")
-    reporter.out(f"  latency     p50 {_fmt_ms(st, 'latency_p50_s')}, p95 {_fmt_ms(st, 'latency_p95_s')}, "
-                 f"max {_fmt_ms(st, 'latency_max_s')}  (receive − capture)")
+    reporter.out(f"  frames      {stats['frames']} ({stats['frames'] / args.seconds:.1f} Hz)")
+    reporter.out(f"  latency     p50 {_fmt_ms(stats, 'latency_p50_s')}, p95 {_fmt_ms(stats, 'latency_p95_s')}, "
+                 f"max {_fmt_ms(stats, 'latency_max_s')}  (receive − capture)")
     if src.kind == "udp":
-        reporter.out(f"  dropouts    lost {st['lost']}, out of order {st['out_of_order']}, "
-                     f"duplicates {st['duplicate']}, malformed {st['malformed']}, "
-                     f"wrong frame {st['wrong_frame']}, unknown objects {st['unknown_objects']}")
-        if st["malformed"] and getattr(src, "last_error", None):
+        reporter.out(f"  dropouts    lost {stats['lost']}, out of order {stats['out_of_order']}, "
+                     f"duplicates {stats['duplicate']}, malformed {stats['malformed']}, "
+                     f"wrong frame {stats['wrong_frame']}, unknown objects {stats['unknown_objects']}")
+        if stats["malformed"] and getattr(src, "last_error", None):
             reporter.out(f"  last error  {src.last_error}")
     else:
-        reporter.out(f"  dropouts    failed grabs {st.get('read_failures', 0)}")
-    if st.get("error"):
-        reporter.out(f"  worker      stopped: {st['error']}")
-    if not st["frames"]:
+        reporter.out(f"  dropouts    failed grabs {stats.get('read_failures', 0)}")
+    if stats.get("error"):
+        reporter.out(f"  worker      stopped: {stats['error']}")
+    if not stats["frames"]:
         reporter.err("ncic: sensors check: no frame received")
         return 1
     return 0
