@@ -83,9 +83,9 @@ class JsonEncoder:
 
     def channels(self, topics: list[str]) -> list[ChannelSpec]:
         out = []
-        for tp in topics:
-            s = self.schemas[tp]
-            out.append(ChannelSpec(tp, "json", schema_name(tp, s), "jsonschema", json.dumps(s).encode()))
+        for topic in topics:
+            s = self.schemas[topic]
+            out.append(ChannelSpec(topic, "json", schema_name(topic, s), "jsonschema", json.dumps(s).encode()))
         return out
 
     def encode(self, topic: str, t: float, msg: dict) -> bytes:
@@ -93,7 +93,7 @@ class JsonEncoder:
 
     def encode_tick(self, layout: TickLayout, row: np.ndarray, sphere_names: list[str],
                     radii: np.ndarray) -> list[tuple[str, bytes]]:
-        return [(tp, self._dumps(m).encode()) for tp, m in tick_messages(layout, row, sphere_names, radii)]
+        return [(topic, self._dumps(m).encode()) for topic, m in tick_messages(layout, row, sphere_names, radii)]
 
 
 class LogEncoder(JsonEncoder):
@@ -111,12 +111,12 @@ class LogEncoder(JsonEncoder):
         from ncic.record.schemas import ROS2MSG
 
         out = []
-        for tp in topics:
-            if tp in ROS2MSG:
-                name, text = ROS2MSG[tp]
-                out.append(ChannelSpec(tp, "cdr", name, "ros2msg", text.encode()))
+        for topic in topics:
+            if topic in ROS2MSG:
+                name, text = ROS2MSG[topic]
+                out.append(ChannelSpec(topic, "cdr", name, "ros2msg", text.encode()))
             else:
-                out.extend(super().channels([tp]))
+                out.extend(super().channels([topic]))
         return out
 
     def bind_layout(self, layout: TickLayout, sphere_names: list[str], radii: np.ndarray) -> None:
@@ -141,4 +141,4 @@ class LogEncoder(JsonEncoder):
     def encode_tick(self, layout: TickLayout, row: np.ndarray, sphere_names: list[str],
                     radii: np.ndarray) -> list[tuple[str, bytes]]:
         codecs = self._codecs_for(layout, sphere_names, radii)
-        return [(tp, c.encode(row)) for tp, c in codecs.items()]
+        return [(topic, c.encode(row)) for topic, c in codecs.items()]

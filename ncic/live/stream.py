@@ -327,9 +327,9 @@ class LiveStream:
 
     # ------------------------------------------------------------------ the stream's thread
     def _send(self, topic: str, t: float, data: bytes) -> None:
-        ch = self._channels.get(topic)
-        if ch is not None:
-            ch.log(data, log_time=max(0, int(round(t * 1e9))))
+        channel = self._channels.get(topic)
+        if channel is not None:
+            channel.log(data, log_time=max(0, int(round(t * 1e9))))
             self.stats.sent += 1
 
     def _one(self, item) -> None:

@@ -74,19 +74,19 @@ def check(path: str | Path, max_errors: int = 5) -> CheckReport:
             r.lost_bound_s = None
     checks = {}
     cdr_topics: set[str] = set()
-    for cid, ch in s.channels.items():
+    for cid, channel in s.channels.items():
         if not s.is_cdr(cid):
             continue
-        cdr_topics.add(ch.topic)
-        sc = s.schemas[ch.schema_id]
+        cdr_topics.add(channel.topic)
+        sc = s.schemas[channel.schema_id]
         probs = ros2msg_problems(sc.data)
         if probs:
-            r.problems.append(f"{ch.topic}: ros2msg schema invalid: {probs[0]}")
+            r.problems.append(f"{channel.topic}: ros2msg schema invalid: {probs[0]}")
             continue
         # the binary topics keep the JSON topics' constraints (fixed lengths, radius ≥ 0, …)
-        js = binary_json_schema(sc.name)
-        if js is not None:
-            checks[ch.topic] = compile_schema(js)
+        json_schema = binary_json_schema(sc.name)
+        if json_schema is not None:
+            checks[channel.topic] = compile_schema(json_schema)
     for topic, schema in s.schema_of_topic().items():
         if topic in cdr_topics:
             continue
@@ -154,12 +154,12 @@ def check(path: str | Path, max_errors: int = 5) -> CheckReport:
         for i in np.nonzero(d > GAP_PERIODS * period)[0][:1000]:
             r.gaps.append((topic, a[i] / 1e9, d[i] / 1e9))
     if r.gaps:
-        by = {}
+        by_topic = {}
         for topic, _t, _g in r.gaps:
-            by[topic] = by.get(topic, 0) + 1
+            by_topic[topic] = by_topic.get(topic, 0) + 1
         first = r.gaps[0]
         r.problems.append(
-            f"gaps > {GAP_PERIODS:g} periods: " + ", ".join(f"{k}: {v}" for k, v in by.items())
+            f"gaps > {GAP_PERIODS:g} periods: " + ", ".join(f"{k}: {v}" for k, v in by_topic.items())
             + f" (first at {first[1]:.4f} s, {first[2] * 1e3:.1f} ms)"
         )
     if r.dropped:
@@ -169,12 +169,12 @@ def check(path: str | Path, max_errors: int = 5) -> CheckReport:
 
 def _decode_cdr(s: LogScan) -> dict[int, object]:
     """{message index: decoded dict, or the ValueError of a message that does not decode}."""
-    by: dict[int, list[int]] = {}
+    by_topic: dict[int, list[int]] = {}
     for i, m in enumerate(s.messages):
         if s.is_cdr(m.channel_id):
-            by.setdefault(m.channel_id, []).append(i)
+            by_topic.setdefault(m.channel_id, []).append(i)
     out: dict[int, object] = {}
-    for cid, idx in by.items():
+    for cid, idx in by_topic.items():
         try:
             dec = s.cdr_decoder(cid)
         except Exception:  # noqa: BLE001 - the schema problem is reported on its own

@@ -40,10 +40,10 @@ def export(path: str | Path, fmt: str = "csv", out_dir: str | Path = ".") -> dic
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rows: dict[str, list[dict]] = {}
-    for ch in s.channels.values():
-        rows.setdefault(ch.topic, [])
-    for topic, ns, m in s.decoded():
-        r = {"log_time_ns": ns}
+    for channel in s.channels.values():
+        rows.setdefault(channel.topic, [])
+    for topic, stamp_ns, m in s.decoded():
+        r = {"log_time_ns": stamp_ns}
         r.update(flatten(m))
         rows.setdefault(topic, []).append(r)
     written: dict[str, Path] = {}
@@ -55,8 +55,8 @@ def export(path: str | Path, fmt: str = "csv", out_dir: str | Path = ".") -> dic
         names = list(cols)
         if fmt == "csv":
             f = out_dir / f"{_file_stem(topic)}.csv"
-            with open(f, "w", newline="") as fh:
-                w = csv.writer(fh)
+            with open(f, "w", newline="") as handle:
+                w = csv.writer(handle)
                 w.writerow(names)
                 for r in rs:
                     w.writerow([_cell(r.get(k)) for k in names])

@@ -64,7 +64,7 @@ def plot(path: str | Path, out_png: str | Path, topic: str | None = None,
 
 def _arm_chain(tf_msgs: list[dict]) -> list[np.ndarray]:
     """Frame origins of each /tf message, in recorded order (base → links → end-effector)."""
-    return [np.array([[tr["translation"][k] for k in "xyz"] for tr in m["transforms"]]) for m in tf_msgs]
+    return [np.array([[track["translation"][k] for k in "xyz"] for track in m["transforms"]]) for m in tf_msgs]
 
 
 def _overview(fig, s) -> None:
@@ -85,23 +85,23 @@ def _overview(fig, s) -> None:
             ax.plot(c[:, 0], c[:, 1], "-o", color=str(shade), lw=1.6, ms=2.5, zorder=2,
                     label=f"arm, {t_tf[picks[0]]:.2f}–{t_tf[picks[-1]]:.2f} s" if j == len(picks) - 1 else None)
     t, ee = topic_messages(s, "/end_effector")
-    x = xd = None
+    x = x_desired = None
     if ee:
-        x, xd = stack(ee, "position", 3), stack(ee, "desired", 3)
-        ax.plot(xd[:, 0], xd[:, 1], "k--", lw=0.9, label="desired", zorder=3)
+        x, x_desired = stack(ee, "position", 3), stack(ee, "desired", 3)
+        ax.plot(x_desired[:, 0], x_desired[:, 1], "k--", lw=0.9, label="desired", zorder=3)
         ax.plot(x[:, 0], x[:, 1], "C0", lw=1.4, label="end effector", zorder=4)
-    to, ob = topic_messages(s, "/objects")
-    if ob:
-        pts = [np.asarray(m["positions"], float).reshape(-1, 3) for m in ob]
+    t_objects, objects = topic_messages(s, "/objects")
+    if objects:
+        pts = [np.asarray(m["positions"], float).reshape(-1, 3) for m in objects]
         for i in range(max(len(p) for p in pts)):
-            tr = np.array([p[i] for p in pts if len(p) > i])
-            ax.plot(tr[:, 0], tr[:, 1], "C3", lw=1.0, label="objects" if i == 0 else None, zorder=3)
-            ax.plot(tr[-1, 0], tr[-1, 1], "o", color="C3", ms=4)
-    ts, sp = topic_messages(s, "/virtual_spheres")
-    if sp:
+            track = np.array([p[i] for p in pts if len(p) > i])
+            ax.plot(track[:, 0], track[:, 1], "C3", lw=1.0, label="objects" if i == 0 else None, zorder=3)
+            ax.plot(track[-1, 0], track[-1, 1], "o", color="C3", ms=4)
+    ts, spheres = topic_messages(s, "/virtual_spheres")
+    if spheres:
         import matplotlib.patches as mpatches
 
-        for q in sp[-1]["spheres"]:
+        for q in spheres[-1]["spheres"]:
             ax.add_patch(mpatches.Circle(q["center"][:2], q["radius"], fill=False, lw=0.6, ls=":",
                                          color="C1" if q["active"] else "0.6", zorder=1))
     ax.set_aspect("equal", adjustable="datalim")
@@ -109,9 +109,9 @@ def _overview(fig, s) -> None:
     ax.legend(fontsize=7, loc="best")
     # (b) joint angles
     ax = fig.add_subplot(gs[0, 1])
-    tj, js = topic_messages(s, "/joint_state")
-    if js:
-        q = stack(js, "position")
+    tj, joint_state = topic_messages(s, "/joint_state")
+    if joint_state:
+        q = stack(joint_state, "position")
         for i in range(q.shape[1]):
             ax.plot(tj, q[:, i], lw=1.0, label=f"q{i + 1}")
         ax.legend(fontsize=7, ncol=min(q.shape[1], 7), loc="best")
@@ -119,18 +119,18 @@ def _overview(fig, s) -> None:
     # (c) tracking error
     ax = fig.add_subplot(gs[1, 1])
     if ee:
-        e = np.linalg.norm(x - xd, axis=1) * 1e3
+        e = np.linalg.norm(x - x_desired, axis=1) * 1e3
         ax.plot(t, e, "C0", lw=1.0)
         ax.text(0.99, 0.95, f"max {np.nanmax(e):.3g} mm", transform=ax.transAxes, ha="right", va="top", fontsize=8)
     _style(ax, "t [s]", "|x − x_d| [mm]", "(c) end-effector tracking error")
     # (d) virtual forces
     ax = fig.add_subplot(gs[2, 0])
-    if sp:
-        names = [q["name"] for q in sp[0]["spheres"]]
+    if spheres:
+        names = [q["name"] for q in spheres[0]["spheres"]]
         idle = 0
         for j, name in enumerate(names):
             f = np.array([np.linalg.norm(m["spheres"][j]["force"]) if len(m["spheres"]) > j else np.nan
-                          for m in sp])
+                          for m in spheres])
             if np.nanmax(f) > 0:
                 ax.plot(ts, f, lw=1.0, label=f"{name} (peak {np.nanmax(f):.1f} N)")
             else:
@@ -141,19 +141,19 @@ def _overview(fig, s) -> None:
     _style(ax, "t [s]", "|F_o| [N]", "(d) virtual force per sphere")
     # (e) torques and contact
     ax = fig.add_subplot(gs[2, 1])
-    if js:
-        tau = stack(js, "torque")
+    if joint_state:
+        tau = stack(joint_state, "torque")
         for i in range(tau.shape[1]):
             ax.plot(tj, tau[:, i], lw=0.9, label=f"τ{i + 1}")
         ax.legend(fontsize=7, ncol=min(tau.shape[1], 7), loc="upper left")
     tc, ct = topic_messages(s, "/contact")
     contact = False
     if ct:
-        fc = np.linalg.norm(stack(ct, "force", 3), axis=1)
-        contact = bool(np.nanmax(fc) > 0)
+        contact_force = np.linalg.norm(stack(ct, "force", 3), axis=1)
+        contact = bool(np.nanmax(contact_force) > 0)
         if contact:
             ax2 = ax.twinx()
-            ax2.plot(tc, fc, "k", lw=1.0, alpha=0.7, label="|F_c|")
+            ax2.plot(tc, contact_force, "k", lw=1.0, alpha=0.7, label="|F_c|")
             ax2.set_ylabel("contact |F_c| [N]")
             ax2.tick_params(direction="in", labelsize=8)
             ax2.legend(fontsize=7, loc="upper right")

@@ -115,8 +115,8 @@ class LogScan:
 
     def is_cdr(self, channel_id: int) -> bool:
         ch = self.channels.get(channel_id)
-        sc = self.schemas.get(ch.schema_id) if ch else None
-        return ch is not None and ch.message_encoding == "cdr" and sc is not None and sc.encoding == "ros2msg"
+        schema = self.schemas.get(ch.schema_id) if ch else None
+        return ch is not None and ch.message_encoding == "cdr" and schema is not None and schema.encoding == "ros2msg"
 
     def cdr_decoder(self, channel_id: int):
         """The :class:`ncic.record.cdr.BatchDecoder` of a CDR channel (cached)."""
@@ -192,17 +192,17 @@ def chunk_records(chunk: Chunk) -> list:
     while pos < n:
         if pos + 9 > n:
             raise ValueError("chunk ends inside a record header")
-        op, length = unpack_op(data, pos)
+        opcode, length = unpack_op(data, pos)
         end = pos + 9 + length
         if end > n:
             raise ValueError("chunk ends inside a record")
-        if op == 0x05:
+        if opcode == 0x05:
             cid, seq, log_time, pub_time = unpack_msg(data, pos + 9)
             out.append(Message(channel_id=cid, sequence=seq, log_time=log_time, publish_time=pub_time,
                                data=data[pos + 31:end]))
-        elif op in (0x03, 0x04):  # Schema, Channel
+        elif opcode in (0x03, 0x04):  # Schema, Channel
             stream = ReadDataStream(io.BytesIO(data[pos + 9:end]))
-            out.append((Schema if op == 0x03 else Channel).read(stream))
+            out.append((Schema if opcode == 0x03 else Channel).read(stream))
         pos = end
     return out
 
@@ -234,8 +234,8 @@ def _scan(path: str | Path) -> LogScan:
     p = Path(path)
     if not p.is_file():
         raise LogError(f"{p}: no such file")
-    with open(p, "rb") as fh:  # the magic first: a large file that is not MCAP is never read whole
-        head = fh.read(len(MAGIC))
+    with open(p, "rb") as handle:  # the magic first: a large file that is not MCAP is never read whole
+        head = handle.read(len(MAGIC))
     if head != MAGIC:
         raise LogError(f"{p}: not an MCAP file (bad or missing magic)")
     data = p.read_bytes()
@@ -246,15 +246,15 @@ def _scan(path: str | Path) -> LogScan:
         if pos + 9 > n:
             out.error = "file ends inside a record header"
             break
-        op, length = _OPLEN.unpack_from(data, pos)
+        opcode, length = _OPLEN.unpack_from(data, pos)
         end = pos + 9 + length
         if end > n:
-            out.error = (f"file ends inside a record (opcode 0x{op:02x}, {length} bytes announced, "
+            out.error = (f"file ends inside a record (opcode 0x{opcode:02x}, {length} bytes announced, "
                          f"{n - pos - 9} present)")
-            if op == 0x06 and n - pos - 9 >= 16:  # chunk: its first fields are start/end log time
+            if opcode == 0x06 and n - pos - 9 >= 16:  # chunk: its first fields are start/end log time
                 out.tail_chunk_span_ns = struct.unpack_from("<QQ", data, pos + 9)
             break
-        if op == 0x07:  # MessageIndex: not needed for a sequential read (and slow to parse)
+        if opcode == 0x07:  # MessageIndex: not needed for a sequential read (and slow to parse)
             pos = end
             continue
         raw = data[pos:end]

@@ -24,50 +24,50 @@ def _runs_time(t: np.ndarray, flag: np.ndarray) -> float:
     return float(np.sum(dt[flag]))
 
 
-def _spheres_loop(ts, smsgs, to, omsgs) -> dict:
+def _spheres_loop(t_spheres, smsgs, t_objects, omsgs) -> dict:
     """Per sphere: peak |F|, minimum object distance and clearance (any message shapes)."""
-    names = [sp["name"] for sp in smsgs[0]["spheres"]]
+    names = [sphere["name"] for sphere in smsgs[0]["spheres"]]
     peak = {n: 0.0 for n in names}
     dmin = {n: float("inf") for n in names}
     clear = {n: float("inf") for n in names}
     for k, m in enumerate(smsgs):
         obj = None
         if omsgs:
-            j = int(np.searchsorted(to, ts[k], side="right")) - 1  # latest objects at or before t
+            j = int(np.searchsorted(t_objects, t_spheres[k], side="right")) - 1  # latest objects at or before t
             if j >= 0:
                 o = omsgs[j]
                 p = np.asarray(o["positions"], dtype=float).reshape(-1, 3)
                 valid = np.asarray(o.get("valid", [True] * len(p)), dtype=bool)
                 obj = p[valid[: len(p)]] if len(valid) == len(p) else p
-        for sp in m["spheres"]:
-            n = sp["name"]
-            f = float(np.linalg.norm(sp["force"]))
+        for sphere in m["spheres"]:
+            n = sphere["name"]
+            f = float(np.linalg.norm(sphere["force"]))
             peak[n] = max(peak.get(n, 0.0), f)
             if obj is not None and len(obj):
-                d = float(np.min(np.linalg.norm(obj - np.asarray(sp["center"], dtype=float), axis=1)))
+                d = float(np.min(np.linalg.norm(obj - np.asarray(sphere["center"], dtype=float), axis=1)))
                 if d < dmin.get(n, np.inf):
                     dmin[n] = d
-                    clear[n] = d - float(sp["radius"])
+                    clear[n] = d - float(sphere["radius"])
     return {n: {"peak_force_N": peak[n],
                 "min_distance_m": None if not np.isfinite(dmin[n]) else dmin[n],
                 "min_clearance_m": None if not np.isfinite(clear[n]) else clear[n]}
             for n in peak}
 
 
-def _spheres_vectorised(ts, smsgs, to, omsgs) -> dict | None:
+def _spheres_vectorised(t_spheres, smsgs, t_objects, omsgs) -> dict | None:
     """:func:`_spheres_loop` with numpy when every message has the same spheres and object count
     (every log ncic writes); None otherwise. Same numbers: the same norms, minima and ties (the
     first minimum in time wins)."""
-    names = [sp["name"] for sp in smsgs[0]["spheres"]]
+    names = [sphere["name"] for sphere in smsgs[0]["spheres"]]
     k = len(names)
     try:
         if any(len(m["spheres"]) != k for m in smsgs) or any(
-                [sp["name"] for sp in m["spheres"]] != names for m in (smsgs[0], smsgs[-1])):
+                [sphere["name"] for sphere in m["spheres"]] != names for m in (smsgs[0], smsgs[-1])):
             return None
-        c = np.array([[sp["center"] for sp in m["spheres"]] for m in smsgs], dtype=float).reshape(len(smsgs), k, 3)
-        f = np.array([[sp["force"] for sp in m["spheres"]] for m in smsgs], dtype=float).reshape(len(smsgs), k, 3)
-        r = np.array([[sp["radius"] for sp in m["spheres"]] for m in smsgs], dtype=float)
-        if any([sp["name"] for sp in m["spheres"]] != names for m in smsgs):
+        c = np.array([[s["center"] for s in m["spheres"]] for m in smsgs], dtype=float).reshape(len(smsgs), k, 3)
+        f = np.array([[s["force"] for s in m["spheres"]] for m in smsgs], dtype=float).reshape(len(smsgs), k, 3)
+        r = np.array([[sphere["radius"] for sphere in m["spheres"]] for m in smsgs], dtype=float)
+        if any([sphere["name"] for sphere in m["spheres"]] != names for m in smsgs):
             return None
     except (KeyError, ValueError, TypeError):
         return None
@@ -85,7 +85,7 @@ def _spheres_vectorised(ts, smsgs, to, omsgs) -> dict | None:
             v = np.asarray(o.get("valid", [True] * p), dtype=bool)
             val.append(v if len(v) == p else np.ones(p, bool))
         positions, valid_mask = np.array(pts).reshape(len(pts), p, 3), np.array(val).reshape(len(pts), p)
-        j = np.searchsorted(to, ts, side="right") - 1  # latest objects at or before t
+        j = np.searchsorted(t_objects, t_spheres, side="right") - 1  # latest objects at or before t
         has = j >= 0
         if p and has.any():
             jj = j[has]
@@ -133,11 +133,11 @@ def stats(path: str | Path) -> dict:
         else:
             out["saturation_s"] = None
     # -------- spheres vs objects
-    ts, smsgs = topic_messages(s, "/virtual_spheres")
-    to, omsgs = topic_messages(s, "/objects")
+    t_spheres, smsgs = topic_messages(s, "/virtual_spheres")
+    t_objects, omsgs = topic_messages(s, "/objects")
     if smsgs:
-        fast = _spheres_vectorised(ts, smsgs, to, omsgs)
-        out["spheres"] = fast if fast is not None else _spheres_loop(ts, smsgs, to, omsgs)
+        fast = _spheres_vectorised(t_spheres, smsgs, t_objects, omsgs)
+        out["spheres"] = fast if fast is not None else _spheres_loop(t_spheres, smsgs, t_objects, omsgs)
     if omsgs and any("latency" in m for m in omsgs):  # the object source and its frames' latency
         lat = np.array([m.get("latency", np.nan) for m in omsgs], dtype=float)
         lat = lat[np.isfinite(lat)]
@@ -160,10 +160,10 @@ def format_stats(d: dict) -> str:
     us = 1e6
     out = [f"{d['path']}" + (f"  ({d['duration_s']:.3f} s)" if "duration_s" in d else "")]
     if "loop" in d:
-        lp = d["loop"]
-        j, c = lp["jitter_s"], lp["compute_s"]
-        out.append(f"loop      {lp['ticks']} ticks at {lp['period_s'] * 1e3:.3f} ms; jitter p50/p99/max "
-                 f"{j['p50'] * us:.1f}/{j['p99'] * us:.1f}/{j['max'] * us:.1f} µs; overruns {lp['overruns']}")
+        loop = d["loop"]
+        j, c = loop["jitter_s"], loop["compute_s"]
+        out.append(f"loop      {loop['ticks']} ticks at {loop['period_s'] * 1e3:.3f} ms; jitter p50/p99/max "
+                 f"{j['p50'] * us:.1f}/{j['p99'] * us:.1f}/{j['max'] * us:.1f} µs; overruns {loop['overruns']}")
         out.append(f"compute   p50/p99/max {c['p50'] * us:.1f}/{c['p99'] * us:.1f}/{c['max'] * us:.1f} µs")
     if "torque_peak" in d:
         out.append("torque    peak |τ| " + " ".join(f"{x:.3g}" for x in d["torque_peak"]) + " N·m")
@@ -185,7 +185,7 @@ def format_stats(d: dict) -> str:
     if "spheres" in d:
         out.append(f"{'sphere':<16} {'peak |F| [N]':>12} {'min dist [m]':>13} {'clearance [m]':>14}")
         for n, v in d["spheres"].items():
-            md = "—" if v["min_distance_m"] is None else f"{v['min_distance_m']:.4f}"
+            min_dist = "—" if v["min_distance_m"] is None else f"{v['min_distance_m']:.4f}"
             mc = "—" if v["min_clearance_m"] is None else f"{v['min_clearance_m']:+.4f}"
-            out.append(f"{n:<16} {v['peak_force_N']:>12.3f} {md:>13} {mc:>14}")
+            out.append(f"{n:<16} {v['peak_force_N']:>12.3f} {min_dist:>13} {mc:>14}")
     return "\n".join(out)

@@ -132,29 +132,31 @@ def row_from_messages(lay: TickLayout, msgs: dict[str, dict], row: np.ndarray | 
             dst = v[name].reshape(-1)
             dst[: min(len(a), len(dst))] = a[: len(dst)]
 
-    js, ee, ob = msgs.get("/joint_state", {}), msgs.get("/end_effector", {}), msgs.get("/objects", {})
-    vs, ct, lp, rb = (msgs.get(tp, {}) for tp in ("/virtual_spheres", "/contact", "/loop", "/robust"))
+    joint_state, end_effector, objects = (msgs.get(topic, {})
+                                          for topic in ("/joint_state", "/end_effector", "/objects"))
+    spheres, contact, loop, robust = (msgs.get(topic, {})
+                                      for topic in ("/virtual_spheres", "/contact", "/loop", "/robust"))
     t = next((m["t"] for m in msgs.values() if "t" in m), 0.0)
     row[0] = t
     for name, key in (("q", "position"), ("dq", "velocity"), ("qdd", "acceleration"), ("tau", "torque"),
                       ("saturated", "saturated")):
-        put(name, js.get(key))
+        put(name, joint_state.get(key))
     for name, key in (("X", "position"), ("Xd", "desired"), ("Xdot", "velocity")):
-        put(name, ee.get(key))
-    put("obj_pos", ob.get("positions"))
-    put("obj_valid", ob.get("valid"))
-    put("obj_stamp", ob.get("stamp", t if ob else None))
-    lat = ob.get("latency")  # null (JSON), NaN (CDR) or absent (logs from before): unknown
+        put(name, end_effector.get(key))
+    put("obj_pos", objects.get("positions"))
+    put("obj_valid", objects.get("valid"))
+    put("obj_stamp", objects.get("stamp", t if objects else None))
+    lat = objects.get("latency")  # null (JSON), NaN (CDR) or absent (logs from before): unknown
     put("obj_latency", math.nan if lat is None else lat)
-    sp = vs.get("spheres") or []
+    sp = spheres.get("spheres") or []
     if sp:
         put("centres", [s["center"] for s in sp])
         put("forces", [s["force"] for s in sp])
         put("active", [s["active"] for s in sp])
-    put("contact", ct.get("force"))
+    put("contact", contact.get("force"))
     for name in ("period", "compute", "overrun"):
-        put(name, lp.get(name))
+        put(name, loop.get(name))
     if lay.robust:
         for name, key in (("Xv", "ideal"), ("e", "error"), ("EV", "correction")):
-            put(name, rb.get(key))
+            put(name, robust.get(key))
     return row

@@ -282,10 +282,10 @@ class McapSink:
     def write(self, handle: int, t: float, msg, now: float | None = None) -> None:
         """Encode and add one message: msg a dict (or already-encoded JSON bytes); a dict for a
         binary per-tick topic is encoded as its CDR message (TopicCodec.encode_dict)."""
-        ns = to_ns(t)
-        if self._would_stretch(ns, ns):  # it would make the chunk span ≥ chunk_ms (also a late event)
+        stamp_ns = to_ns(t)
+        if self._would_stretch(stamp_ns, stamp_ns):  # it would make the chunk span ≥ chunk_ms (also a late event)
             self.flush()
-        self._open(ns, ns, now)
+        self._open(stamp_ns, stamp_ns, now)
         codec = self._cdr.get(handle)
         if codec is not None:
             data = codec.encode_dict(msg)
@@ -294,15 +294,15 @@ class McapSink:
         seq = self._seq[handle]
         self._seq[handle] = seq + 1
         cid = self._channels[handle]
-        rec = _MSG.pack(0x05, 22 + len(data), cid, seq & 0xFFFFFFFF, ns, ns) + data
-        ix = self._idx.get(cid)
-        if ix is None:
-            ix = self._idx[cid] = ([], [], [], [])  # JSON: times, offsets; rows: time arrays, offset arrays
-        ix[0].append(ns)
-        ix[1].append(self._seg_bytes)
+        rec = _MSG.pack(0x05, 22 + len(data), cid, seq & 0xFFFFFFFF, stamp_ns, stamp_ns) + data
+        index = self._idx.get(cid)
+        if index is None:
+            index = self._idx[cid] = ([], [], [], [])  # JSON: times, offsets; rows: time arrays, offset arrays
+        index[0].append(stamp_ns)
+        index[1].append(self._seg_bytes)
         self._segs.append(rec)
         self._seg_bytes += len(rec)
-        self._count(cid, 1, ns, ns)
+        self._count(cid, 1, stamp_ns, stamp_ns)
         self.per_topic[self._topics[handle]] += 1
 
     def _count(self, cid: int, n: int, lo: int, hi: int) -> None:
@@ -322,14 +322,14 @@ class McapSink:
         ns_all = rows_to_ns(rows[:, 0])
         i, n = 0, len(rows)
         while i < n:
-            ns = ns_all[i:]
+            stamp_ns = ns_all[i:]
             # largest prefix that keeps the open chunk < chunk_ms (and under chunk_bytes)
             if self._chunk_t0 is None:
-                lo0, hi0 = int(ns[0]), int(ns[0])
+                lo0, hi0 = int(stamp_ns[0]), int(stamp_ns[0])
             else:
                 lo0, hi0 = self._chunk_t0, self._chunk_t1
-            span = np.maximum(np.maximum.accumulate(ns), hi0) - np.minimum(np.minimum.accumulate(ns), lo0)
-            k = int(np.argmax(span >= self._chunk_ns)) if span[-1] >= self._chunk_ns else len(ns)
+            span = np.maximum(np.maximum.accumulate(stamp_ns), hi0) - np.minimum(np.minimum.accumulate(stamp_ns), lo0)
+            k = int(np.argmax(span >= self._chunk_ns)) if span[-1] >= self._chunk_ns else len(stamp_ns)
             room = max(0, (self._chunk_bytes - self._seg_bytes) // enc.size)
             k = min(k, room)
             if k == 0:
@@ -339,17 +339,17 @@ class McapSink:
                     self.flush()
                     continue
             part = rows[i:i + k]
-            pns = ns[:k]
+            pns = stamp_ns[:k]
             lo, hi = int(pns.min()), int(pns.max())
             self._open(lo, hi, now)
             raw = enc.encode(part, pns, self._tick_seq)
             base = self._seg_bytes + np.arange(k, dtype=np.int64) * enc.size
             for cid, off in zip(enc.channel_ids, enc.record_offsets):
-                ix = self._idx.get(cid)
-                if ix is None:
-                    ix = self._idx[cid] = ([], [], [], [])
-                ix[2].append(pns)
-                ix[3].append(base + off)
+                index = self._idx.get(cid)
+                if index is None:
+                    index = self._idx[cid] = ([], [], [], [])
+                index[2].append(pns)
+                index[3].append(base + off)
                 self._count(cid, k, lo, hi)
             for c in enc.codecs:
                 self.per_topic[c.topic] += k
@@ -397,9 +397,9 @@ class McapSink:
         offsets = {}
         parts = []
         for cid in sorted(self._idx):
-            ts, offs, ta, oa = self._idx[cid]
-            t = np.concatenate(ta + [np.asarray(ts, dtype=np.int64)])
-            o = np.concatenate(oa + [np.asarray(offs, dtype=np.int64)])
+            ts, offs, time_arrays, offset_arrays = self._idx[cid]
+            t = np.concatenate(time_arrays + [np.asarray(ts, dtype=np.int64)])
+            o = np.concatenate(offset_arrays + [np.asarray(offs, dtype=np.int64)])
             if len(t) > 1 and np.any(np.diff(t) < 0):  # readers expect log-time order in an index
                 order = np.argsort(t, kind="stable")
                 t, o = t[order], o[order]
