@@ -297,9 +297,9 @@ class ControllerCfg(Strict):
 
     @model_validator(mode="after")
     def _one_ee_sphere(self) -> ControllerCfg:
-        ee = [i for i, s in enumerate(self.spheres) if s.at == "end_effector"]
-        if len(ee) > 1:
-            raise ValueError(f"spheres: at most one sphere at the end_effector (found {len(ee)})")
+        ee_spheres = [i for i, s in enumerate(self.spheres) if s.at == "end_effector"]
+        if len(ee_spheres) > 1:
+            raise ValueError(f"spheres: at most one sphere at the end_effector (found {len(ee_spheres)})")
         names = [s.name for s in self.spheres]
         if len(set(names)) != len(names):
             raise ValueError("spheres: names must be unique")
@@ -455,10 +455,10 @@ def apply_set(raw: dict[str, Any], assignment: str) -> None:
         raise ConfigError(str(e).replace(": not valid YAML", ": value is not valid YAML", 1)) from None
     steps: list[str | int] = []
     for part in path.split("."):
-        pm = _PART_RE.fullmatch(part)
-        assert pm is not None
-        steps.append(pm.group(1))
-        steps.extend(int(i) for i in re.findall(r"\[(\d+)\]", pm.group(2)))
+        part_match = _PART_RE.fullmatch(part)
+        assert part_match is not None
+        steps.append(part_match.group(1))
+        steps.extend(int(i) for i in re.findall(r"\[(\d+)\]", part_match.group(2)))
     node: Any = raw
     for i, step in enumerate(steps[:-1]):
         nxt = steps[i + 1]
@@ -549,7 +549,7 @@ def _children(node: yaml.Node) -> list[yaml.Node]:
     if isinstance(node, yaml.SequenceNode):
         return list(node.value)
     if isinstance(node, yaml.MappingNode):
-        return [x for kv in node.value for x in kv]
+        return [x for pair in node.value for x in pair]
     return []
 
 

@@ -249,10 +249,10 @@ def _finish(
     """Checks, unbounded limits for converted joints, reduction and the LoadedRobot record."""
     source = f"robot {name!r} ({path})"
     _check_joints(full, source)
-    for jn in continuous:  # after _check_joints every joint has one coordinate
-        iq = full.joints[full.getJointId(jn)].idx_q
-        full.lowerPositionLimit[iq] = -np.inf
-        full.upperPositionLimit[iq] = np.inf
+    for joint_name in continuous:  # after _check_joints every joint has one coordinate
+        idx_q = full.joints[full.getJointId(joint_name)].idx_q
+        full.lowerPositionLimit[idx_q] = -np.inf
+        full.upperPositionLimit[idx_q] = np.inf
     model, locked_t, lock_values = _reduce(full, locked, source)
     if model.nv == 0:
         raise RobotLoadError(f"{source}: no movable joints left")
@@ -327,21 +327,21 @@ def _load_named(name: str, spec: NamedRobot, locked: Sequence[str] | None) -> Lo
         xml, continuous = _convert_continuous(text, str(path))
         full = _build(xml, str(path))
         for j in range(1, full.njoints):
-            jn = full.names[j]
-            if erd_model.existJointName(jn) and full.joints[j].nv == 1:
+            joint_name = full.names[j]
+            if erd_model.existJointName(joint_name) and full.joints[j].nv == 1:
                 full.armature[full.joints[j].idx_v] = erd_model.armature[
-                    erd_model.joints[erd_model.getJointId(jn)].idx_v
+                    erd_model.joints[erd_model.getJointId(joint_name)].idx_v
                 ]
     _check_joints(full, f"robot {name!r} ({path})")
     # Reference posture (SRDF) mapped to full's coordinates: a unit-circle pair (cos, sin) -> angle.
     q_full = np.zeros(full.nq)
     for j in range(1, full.njoints):
-        jn = full.names[j]
-        if not erd_model.existJointName(jn):
+        joint_name = full.names[j]
+        if not erd_model.existJointName(joint_name):
             continue
-        ej = erd_model.joints[erd_model.getJointId(jn)]
-        qe = wrapper.q0[ej.idx_q : ej.idx_q + ej.nq]
-        q_full[full.joints[j].idx_q] = math.atan2(qe[1], qe[0]) if ej.nq == 2 else qe[0]
+        erd_joint = erd_model.joints[erd_model.getJointId(joint_name)]
+        q_erd = wrapper.q0[erd_joint.idx_q : erd_joint.idx_q + erd_joint.nq]
+        q_full[full.joints[j].idx_q] = math.atan2(q_erd[1], q_erd[0]) if erd_joint.nq == 2 else q_erd[0]
     lock = spec.locked_joints if locked is None else tuple(locked)
     keep = [full.joints[j].idx_q for j in range(1, full.njoints) if full.names[j] not in lock]
     return _finish(name, full, path, text, lock, continuous, q_full[keep], spec.end_effector)

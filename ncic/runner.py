@@ -69,8 +69,8 @@ class RunSummary:
              f"  duration         {self.sim_time:.3f} s controller time, {self.ticks} ticks, "
              f"{self.wall_time:.2f} s wall ({self.sim_time / max(self.wall_time, 1e-9):.1f}x real time)"]
         if self.peak_virtual_force:
-            pk = ", ".join(f"{k} {v:.2f}" for k, v in self.peak_virtual_force.items())
-            out.append(f"  peak |F_o| [N]   {pk}")
+            peaks = ", ".join(f"{k} {v:.2f}" for k, v in self.peak_virtual_force.items())
+            out.append(f"  peak |F_o| [N]   {peaks}")
         out.append(f"  min distance     object to sphere centre {self.min_object_distance:.4f} m"
                  if np.isfinite(self.min_object_distance) else "  min distance     no object seen")
         out.append(f"  peak contact     {self.peak_contact_force:.2f} N")
@@ -167,12 +167,12 @@ def backend_context(cfg: RunConfig, robot: LoadedRobot, period: float) -> Backen
     resolved arm (initial posture, gravity, end-effector, seed, simulated world)."""
     from hal.objects.config import source_config, world_objects
 
-    rc = cfg.robot
+    robot_cfg = cfg.robot
     return BackendContext(
         section=cfg.backend, robot=robot, period=period,
-        q0=None if rc.q0 is None else np.asarray(rc.q0, dtype=float),
-        gravity=None if rc.gravity is None else np.asarray(rc.gravity, dtype=float),
-        end_effector=rc.end_effector or robot.end_effector, seed=cfg.seed, world=world_objects(cfg),
+        q0=None if robot_cfg.q0 is None else np.asarray(robot_cfg.q0, dtype=float),
+        gravity=None if robot_cfg.gravity is None else np.asarray(robot_cfg.gravity, dtype=float),
+        end_effector=robot_cfg.end_effector or robot.end_effector, seed=cfg.seed, world=world_objects(cfg),
         sensor_objects=source_config(cfg).kind != "simulated", read_recording=_read_recording)
 
 

@@ -85,39 +85,40 @@ def quantum(lo: float, hi: float, bits: int) -> float:
 
 def mit_pack_command(lim: MitLimits, p: float, v: float, kp: float, kd: float, t: float) -> bytes:
     """The 8-byte command: p[16] v[12] kp[12] kd[12] t[12], big-endian bit order."""
-    pi = float_to_uint(p, -lim.p_max, lim.p_max, P_BITS)
-    vi = float_to_uint(v, -lim.v_max, lim.v_max, V_BITS)
+    p_int = float_to_uint(p, -lim.p_max, lim.p_max, P_BITS)
+    v_int = float_to_uint(v, -lim.v_max, lim.v_max, V_BITS)
     kpi = float_to_uint(kp, 0.0, lim.kp_max, KP_BITS)
     kdi = float_to_uint(kd, 0.0, lim.kd_max, KD_BITS)
-    ti = float_to_uint(t, -lim.t_max, lim.t_max, T_BITS)
-    return bytes((pi >> 8, pi & 0xFF, vi >> 4, ((vi & 0xF) << 4) | (kpi >> 8), kpi & 0xFF,
-                  kdi >> 4, ((kdi & 0xF) << 4) | (ti >> 8), ti & 0xFF))
+    t_int = float_to_uint(t, -lim.t_max, lim.t_max, T_BITS)
+    return bytes((p_int >> 8, p_int & 0xFF, v_int >> 4, ((v_int & 0xF) << 4) | (kpi >> 8), kpi & 0xFF,
+                  kdi >> 4, ((kdi & 0xF) << 4) | (t_int >> 8), t_int & 0xFF))
 
 
 def mit_unpack_command(lim: MitLimits, d: bytes) -> tuple[float, float, float, float, float]:
     """(p, v, kp, kd, t) of an 8-byte command (what the actuator's firmware does)."""
-    pi = (d[0] << 8) | d[1]
-    vi = (d[2] << 4) | (d[3] >> 4)
+    p_int = (d[0] << 8) | d[1]
+    v_int = (d[2] << 4) | (d[3] >> 4)
     kpi = ((d[3] & 0xF) << 8) | d[4]
     kdi = (d[5] << 4) | (d[6] >> 4)
-    ti = ((d[6] & 0xF) << 8) | d[7]
-    return (uint_to_float(pi, -lim.p_max, lim.p_max, P_BITS), uint_to_float(vi, -lim.v_max, lim.v_max, V_BITS),
+    t_int = ((d[6] & 0xF) << 8) | d[7]
+    return (uint_to_float(p_int, -lim.p_max, lim.p_max, P_BITS), uint_to_float(v_int, -lim.v_max, lim.v_max, V_BITS),
             uint_to_float(kpi, 0.0, lim.kp_max, KP_BITS), uint_to_float(kdi, 0.0, lim.kd_max, KD_BITS),
-            uint_to_float(ti, -lim.t_max, lim.t_max, T_BITS))
+            uint_to_float(t_int, -lim.t_max, lim.t_max, T_BITS))
 
 
 def mit_pack_reply(lim: MitLimits, motor_id: int, p: float, v: float, t: float) -> bytes:
     """The 6-byte reply: id[8] p[16] v[12] t[12]."""
-    pi = float_to_uint(p, -lim.p_max, lim.p_max, P_BITS)
-    vi = float_to_uint(v, -lim.v_max, lim.v_max, V_BITS)
-    ti = float_to_uint(t, -lim.t_max, lim.t_max, T_BITS)
-    return bytes((motor_id & 0xFF, pi >> 8, pi & 0xFF, vi >> 4, ((vi & 0xF) << 4) | (ti >> 8), ti & 0xFF))
+    p_int = float_to_uint(p, -lim.p_max, lim.p_max, P_BITS)
+    v_int = float_to_uint(v, -lim.v_max, lim.v_max, V_BITS)
+    t_int = float_to_uint(t, -lim.t_max, lim.t_max, T_BITS)
+    return bytes((motor_id & 0xFF, p_int >> 8, p_int & 0xFF, v_int >> 4, ((v_int & 0xF) << 4) | (t_int >> 8),
+                  t_int & 0xFF))
 
 
 def mit_unpack_reply(lim: MitLimits, d: bytes) -> tuple[int, float, float, float]:
     """(motor id, p, v, t) of a 6-byte reply."""
-    pi = (d[1] << 8) | d[2]
-    vi = (d[3] << 4) | (d[4] >> 4)
-    ti = ((d[4] & 0xF) << 8) | d[5]
-    return (d[0], uint_to_float(pi, -lim.p_max, lim.p_max, P_BITS),
-            uint_to_float(vi, -lim.v_max, lim.v_max, V_BITS), uint_to_float(ti, -lim.t_max, lim.t_max, T_BITS))
+    p_int = (d[1] << 8) | d[2]
+    v_int = (d[3] << 4) | (d[4] >> 4)
+    t_int = ((d[4] & 0xF) << 8) | d[5]
+    return (d[0], uint_to_float(p_int, -lim.p_max, lim.p_max, P_BITS),
+            uint_to_float(v_int, -lim.v_max, lim.v_max, V_BITS), uint_to_float(t_int, -lim.t_max, lim.t_max, T_BITS))

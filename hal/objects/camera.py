@@ -120,14 +120,14 @@ class CameraSource(ObjectSource):
     # --- the worker -----------------------------------------------------------------------
     def _frames(self):
         """(index, image) in order; None image at the end of a file."""
-        c_ = self.cfg.capture
+        capture = self.cfg.capture
         from hal.objects.vision import cv2
 
         c = cv2()
         i = 0
         while True:
             if self.files:
-                k = i % len(self.files) if c_.loop else i
+                k = i % len(self.files) if capture.loop else i
                 if k >= len(self.files):
                     return
                 img = c.imread(str(self.files[k]), c.IMREAD_UNCHANGED)
@@ -136,7 +136,7 @@ class CameraSource(ObjectSource):
             else:
                 ok, img = self.cap.read()
                 if not ok:
-                    if c_.loop and c_.video is not None:
+                    if capture.loop and capture.video is not None:
                         self.cap.set(c.CAP_PROP_POS_FRAMES, 0)
                         ok, img = self.cap.read()
                     if not ok:
@@ -145,20 +145,20 @@ class CameraSource(ObjectSource):
             i += 1
 
     def _run(self) -> None:
-        c_ = self.cfg.capture
-        if c_.device is not None:
+        capture = self.cfg.capture
+        if capture.device is not None:
             self._run_device()
             return
         wall0 = time.time()
         while self._t_ctrl0 is None and not self._stop.is_set():  # controller-paced: wait for the first tick
-            if c_.pace == "realtime":
+            if capture.pace == "realtime":
                 break
             self._stop.wait(0.001)
         for i, img in self._frames():
             if self._stop.is_set():
                 return
             rel = i / self.fps
-            if c_.pace == "controller":
+            if capture.pace == "controller":
                 stamp = self._t_ctrl0 + rel
                 self.expected_next = stamp
                 if not self.wait_for_controller(stamp, self.lookahead_s):
@@ -171,7 +171,7 @@ class CameraSource(ObjectSource):
                     self._stop.wait(min(due - time.time(), 0.05))
                 pos, valid = self.tracker(img)
                 self.publish(pos, valid, due - self.cfg.latency_s)
-        self.event("sensor", f"end of {'video' if c_.video else 'image folder'} after {self.frames} frames",
+        self.event("sensor", f"end of {'video' if capture.video else 'image folder'} after {self.frames} frames",
                    frames=self.frames)
 
     def _run_device(self) -> None:

@@ -210,10 +210,10 @@ def _de(defs, fields: list[Field], prefix: str, scope: str, inp: _In) -> dict:
             n = 1 if f.array is None else (inp.u32() if f.array == -1 else f.array)
             items = []
             for _ in range(n):
-                ln = inp.u32()
-                inp.consts.append((inp.pos, ln))
-                items.append(inp.buf[inp.pos:inp.pos + max(ln - 1, 0)].decode())
-                inp.pos += ln
+                length = inp.u32()
+                inp.consts.append((inp.pos, length))
+                items.append(inp.buf[inp.pos:inp.pos + max(length - 1, 0)].decode())
+                inp.pos += length
             out[f.name] = items[0] if f.array is None else items
         else:
             sub = _resolve(defs, f.type, scope)
@@ -293,9 +293,9 @@ class BatchDecoder:
         idx = np.nonzero(same)[0]
         raw = np.frombuffer(b"".join(bufs[i] for i in idx), np.uint8).reshape(len(idx), size)
         ok = np.ones(len(idx), bool)
-        for o, ln in consts:  # sequence lengths and strings must equal the first message's
-            if ln:
-                ok &= (raw[:, o:o + ln] == raw[0, o:o + ln]).all(axis=1)
+        for o, length in consts:  # sequence lengths and strings must equal the first message's
+            if length:
+                ok &= (raw[:, o:o + length] == raw[0, o:o + length]).all(axis=1)
         ok &= (raw[:, :4] == raw[0, :4]).all(axis=1)
         raw = raw[ok]
         idx = idx[ok]
@@ -303,9 +303,9 @@ class BatchDecoder:
         mask[idx] = True
         cols: dict[str, np.ndarray] = {}
         if leaves:
-            dt = np.dtype({"names": [lf[0] for lf in leaves],
-                           "formats": [(lf[2], (lf[3],)) for lf in leaves],
-                           "offsets": [lf[1] for lf in leaves], "itemsize": size})
+            dt = np.dtype({"names": [leaf[0] for leaf in leaves],
+                           "formats": [(leaf[2], (leaf[3],)) for leaf in leaves],
+                           "offsets": [leaf[1] for leaf in leaves], "itemsize": size})
             rec = np.ascontiguousarray(raw).view(dt).reshape(-1)
             for path, _o, _d, _c in leaves:
                 cols[path] = rec[path]

@@ -456,7 +456,7 @@ def binary_json_schema(ros2msg_name: str) -> dict | None:
     the JSON topic's schema, with /objects.positions flat (3 numbers per point)."""
     import copy
 
-    topic = next((tp for tp, (name, _text) in ROS2MSG.items() if name == ros2msg_name), None)
+    topic = next((name_topic for name_topic, (name, _text) in ROS2MSG.items() if name == ros2msg_name), None)
     if topic is None:
         return None
     s = copy.deepcopy(TOPIC_SCHEMAS[topic])

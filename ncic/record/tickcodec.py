@@ -122,18 +122,18 @@ def topic_codecs(lay: TickLayout, names: list[str], radii) -> list[TopicCodec]:
         _, defs = parse(text)
         proto, cols = _prototype(topic, lay, list(names), radii)
         data, leaves = serialize(defs, proto)
-        f8, bools, paths = [], [], {}
+        float_leaves, bools, paths = [], [], {}
         for path, off, dt, n in leaves:
             if path not in cols:
                 continue  # a constant of the run (sphere radius)
             field, start = cols[path]
             col = lay.offsets[field][0] + start
-            (f8 if dt == "<f8" else bools).append((off, col, n))
+            (float_leaves if dt == "<f8" else bools).append((off, col, n))
             paths[col] = path
             if dt not in ("<f8", "|u1"):
                 raise AssertionError(f"{topic}.{path}: unexpected leaf type {dt}")
         nan = (lay.offsets["obj_latency"][0],) if topic == "/objects" else ()
-        out.append(TopicCodec(topic, name, text, data, f8, bools, paths, lay.size, nan))
+        out.append(TopicCodec(topic, name, text, data, float_leaves, bools, paths, lay.size, nan))
     return out
 
 

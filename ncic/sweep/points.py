@@ -51,20 +51,20 @@ def split_values(text: str) -> list[str]:
     """Split ``V1,V2,...`` at the commas outside brackets, braces and quotes, so that YAML
     values such as ``[200, 200]`` or ``{kind: hold}`` stay whole."""
     out, depth, quote, cur = [], 0, "", []
-    for ch in text:
+    for char in text:
         if quote:
-            quote = "" if ch == quote else quote
-        elif ch in "'\"":
-            quote = ch
-        elif ch in "[{":
+            quote = "" if char == quote else quote
+        elif char in "'\"":
+            quote = char
+        elif char in "[{":
             depth += 1
-        elif ch in "]}":
+        elif char in "]}":
             depth -= 1
-        elif ch == "," and depth == 0:
+        elif char == "," and depth == 0:
             out.append("".join(cur).strip())
             cur = []
             continue
-        cur.append(ch)
+        cur.append(char)
     out.append("".join(cur).strip())
     return out
 
@@ -135,8 +135,8 @@ def _combos(grids: list[tuple[str, list[str]]], zip_: bool) -> list[list[tuple[s
         if len(n) != 1:
             lens = ", ".join(f"{k}: {len(v)}" for k, v in grids)
             raise ConfigError(f"--zip: every --grid needs the same number of values ({lens})")
-        return [[(k, vs[i]) for k, vs in grids] for i in range(n.pop())]
-    return [list(zip(keys, combo)) for combo in itertools.product(*(vs for _, vs in grids))]
+        return [[(k, values[i]) for k, values in grids] for i in range(n.pop())]
+    return [list(zip(keys, combo)) for combo in itertools.product(*(values for _, values in grids))]
 
 
 def build_points(config: str | Path, grids: list[str] = (), *, zip_: bool = False, samples: int = 0,
