@@ -95,7 +95,7 @@ class ReplayBackend(Backend):
         self.joint_names = inner.joint_names
         #: the sim options (the Session looks at ``cfg.camera``); replayed readings are exact copies
         self.cfg = getattr(inner, "cfg", None)
-        self._planes = tuple((pl.point, pl.normal) for pl in getattr(inner, "planes", ()))
+        self._planes = tuple((plane.point, plane.normal) for plane in getattr(inner, "planes", ()))
 
     def _now(self) -> float:
         return float(self.inner.read().t)

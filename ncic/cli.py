@@ -25,13 +25,13 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"ncic: error: {message}\n")
 
 
-def _session(args, **kw):
+def _session(args, **session_kwargs):
     from ncic.runner import Session
 
     cfg, raw = load_config(args.config, args.set or [])
     text = Path(args.config).read_text()
     return Session(cfg, config_text=text if not args.set else dump_yaml(cfg),
-                   base_dir=Path(args.config).resolve().parent, **kw)
+                   base_dir=Path(args.config).resolve().parent, **session_kwargs)
 
 
 def _verdicts(session) -> tuple[list[str], bool, str]:
@@ -98,9 +98,9 @@ def cmd_check(args) -> int:
     return 0
 
 
-def add_live_arguments(sp) -> None:
+def add_live_arguments(parser) -> None:
     """``--live [HOST:]PORT`` and its options (``ncic run`` and ``ncic replay``)."""
-    g = sp.add_argument_group("live stream (Foxglove WebSocket; see README 'Watch it live')")
+    g = parser.add_argument_group("live stream (Foxglove WebSocket; see README 'Watch it live')")
     g.add_argument("--live", nargs="?", const="127.0.0.1:8765", metavar="[HOST:]PORT",
                    help="stream to Foxglove while running (default 127.0.0.1:8765; port 0 = any free port)")
     g.add_argument("--live-rate-3d", type=float, default=30.0, metavar="HZ",
@@ -149,9 +149,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"ncic {__version__}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    def common(sp):
-        sp.add_argument("config", help="YAML run configuration")
-        sp.add_argument("--set", action="append", metavar="KEY.PATH=VALUE",
+    def common(parser):
+        parser.add_argument("config", help="YAML run configuration")
+        parser.add_argument("--set", action="append", metavar="KEY.PATH=VALUE",
                         help="override a config value (YAML-parsed), e.g. controller.spheres[0].Ko=[200,200]")
 
     r = sub.add_parser("run", help="run a scenario (simulated or on hardware), recording to MCAP")

@@ -410,9 +410,9 @@ class LoopStats:
                 f"stop: {self.stop_reason}")
 
 
-def _with_max(p: Percentiles, mx: int) -> Percentiles:
+def _with_max(p: Percentiles, max_ns: int) -> Percentiles:
     """Percentiles over the ring, max over the whole run."""
-    return Percentiles(p.p50, p.p99, p.p999, float(max(mx, p.max)))
+    return Percentiles(p.p50, p.p99, p.p999, float(max(max_ns, p.max)))
 
 
 # --------------------------------------------------------------------------------------------

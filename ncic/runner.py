@@ -295,10 +295,10 @@ class Session:
             closed_loop = ClosedLoopSim(backend.sim_world(), ctrl.policy, self.limits, self.period)
         observer = self.observer
 
-        def on_tick(fr: TickFrame) -> None:
+        def on_tick(frame: TickFrame) -> None:
             if observer is not None:
-                observer(fr.state, fr.objects, fr.out)
-            progress.update(fr.t, loop, fr.out)
+                observer(frame.state, frame.objects, frame.out)
+            progress.update(frame.t, loop, frame.out)
 
         rec_every = max(1, int(round(0.1 * rate_hz)))  # poll the writer every 0.1 s of ticks
         read_count = [0]

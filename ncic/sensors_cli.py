@@ -106,30 +106,30 @@ def cmd_calibrate_plane(args) -> int:
 
     items, key = _correspondences(args.yaml)
     try:
-        cs = TypeAdapter(list[Correspondence]).validate_python(items)
+        correspondences = TypeAdapter(list[Correspondence]).validate_python(items)
     except ValidationError as e:
         raise validation_to_config_error(e, prefix=key) from None
     try:
-        homography = PlaneHomography([c.pixel for c in cs], [c.world for c in cs])
+        homography = PlaneHomography([c.pixel for c in correspondences], [c.world for c in correspondences])
     except HomographyError as e:
         raise ConfigError(f"{key}: {e}") from None
     err = homography.reprojection()
     np.set_printoptions(precision=6, suppress=False)
-    reporter.out(f"# plane homography from {len(cs)} correspondences (pixel -> world x, y); DLT conditioning "
-                 f"{homography.conditioning:.3g}")
+    reporter.out(f"# plane homography from {len(correspondences)} correspondences (pixel -> world x, y); "
+                 f"DLT conditioning {homography.conditioning:.3g}")
     reporter.out("H:")
     for row in homography.H:
         reporter.out("  [" + ", ".join(f"{x: .9g}" for x in row) + "]")
     reporter.out("# residuals per correspondence")
     w = homography.to_plane(homography.pixels)
-    px = homography.to_pixel(homography.world)
-    for i, c in enumerate(cs):
+    pixels = homography.to_pixel(homography.world)
+    for i, c in enumerate(correspondences):
         reporter.out(f"  [{i}] pixel ({c.pixel[0]:.2f}, {c.pixel[1]:.2f}) -> world ({w[i, 0]:.5f}, {w[i, 1]:.5f}); "
                      f"error {1e3 * np.linalg.norm(w[i] - homography.world[i]):.3f} mm, "
-                     f"{np.linalg.norm(px[i] - homography.pixels[i]):.3f} px")
+                     f"{np.linalg.norm(pixels[i] - homography.pixels[i]):.3f} px")
     reporter.out(f"# reprojection error  RMS {1e3 * err['rms_m']:.3f} mm (max {1e3 * err['max_m']:.3f} mm); "
                  f"RMS {err['rms_px']:.3f} px (max {err['max_px']:.3f} px)")
-    if len(cs) == 4:
+    if len(correspondences) == 4:
         reporter.out("# 4 correspondences fit exactly (zero residual): add more to see the calibration's error")
     return 0
 
@@ -137,12 +137,12 @@ def cmd_calibrate_plane(args) -> int:
 def register_sensors_commands(sub) -> None:
     """Add ``ncic sensors check`` and ``ncic sensors calibrate-plane``."""
     p = sub.add_parser("sensors", help="object sources: check a sensor, calibrate a camera's plane")
-    ss = p.add_subparsers(dest="sensors_command", required=True, parser_class=type(p))
-    c = ss.add_parser("check", help="open objects.source, print rate, latency, dropouts and positions")
+    commands = p.add_subparsers(dest="sensors_command", required=True, parser_class=type(p))
+    c = commands.add_parser("check", help="open objects.source, print rate, latency, dropouts and positions")
     c.add_argument("config", help="YAML run configuration")
     c.add_argument("--seconds", type=float, default=5.0, help="how long to read (default 5)")
     c.add_argument("--set", action="append", metavar="KEY.PATH=VALUE", help="override a config value")
     c.set_defaults(func=cmd_sensors_check)
-    k = ss.add_parser("calibrate-plane", help="homography from pixel-world correspondences + reprojection error")
+    k = commands.add_parser("calibrate-plane", help="homography from pixel-world correspondences + reprojection error")
     k.add_argument("yaml", help="YAML with correspondences: [{pixel: [u, v], world: [x, y]}, ...] (or a run config)")
     k.set_defaults(func=cmd_calibrate_plane)

@@ -168,9 +168,9 @@ class CanBackend(Backend):
                     except HalError:  # the bus is gone: the enabling / cyclic path reports it
                         pass
 
-        th = threading.Thread(target=keep, name="cia402-keepalive", daemon=True)
-        self._keepalive = (stop, th)
-        th.start()
+        thread = threading.Thread(target=keep, name="cia402-keepalive", daemon=True)
+        self._keepalive = (stop, thread)
+        thread.start()
         try:
             for link in self.links:
                 link.enable()
@@ -179,10 +179,10 @@ class CanBackend(Backend):
             raise
 
     def _stop_keepalive(self) -> None:
-        ka, self._keepalive = getattr(self, "_keepalive", None), None
-        if ka is not None:
-            ka[0].set()
-            ka[1].join(1.0)
+        keepalive, self._keepalive = getattr(self, "_keepalive", None), None
+        if keepalive is not None:
+            keepalive[0].set()
+            keepalive[1].join(1.0)
 
     def _exchange(self, require_enabled: bool) -> None:
         for link in self.links:
@@ -310,10 +310,10 @@ def _world(ctx: BackendContext, cfg: CanBackendConfig):
     from hal.sim.environment import build_environment
 
     points, planes = build_environment(ctx.world)
-    ee = ctx.end_effector or ctx.robot.end_effector
-    if not ctx.robot.model.existFrame(ee):
-        raise ConfigError(f"robot.end_effector: frame {ee!r} not in the model")
-    return SimWorld(ctx.robot.model, ee, points, planes)
+    end_effector = ctx.end_effector or ctx.robot.end_effector
+    if not ctx.robot.model.existFrame(end_effector):
+        raise ConfigError(f"robot.end_effector: frame {end_effector!r} not in the model")
+    return SimWorld(ctx.robot.model, end_effector, points, planes)
 
 
 @register_backend("can")

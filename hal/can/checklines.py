@@ -19,17 +19,17 @@ def _drive_line(profile: DriveProfile, d) -> str:
     return f"{head}; {profile.drive_text(d)}"
 
 
-def backend_check_lines(be) -> list[str]:
+def backend_check_lines(backend) -> list[str]:
     """Lines for ``ncic check`` (``be`` is a :class:`hal.can.backend.CanBackend`)."""
-    c = be.cfg
+    c = backend.cfg
     profile = PROFILES.get(c.profile)
-    rate = 1.0 / be.period
+    rate = 1.0 / backend.period
     n = len(c.drives())
     lines = [f"  kind {c.kind or profile.transport}, profile {c.profile}{profile.mode_text(c)}, {n} drives, "
              + ("SIMULATED drives and arm (lockstep time)" if c.simulate else "hardware")]
-    for bl, b in zip(be.bus_loads, c.buses):
+    for load, b in zip(backend.bus_loads, c.buses):
         phase = f", FD data {(b.data_bitrate or b.bitrate) / 1e6:g} Mbit/s" if b.fd else ""
-        lines.append(f"  {bl} at {rate:g} Hz")
+        lines.append(f"  {load} at {rate:g} Hz")
         lines.append(f"    {b.interface}:{b.channel}, {b.bitrate / 1e6:g} Mbit/s{phase}")
         lines += [_drive_line(profile, d) for d in b.drives]
     for s in c.serial:
@@ -39,9 +39,9 @@ def backend_check_lines(be) -> list[str]:
     lines.append(f"  timing: reply {t.reply_timeout * 1e3:g} ms, fault after {t.missed_cycles} missed cycles "
                  f"({t.missed_cycles / rate * 1e3:g} ms), enable within {t.enable_timeout:g} s, drive watchdog "
                  f"{t.watchdog * 1e3:g} ms" + profile.timing_text(t))
-    if be.world is not None:
-        lines.append(f"  simulated world: {len(be.world.points)} object points (ideal camera), "
-                     f"{len(be.world.contact_planes)} contact surfaces (ideal wrist force sensor)")
+    if backend.world is not None:
+        lines.append(f"  simulated world: {len(backend.world.points)} object points (ideal camera), "
+                     f"{len(backend.world.contact_planes)} contact surfaces (ideal wrist force sensor)")
     for f in c.simulation.faults:
         where = f.joint or f.bus or (c.buses[0].name if c.buses else "")
         when = "at activation" if f.kind == "refuse_enable" else f"from t = {f.at:g} s"

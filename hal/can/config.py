@@ -177,14 +177,14 @@ class CanBackendConfig(_Strict):
         names = [b.name for b in self.buses]
         if len(set(names)) != len(names):
             raise ValueError(f"buses: bus names must be unique (got {names})")
-        for bi, b in enumerate(self.buses):
+        for bus_index, b in enumerate(self.buses):
             ids = [d.node_id for d in b.drives]
             if len(set(ids)) != len(ids):
-                raise ValueError(f"buses[{bi}].drives: duplicate node_id on bus {b.name}")
+                raise ValueError(f"buses[{bus_index}].drives: duplicate node_id on bus {b.name}")
             if self.simulate and b.interface != "virtual":
-                raise ValueError(f"buses[{bi}].interface: simulate: true needs interface 'virtual'")
+                raise ValueError(f"buses[{bus_index}].interface: simulate: true needs interface 'virtual'")
             if b.fd and profile.classic_can_only:
-                raise ValueError(f"buses[{bi}].fd: profile {self.profile} speaks classic CAN only")
+                raise ValueError(f"buses[{bus_index}].fd: profile {self.profile} speaks classic CAN only")
         profile.check_config(self)
         for d in drives:
             profile.complete_drive(d)

@@ -100,11 +100,11 @@ class OdrivePort(DriveLink):
             self._tx(f"w axis{a.axis}.requested_state {AXIS_STATE_CLOSED_LOOP}")
         deadline = time.monotonic() + self.timing.enable_timeout
         for a in self.axes:
-            while (st := self._read_int(f"axis{a.axis}.current_state")) != AXIS_STATE_CLOSED_LOOP:
+            while (state := self._read_int(f"axis{a.axis}.current_state")) != AXIS_STATE_CLOSED_LOOP:
                 if time.monotonic() > deadline:
                     err = self._read_int(f"axis{a.axis}.error")
                     raise HalError(f"{a.name} did not enter closed loop within {self.timing.enable_timeout} s "
-                                   f"(state {st}, error 0x{err:X})")
+                                   f"(state {state}, error 0x{err:X})")
                 time.sleep(0.005)
         for a in self.axes:
             a.q, a.dq = self._feedback(a)
@@ -150,11 +150,11 @@ class OdrivePort(DriveLink):
             q[a.index], dq[a.index] = a.q, a.dq
         if require_enabled and self.cycle % self.timing.status_every == 0:
             for a in self.axes:
-                st = self._read_int(f"axis{a.axis}.current_state")
-                if st != AXIS_STATE_CLOSED_LOOP:
+                state = self._read_int(f"axis{a.axis}.current_state")
+                if state != AXIS_STATE_CLOSED_LOOP:
                     err = self._read_int(f"axis{a.axis}.error")
                     why = " (watchdog expired)" if err & ERROR_WATCHDOG_TIMER_EXPIRED else ""
-                    raise HalError(f"{a.name} left closed loop: state {st}, error 0x{err:X}{why}")
+                    raise HalError(f"{a.name} left closed loop: state {state}, error 0x{err:X}{why}")
 
 
 # --- simulated ODrive ----------------------------------------------------------------------

@@ -226,12 +226,12 @@ class SimCia402Drive(SimulatedDrive):
 
     def _build_pdos(self) -> None:
         """Lean codecs from the mapping the master wrote into this node's OD (0x1400/0x1600, 0x1800/0x1A00)."""
-        def layout(com: int, mp: int) -> PdoLayout | None:
+        def layout(com: int, mapping: int) -> PdoLayout | None:
             cob = self._u32(com, 1)
             if cob & 0x80000000:
                 return None
-            n = self._u32(mp, 0)
-            return PdoLayout.from_mapping(cob & 0x7FF, [self._u32(mp, k) for k in range(1, n + 1)])
+            n = self._u32(mapping, 0)
+            return PdoLayout.from_mapping(cob & 0x7FF, [self._u32(mapping, k) for k in range(1, n + 1)])
         self.rpdo = layout(0x1400, 0x1600)
         self.rpdo_timeout = self._u32(0x1400, 5) / 1000.0
         self.tpdos = [p for p in (layout(0x1800 + k, 0x1A00 + k) for k in range(2)) if p is not None]
@@ -294,9 +294,9 @@ class SimCia402Drive(SimulatedDrive):
     def send_tpdos(self) -> None:
         if self.mute_tpdo or not self.tpdos:
             return
-        pos, vel, tq = self._sample()
+        pos, vel, torque = self._sample()
         values = {codec.STATUSWORD: SW[self.state], codec.POSITION_ACTUAL: pos, codec.VELOCITY_ACTUAL: vel,
-                  codec.TORQUE_ACTUAL: tq, codec.MODES_DISPLAY: self.mode}
+                  codec.TORQUE_ACTUAL: torque, codec.MODES_DISPLAY: self.mode}
         for p in self.tpdos:
             self.link.send(p.cob_id, p.fmt.pack(*(values[i] for i in p.indices)))
 

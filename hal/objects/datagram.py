@@ -54,10 +54,10 @@ class Datagram:
 
 def encode_binary(seq: int, stamp: float, frame: str, ids, positions, valid) -> bytes:
     positions = np.asarray(positions, dtype=float).reshape(-1, 3)
-    fr = frame.encode("ascii")
-    if len(fr) > 8:
+    frame_id = frame.encode("ascii")
+    if len(frame_id) > 8:
         raise DatagramError("frame id: at most 8 ASCII characters")
-    out = [HEADER.pack(MAGIC, VERSION, 0, len(positions), seq & 0xFFFFFFFF, float(stamp), fr)]
+    out = [HEADER.pack(MAGIC, VERSION, 0, len(positions), seq & 0xFFFFFFFF, float(stamp), frame_id)]
     for i, p, v in zip(ids, positions, valid):
         out.append(OBJECT.pack(int(i), 1 if v else 0, *map(float, p)))
     return b"".join(out)

@@ -65,9 +65,9 @@ class SimBackend(Backend):
         self.dynamics = PlantDynamics(model, self.plant.damping, self.ee, planes)
         self._contact = self.dynamics.contact
         self.rng = np.random.default_rng(seed)
-        nv = model.nv
-        self.tau_limit = torque_limits(cfg, nv)
-        self._tau = np.zeros(nv)
+        n_joints = model.nv
+        self.tau_limit = torque_limits(cfg, n_joints)
+        self._tau = np.zeros(n_joints)
         self._f_contact = np.zeros(3)
         self._cam_next = 0.0
         self._cam_reading = ObjectReading.empty()
@@ -156,8 +156,8 @@ class SimBackend(Backend):
     # --- dynamics (kept for tools and tests) -----------------------------------------------
     def _ee_terms(self, q: np.ndarray, v: np.ndarray):
         """(M, h, J, X, Ẋ, J̇θ̇) of the true arm at (q, v)."""
-        pt = self.dynamics.terms(q, v, ee=True)
-        return pt.M, pt.h, pt.J, pt.X, pt.Xdot, pt.Jdv
+        terms = self.dynamics.terms(q, v, ee=True)
+        return terms.M, terms.h, terms.J, terms.X, terms.Xdot, terms.Jdv
 
 
 @register_backend("sim")

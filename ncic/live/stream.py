@@ -229,8 +229,8 @@ class LiveStream:
         bind = getattr(self.encoder, "bind_layout", None)
         if bind is not None:  # an encoder whose per-tick messages depend on the layout (CDR)
             bind(layout, self._tick_names, self._tick_radii)
-        for tp, _m in tick_messages(layout, layout.new_row(), self._tick_names, self._tick_radii):
-            self.add_topic(tp, TOPIC_SCHEMAS.get(tp))
+        for topic, _m in tick_messages(layout, layout.new_row(), self._tick_names, self._tick_radii):
+            self.add_topic(topic, TOPIC_SCHEMAS.get(topic))
         self._layout = layout
 
     def set_robot_description(self, urdf_text: str, urdf_path: Path | str | None = None) -> None:
@@ -265,8 +265,8 @@ class LiveStream:
         topics = list(handles) if handles else (
             ["/joint_state", "/end_effector", "/objects", "/virtual_spheres", "/contact", "/loop", "/tf", "/scene"]
             + (["/robust"] if session.run_settings.controller.kind == "robust" else []))
-        for tp in topics + [EVENTS_TOPIC]:
-            self.add_topic(tp, TOPIC_SCHEMAS[tp])
+        for topic in topics + [EVENTS_TOPIC]:
+            self.add_topic(topic, TOPIC_SCHEMAS[topic])
         lay = getattr(rec, "_layout", None)
         if lay is not None:  # the recorder already has its tick layout: stream those topics too
             self.add_tick_layout(lay, rec._tick_names, rec._tick_radii)
@@ -274,7 +274,7 @@ class LiveStream:
         self.set_robot_description(robot.urdf_text, getattr(robot, "urdf_path", None))
         if self.wait_s > 0:  # a first SIGINT/SIGTERM (the runner counts them) ends the wait
             self.wait_for_client(self.wait_s, cancelled=lambda: getattr(session, "_signals", 0) > 0)
-        return Fanout(rec, self), (handles if handles is not None else {tp: tp for tp in topics})
+        return Fanout(rec, self), (handles if handles is not None else {topic: topic for topic in topics})
 
     # ------------------------------------------------------------------ hot path
     def push_tick(self, row: np.ndarray) -> None:
@@ -413,7 +413,7 @@ class Fanout:
     def __init__(self, rec, live: LiveStream) -> None:
         self.rec = rec
         self.live = live
-        self._topic_of: dict = {h: tp for tp, h in (rec.topics.items() if rec is not None else ())}
+        self._topic_of: dict = {h: topic for topic, h in (rec.topics.items() if rec is not None else ())}
 
     def add_topic(self, topic: str, schema: dict):
         handle = self.rec.add_topic(topic, schema) if self.rec is not None else topic
@@ -451,7 +451,7 @@ class Fanout:
 
     @property
     def topics(self) -> dict:
-        return self.rec.topics if self.rec is not None else {tp: tp for tp in self.live._channels}
+        return self.rec.topics if self.rec is not None else {topic: topic for topic in self.live._channels}
 
     def close(self, timeout: float = 30.0):
         try:

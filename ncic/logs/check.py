@@ -78,13 +78,13 @@ def check(path: str | Path, max_errors: int = 5) -> CheckReport:
         if not s.is_cdr(cid):
             continue
         cdr_topics.add(channel.topic)
-        sc = s.schemas[channel.schema_id]
-        probs = ros2msg_problems(sc.data)
+        schema_rec = s.schemas[channel.schema_id]
+        probs = ros2msg_problems(schema_rec.data)
         if probs:
             r.problems.append(f"{channel.topic}: ros2msg schema invalid: {probs[0]}")
             continue
         # the binary topics keep the JSON topics' constraints (fixed lengths, radius ≥ 0, …)
-        json_schema = binary_json_schema(sc.name)
+        json_schema = binary_json_schema(schema_rec.name)
         if json_schema is not None:
             checks[channel.topic] = compile_schema(json_schema)
     for topic, schema in s.schema_of_topic().items():

@@ -47,9 +47,9 @@ def export(path: str | Path, fmt: str = "csv", out_dir: str | Path = ".") -> dic
         r.update(flatten(m))
         rows.setdefault(topic, []).append(r)
     written: dict[str, Path] = {}
-    for topic, rs in rows.items():
+    for topic, topic_rows in rows.items():
         cols: dict[str, None] = {"log_time_ns": None}
-        for r in rs:
+        for r in topic_rows:
             for k in r:
                 cols.setdefault(k, None)
         names = list(cols)
@@ -58,11 +58,11 @@ def export(path: str | Path, fmt: str = "csv", out_dir: str | Path = ".") -> dic
             with open(f, "w", newline="") as handle:
                 w = csv.writer(handle)
                 w.writerow(names)
-                for r in rs:
+                for r in topic_rows:
                     w.writerow([_cell(r.get(k)) for k in names])
         else:
             f = out_dir / f"{_file_stem(topic)}.parquet"
-            table = pa.table({k: [r.get(k) for r in rs] for k in names})
+            table = pa.table({k: [r.get(k) for r in topic_rows] for k in names})
             pq.write_table(table, f)
         written[topic] = f
     return written

@@ -14,14 +14,14 @@ NORMAL_EVENT_KINDS = {"start", "stop", "info", "config", "scenario", "phase"}
 def info(path: str | Path) -> dict:
     """Duration, topics with counts and rates, metadata, attachments, events and faults."""
     s = scan(path)
-    per: dict[str, list[int]] = {ch.topic: [] for ch in s.channels.values()}
+    per: dict[str, list[int]] = {channel.topic: [] for channel in s.channels.values()}
     for m in s.messages:
         per.setdefault(s.topic_of(m.channel_id), []).append(m.log_time)
     all_t = [t for v in per.values() for t in v]
     t0 = min(all_t) / 1e9 if all_t else 0.0
-    t1 = max(all_t) / 1e9 if all_t else 0.0
-    schemas = {ch.topic: (s.schemas[ch.schema_id].name if ch.schema_id in s.schemas else "")
-               for ch in s.channels.values()}
+    t_end = max(all_t) / 1e9 if all_t else 0.0
+    schemas = {channel.topic: (s.schemas[channel.schema_id].name if channel.schema_id in s.schemas else "")
+               for channel in s.channels.values()}
     topics = {}
     for topic, ts in sorted(per.items()):
         a = np.asarray(ts, dtype=np.int64)
@@ -40,8 +40,8 @@ def info(path: str | Path) -> dict:
         "truncated": s.truncated,
         "unreadable_bytes": s.unreadable_bytes,
         "start_s": t0,
-        "end_s": t1,
-        "duration_s": t1 - t0,
+        "end_s": t_end,
+        "duration_s": t_end - t0,
         "messages": len(s.messages),
         "chunks": s.chunks_ok,
         "topics": topics,
@@ -66,13 +66,13 @@ def format_info(d: dict, max_events: int = 12) -> str:
     ]
     for topic, t in d["topics"].items():
         lines.append(f"{topic:<20} {t['count']:>9} {t['rate_hz']:>10.1f}  {t['schema']}")
-    for name, md in d["metadata"].items():
+    for name, meta in d["metadata"].items():
         lines.append("")
         lines.append(f"metadata '{name}':")
-        for k, v in md.items():
-            v1 = v.splitlines()[0] if v else ""
+        for k, v in meta.items():
+            first_line = v.splitlines()[0] if v else ""
             more = f"  (+{len(v.splitlines()) - 1} lines)" if len(v.splitlines()) > 1 else ""
-            lines.append(f"  {k}: {v1[:80]}{more}")
+            lines.append(f"  {k}: {first_line[:80]}{more}")
     for a in d["attachments"]:
         lines.append(f"attachment {a['name']} ({a['media_type']}, {a['bytes']} B)")
     lines.append("")

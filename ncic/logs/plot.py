@@ -74,9 +74,9 @@ def _overview(fig, s) -> None:
     legend); (e) joint torques, with the contact force when there is any."""
     gs = fig.add_gridspec(3, 2, width_ratios=[1.0, 1.25])
     ax = fig.add_subplot(gs[0:2, 0])
-    t_tf, tf = topic_messages(s, "/tf")
-    if tf:
-        chains = _arm_chain(tf)
+    t_tf, tf_msgs = topic_messages(s, "/tf")
+    if tf_msgs:
+        chains = _arm_chain(tf_msgs)
         n = len(chains)
         picks = np.unique(np.linspace(0, n - 1, min(n, 9)).round().astype(int))
         for j, k in enumerate(picks):
@@ -84,10 +84,10 @@ def _overview(fig, s) -> None:
             shade = 0.8 - 0.65 * j / max(1, len(picks) - 1)
             ax.plot(c[:, 0], c[:, 1], "-o", color=str(shade), lw=1.6, ms=2.5, zorder=2,
                     label=f"arm, {t_tf[picks[0]]:.2f}–{t_tf[picks[-1]]:.2f} s" if j == len(picks) - 1 else None)
-    t, ee = topic_messages(s, "/end_effector")
+    t, ee_msgs = topic_messages(s, "/end_effector")
     x = x_desired = None
-    if ee:
-        x, x_desired = stack(ee, "position", 3), stack(ee, "desired", 3)
+    if ee_msgs:
+        x, x_desired = stack(ee_msgs, "position", 3), stack(ee_msgs, "desired", 3)
         ax.plot(x_desired[:, 0], x_desired[:, 1], "k--", lw=0.9, label="desired", zorder=3)
         ax.plot(x[:, 0], x[:, 1], "C0", lw=1.4, label="end effector", zorder=4)
     t_objects, objects = topic_messages(s, "/objects")
@@ -109,16 +109,16 @@ def _overview(fig, s) -> None:
     ax.legend(fontsize=7, loc="best")
     # (b) joint angles
     ax = fig.add_subplot(gs[0, 1])
-    tj, joint_state = topic_messages(s, "/joint_state")
+    t_joint, joint_state = topic_messages(s, "/joint_state")
     if joint_state:
         q = stack(joint_state, "position")
         for i in range(q.shape[1]):
-            ax.plot(tj, q[:, i], lw=1.0, label=f"q{i + 1}")
+            ax.plot(t_joint, q[:, i], lw=1.0, label=f"q{i + 1}")
         ax.legend(fontsize=7, ncol=min(q.shape[1], 7), loc="best")
     _style(ax, "t [s]", "q [rad]", "(b) joint angles")
     # (c) tracking error
     ax = fig.add_subplot(gs[1, 1])
-    if ee:
+    if ee_msgs:
         e = np.linalg.norm(x - x_desired, axis=1) * 1e3
         ax.plot(t, e, "C0", lw=1.0)
         ax.text(0.99, 0.95, f"max {np.nanmax(e):.3g} mm", transform=ax.transAxes, ha="right", va="top", fontsize=8)
@@ -144,16 +144,16 @@ def _overview(fig, s) -> None:
     if joint_state:
         tau = stack(joint_state, "torque")
         for i in range(tau.shape[1]):
-            ax.plot(tj, tau[:, i], lw=0.9, label=f"τ{i + 1}")
+            ax.plot(t_joint, tau[:, i], lw=0.9, label=f"τ{i + 1}")
         ax.legend(fontsize=7, ncol=min(tau.shape[1], 7), loc="upper left")
-    tc, ct = topic_messages(s, "/contact")
+    t_contact, ct = topic_messages(s, "/contact")
     contact = False
     if ct:
         contact_force = np.linalg.norm(stack(ct, "force", 3), axis=1)
         contact = bool(np.nanmax(contact_force) > 0)
         if contact:
             ax2 = ax.twinx()
-            ax2.plot(tc, contact_force, "k", lw=1.0, alpha=0.7, label="|F_c|")
+            ax2.plot(t_contact, contact_force, "k", lw=1.0, alpha=0.7, label="|F_c|")
             ax2.set_ylabel("contact |F_c| [N]")
             ax2.tick_params(direction="in", labelsize=8)
             ax2.legend(fontsize=7, loc="upper right")

@@ -88,18 +88,18 @@ class LogScan:
         return self.bad_bytes + self.tail_bytes
 
     def topic_of(self, channel_id: int) -> str:
-        ch = self.channels.get(channel_id)
-        return ch.topic if ch else f"<channel {channel_id}>"
+        channel = self.channels.get(channel_id)
+        return channel.topic if channel else f"<channel {channel_id}>"
 
     def schema_of_topic(self) -> dict[str, dict | None]:
         """Decoded JSON Schema per topic (None where it is missing or not JSON)."""
         out: dict[str, dict | None] = {}
-        for ch in self.channels.values():
-            s = self.schemas.get(ch.schema_id)
+        for channel in self.channels.values():
+            s = self.schemas.get(channel.schema_id)
             try:
-                out[ch.topic] = json.loads(s.data) if s is not None and s.encoding == "jsonschema" else None
+                out[channel.topic] = json.loads(s.data) if s is not None and s.encoding == "jsonschema" else None
             except ValueError:
-                out[ch.topic] = None
+                out[channel.topic] = None
         return out
 
     def validation_schemas(self) -> dict[str, dict | None]:
@@ -108,15 +108,16 @@ class LogScan:
         from ncic.record.schemas import binary_json_schema
 
         out = self.schema_of_topic()
-        for cid, ch in self.channels.items():
+        for cid, channel in self.channels.items():
             if self.is_cdr(cid):
-                out[ch.topic] = binary_json_schema(self.schemas[ch.schema_id].name)
+                out[channel.topic] = binary_json_schema(self.schemas[channel.schema_id].name)
         return out
 
     def is_cdr(self, channel_id: int) -> bool:
-        ch = self.channels.get(channel_id)
-        schema = self.schemas.get(ch.schema_id) if ch else None
-        return ch is not None and ch.message_encoding == "cdr" and schema is not None and schema.encoding == "ros2msg"
+        channel = self.channels.get(channel_id)
+        schema = self.schemas.get(channel.schema_id) if channel else None
+        return (channel is not None and channel.message_encoding == "cdr"
+                and schema is not None and schema.encoding == "ros2msg")
 
     def cdr_decoder(self, channel_id: int):
         """The :class:`ncic.record.cdr.BatchDecoder` of a CDR channel (cached)."""
@@ -132,7 +133,7 @@ class LogScan:
         (of one topic when given). CDR messages are decoded a channel at a time with numpy."""
         ids = None
         if topic is not None:
-            ids = {cid for cid, ch in self.channels.items() if ch.topic == topic}
+            ids = {cid for cid, channel in self.channels.items() if channel.topic == topic}
         msgs = [m for m in self.messages if ids is None or m.channel_id in ids]
         cdr: dict[int, list] = {cid: [] for cid in self.channels if self.is_cdr(cid)}
         for m in msgs:
@@ -149,9 +150,9 @@ class LogScan:
                         raise LogError(f"{self.path}: a {self.topic_of(cid)} message does not decode as its "
                                        f"CDR schema ({e}); `ncic log check` lists the damage") from None
         for m in msgs:
-            it = dec.get(m.channel_id)
-            if it is not None:
-                yield self.topic_of(m.channel_id), m.log_time, next(it)
+            decoder = dec.get(m.channel_id)
+            if decoder is not None:
+                yield self.topic_of(m.channel_id), m.log_time, next(decoder)
                 continue
             try:
                 msg = loads(m.data)

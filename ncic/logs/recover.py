@@ -41,11 +41,12 @@ def recover(path: str | Path, out: str | Path) -> RecoverReport:
         })
         for a in s.attachments:
             w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
-        sid_map = {sid: w.register_schema(sc.name, sc.encoding, sc.data) for sid, sc in s.schemas.items()}
+        sid_map = {sid: w.register_schema(schema.name, schema.encoding, schema.data)
+                   for sid, schema in s.schemas.items()}
         cid_map = {}
-        for cid, ch in s.channels.items():
-            cid_map[cid] = w.register_channel(ch.topic, ch.message_encoding, sid_map.get(ch.schema_id, 0),
-                                              dict(ch.metadata))
+        for cid, channel in s.channels.items():
+            cid_map[cid] = w.register_channel(channel.topic, channel.message_encoding,
+                                              sid_map.get(channel.schema_id, 0), dict(channel.metadata))
         chunk_t0 = None
         for m in s.messages:
             if m.channel_id not in cid_map:

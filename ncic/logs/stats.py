@@ -88,9 +88,9 @@ def _spheres_vectorised(t_spheres, smsgs, t_objects, omsgs) -> dict | None:
         j = np.searchsorted(t_objects, t_spheres, side="right") - 1  # latest objects at or before t
         has = j >= 0
         if p and has.any():
-            jj = j[has]
-            d = np.linalg.norm(positions[jj][:, None, :, :] - c[has][:, :, None, :], axis=3)  # (n, k, p)
-            d = np.where(valid_mask[jj][:, None, :], d, np.inf).min(axis=2)  # (n, k); NaN if any valid one is NaN
+            latest = j[has]
+            d = np.linalg.norm(positions[latest][:, None, :, :] - c[has][:, :, None, :], axis=3)  # (n, k, p)
+            d = np.where(valid_mask[latest][:, None, :], d, np.inf).min(axis=2)  # (n, k); NaN if any valid one is NaN
             d[np.isnan(d)] = np.inf  # ... and such a tick is skipped, as `d < dmin` skips it
             first = np.argmin(d, axis=0)  # the first tick reaching the minimum
             cols = np.arange(k)
@@ -186,6 +186,6 @@ def format_stats(d: dict) -> str:
         out.append(f"{'sphere':<16} {'peak |F| [N]':>12} {'min dist [m]':>13} {'clearance [m]':>14}")
         for n, v in d["spheres"].items():
             min_dist = "—" if v["min_distance_m"] is None else f"{v['min_distance_m']:.4f}"
-            mc = "—" if v["min_clearance_m"] is None else f"{v['min_clearance_m']:+.4f}"
-            out.append(f"{n:<16} {v['peak_force_N']:>12.3f} {min_dist:>13} {mc:>14}")
+            clearance = "—" if v["min_clearance_m"] is None else f"{v['min_clearance_m']:+.4f}"
+            out.append(f"{n:<16} {v['peak_force_N']:>12.3f} {min_dist:>13} {clearance:>14}")
     return "\n".join(out)

@@ -76,17 +76,17 @@ def compile_schema(schema: dict) -> Check:
                 if k in v:
                     chk(v[k], f"{p}.{k}" if p else k, e)
         checks.append(c_obj)
-    mn, mx = schema.get("minItems"), schema.get("maxItems")
+    min_items, max_items = schema.get("minItems"), schema.get("maxItems")
     items = schema.get("items")
     item_chk = compile_schema(items) if isinstance(items, dict) else None
-    if mn is not None or mx is not None or item_chk is not None:
+    if min_items is not None or max_items is not None or item_chk is not None:
         def c_arr(v, p, e):
             if not isinstance(v, list):
                 return
-            if mn is not None and len(v) < mn:
-                e.append(f"{p or '$'}: {len(v)} items < minItems {mn}")
-            if mx is not None and len(v) > mx:
-                e.append(f"{p or '$'}: {len(v)} items > maxItems {mx}")
+            if min_items is not None and len(v) < min_items:
+                e.append(f"{p or '$'}: {len(v)} items < minItems {min_items}")
+            if max_items is not None and len(v) > max_items:
+                e.append(f"{p or '$'}: {len(v)} items > maxItems {max_items}")
             if item_chk is not None:
                 for i, x in enumerate(v):
                     item_chk(x, f"{p}[{i}]", e)

@@ -148,11 +148,11 @@ def row_from_messages(lay: TickLayout, msgs: dict[str, dict], row: np.ndarray | 
     put("obj_stamp", objects.get("stamp", t if objects else None))
     lat = objects.get("latency")  # null (JSON), NaN (CDR) or absent (logs from before): unknown
     put("obj_latency", math.nan if lat is None else lat)
-    sp = spheres.get("spheres") or []
-    if sp:
-        put("centres", [s["center"] for s in sp])
-        put("forces", [s["force"] for s in sp])
-        put("active", [s["active"] for s in sp])
+    sphere_list = spheres.get("spheres") or []
+    if sphere_list:
+        put("centres", [s["center"] for s in sphere_list])
+        put("forces", [s["force"] for s in sphere_list])
+        put("active", [s["active"] for s in sphere_list])
     put("contact", contact.get("force"))
     for name in ("period", "compute", "overrun"):
         put(name, loop.get(name))

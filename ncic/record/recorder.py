@@ -272,16 +272,16 @@ class Recorder:
         if len(names) != layout.k or len(radii) != layout.k:
             raise ValueError(f"layout has {layout.k} spheres: got {len(names)} names and {len(radii)} radii")
         scene_every = int(scene_every)
-        for tp in tick_topics(layout) + (["/scene"] if scene_every > 0 else []):
-            if tp in self._topics:
-                raise ValueError(f"{tp} is already a JSON topic of this recorder: call add_tick_layout before "
+        for topic in tick_topics(layout) + (["/scene"] if scene_every > 0 else []):
+            if topic in self._topics:
+                raise ValueError(f"{topic} is already a JSON topic of this recorder: call add_tick_layout before "
                                  "add_topic (after it, add_topic of a per-tick topic returns its binary handle)")
         self._layout = layout
         self._tick_names, self._tick_radii = names, radii  # read by a live stream attached later
         handles = []
-        for tp in tick_topics(layout):  # handles for push(): a dict for a binary topic is encoded as CDR
+        for topic in tick_topics(layout):  # handles for push(): a dict for a binary topic is encoded as CDR
             handles.append(len(self._topics) - 1)
-            self._topics[tp] = handles[-1]
+            self._topics[topic] = handles[-1]
             self._n_topics += 1
         opts = {}
         if scene_every > 0:

@@ -299,10 +299,10 @@ def frame_transforms(t: float, frames: Sequence[tuple]) -> dict:
                 "timestamp": stamp,
                 "parent_frame_id": str(parent),
                 "child_frame_id": str(child),
-                "translation": _v3(tr),
+                "translation": _v3(translation),
                 "rotation": {"x": float(q[0]), "y": float(q[1]), "z": float(q[2]), "w": float(q[3])},
             }
-            for parent, child, tr, q in frames
+            for parent, child, translation, q in frames
         ]
     }
 

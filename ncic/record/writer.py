@@ -221,14 +221,14 @@ class McapSink:
                   message_encoding: str, metadata: dict[str, str] | None = None) -> int:
         sch = Schema(id=len(self._schemas) + 1, name=schema_name, encoding=schema_encoding, data=schema_data)
         self._schemas.append(sch)
-        ch = Channel(id=len(self._channel_recs) + 1, topic=topic, message_encoding=message_encoding,
+        channel = Channel(id=len(self._channel_recs) + 1, topic=topic, message_encoding=message_encoding,
                      schema_id=sch.id, metadata=dict(metadata or {}))
-        self._channel_recs.append(ch)
+        self._channel_recs.append(channel)
         # top level, before any chunk: the open chunk is still in memory and comes after
         self._record(sch)
-        self._record(ch)
-        self._channel_counts[ch.id] = 0
-        return ch.id
+        self._record(channel)
+        self._channel_counts[channel.id] = 0
+        return channel.id
 
     # ------------------------------------------------------------------ topics
     def add_topic(self, handle: int, topic: str, schema: dict) -> None:
@@ -440,14 +440,15 @@ class McapSink:
                       (Opcode.ATTACHMENT_INDEX, self._attachment_indexes),
                       (Opcode.METADATA_INDEX, self._metadata_indexes)]
             offsets = []
-            for op, recs in groups:
-                g0 = self._pos
+            for opcode, recs in groups:
+                group_start = self._pos
                 for r in recs:
                     self._record(r)
-                offsets.append(SummaryOffset(group_opcode=op, group_start=g0, group_length=self._pos - g0))
+                offsets.append(SummaryOffset(group_opcode=opcode, group_start=group_start,
+                                             group_length=self._pos - group_start))
             summary_offset_start = self._pos
-            for so in offsets:
-                self._record(so)
+            for offset in offsets:
+                self._record(offset)
             self._record(Footer(summary_start=summary_start, summary_offset_start=summary_offset_start,
                                 summary_crc=0))
             self._out(MAGIC)

@@ -53,21 +53,21 @@ def register_sweep_command(sub) -> None:
     sp.add_argument("--quiet", action="store_true", help="no progress bar")
     sp.set_defaults(func=cmd_sweep)
 
-    pp = _Parser(prog="ncic sweep plot", description="Draw a sweep's metric against a parameter (PNG).")
-    pp.add_argument("dir", help="a sweep's results folder (with results.json)")
-    pp.add_argument("--x", required=True, metavar="KEY", help="the parameter on the x axis")
-    pp.add_argument("--y", required=True, metavar="METRIC", help="the metric on the y axis")
-    pp.add_argument("--hue", metavar="KEY", help="one curve per value of this parameter")
-    pp.add_argument("--logy", action="store_true", help="logarithmic y axis")
-    pp.add_argument("--out", metavar="FILE.png", help="default DIR/<METRIC>_vs_<KEY>.png")
-    pp.set_defaults(func=cmd_plot)
+    plot_parser = _Parser(prog="ncic sweep plot", description="Draw a sweep's metric against a parameter (PNG).")
+    plot_parser.add_argument("dir", help="a sweep's results folder (with results.json)")
+    plot_parser.add_argument("--x", required=True, metavar="KEY", help="the parameter on the x axis")
+    plot_parser.add_argument("--y", required=True, metavar="METRIC", help="the metric on the y axis")
+    plot_parser.add_argument("--hue", metavar="KEY", help="one curve per value of this parameter")
+    plot_parser.add_argument("--logy", action="store_true", help="logarithmic y axis")
+    plot_parser.add_argument("--out", metavar="FILE.png", help="default DIR/<METRIC>_vs_<KEY>.png")
+    plot_parser.set_defaults(func=cmd_plot)
 
     # `ncic sweep plot DIR ...` shares the `sweep` word with `ncic sweep CONFIG ...`: route it
     run_parse = sp.parse_known_args
 
     def parse_known_args(args=None, namespace=None):
         if args and args[0] == "plot":
-            return pp.parse_known_args(args[1:], namespace)
+            return plot_parser.parse_known_args(args[1:], namespace)
         return run_parse(args, namespace)
 
     sp.parse_known_args = parse_known_args
@@ -149,8 +149,8 @@ def _default_plot(out: Path, params: list[str], metrics: list[str], sort: str | 
     value of the second; None when there is nothing numeric to draw."""
     from ncic.sweep.plot import plot_sweep
 
-    ys = [m for m in metrics if m != "fault"]
-    y = sort if sort in ys else (ys[0] if ys else None)
+    metric_names = [m for m in metrics if m != "fault"]
+    y = sort if sort in metric_names else (metric_names[0] if metric_names else None)
     if not params or y is None:
         return None
     try:

@@ -110,14 +110,14 @@ class Progress:
         return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"
 
     def line(self) -> str:
-        el = time.monotonic() - self.t0
+        elapsed = time.monotonic() - self.t0
         todo = self.total - self.resumed
         frac = (self.resumed + self.done) / max(self.total, 1)
         bar = "#" * int(24 * frac)
-        eta = self._hms(el / self.done * (todo - self.done)) if self.done else "?"
+        eta = self._hms(elapsed / self.done * (todo - self.done)) if self.done else "?"
         res = f"  {self.resumed} resumed" if self.resumed else ""
         return (f"[{bar:<24}] {self.resumed + self.done}/{self.total} {self.label}  {self.ok} ok  "
-                f"{self.failed} failed{res}  {self._hms(el)} elapsed  ETA {eta}")
+                f"{self.failed} failed{res}  {self._hms(elapsed)} elapsed  ETA {eta}")
 
     def draw(self, force: bool = False) -> None:
         if not self.enabled:
@@ -147,10 +147,10 @@ def run_tasks(client, fn: Callable[..., Any], jobs: list[tuple[str, tuple]], *,
 
     futures = {client.submit(fn, *args, key=key, pure=False): key for key, args in jobs}
     pending = dict(futures)
-    ac = as_completed(list(futures))
+    completed = as_completed(list(futures))
     try:
         while pending:
-            batch = ac.next_batch(block=False)
+            batch = completed.next_batch(block=False)
             if not batch:
                 if progress is not None:
                     progress.draw()

@@ -46,11 +46,11 @@ def plot_sweep(folder: str | Path, x: str, y: str, *, hue: str | None = None, ou
     others = [p for p in params if p not in (x, hue)]
     groups: dict[tuple, list[tuple[float, float, bool]]] = {}
     for r in rows:
-        xv, yv = _num(r.get(x)), _num(r.get(y))
-        if xv is None or yv is None:
+        x_value, y_value = _num(r.get(x)), _num(r.get(y))
+        if x_value is None or y_value is None:
             continue
         g = tuple(json.dumps(r.get(k)) for k in ([hue] if hue else []) + others)
-        groups.setdefault(g, []).append((xv, yv, r.get("status") == "fault"))
+        groups.setdefault(g, []).append((x_value, y_value, r.get("status") == "fault"))
     if not groups:
         raise ConfigError(f"--y {y}: no run of {folder} has a numeric value of it")
 
@@ -64,7 +64,7 @@ def plot_sweep(folder: str | Path, x: str, y: str, *, hue: str | None = None, ou
 
     fig, ax = plt.subplots(figsize=(6.0, 3.8))
     keys = ([hue] if hue else []) + others
-    for i, (g, pts) in enumerate(sorted(groups.items(), key=lambda kv: [_sortable(v) for v in kv[0]])):
+    for i, (g, pts) in enumerate(sorted(groups.items(), key=lambda item: [_sortable(v) for v in item[0]])):
         pts.sort()
         label = ", ".join(f"{short(k)}={json.loads(v)}" for k, v in zip(keys, g)) or None
         c = f"C{i % 10}"

@@ -142,13 +142,13 @@ def _fmt(v: Any) -> str:
     return s if len(s) <= 40 else s[:37] + "..."
 
 
-def sort_rows(table: list[dict[str, Any]], by: str | None, descending: bool = False) -> list[dict[str, Any]]:
+def sort_rows(table: list[dict[str, Any]], column: str | None, descending: bool = False) -> list[dict[str, Any]]:
     """Rows ordered by column ``by`` (numbers before text; missing and NaN values last)."""
-    if not by:
+    if not column:
         return list(table)
 
     def key(r):
-        v = r.get(by)
+        v = r.get(column)
         if v is None or (isinstance(v, float) and math.isnan(v)):
             return (2, 0.0, "")
         if isinstance(v, (int, float)) and not isinstance(v, bool):
