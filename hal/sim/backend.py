@@ -71,6 +71,8 @@ class SimBackend(Backend):
         self._f_contact = np.zeros(3)
         self._cam_next = 0.0
         self._cam_reading = ObjectReading.empty()
+        self._exact_t: float | None = None
+        self._exact: ObjectReading | None = None
         self._enabled = False
 
     # --- capabilities ---------------------------------------------------------------------
@@ -108,7 +110,11 @@ class SimBackend(Backend):
         return JointState(t=p.t, q=q, dq=dq, tau=self._tau.copy(), f_ext=self._f_contact.copy())
 
     def exact_objects(self, t: float) -> ObjectReading:
-        return observe(self.points, self.planes, t)
+        # the closed-loop integrator's last stage reads the world at t_k + dt and the next tick's
+        # camera at the same float t: one reading serves both (readings are never changed in place)
+        if t != self._exact_t:
+            self._exact, self._exact_t = observe(self.points, self.planes, t), t
+        return self._exact
 
     def _on_read_objects(self) -> ObjectReading:
         t = self.plant.t
@@ -131,10 +137,12 @@ class SimBackend(Backend):
                 else:
                     noise = self.rng.normal(0.0, cam.noise, (n, 3))
                 noise[:, 2] *= 0.0 if np.allclose(r.positions[:, 2], 0.0) else 1.0
-                r.positions = r.positions + noise
+                pos = r.positions + noise  # a new array: the exact reading r is shared (exact_objects)
+            else:
+                pos = r.positions
             dropped = any(a <= t < b for a, b in cam.dropouts)
             valid = r.valid & (not dropped)  # stays a bool array (~ on a Python bool is an int)
-            self._cam_reading = ObjectReading(stamp, r.positions, valid, None, None, r.planes)
+            self._cam_reading = ObjectReading(stamp, pos, valid, None, None, r.planes)
             self._cam_next = (self._cam_next if self._cam_next > 0 else t) + period
             while self._cam_next <= t + tol:
                 self._cam_next += period

@@ -37,27 +37,46 @@ class Motion:
     until: float = np.inf
 
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        z = np.zeros(3)
+        """(position, velocity, acceleration) at time ``t``."""
+        out = np.zeros((3, 3))
+        self.into(t, out)
+        return out[0], out[1], out[2]
+
+    def into(self, t: float, out: np.ndarray) -> None:
+        """Position, velocity, acceleration at time ``t`` into the rows of ``out`` (3, 3), which
+        holds zeros (what a static point's velocity and acceleration are)."""
         if self.kind == "static":
-            return self.p0, z, z
+            out[0] = self.p0
+            return
         if self.kind == "cosine":
             if t > self.until:
-                return self(self.until)[0], z, z
+                self.into(self.until, out)
+                out[1:] = 0.0
+                return
             w = 2.0 * np.pi / self.period
             arg = w * t + self.phase
             A = self.amplitude
-            return self.p0 + A * np.cos(arg), -A * w * np.sin(arg), -A * w * w * np.cos(arg)
+            out[0] = self.p0 + A * np.cos(arg)
+            out[1] = -A * w * np.sin(arg)
+            out[2] = -A * w * w * np.cos(arg)
+            return
         if self.kind == "linear":
-            return self.p0 + self.velocity * t, self.velocity, z
+            out[0] = self.p0 + self.velocity * t
+            out[1] = self.velocity
+            return
         if self.kind == "waypoints":
             ts, ps = self.times, self.points
             if t <= ts[0]:
-                return ps[0], z, z
+                out[0] = ps[0]
+                return
             if t >= ts[-1]:
-                return ps[-1], z, z
+                out[0] = ps[-1]
+                return
             k = int(np.searchsorted(ts, t, side="right") - 1)
             v = (ps[k + 1] - ps[k]) / (ts[k + 1] - ts[k])
-            return ps[k] + v * (t - ts[k]), v, z
+            out[0] = ps[k] + v * (t - ts[k])
+            out[1] = v
+            return
         raise ValueError(f"unknown motion {self.kind!r}")
 
 
@@ -95,13 +114,17 @@ class Plane:
 
 def observe(points: list[PointObject], planes: list[Plane], t: float) -> ObjectReading:
     """What an ideal camera sees at time ``t``: exact positions, velocities and accelerations."""
+    # called twice per simulated RK4 step (the tick's camera and the end stage share a reading,
+    # the midpoint stages another): one zeroed (3, n, 3) block for the three fields, each motion
+    # writing its column in place, keeps it cheap
     n = len(points)
-    pos, vel, acc = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+    pva = np.zeros((3, n, 3))
     valid = np.zeros(n, dtype=bool)
     for i, o in enumerate(points):
-        pos[i], vel[i], acc[i] = o.motion(t)
-        valid[i] = o.present(t)
-    return ObjectReading(t, pos, valid, vel, acc, tuple((pl.point, pl.normal) for pl in planes))
+        o.motion.into(t, pva[:, i])
+        valid[i] = o.appear <= t < o.disappear  # = o.present(t)
+    return ObjectReading(t, pva[0], valid, pva[1], pva[2],
+                         tuple([(pl.point, pl.normal) for pl in planes]) if planes else ())
 
 
 def _vec3(v) -> np.ndarray:
