@@ -108,7 +108,9 @@ class _Progress:
         bar = "#" * int(30 * frac)
         return f"[{bar:<30}] {100 * frac:5.1f}%  t={t:7.3f} s  {t / max(now - self.t_wall, 1e-9):6.1f}x"
 
-    def update(self, t: float, loop: FixedRateLoop, out) -> None:
+    def update(self, t: float, loop: FixedRateLoop, fr: TickFrame) -> None:
+        """``fr``: the tick's frame; its ``out`` (built on first access) is read only for the
+        paced status line, not on every tick."""
         if not self.enabled:
             return
         self.last_t = t
@@ -119,6 +121,7 @@ class _Progress:
         if self.fast:
             msg = self._bar(t, now)
         else:
+            out = fr.out
             active = int(out.active.sum())
             nearest = float(np.min(out.distance)) if out.distance.size else np.inf
             msg = (f"t={t:8.3f} s  rate {1.0 / max(loop.last_period_s, 1e-9):7.1f} Hz  lateness "
@@ -297,7 +300,7 @@ class Session:
         def on_tick(fr: TickFrame) -> None:
             if observer is not None:
                 observer(fr.state, fr.objects, fr.out)
-            progress.update(fr.t, loop, fr.out)
+            progress.update(fr.t, loop, fr)
 
         rec_every = max(1, int(round(0.1 * rate_hz)))  # poll the writer every 0.1 s of ticks
         read_count = [0]
