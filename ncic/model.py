@@ -237,9 +237,17 @@ class RobotModel:
     def link_frames(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
         """(name, translation, quaternion xyzw) of every body frame after the last update (or the
         compiled tick's Pinocchio pass, which leaves the frame placements to this call)."""
-        pin.updateFramePlacements(self.model, self.data)
+        model = self.model
+        pin.updateFramePlacements(model, self.data)
+        # the body frames' (index, name), listed once per model: iterating model.frames builds a
+        # Python Frame per frame (~0.2 ms per call for a small arm, on every recorded scene)
+        bodies = getattr(self, "_body_frames", None)
+        if bodies is None or bodies[0] is not model:
+            bodies = self._body_frames = (model, [(i, fr.name) for i, fr in enumerate(model.frames)
+                                                  if fr.type == pin.FrameType.BODY])
+        oMf = self.data.oMf
         out = []
-        for f, fr in zip(self.data.oMf, self.model.frames):
-            if fr.type == pin.FrameType.BODY:
-                out.append((fr.name, f.translation.copy(), pin.Quaternion(f.rotation).coeffs().copy()))
+        for i, name in bodies[1]:
+            f = oMf[i]
+            out.append((name, f.translation.copy(), pin.Quaternion(f.rotation).coeffs().copy()))
         return out
