@@ -261,8 +261,8 @@ class TickPipeline:
         self.safety.reset(first.tau)
         self._bind_loop(int(objects.positions.shape[0]))
         if self.closed_loop is not None:
-            tm = self.safety.limits.tau_max
-            self.closed_loop.reset(self._zero if first.tau is None else np.clip(first.tau, -tm, tm))
+            tau_max = self.safety.limits.tau_max
+            self.closed_loop.reset(self._zero if first.tau is None else np.clip(first.tau, -tau_max, tau_max))
 
     def _enable_fused(self) -> None:
         """The safety filter runs inside the controller's kernel call (one compiled call per
@@ -292,12 +292,12 @@ class TickPipeline:
 
     # --- stages -------------------------------------------------------------------------
     def read(self, k: int | None = None) -> TickFrame:
-        be = self.backend
-        state = be.read()
+        backend = self.backend
+        state = backend.read()
         t = state.t
         src = self.source
         if src is None:
-            objects = be.read_objects()
+            objects = backend.read_objects()
         else:
             objects = src.read(t)
             for kind, msg, data in src.pop_events():  # a stale or dead sensor: on /events; the fade acts
@@ -310,71 +310,71 @@ class TickPipeline:
         dq = self._zero if state.dq is None else np.asarray(state.dq, dtype=float)
         return TickFrame(self._stats.ticks if k is None else k, t, state, objects, q, dq)
 
-    def estimate(self, fr: TickFrame) -> None:
+    def estimate(self, frame: TickFrame) -> None:
         """Camera dropout (no point valid): hold the last valid frame, its points at rest, so
         that the virtual forces fade out over ``safety.fade_s`` (ObjectFade) instead of jumping
         to zero; the fade factor reaches 0 ``object_timeout_s + fade_s`` after it."""
-        objects, st = fr.objects, self.state
+        objects, tick_state = frame.objects, self.state
         if np.count_nonzero(objects.valid):  # (= valid.any(), a quarter of its call overhead)
-            st.last_valid_stamp = objects.stamp
-            st.last_valid_reading = objects
+            tick_state.last_valid_stamp = objects.stamp
+            tick_state.last_valid_reading = objects
         else:
-            held = st.last_valid_reading
+            held = tick_state.last_valid_reading
             if held is not None and held.positions.shape == objects.positions.shape:
                 z = np.zeros_like(held.positions)
                 objects = ObjectReading(held.stamp, held.positions, held.valid,
                                         None if held.velocities is None else z,
                                         None if held.accelerations is None else z, objects.planes)
-        fr.objects = objects
-        fr.fade = self._fade(fr.t, st.last_valid_stamp) if objects.positions.shape[0] else 1.0
+        frame.objects = objects
+        frame.fade = self._fade(frame.t, tick_state.last_valid_stamp) if objects.positions.shape[0] else 1.0
 
-    def control(self, fr: TickFrame) -> None:
+    def control(self, frame: TickFrame) -> None:
         ctrl = self.ctrl
-        fr.cmd = ctrl.step(fr.state, fr.objects, fr.fade)
-        fr.ctrl = ctrl  # fr.out: ctrl.out, built only when read (hooks, the record stage)
-        fr.recomputed = ctrl.recomputed
+        frame.cmd = ctrl.step(frame.state, frame.objects, frame.fade)
+        frame.ctrl = ctrl  # fr.out: ctrl.out, built only when read (hooks, the record stage)
+        frame.recomputed = ctrl.recomputed
 
-    def safety_stage(self, fr: TickFrame) -> None:
-        fr.tau = self.safety.filter_torque(fr.cmd.tau, fr.q, fr.dq, fr.t).copy()
+    def safety_stage(self, frame: TickFrame) -> None:
+        frame.tau = self.safety.filter_torque(frame.cmd.tau, frame.q, frame.dq, frame.t).copy()
 
-    def write(self, fr: TickFrame) -> None:
-        cl = self.closed_loop
-        if cl is None:
-            self.backend.write(TorqueCommand(fr.tau))
+    def write(self, frame: TickFrame) -> None:
+        closed_loop = self.closed_loop
+        if closed_loop is None:
+            self.backend.write(TorqueCommand(frame.tau))
             return
         self.backend.check_writable()
         s = self.safety
-        cl.step(self.ctrl.affine, fr.tau, s.saturated | s.rate_limited, fr.fade, self.period)
+        closed_loop.step(self.ctrl.affine, frame.tau, s.saturated | s.rate_limited, frame.fade, self.period)
 
-    def record(self, fr: TickFrame) -> None:
-        st, stats = self.state, self._stats
-        self.flight.push(fr.t, q=fr.q, dq=fr.dq, tau=fr.tau)
-        st.prev_dq = fr.dq
-        st.objects = fr.objects
+    def record(self, frame: TickFrame) -> None:
+        tick_state, stats = self.state, self._stats
+        self.flight.push(frame.t, q=frame.q, dq=frame.dq, tau=frame.tau)
+        tick_state.prev_dq = frame.dq
+        tick_state.objects = frame.objects
         ctrl = self.ctrl
         if self._loop is not None:  # the statistics in one compiled call
-            self._tick_stats(fr.q, ctrl._tk.iaddr, self._sacc_addr)
+            self._tick_stats(frame.q, ctrl._tk.iaddr, self._sacc_addr)
             reg = bool(ctrl.row[ctrl._reg_off] != 0.0)
         else:
-            reg = self._record_stats(fr, stats)
-        fc = self.backend.contact_force()  # simulators: the true environment force; else the force sensor
-        contact = fc if fc is not None else np.asarray(fr.state.f_ext, dtype=float)
-        if fc is not None:
-            stats.peak_contact_force = max(stats.peak_contact_force, math.sqrt(float(fc @ fc)))
+            reg = self._record_stats(frame, stats)
+        contact_force = self.backend.contact_force()  # simulators: the true environment force; else the force sensor
+        contact = contact_force if contact_force is not None else np.asarray(frame.state.f_ext, dtype=float)
+        if contact_force is not None:
+            stats.peak_contact_force = max(stats.peak_contact_force, math.sqrt(float(contact_force @ contact_force)))
         rec = self.rec
         if rec is not None:
-            if reg != st.regularised:
-                self._singularity_event(fr.t, reg)
-            if fr.k % self.decimate == 0:
-                self._push_row(fr, contact)
-                if fr.k % self.scene_every == 0:
-                    self._record_scene(fr.t, fr.out)
-        st.regularised = reg
+            if reg != tick_state.regularised:
+                self._singularity_event(frame.t, reg)
+            if frame.k % self.decimate == 0:
+                self._push_row(frame, contact)
+                if frame.k % self.scene_every == 0:
+                    self._record_scene(frame.t, frame.out)
+        tick_state.regularised = reg
 
-    def _record_stats(self, fr: TickFrame, stats: RunStats) -> bool:
+    def _record_stats(self, frame: TickFrame, stats: RunStats) -> bool:
         """The run statistics of one tick from the controller's output (numpy); returns whether
         the operational-space inverse was regularised."""
-        out, k = fr.out, self.k
+        out, k = frame.out, self.k
         # (ndarray methods and math on floats: the numpy module functions cost a wrapper each)
         if k:
             forces = out.forces3
@@ -386,7 +386,7 @@ class TickPipeline:
         d = out.X3 - out.Xd3
         stats.max_ee_deviation = max(stats.max_ee_deviation, math.sqrt(float(d @ d)))
         stats.max_joint_deviation = max(stats.max_joint_deviation,
-                                        float(abs(fr.q - self.ctrl.ref.theta_d).max()))
+                                        float(abs(frame.q - self.ctrl.ref.theta_d).max()))
         return bool(out.regularised)
 
     def _singularity_event(self, t: float, entered: bool) -> None:
@@ -403,16 +403,16 @@ class TickPipeline:
             self.rec.event(t, "singularity_left", f"left the near-singular region (manipulability {w:.3g} "
                                                   f">= {w_min:.3g}): exact operational space", data)
 
-    def _push_row(self, fr: TickFrame, contact: np.ndarray) -> None:
+    def _push_row(self, frame: TickFrame, contact: np.ndarray) -> None:
         """The row's fields the law does not write (the kernel wrote its own on the control tick):
         the measured state, the applied (post-safety) torque, the objects (and their source's
         frame latency), the contact force and the loop's timing; ``t`` is this tick's (a
         multi-rate hold tick logs the held values)."""
-        v, tm, o = self._views, self.timing, fr.objects
-        v["t"][0] = fr.t
-        v["q"][:] = fr.q
-        v["dq"][:] = fr.dq
-        v["tau"][:] = fr.tau
+        v, timing, o = self._views, self.timing, frame.objects
+        v["t"][0] = frame.t
+        v["q"][:] = frame.q
+        v["dq"][:] = frame.dq
+        v["tau"][:] = frame.tau
         v["saturated"][:] = self.safety.saturated
         if v["obj_pos"].shape == o.positions.shape:
             v["obj_pos"][:] = o.positions
@@ -421,16 +421,16 @@ class TickPipeline:
         # the latency of the frame read on this tick (NaN: none yet, or no object source)
         v["obj_latency"][0] = getattr(self.source, "latency_s", math.nan)
         v["contact"][:] = contact
-        v["period"][0] = tm.last_period_s
-        v["compute"][0] = tm.last_compute_s
-        v["overrun"][0] = tm.last_overrun
+        v["period"][0] = timing.last_period_s
+        v["compute"][0] = timing.last_compute_s
+        v["overrun"][0] = timing.last_overrun
         self.rec.push_tick(self._row)
 
     def _record_scene(self, t: float, out) -> None:
         from ncic.record import frame_transforms, scene_update
 
         ctrl, k, names, rec = self.ctrl, self.k, self.names, self.rec
-        frames = [("world", name, p, qt) for name, p, qt in ctrl.model.link_frames()]
+        frames = [("world", name, p, quat) for name, p, quat in ctrl.model.link_frames()]
         rec.push(self._h["/tf"], t, frame_transforms(t, frames))
         spheres = [(names[i], out.centres3[i], float(self.radii[i]), bool(out.active[i])) for i in range(k)]
         o = self.state.objects
@@ -444,34 +444,34 @@ class TickPipeline:
 
     def fault(self, t: float, kind: str, reason: str) -> None:
         """Start the safe stop after a fault: recorded on /events with the flight recorder."""
-        st = self.status
-        if self.stop.triggered and st.fault:
+        status = self.status
+        if self.stop.triggered and status.fault:
             return
-        st.fault = f"{kind}: {reason}"
-        st.stop_reason = "safe stop after fault"
+        status.fault = f"{kind}: {reason}"
+        status.stop_reason = "safe stop after fault"
         self.begin_stop(t, reason)
         if self.rec is not None:
             self.rec.event(t, "fault", f"{kind}: {reason}", {"kind": kind, "flight_recorder": self.flight.dump()})
         reporter.fault(f"FAULT ({kind}) at t={t:.4f} s: {reason} — safe stop")
 
-    def _stopping_tick(self, fr: TickFrame) -> bool:
+    def _stopping_tick(self, frame: TickFrame) -> bool:
         """Safe stop: zero task torque, joint damping only; then disable the drives."""
-        t, q, dq = fr.t, fr.q, fr.dq
+        t, q, dq = frame.t, frame.q, frame.dq
         tau = self.stop.torque(dq).copy()
         self.backend.write(TorqueCommand(tau))
         self.flight.push(t, q=q, dq=dq, tau=tau)
-        if self.rec is not None and fr.k % self.decimate == 0:
-            pd = self.state.prev_dq
-            v, tm = self._views, self.timing
+        if self.rec is not None and frame.k % self.decimate == 0:
+            prev_dq = self.state.prev_dq
+            v, timing = self._views, self.timing
             v["t"][0] = t
             v["q"][:] = q
             v["dq"][:] = dq
-            v["qdd"][:] = (dq - pd) / self.period if pd is not None else 0.0
+            v["qdd"][:] = (dq - prev_dq) / self.period if prev_dq is not None else 0.0
             v["tau"][:] = tau
             v["saturated"][:] = np.abs(tau) >= self.safety.limits.tau_max
-            v["period"][0] = tm.last_period_s
-            v["compute"][0] = tm.last_compute_s
-            v["overrun"][0] = tm.last_overrun
+            v["period"][0] = timing.last_period_s
+            v["compute"][0] = timing.last_compute_s
+            v["overrun"][0] = timing.last_overrun
             self.rec.push_tick(self._row)
         self.state.prev_dq = dq
         self._stats.ticks += 1
@@ -485,59 +485,59 @@ class TickPipeline:
         return True
 
     # --- without I/O --------------------------------------------------------------------
-    def compute(self, fr: TickFrame) -> bool:
+    def compute(self, frame: TickFrame) -> bool:
         """check → estimate → control → safety on a read frame; False after a fault (the safe
         stop has begun; :meth:`fault` reported it)."""
-        dq, ctrl = fr.dq, self.ctrl
-        lk = self._loop
-        if lk is not None and lk.joint_est is not ctrl._joint_est:  # the controller was restarted
+        dq, ctrl = frame.dq, self.ctrl
+        loop_kernel = self._loop
+        if loop_kernel is not None and loop_kernel.joint_est is not ctrl._joint_est:  # the controller was restarted
             self._bind_loop(ctrl.layout.p)
-            lk = self._loop
-        if lk is None:
-            return self._compute(fr)
+            loop_kernel = self._loop
+        if loop_kernel is None:
+            return self._compute(frame)
         # the compiled whole tick: Controller's own step (not one a test or tool replaced), q and
         # dq of the m joints (their types: the compiled call checks them)
         r = None
-        q = fr.q
+        q = frame.q
         if q.shape == dq.shape == self._shape and Controller.step is _STEP and "step" not in ctrl.__dict__:
-            r = ctrl.step_loop(fr.state, fr.objects, q, dq, self._ddq_check and ctrl._out_fresh, lk)
+            r = ctrl.step_loop(frame.state, frame.objects, q, dq, self._ddq_check and ctrl._out_fresh, loop_kernel)
         if r is not None and r >= 0:
-            st = self.state
-            fr.fade = ctrl.fade
-            fr.cmd = ctrl._cmds[r]
-            fr.ctrl = ctrl
-            fr.tau = lk.tau_slots[r]  # (valid for N_SLOTS - 1 ticks; TickFrame: during the hooks)
-            o = fr.objects
-            st.last_valid_stamp = o.stamp  # (the kernel ran: a point was valid, or there are none)
-            st.last_valid_reading = o
+            tick_state = self.state
+            frame.fade = ctrl.fade
+            frame.cmd = ctrl._cmds[r]
+            frame.ctrl = ctrl
+            frame.tau = loop_kernel.tau_slots[r]  # (valid for N_SLOTS - 1 ticks; TickFrame: during the hooks)
+            o = frame.objects
+            tick_state.last_valid_stamp = o.stamp  # (the kernel ran: a point was valid, or there are none)
+            tick_state.last_valid_reading = o
             return True
         if r == _R_LAW:
-            self.fault(fr.t, "law", "control law failed: control law: M or J M^-1 J^T is not positive definite")
+            self.fault(frame.t, "law", "control law failed: control law: M or J M^-1 J^T is not positive definite")
             return False
         if r == _R_FILTER:  # the numpy filter names the fault
-            o = fr.objects
+            o = frame.objects
             self.state.last_valid_stamp = o.stamp
             self.state.last_valid_reading = o
-            fr.fade = ctrl.fade
-            fr.cmd = cmd = ctrl._held
-            fr.ctrl = ctrl
+            frame.fade = ctrl.fade
+            frame.cmd = cmd = ctrl._held
+            frame.ctrl = ctrl
             try:
-                fr.tau = self.safety.filter_torque(cmd.tau, q, dq, fr.t).copy()
+                frame.tau = self.safety.filter_torque(cmd.tau, q, dq, frame.t).copy()
             except FaultError as e:
-                self.fault(fr.t, e.fault.kind, e.fault.reason)
+                self.fault(frame.t, e.fault.kind, e.fault.reason)
                 return False
             return True
         # nothing advanced (a state fault, a camera dropout, a held tick, ...): the numpy path,
         # with the fade's state
-        lk.fade_to_python()
+        loop_kernel.fade_to_python()
         try:
-            return self._compute(fr)
+            return self._compute(frame)
         finally:
-            lk.fade_from_python()
+            loop_kernel.fade_from_python()
 
-    def _compute(self, fr: TickFrame) -> bool:
+    def _compute(self, frame: TickFrame) -> bool:
         """:meth:`compute` on the numpy path (stage by stage)."""
-        t, q, dq, safety, ctrl = fr.t, fr.q, fr.dq, self.safety, self.ctrl
+        t, q, dq, safety, ctrl = frame.t, frame.q, frame.dq, self.safety, self.ctrl
         # safety.ddq_max (off by default): the controller's latest joint acceleration, one tick old
         ddq = None
         if self._ddq_check:
@@ -547,23 +547,23 @@ class TickPipeline:
         if f is not None:
             self.fault(t, f.kind, f.reason)
             return False
-        self.estimate(fr)
+        self.estimate(frame)
         try:  # = self.control(fr); self.safety_stage(fr), with the filter inside the kernel's call
             # (the compiled call's types: a contiguous float64 dq of the m joints, else the two calls)
             # and Controller's own step (not one a test or tool replaced)
             step = ctrl.step
             if (self._fused and dq.shape == self._shape and dq.dtype is _F64 and dq.strides == _C1
                     and getattr(step, "__func__", None) is _STEP):
-                fr.cmd = cmd = step(fr.state, fr.objects, fr.fade, filter_dq=dq, filter_addr=self._faddr)
+                frame.cmd = cmd = step(frame.state, frame.objects, frame.fade, filter_dq=dq, filter_addr=self._faddr)
             else:
-                fr.cmd = cmd = step(fr.state, fr.objects, fr.fade)
+                frame.cmd = cmd = step(frame.state, frame.objects, frame.fade)
                 ctrl.filtered = False
-            fr.ctrl = ctrl
-            fr.recomputed = ctrl.recomputed
+            frame.ctrl = ctrl
+            frame.recomputed = ctrl.recomputed
             if ctrl.filtered:  # = safety.filter_torque(cmd.tau, q, dq, t), already done
-                fr.tau = safety._out.copy()
+                frame.tau = safety._out.copy()
             else:
-                fr.tau = safety.filter_torque(cmd.tau, q, dq, t).copy()
+                frame.tau = safety.filter_torque(cmd.tau, q, dq, t).copy()
         except FaultError as e:
             self.fault(t, e.fault.kind, e.fault.reason)
             return False
@@ -577,22 +577,22 @@ class TickPipeline:
         """read → estimate → control → safety → write → record; False: the run is over.
 
         ``loop_tick``: the loop's :class:`ncic.loop.Tick` (its ``k`` phases the decimation)."""
-        fr = self.read(None if loop_tick is None else loop_tick.k)
-        st, stop = self.status, self.stop
-        if st.signals and not stop.triggered:
-            self.begin_stop(fr.t, st.stop_reason)
-            reporter.fault(f"{st.stop_reason} at t={fr.t:.4f} s — safe stop")
+        frame = self.read(None if loop_tick is None else loop_tick.k)
+        status, stop = self.status, self.stop
+        if status.signals and not stop.triggered:
+            self.begin_stop(frame.t, status.stop_reason)
+            reporter.fault(f"{status.stop_reason} at t={frame.t:.4f} s — safe stop")
             if self.rec is not None:
-                self.rec.event(fr.t, "stop", st.stop_reason)
-        if stop.triggered or not self.compute(fr):
-            return self._stopping_tick(fr)
+                self.rec.event(frame.t, "stop", status.stop_reason)
+        if stop.triggered or not self.compute(frame):
+            return self._stopping_tick(frame)
         if self.on_compute is not None:
-            self.on_compute(fr)
-        self.write(fr)
-        self.record(fr)
+            self.on_compute(frame)
+        self.write(frame)
+        self.record(frame)
         if self.on_tick is not None:
-            self.on_tick(fr)
+            self.on_tick(frame)
         stats = self._stats
         stats.ticks += 1
-        stats.sim_time = fr.t + self.period
+        stats.sim_time = frame.t + self.period
         return self.max_ticks is None or stats.ticks < self.max_ticks
