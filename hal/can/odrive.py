@@ -197,8 +197,8 @@ class SimOdrive:
     def __init__(self, arm, port_cfg: SerialPortConfig) -> None:
         self.arm = arm
         self.axes = {d.node_id: _SimAxis(arm, d.joint, d.node_id, JointUnits.from_drive(d)) for d in port_cfg.drives}
-        for ax in self.axes.values():
-            arm.drives.append(ax)
+        for axis in self.axes.values():
+            arm.drives.append(axis)
         self.master_fd, self.slave_fd = os.openpty()
         import tty
 
@@ -220,8 +220,8 @@ class SimOdrive:
     def _run(self) -> None:
         def watchdogs() -> None:
             now = time.monotonic()
-            for ax in self.axes.values():
-                ax.check_watchdog(now)
+            for axis in self.axes.values():
+                axis.check_watchdog(now)
 
         for line in pty_lines(self.master_fd, b"\n", self._stop, 0.002, watchdogs):
             reply = self.handle(line.strip())
@@ -241,42 +241,42 @@ class SimOdrive:
         cmd, args = parts[0], parts[1:]
         try:
             if cmd == "c":
-                ax = self.axes[int(args[0])]
-                ax.torque, ax.last_feed = float(args[1]), time.monotonic()
-                self.arm.commanded(ax)
+                axis = self.axes[int(args[0])]
+                axis.torque, axis.last_feed = float(args[1]), time.monotonic()
+                self.arm.commanded(axis)
                 return None
             if cmd == "u":
                 self.axes[int(args[0])].last_feed = time.monotonic()
                 return None
             if cmd == "f":
-                ax = self.axes[int(args[0])]
-                if ax.mute:
+                axis = self.axes[int(args[0])]
+                if axis.mute:
                     return None
-                self.arm.wait_commanded(ax, 0.5)
-                q, v = self.arm.joint_state(ax.joint_index)
-                return f"{ax.units.motor_angle(q) / TWO_PI:.9f} {ax.units.motor_velocity(v) / TWO_PI:.9f}"
+                self.arm.wait_commanded(axis, 0.5)
+                q, v = self.arm.joint_state(axis.joint_index)
+                return f"{axis.units.motor_angle(q) / TWO_PI:.9f} {axis.units.motor_velocity(v) / TWO_PI:.9f}"
             if cmd == "r":
-                ax, prop = self._prop(args[0])
-                return str({"current_state": ax.state, "error": ax.error,
-                            "controller.config.control_mode": ax.control_mode}[prop])
+                axis, prop = self._prop(args[0])
+                return str({"current_state": axis.state, "error": axis.error,
+                            "controller.config.control_mode": axis.control_mode}[prop])
             if cmd == "w":
-                ax, prop = self._prop(args[0])
+                axis, prop = self._prop(args[0])
                 val = float(args[1])
                 if prop == "requested_state":
-                    if int(val) == AXIS_STATE_CLOSED_LOOP and not ax.refuse_closed_loop and not ax.error:
-                        ax.state, ax.last_feed = AXIS_STATE_CLOSED_LOOP, time.monotonic()
+                    if int(val) == AXIS_STATE_CLOSED_LOOP and not axis.refuse_closed_loop and not axis.error:
+                        axis.state, axis.last_feed = AXIS_STATE_CLOSED_LOOP, time.monotonic()
                     elif int(val) == AXIS_STATE_IDLE:
-                        ax.state = AXIS_STATE_IDLE
+                        axis.state = AXIS_STATE_IDLE
                 elif prop == "config.watchdog_timeout":
-                    ax.watchdog_timeout = val
+                    axis.watchdog_timeout = val
                 elif prop == "config.enable_watchdog":
-                    ax.watchdog_enabled = bool(val)
+                    axis.watchdog_enabled = bool(val)
                 elif prop == "controller.input_torque":
-                    ax.torque = val
+                    axis.torque = val
                 elif prop == "controller.config.control_mode":
-                    ax.control_mode = int(val)
+                    axis.control_mode = int(val)
                 elif prop == "error":
-                    ax.error = int(val)
+                    axis.error = int(val)
                 return None
         except (KeyError, IndexError, ValueError):
             return "invalid command format" if cmd in ("r", "f") else None

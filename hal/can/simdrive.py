@@ -515,8 +515,8 @@ class SimDriveEngine:
                 if not drained:
                     self._drain_others(link, stop_at_sync=False)
                 if self.arm.commanded(d):
-                    for lk in self.links:
-                        for x in lk.drives:
+                    for each_link in self.links:
+                        for x in each_link.drives:
                             x.reply()
 
     def _on_sync(self, link: SimLink) -> None:

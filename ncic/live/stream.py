@@ -335,8 +335,8 @@ class LiveStream:
     def _one(self, item) -> None:
         topic, t, payload = item
         if topic is None:  # a per-tick row
-            for tp, data in self.encoder.encode_tick(self._layout, payload, self._tick_names, self._tick_radii):
-                self._send(tp, t, data)
+            for tick_topic, data in self.encoder.encode_tick(self._layout, payload, self._tick_names, self._tick_radii):
+                self._send(tick_topic, t, data)
         else:
             self._send(topic, t, self.encoder.encode(topic, t, payload))
 

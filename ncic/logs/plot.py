@@ -146,10 +146,10 @@ def _overview(fig, s) -> None:
         for i in range(tau.shape[1]):
             ax.plot(t_joint, tau[:, i], lw=0.9, label=f"τ{i + 1}")
         ax.legend(fontsize=7, ncol=min(tau.shape[1], 7), loc="upper left")
-    t_contact, ct = topic_messages(s, "/contact")
+    t_contact, contact_msgs = topic_messages(s, "/contact")
     contact = False
-    if ct:
-        contact_force = np.linalg.norm(stack(ct, "force", 3), axis=1)
+    if contact_msgs:
+        contact_force = np.linalg.norm(stack(contact_msgs, "force", 3), axis=1)
         contact = bool(np.nanmax(contact_force) > 0)
         if contact:
             ax2 = ax.twinx()

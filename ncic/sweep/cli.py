@@ -29,29 +29,29 @@ def register_sweep_command(sub) -> None:
     """Add ``sweep`` (and ``sweep plot``) to the ``ncic`` subcommands."""
     from ncic.cli import _Parser
 
-    sp = sub.add_parser("sweep", help="design sweep: many runs of one config on Dask; `ncic sweep plot DIR` draws it",
-                        description="Run a grid, zip or quasi-random sample of --set overrides of CONFIG on Dask "
-                                    "distributed; write DIR/results.csv and results.json; resume on re-run.",
-                        epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    sp.add_argument("config", help="YAML run configuration")
-    sp.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2,...",
-                    help="values of one key (YAML, commas inside [..] kept); grids multiply")
-    sp.add_argument("--zip", action="store_true", help="pair the --grid values element-wise instead")
-    sp.add_argument("--samples", type=int, default=0, metavar="N", help="N quasi-random (Halton) points over --range")
-    sp.add_argument("--range", action="append", default=[], metavar="KEY=LO:HI", help="a sampled key's interval")
-    sp.add_argument("--seed", type=int, default=0, help="scrambling seed of --samples (default 0)")
-    sp.add_argument("--set", action="append", default=[], metavar="KEY.PATH=VALUE", help="applies to every point")
-    sp.add_argument("--duration", type=float, help="seconds of controller time per run (= --set loop.duration=S)")
-    sp.add_argument("--metrics", help="comma-separated metric columns in order (glob patterns, e.g. 'min_distance.*')")
-    sp.add_argument("--sort", metavar="COLUMN", help="sort the printed table by this metric or parameter")
-    sp.add_argument("--descending", action="store_true", help="largest first")
-    sp.add_argument("--out", metavar="DIR", help="results folder (default sweeps/<config file name>)")
-    sp.add_argument("--workers", type=int, help="local worker processes (default: one per core)")
-    sp.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler, tcp://HOST:PORT")
-    sp.add_argument("--record", choices=["none", "failed", "all"], default="none",
-                    help="MCAP logs into DIR/logs/: none (default), runs that did not end ok, all")
-    sp.add_argument("--quiet", action="store_true", help="no progress bar")
-    sp.set_defaults(func=cmd_sweep)
+    cmd = sub.add_parser("sweep", help="design sweep: many runs of one config on Dask; `ncic sweep plot DIR` draws it",
+                         description="Run a grid, zip or quasi-random sample of --set overrides of CONFIG on Dask "
+                                     "distributed; write DIR/results.csv and results.json; resume on re-run.",
+                         epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    cmd.add_argument("config", help="YAML run configuration")
+    cmd.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2,...",
+                     help="values of one key (YAML, commas inside [..] kept); grids multiply")
+    cmd.add_argument("--zip", action="store_true", help="pair the --grid values element-wise instead")
+    cmd.add_argument("--samples", type=int, default=0, metavar="N", help="N quasi-random (Halton) points over --range")
+    cmd.add_argument("--range", action="append", default=[], metavar="KEY=LO:HI", help="a sampled key's interval")
+    cmd.add_argument("--seed", type=int, default=0, help="scrambling seed of --samples (default 0)")
+    cmd.add_argument("--set", action="append", default=[], metavar="KEY.PATH=VALUE", help="applies to every point")
+    cmd.add_argument("--duration", type=float, help="seconds of controller time per run (= --set loop.duration=S)")
+    cmd.add_argument("--metrics", help="comma-separated metric columns in order (glob patterns, e.g. 'min_distance.*')")
+    cmd.add_argument("--sort", metavar="COLUMN", help="sort the printed table by this metric or parameter")
+    cmd.add_argument("--descending", action="store_true", help="largest first")
+    cmd.add_argument("--out", metavar="DIR", help="results folder (default sweeps/<config file name>)")
+    cmd.add_argument("--workers", type=int, help="local worker processes (default: one per core)")
+    cmd.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler, tcp://HOST:PORT")
+    cmd.add_argument("--record", choices=["none", "failed", "all"], default="none",
+                     help="MCAP logs into DIR/logs/: none (default), runs that did not end ok, all")
+    cmd.add_argument("--quiet", action="store_true", help="no progress bar")
+    cmd.set_defaults(func=cmd_sweep)
 
     plot_parser = _Parser(prog="ncic sweep plot", description="Draw a sweep's metric against a parameter (PNG).")
     plot_parser.add_argument("dir", help="a sweep's results folder (with results.json)")
@@ -63,14 +63,14 @@ def register_sweep_command(sub) -> None:
     plot_parser.set_defaults(func=cmd_plot)
 
     # `ncic sweep plot DIR ...` shares the `sweep` word with `ncic sweep CONFIG ...`: route it
-    run_parse = sp.parse_known_args
+    run_parse = cmd.parse_known_args
 
     def parse_known_args(args=None, namespace=None):
         if args and args[0] == "plot":
             return plot_parser.parse_known_args(args[1:], namespace)
         return run_parse(args, namespace)
 
-    sp.parse_known_args = parse_known_args
+    cmd.parse_known_args = parse_known_args
 
 
 def _split(text: str | None) -> list[str] | None:
