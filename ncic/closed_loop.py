@@ -139,8 +139,19 @@ class ClosedLoopSim:
         return self._obj
 
     def reset(self, tau_prev: np.ndarray) -> None:
-        """The command before the first tick (the safety layer's rate-limiter start)."""
+        """The command before the first tick (the safety layer's rate-limiter start). Binds and
+        loads (on a cold cache: compiles) the compiled stages here, before the loop starts: a
+        compile inside the first paced tick would stall it past the watchdog."""
         np.copyto(self._prev, tau_prev)
+        if not self._ck_tried:
+            self._bind_compiled()
+        from ncic.kernel import compile_tick
+
+        compile_tick()  # the policy's kernel, at every integrator stage
+        if self._ck is not None:
+            from ncic.sim_kernel import compile_stages
+
+            compile_stages()
 
     def _bind_compiled(self) -> None:
         """The compiled stages (:mod:`ncic.sim_kernel`) for a policy that is a controller's own

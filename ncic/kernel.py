@@ -1761,6 +1761,18 @@ def tick_filtered(t, q, v, pos, vel, acc, valid, f3, fade, w_min, slot, stamp, i
     return 2 if safety_filter_addr(tau, q, fdq, aF, nF, aB, aT) != 0 else 0
 
 
+def compile_tick() -> None:
+    """Load (or, once, compile) :func:`tick` as ``Controller.policy`` calls it (ideal mode, at every
+    integrator stage), before the loop starts: not inside the first paced tick."""
+    from numba import typeof
+
+    if tick.signatures:
+        return
+    a1, a2 = typeof(np.zeros(1)), typeof(np.zeros((1, 3)))
+    f, i = types.float64, types.int64
+    tick.compile((f, a1, a1, a2, a2, a2, typeof(np.zeros(1, dtype=bool)), a1, f, f, i, f, i))
+
+
 def compile_tick_filtered() -> None:
     """Load (or, once, compile) :func:`tick_filtered` for contiguous float64 inputs, before the
     first tick (what :func:`tick` gets from ``Controller.step``)."""

@@ -311,12 +311,14 @@ def compile_tick_loop() -> None:
     """Load (or, once, compile) :func:`tick_loop` for its one signature (contiguous float64
     arrays, a bool ``valid``) and refuse any other: an input of another type raises TypeError
     (the caller takes the numpy path) instead of compiling inside the loop."""
-    if tick_loop.signatures and tick_pre.signatures:
-        return
     from numba import typeof, types
 
     a1, a2 = typeof(np.zeros(1)), typeof(np.zeros((1, 3)))
     f, i = types.float64, types.int64
+    if not tick_stats.signatures:  # the record stage's statistics: loaded here, not in the first tick
+        tick_stats.compile((a1, i, i))
+    if tick_loop.signatures and tick_pre.signatures:
+        return
     tick_loop.compile((f, a1, a1, a2, a2, a2, typeof(np.zeros(1, dtype=bool)), a1, f, f, i, i, i))
     tick_loop.disable_compile()
     tick_pre.compile((a1, a1, typeof(np.zeros(1, dtype=bool)), i, i, i))

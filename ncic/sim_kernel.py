@@ -24,7 +24,7 @@ rounding may differ in the last bits).
 from __future__ import annotations
 
 import numpy as np
-from numba import carray, njit
+from numba import carray, njit, typeof, types
 
 import ncic.kernel as _kernel
 from ncic.kernel import _mem, _voidptr, address
@@ -289,3 +289,15 @@ class ClosedLoopKernel:
         self.saddr = address(SI)
         self.q_stage, self.v_stage = vw["qs"], vw["vs"]
         self._keep = (tk, pk, plant_data)
+
+
+def compile_stages() -> None:
+    """Load (or, once, compile) :func:`cl_begin` and :func:`cl_stage` for the one signature
+    :class:`ncic.closed_loop.ClosedLoopSim` calls them with (contiguous float64 state, a bool
+    clamp mask, Python floats and ints), before the loop starts."""
+    a1, b1 = typeof(np.zeros(1)), typeof(np.zeros(1, dtype=bool))
+    f, i = types.float64, types.int64
+    if not cl_begin.signatures:
+        cl_begin.compile((a1, a1, a1, b1, f, f, i))
+    if not cl_stage.signatures:
+        cl_stage.compile((i, f, f, i, i, i, types.boolean, i))
