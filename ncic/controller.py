@@ -398,15 +398,7 @@ class Controller:
         f3 = state.f_ext
         if type(f3) is not np.ndarray or f3.dtype is not _F64:
             f3 = _f64(f3)
-        model, data = tk.model, tk.data
-        _cat(model, data, q, dq)  # the tick's two Pinocchio calls
-        _jjtv(model, data, q, dq)
-        if tk.traj_kind == 2:
-            self._external_reference(tk, t)
-        if objects.planes or tk._planes_src is not None:
-            self._planes_of(objects, tk)
-        if self.row is not tk.row:
-            tk.bind_row(self.row)
+        self._model_pass(tk, t, q, dq, objects)
         j = tk.slot + 1
         if j == N_SLOTS:
             j = 0
@@ -434,6 +426,19 @@ class Controller:
         self._held = cmd
         self._out_fresh = self.recomputed = True
         return cmd
+
+    def _model_pass(self, tk: TickKernel, t: float, q: np.ndarray, v: np.ndarray, objects: ObjectReading) -> None:
+        """What a control tick needs before its compiled call: the tick's two Pinocchio calls at
+        (q, v), the external reference, the planes of this reading, the record row bound."""
+        model, data = tk.model, tk.data
+        _cat(model, data, q, v)
+        _jjtv(model, data, q, v)
+        if tk.traj_kind == 2:
+            self._external_reference(tk, t)
+        if objects.planes or tk._planes_src is not None:
+            self._planes_of(objects, tk)
+        if self.row is not tk.row:
+            tk.bind_row(self.row)
 
     def step_loop(self, state: JointState, objects: ObjectReading, q: np.ndarray, dq: np.ndarray, ddq: bool,
                   lk) -> int | None:
@@ -472,15 +477,7 @@ class Controller:
         else:
             v = dq
             stage = _S_ALL | chk
-        model, data = tk.model, tk.data
-        _cat(model, data, q, v)  # the tick's two Pinocchio calls
-        _jjtv(model, data, q, v)
-        if tk.traj_kind == 2:
-            self._external_reference(tk, t)
-        if objects.planes or tk._planes_src is not None:
-            self._planes_of(objects, tk)
-        if self.row is not tk.row:
-            tk.bind_row(self.row)
+        self._model_pass(tk, t, q, v, objects)
         try:
             r = _tick_loop(t, q, dq, pos, vel, acc, valid, f3, stamp, self.manipulability_min, stage, tk.iaddr,
                            lk.laddr)

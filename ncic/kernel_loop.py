@@ -126,6 +126,21 @@ def _any(valid):
     return False
 
 
+@njit(cache=True, inline="always")
+def _before_law(q, dq, valid, stage, L, I, m, W):
+    """The stages before the law, shared by :func:`tick_loop` and :func:`tick_pre`: the dropout
+    rule, the state check and the joint FIR. Returns 0, :data:`R_DROPOUT` or :data:`R_STATE`."""
+    if _mem(L[L_AFADE], 7)[FD_ON] != 0.0 and not _any(valid):
+        return R_DROPOUT
+    if stage & S_CHECK:
+        C = carray(_voidptr(L[L_AC]), (4, m), dtype=np.float64)
+        if _safety_check(q, dq, _v(W, I, W_QDD, m), (stage & S_DDQ) != 0, C) != 0:
+            return R_STATE
+    if stage & S_FIR:
+        fir_joint(q, L[L_A1], L[L_N1], L[L_A2], L[L_N2])
+    return 0
+
+
 @njit(cache=True)
 def tick_loop(t, q, dq, pos, vel, acc, valid, f3, stamp, w_min, stage, iaddr, laddr):
     """One tick of the pipeline (module docstring); returns the output slot (≥ 0) or
@@ -143,16 +158,9 @@ def tick_loop(t, q, dq, pos, vel, acc, valid, f3, stamp, w_min, stage, iaddr, la
     m = I[H_M]
     W = _mem(I[H_WADDR], 1)
     FS = _mem(L[L_AFADE], 7)
-    if FS[FD_ON] != 0.0 and not _any(valid):
-        return R_DROPOUT
-    if stage & S_CHECK:
-        C = carray(_voidptr(L[L_AC]), (4, m), dtype=np.float64)
-        if _safety_check(q, dq, _v(W, I, W_QDD, m), (stage & S_DDQ) != 0, C) != 0:
-            return R_STATE
-    if stage & S_FIR:
-        fir_joint(q, L[L_A1], L[L_N1], L[L_A2], L[L_N2])
-    if not stage & S_LAW:
-        return 0
+    r = _before_law(q, dq, valid, stage, L, I, m, W)
+    if r != 0 or not stage & S_LAW:
+        return r
     fade = fade_step(FS, t, stamp) if FS[FD_ON] != 0.0 else 1.0
     FS[FD_OUT] = fade
     j = I[H_SLOT] + 1
@@ -183,16 +191,7 @@ def tick_pre(q, dq, valid, stage, iaddr, laddr):
     L = carray(_voidptr(laddr), (L_SIZE,), dtype=np.int64)
     I = carray(_voidptr(iaddr), (H_SIZE,), dtype=np.int64)
     m = I[H_M]
-    W = _mem(I[H_WADDR], 1)
-    if _mem(L[L_AFADE], 7)[FD_ON] != 0.0 and not _any(valid):
-        return R_DROPOUT
-    if stage & S_CHECK:
-        C = carray(_voidptr(L[L_AC]), (4, m), dtype=np.float64)
-        if _safety_check(q, dq, _v(W, I, W_QDD, m), (stage & S_DDQ) != 0, C) != 0:
-            return R_STATE
-    if stage & S_FIR:
-        fir_joint(q, L[L_A1], L[L_N1], L[L_A2], L[L_N2])
-    return 0
+    return _before_law(q, dq, valid, stage, L, I, m, _mem(I[H_WADDR], 1))
 
 
 class LoopKernel:
