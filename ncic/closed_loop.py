@@ -47,7 +47,6 @@ from ncic.law import AffineTorque
 from ncic.safety import FaultError, SafetyLayer, SafetyLimits
 
 _cat = pin.computeAllTerms
-_jjtv = pin.computeJointJacobiansTimeVariation
 # ncic.sim_kernel's constants (its compiled functions are imported when first used: numba)
 _SRC_FIRST, _SRC_POLICY = 0, 1
 _MS_TICK, _MS_POLICY, _MS_PLANT = 0, 1, 2
@@ -204,12 +203,7 @@ class ClosedLoopSim:
         pos, vel, acc = objects.positions, objects.velocities, objects.accelerations
         if vel is None or acc is None:
             vel = acc = np.zeros_like(pos)
-        _cat(pk.model, pk.data, q, v)  # = pk.pinocchio(q, v)
-        _jjtv(pk.model, pk.data, q, v)
-        if pk.traj_kind == 2:
-            ctrl._external_reference(pk, t)
-        if objects.planes or pk._planes_src is not None:
-            ctrl._planes_of(objects, pk)
+        ctrl._model_pass(pk, t, q, v, objects)
         j = pk.slot + 1
         if j == N_SLOTS:
             j = 0

@@ -325,11 +325,7 @@ class Controller:
         if vel is None or acc is None:
             vel = acc = np.zeros_like(pos)
         f3 = _f64(f_ext3)
-        pk.pinocchio(q, v)
-        if pk.traj_kind == 2:
-            self._external_reference(pk, t)
-        if objects.planes or pk._planes_src is not None:
-            self._planes_of(objects, pk)
+        self._model_pass(pk, t, q, v, objects)
         pk.next_slot()
         ok = _tick(t, q, v, pos, vel, acc, _valid(objects.valid), f3, fade, self.manipulability_min, pk.slot,
                    0.0, pk.iaddr)
@@ -388,17 +384,13 @@ class Controller:
                 vel = acc = self._zero_pos if pos.shape == self._zero_pos.shape else np.zeros_like(pos)
             if self._oe_in_kernel and (type(pos) is not np.ndarray or pos.dtype != np.float64):
                 pos = np.ascontiguousarray(pos, dtype=np.float64)
-        # absolute control schedule: on average exactly one control period apart
-        nc = self._next_control
-        if nc == -np.inf:
-            nc = t
-        while nc <= t + 1e-12:
-            nc += self.control_period
-        self._next_control = nc
+        self._advance_schedule(t)
         f3 = state.f_ext
         if type(f3) is not np.ndarray or f3.dtype is not _F64:
             f3 = _f64(f3)
         self._model_pass(tk, t, q, dq, objects)
+        if self.row is not tk.row:
+            tk.bind_row(self.row)
         j = tk.slot + 1
         if j == N_SLOTS:
             j = 0
@@ -416,29 +408,40 @@ class Controller:
             self.filtered = r == 0
         if not ok:
             raise np.linalg.LinAlgError("control law: M or J M^-1 J^T is not positive definite")
+        return self._controlled(t, j)
+
+    def _model_pass(self, kern: TickKernel, t: float, q: np.ndarray, v: np.ndarray, objects: ObjectReading) -> None:
+        """What a kernel (the tick's or the policy's) needs before its compiled call: its two
+        Pinocchio calls at (q, v), the external reference at t, the planes of this reading."""
+        model, data = kern.model, kern.data
+        _cat(model, data, q, v)
+        _jjtv(model, data, q, v)
+        if kern.traj_kind == 2:
+            self._external_reference(kern, t)
+        if objects.planes or kern._planes_src is not None:
+            self._planes_of(objects, kern)
+
+    def _advance_schedule(self, t: float) -> None:
+        """The next control tick: the absolute schedule, on average exactly one control period apart."""
+        nc = self._next_control
+        if nc == -np.inf:
+            nc = t
+        while nc <= t + 1e-12:
+            nc += self.control_period
+        self._next_control = nc
+
+    def _controlled(self, t: float, j: int) -> TorqueCommand:
+        """The bookkeeping of a control tick whose law wrote output slot ``j``."""
         if self._robust is not None:
             self._robust.state.calls += 1
-        cmd = self._cmds[j]  # one command object per output slot: no allocation per tick
         if self._affs is not None:
             aff = self._affs[j]
             aff.t = t
             self.affine = aff
+        cmd = self._cmds[j]  # one command object per output slot: no allocation per tick
         self._held = cmd
         self._out_fresh = self.recomputed = True
         return cmd
-
-    def _model_pass(self, tk: TickKernel, t: float, q: np.ndarray, v: np.ndarray, objects: ObjectReading) -> None:
-        """What a control tick needs before its compiled call: the tick's two Pinocchio calls at
-        (q, v), the external reference, the planes of this reading, the record row bound."""
-        model, data = tk.model, tk.data
-        _cat(model, data, q, v)
-        _jjtv(model, data, q, v)
-        if tk.traj_kind == 2:
-            self._external_reference(tk, t)
-        if objects.planes or tk._planes_src is not None:
-            self._planes_of(objects, tk)
-        if self.row is not tk.row:
-            tk.bind_row(self.row)
 
     def step_loop(self, state: JointState, objects: ObjectReading, q: np.ndarray, dq: np.ndarray, ddq: bool,
                   lk) -> int | None:
@@ -478,6 +481,8 @@ class Controller:
             v = dq
             stage = _S_ALL | chk
         self._model_pass(tk, t, q, v, objects)
+        if self.row is not tk.row:
+            tk.bind_row(self.row)
         try:
             r = _tick_loop(t, q, dq, pos, vel, acc, valid, f3, stamp, self.manipulability_min, stage, tk.iaddr,
                            lk.laddr)
@@ -490,21 +495,9 @@ class Controller:
         else:
             j = r
         tk.slot = j
-        nc = self._next_control  # absolute control schedule (as in step)
-        if nc == -np.inf:
-            nc = t
-        while nc <= t + 1e-12:
-            nc += self.control_period
-        self._next_control = nc
+        self._advance_schedule(t)
         self.fade = lk.fade_state[lk.FADE_OUT]
-        if self._robust is not None:
-            self._robust.state.calls += 1
-        if self._affs is not None:
-            aff = self._affs[j]
-            aff.t = t
-            self.affine = aff
-        self._held = self._cmds[j]
-        self._out_fresh = self.recomputed = True
+        self._controlled(t, j)
         self.filtered = r >= 0
         return r
 

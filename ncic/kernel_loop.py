@@ -238,11 +238,6 @@ class LoopKernel:
         f.value = float(fs[FD_VALUE]) if fs[FD_HAS] != 0.0 else None
         f._t_prev = float(fs[FD_TPREV])
 
-    @property
-    def fade(self) -> float:
-        """The fade factor of the last compiled tick."""
-        return float(self.fade_state[FD_OUT])
-
     #: index of the last fade in :attr:`fade_state`
     FADE_OUT = FD_OUT
 
@@ -253,6 +248,7 @@ ST_DMIN, ST_EE, ST_JOINT, ST_F2 = 0, 1, 2, 3
 
 
 def stats_state(radii: np.ndarray) -> np.ndarray:
+    """The run statistics' accumulator for spheres of ``radii`` (layout above; :func:`tick_stats`)."""
     k = radii.size
     A = np.zeros(3 + 2 * k)
     A[ST_DMIN] = np.inf

@@ -191,24 +191,14 @@ def cl_stage(k, h, ts, src, slot, msrc, use_prev, saddr):
     q, v = _x(xa, m, X_Q0), _x(xa, m, X_V0)
     if integ == RK4:  # the arithmetic of ArmPlant._rk4_acc
         hh = 0.5 * h
-        if k == 0:
-            v2 = _x(xa, m, X_V2)
+        if k < 3:  # the state of stage k + 2: q + c·v_k, v + c·a_k (c = h/2, h/2, h; v_1 = v)
+            c = h if k == 2 else hh
+            v_k = v if k == 0 else _x(xa, m, X_V2 + k - 1)
+            v_next = _x(xa, m, X_V2 + k)  # v2, v3, v4 (consecutive parts)
             for r in range(m):
-                qs[r] = q[r] + hh * v[r]
-                v2[r] = v[r] + hh * a[r]
-                vs[r] = v2[r]
-        elif k == 1:
-            v2, v3 = _x(xa, m, X_V2), _x(xa, m, X_V3)
-            for r in range(m):
-                qs[r] = q[r] + hh * v2[r]
-                v3[r] = v[r] + hh * a[r]
-                vs[r] = v3[r]
-        elif k == 2:
-            v3, v4 = _x(xa, m, X_V3), _x(xa, m, X_V4)
-            for r in range(m):
-                qs[r] = q[r] + h * v3[r]
-                v4[r] = v[r] + h * a[r]
-                vs[r] = v4[r]
+                qs[r] = q[r] + c * v_k[r]
+                v_next[r] = v[r] + c * a[r]
+                vs[r] = v_next[r]
         else:
             v2, v3, v4 = _x(xa, m, X_V2), _x(xa, m, X_V3), _x(xa, m, X_V4)
             a1, a2, a3 = _x(xa, m, X_A1), _x(xa, m, X_A2), _x(xa, m, X_A3)

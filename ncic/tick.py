@@ -38,13 +38,13 @@ import numpy as np
 
 from hal.base import Backend, JointState, ObjectReading, TorqueCommand
 from ncic.controller import Controller
+from ncic.kernel_loop import R_FILTER, R_LAW, LoopKernel, stats_state, tick_stats
 from ncic.report import reporter
 from ncic.safety import FaultError, FlightRecorder, SafeStop, SafetyLayer
 
 _F64 = np.dtype(np.float64)
 _C1 = (8,)  # the strides of a contiguous float64 vector
 _STEP = Controller.step
-_R_LAW, _R_FILTER = -1, -2  # = ncic.kernel_loop.R_LAW, R_FILTER (its module imports numba: at start)
 
 
 @dataclass
@@ -79,16 +79,6 @@ class RunStats:
     def peak_force(self) -> np.ndarray:
         """Peak |F_o| per sphere [N]."""
         return np.sqrt(self.peak_force_sq)
-
-
-def _stats_state(radii: np.ndarray) -> np.ndarray:
-    """= ncic.kernel_loop.stats_state (without importing numba here): [min distance, max
-    end-effector deviation, max joint deviation, peak |F_o|² (k), radii (k)]."""
-    k = radii.size
-    acc = np.zeros(3 + 2 * k)
-    acc[0] = np.inf
-    acc[3 + k:] = radii
-    return acc
 
 
 def _acc_field(i: int, doc: str) -> property:
@@ -207,9 +197,9 @@ class TickPipeline:
         self.radii = np.asarray(ctrl.spheres.radius, dtype=float)
         #: the run statistics, their per-tick maxima in one array that the compiled record stage
         #: updates (ncic.kernel_loop.tick_stats)
-        self._sacc = _stats_state(self.radii)
+        self._sacc = stats_state(self.radii)
         self._sacc_addr = self._sacc.__array_interface__["data"][0]
-        self.stats = self._stats = _AccumulatedStats(self.k, self._sacc)
+        self.stats = _AccumulatedStats(self.k, self._sacc)
         self.state = TickState()
         self.decimate = max(1, int(decimate))
         self.scene_every = max(1, int(scene_every))
@@ -283,12 +273,7 @@ class TickPipeline:
         ctrl = self.ctrl
         if not self._fused or type(ctrl) is not Controller:
             return
-        from ncic.kernel_loop import LoopKernel
-
         self._loop = LoopKernel(self.m, self.safety, self._fade, ctrl._joint_est, n_objects)
-        from ncic.kernel_loop import tick_stats
-
-        self._tick_stats = tick_stats
 
     # --- stages -------------------------------------------------------------------------
     def read(self, k: int | None = None) -> TickFrame:
@@ -308,7 +293,7 @@ class TickPipeline:
             self.on_read(t)
         q = np.asarray(state.q, dtype=float)
         dq = self._zero if state.dq is None else np.asarray(state.dq, dtype=float)
-        return TickFrame(self._stats.ticks if k is None else k, t, state, objects, q, dq)
+        return TickFrame(self.stats.ticks if k is None else k, t, state, objects, q, dq)
 
     def estimate(self, frame: TickFrame) -> None:
         """Camera dropout (no point valid): hold the last valid frame, its points at rest, so
@@ -347,13 +332,13 @@ class TickPipeline:
         closed_loop.step(self.ctrl.affine, frame.tau, s.saturated | s.rate_limited, frame.fade, self.period)
 
     def record(self, frame: TickFrame) -> None:
-        tick_state, stats = self.state, self._stats
+        tick_state, stats = self.state, self.stats
         self.flight.push(frame.t, q=frame.q, dq=frame.dq, tau=frame.tau)
         tick_state.prev_dq = frame.dq
         tick_state.objects = frame.objects
         ctrl = self.ctrl
         if self._loop is not None:  # the statistics in one compiled call
-            self._tick_stats(frame.q, ctrl._tk.iaddr, self._sacc_addr)
+            tick_stats(frame.q, ctrl._tk.iaddr, self._sacc_addr)
             reg = bool(ctrl.row[ctrl._reg_off] != 0.0)
         else:
             reg = self._record_stats(frame, stats)
@@ -474,8 +459,8 @@ class TickPipeline:
             v["overrun"][0] = timing.last_overrun
             self.rec.push_tick(self._row)
         self.state.prev_dq = dq
-        self._stats.ticks += 1
-        self._stats.sim_time = t + self.period
+        self.stats.ticks += 1
+        self.stats.sim_time = t + self.period
         if self.stop.done(t):
             self.backend.deactivate()
             if self.rec is not None:
@@ -511,10 +496,10 @@ class TickPipeline:
             tick_state.last_valid_stamp = o.stamp  # (the kernel ran: a point was valid, or there are none)
             tick_state.last_valid_reading = o
             return True
-        if r == _R_LAW:
+        if r == R_LAW:
             self.fault(frame.t, "law", "control law failed: control law: M or J M^-1 J^T is not positive definite")
             return False
-        if r == _R_FILTER:  # the numpy filter names the fault
+        if r == R_FILTER:  # the numpy filter names the fault
             o = frame.objects
             self.state.last_valid_stamp = o.stamp
             self.state.last_valid_reading = o
@@ -592,7 +577,7 @@ class TickPipeline:
         self.record(frame)
         if self.on_tick is not None:
             self.on_tick(frame)
-        stats = self._stats
+        stats = self.stats
         stats.ticks += 1
         stats.sim_time = frame.t + self.period
         return self.max_ticks is None or stats.ticks < self.max_ticks
