@@ -12,6 +12,7 @@ their numpy updates; the small linear algebra against numpy / Pinocchio.
 from __future__ import annotations
 
 import copy
+import zlib
 
 import numpy as np
 import pinocchio as pin
@@ -199,7 +200,7 @@ POLICY_CASES = {
 
 @pytest.mark.parametrize("case", list(POLICY_CASES))
 def test_policy_equals_reference(case):
-    rng = np.random.default_rng(abs(hash(case)) % 2**32)
+    rng = np.random.default_rng(zlib.crc32(case.encode()))  # (hash() of a str changes per process)
     ctrl, q0 = started(POLICY_CASES[case])
     active_seen = set()
     for trial in range(9):
@@ -314,7 +315,7 @@ STEP_CASES = {
 @pytest.mark.parametrize("case", list(STEP_CASES))
 def test_step_equals_reference(case):
     raw, exact_objects = STEP_CASES[case]
-    rng = np.random.default_rng(abs(hash(case)) % 2**32)
+    rng = np.random.default_rng(zlib.crc32(case.encode()))  # (hash() of a str changes per process)
     a, q0 = started(raw)
     b, _ = started(raw)
     dt = a.dt
