@@ -27,7 +27,6 @@ from pydantic import ValidationError
 from hal.base import Backend, HalError, JointState, ObjectReading
 from hal.objects import open_source
 from hal.registry import BackendContext, create_backend
-from hal.sim.config import SimCfg, torque_limits
 from ncic import __version__
 from ncic.config import ConfigError, RunConfig, dump_yaml, validation_to_config_error
 from ncic.controller import Controller
@@ -153,12 +152,6 @@ def load_robot_for(cfg: RunConfig, base_dir: Path | None = None) -> LoadedRobot:
         raise ConfigError(f"{key}: {e}") from None
 
 
-def _check_backend_section(cfg: RunConfig, m: int) -> None:
-    """The sim backend's ``torque_limit``: one limit per joint (key path kept), before anything compiles."""
-    if isinstance(cfg.backend, SimCfg):
-        torque_limits(cfg.backend, m)
-
-
 def _read_recording(path: str):
     from ncic.replay import read_recorded_objects
 
@@ -200,7 +193,6 @@ class Session:
         self.duration = run.loop.duration if duration is None else duration
         self.controller = Controller(cfg, self.robot, run)
         self.limits = run.safety
-        _check_backend_section(cfg, run.robot.m)
         self.period = run.loop.period
         self.backend_kind = run.backend_kind
         try:
