@@ -47,6 +47,9 @@ class RunSummary:
     ticks: int = 0
     sim_time: float = 0.0
     wall_time: float = 0.0
+    #: the wall time of the control loop alone (its ticks and the safe stop's; the set-up, the
+    #: compiled kernels' load, the recorder's start and its final flush excluded)
+    loop_wall_time: float = 0.0
     peak_virtual_force: dict[str, float] = field(default_factory=dict)
     min_object_distance: float = float("inf")
     min_surface_distance: dict[str, float] = field(default_factory=dict)
@@ -76,8 +79,11 @@ class RunSummary:
         out.append(f"  max |X - X_d|    {self.max_ee_deviation:.3e} m;  "
                    f"max |q - q_d| {self.max_joint_deviation:.3e} rad")
         if self.loop.get("fast"):
+            loop_wall = self.loop_wall_time
+            rtf = self.sim_time / max(loop_wall, 1e-9)
             out.append(f"  loop             --fast: not paced (lockstep simulation), "
-                     f"{1e6 * self.wall_time / max(self.ticks, 1):.0f} us wall per tick")
+                       f"{1e6 * loop_wall / max(self.ticks, 1):.1f} us wall per tick ({rtf:.1f}x real time in "
+                       f"the loop; {self.wall_time - loop_wall:.2f} s of set-up and finish)")
         elif self.loop:
             loop_stats = self.loop
             out.append(f"  loop             lateness p50 {loop_stats.get('lateness_p50_us', 0):.1f} us, p99 "
@@ -109,8 +115,8 @@ class _Progress:
         return f"[{bar:<30}] {100 * frac:5.1f}%  t={t:7.3f} s  {t / max(now - self.t_wall, 1e-9):6.1f}x"
 
     def update(self, t: float, loop: FixedRateLoop, frame: TickFrame) -> None:
-        """``frame``: the tick's frame; its ``out`` (built on first access) is read only for the
-        paced status line, not on every tick."""
+        """``frame``: the tick's frame (or its controller: anything with the tick's ``out``); its
+        ``out`` (built on first access) is read only for the paced status line, not on every tick."""
         if not self.enabled:
             return
         self.last_t = t
@@ -321,6 +327,8 @@ class Session:
                             max_ticks=n_ticks, safe_stop_s=run.stop.duration_s, on_compute=self.on_compute,
                             on_tick=on_tick, on_read=on_read, source=self.source)
         pipe.timing = loop
+        if observer is None:  # the lean tick's hook (no frame): the progress only
+            pipe.on_tick_lean = lambda t, ctrl: progress.update(t, loop, ctrl)
         self.pipeline = pipe
         stats = pipe.stats
         t_wall0 = time.monotonic()
@@ -358,11 +366,14 @@ class Session:
                                                                   "emergency_stop": done})
 
         def run_loop(max_ticks: int):
+            t0 = time.perf_counter()
             try:
                 return loop.run(pipe.tick, max_ticks=max_ticks)
             except HalError as e:
                 hal_failed(e)
                 return loop.stats
+            finally:
+                summary.loop_wall_time += time.perf_counter() - t0
 
         old_handlers = {}
         in_main = threading.current_thread() is threading.main_thread()

@@ -26,10 +26,16 @@ from __future__ import annotations
 import numpy as np
 from numba import carray, njit, typeof, types
 
+import hal.sim.motion as _motion
 import ncic.kernel as _kernel
+import ncic.kernel_loop as _kernel_loop
+from hal.sim.motion import M_WIDTH
+from hal.sim.motion import motion_eval as _motion_eval
 from ncic.kernel import _mem, _voidptr, address
 from ncic.kernel import safety_filter as _safety_filter
-from ncic.kernel_loop import depend_on_source
+from ncic.kernel import tick as _law
+from ncic.kernel_loop import L_AB, L_ATAU, L_SIZE, depend_on_source, tick_stats
+from ncic.kernel_loop import tick_loop as _tick_loop
 
 # SI (int64): sizes, flags and addresses
 (SI_M, SI_INTEG, SI_NV, SI_AX, SI_AF, SI_NF, SI_AB, SI_AT, SI_RATE, SI_AMT, SI_ANT, SI_AMP, SI_ANP, SI_AMO, SI_ANO,
@@ -59,7 +65,14 @@ def _x(xa, m, part):
 @njit(cache=True)
 def cl_begin(q, v, tau_first, clamped_first, t_k, dt, saddr):
     """Start a step at (q, v): the tick's filtered torque (actuator limit applied here) and its
-    clamped joints. Returns whether the actuator limit clamped more joints (as ``clamp_actuator``)."""
+    clamped joints."""
+    _begin(q, v, tau_first, clamped_first, clamped_first, t_k, dt, saddr)
+
+
+@njit(cache=True, inline="always")
+def _begin(q, v, tau_first, c0, c1, t_k, dt, saddr):
+    """:func:`cl_begin` with the clamped joints given as two masks (c0 | c1: the safety layer's
+    saturated and rate-limited rows)."""
     SI = carray(_voidptr(saddr), (SI_SIZE,), dtype=np.int64)
     m = SI[SI_M]
     xa = SI[SI_AX]
@@ -72,7 +85,7 @@ def cl_begin(q, v, tau_first, clamped_first, t_k, dt, saddr):
         qs[r] = q[r]
         vs[r] = v[r]
         x = tau_first[r]
-        c = clamped_first[r]
+        c = c0[r] or c1[r]
         if abs(x) > tl[r]:
             x = min(max(x, -tl[r]), tl[r])
             c = True
@@ -235,7 +248,147 @@ def cl_stage(k, h, ts, src, slot, msrc, use_prev, saddr):
     return OK
 
 
-depend_on_source((cl_begin, cl_stage), _kernel)  # (cl_stage compiles ncic.kernel.safety_filter in)
+# --- the lean tick of a simulated run: law, step and record in one or two calls per tick -----
+# Z (int64): addresses and constants of one run (ncic.sim_tick.LeanSimTick builds it)
+(Z_I, Z_L, Z_S, Z_PI, Z_F3, Z_MS0, Z_SACC, Z_ROW, Z_OT, Z_OQ, Z_ODQ, Z_OTAU, Z_OSAT, Z_OPOS, Z_OVAL, Z_OSTAMP,
+ Z_OLAT, Z_OCON, Z_P, Z_FT, Z_FQ, Z_FDQ, Z_FTAU, Z_PDQ, Z_LAT, Z_MT, Z_NOBJ, Z_WP, Z_NWP, Z_OBJ, Z_VAL) = range(31)
+Z_SIZE = 31
+#: Z[Z_OBJ]: the objects' buffers (float64): the tick's pos, vel, acc (n, 3), the stage's pos,
+#: vel, acc; Z[Z_VAL]: the tick's and the stage's valid (n,) bool
+#: cl_law_stage: the policy's law failed (M̂ or J M̂⁻¹Jᵀ not SPD)
+E_LAW = 3
+#: cl_tick returns −(E_BASE + error of cl_stage) when the step failed after the law
+E_BASE = 10
+
+
+@njit(cache=True, inline="always")
+def _objects(Z, stage):
+    """The lean tick's object buffers (``stage``: the integrator stage's, else the tick's)."""
+    n = Z[Z_NOBJ]
+    o = Z[Z_OBJ] + (8 * 9 * n if stage else 0)
+    pos = carray(_voidptr(o), (n, 3), dtype=np.float64)
+    vel = carray(_voidptr(o + 24 * n), (n, 3), dtype=np.float64)
+    acc = carray(_voidptr(o + 48 * n), (n, 3), dtype=np.float64)
+    valid = carray(_voidptr(Z[Z_VAL] + (n if stage else 0)), (n,), dtype=np.bool_)
+    return pos, vel, acc, valid
+
+
+@njit(cache=True, inline="always")
+def _observe(Z, t, stage):
+    """The world's exact objects at ``t`` (:func:`hal.sim.motion.motion_eval`) into the buffers."""
+    pos, vel, acc, valid = _objects(Z, stage)
+    MT = carray(_voidptr(Z[Z_MT]), (Z[Z_NOBJ], M_WIDTH), dtype=np.float64)
+    WP = carray(_voidptr(Z[Z_WP]), (Z[Z_NWP], 4), dtype=np.float64)
+    _motion_eval(t, MT, WP, pos, vel, acc, valid)
+    return pos, vel, acc, valid
+
+
+@njit(cache=True)
+def cl_record(t, q, v, push, fi, zaddr):
+    """The record stage of a lean tick (``TickPipeline.record`` and ``_push_row`` for a tick whose
+    law wrote the tick kernel's current slot): the run statistics (:func:`tick_stats`), the
+    flight recorder's row ``fi`` (t, θ, θ̇, the filtered τ), the tick's θ̇ for the safe stop's
+    first θ̈, the step's first torque as the next step's previous command, and with ``push`` the
+    record row's fields the law does not write (t, θ, θ̇, τ, saturated, objects, contact)."""
+    Z = carray(_voidptr(zaddr), (Z_SIZE,), dtype=np.int64)
+    iaddr = Z[Z_I]
+    tick_stats(q, iaddr, Z[Z_SACC])
+    I = carray(_voidptr(iaddr), (_kernel.H_SIZE,), dtype=np.int64)
+    L = carray(_voidptr(Z[Z_L]), (L_SIZE,), dtype=np.int64)
+    SI = carray(_voidptr(Z[Z_S]), (SI_SIZE,), dtype=np.int64)
+    m = SI[SI_M]
+    j = I[_kernel.H_SLOT]
+    tau = carray(_voidptr(L[L_ATAU] + 8 * j * m), (m,), dtype=np.float64)
+    ft = _mem(Z[Z_FT] + 8 * fi, 1)
+    ft[0] = t
+    fq, fdq, ftau = _mem(Z[Z_FQ] + 8 * fi * m, m), _mem(Z[Z_FDQ] + 8 * fi * m, m), _mem(Z[Z_FTAU] + 8 * fi * m, m)
+    pdq = _mem(Z[Z_PDQ], m)
+    xa = SI[SI_AX]
+    prev, tf = _x(xa, m, X_PREV), _x(xa, m, X_TF)
+    for r in range(m):
+        fq[r] = q[r]
+        fdq[r] = v[r]
+        ftau[r] = tau[r]
+        pdq[r] = v[r]
+        prev[r] = tf[r]
+    if not push:
+        return
+    row = _mem(Z[Z_ROW], 1)
+    B = carray(_voidptr(L[L_AB]), (3, m), dtype=np.bool_)
+    row[Z[Z_OT]] = t
+    oq, odq, otau, osat = Z[Z_OQ], Z[Z_ODQ], Z[Z_OTAU], Z[Z_OSAT]
+    for r in range(m):
+        row[oq + r] = q[r]
+        row[odq + r] = v[r]
+        row[otau + r] = tau[r]
+        row[osat + r] = 1.0 if B[0, r] else 0.0
+    pos, _, _, valid = _objects(Z, False)
+    p = Z[Z_P]
+    if p == pos.shape[0]:
+        op, ov = Z[Z_OPOS], Z[Z_OVAL]
+        for i in range(p):
+            for a in range(3):
+                row[op + 3 * i + a] = pos[i, a]
+            row[ov + i] = 1.0 if valid[i] else 0.0
+    row[Z[Z_OSTAMP]] = t  # (the exact objects' stamp)
+    row[Z[Z_OLAT]] = _mem(Z[Z_LAT], 1)[0]
+    f3 = _mem(Z[Z_F3], 3)
+    oc = Z[Z_OCON]
+    for a in range(3):
+        row[oc + a] = f3[a]
+
+
+@njit(cache=True)
+def cl_tick(t, q, v, w_min, stage, use_prev, push, fi, zaddr):
+    """A lean tick's read → compute → write (→ record) in one call: the world's exact objects at
+    ``t``, :func:`ncic.kernel_loop.tick_loop` (state check, fade, law, safety filter) at the
+    plant's exact state (θ, θ̇) = (``q``, ``v``), then :func:`cl_begin` and the first integrator
+    stage with the tick's own affine torque (:func:`cl_stage`, stage 0), and for a one-stage
+    integrator :func:`cl_record`. Returns the output slot (≥ 0), a negative
+    ``ncic.kernel_loop.R_*`` code of the law (nothing integrated), or −(E_BASE + the stage's
+    error)."""
+    Z = carray(_voidptr(zaddr), (Z_SIZE,), dtype=np.int64)
+    pos, vel, acc, valid = _observe(Z, t, False)
+    j = _tick_loop(t, q, v, pos, vel, acc, valid, _mem(Z[Z_F3], 3), t, w_min, stage, Z[Z_I], Z[Z_L])
+    if j < 0:
+        return j
+    L = carray(_voidptr(Z[Z_L]), (L_SIZE,), dtype=np.int64)
+    saddr = Z[Z_S]
+    SI = carray(_voidptr(saddr), (SI_SIZE,), dtype=np.int64)
+    m = SI[SI_M]
+    X = _mem(SI[SI_AX], len(X_PARTS) * m + m * m + 2)
+    dt = X[len(X_PARTS) * m + m * m + 1]
+    B = carray(_voidptr(L[L_AB]), (3, m), dtype=np.bool_)
+    _begin(q, v, carray(_voidptr(L[L_ATAU] + 8 * j * m), (m,), dtype=np.float64), B[0], B[1], t, dt, saddr)
+    r = cl_stage(0, dt, t, SRC_FIRST, j, Z[Z_MS0], use_prev, saddr)
+    if r != OK:
+        return -(E_BASE + r)
+    if SI[SI_INTEG] != RK4:
+        cl_record(t, q, v, push, fi, zaddr)
+    return j
+
+
+@njit(cache=True)
+def cl_law_stage(k, ts, fade, w_min, j, msrc, zaddr):
+    """RK4 stage ``k`` (1–3) of a lean tick: the world's exact objects at ``ts``, the policy's law
+    (:func:`ncic.kernel.tick` into its output slot ``j``, no contact force) at the stage's state
+    X[qs], X[vs] — whose Pinocchio pass the caller ran — then :func:`cl_stage` with that torque.
+    Returns OK, E_LAW or cl_stage's error."""
+    Z = carray(_voidptr(zaddr), (Z_SIZE,), dtype=np.int64)
+    saddr = Z[Z_S]
+    SI = carray(_voidptr(saddr), (SI_SIZE,), dtype=np.int64)
+    m = SI[SI_M]
+    xa = SI[SI_AX]
+    h = _mem(xa, len(X_PARTS) * m + m * m + 2)[len(X_PARTS) * m + m * m + 1]
+    pos, vel, acc, valid = _observe(Z, ts, True)
+    if not _law(ts, _x(xa, m, X_QS), _x(xa, m, X_VS), pos, vel, acc, valid, _mem(Z[Z_F3], 3), fade, w_min, j, 0.0,
+                Z[Z_PI]):
+        return E_LAW
+    return cl_stage(k, h, ts, SRC_POLICY, j, msrc, False, saddr)
+
+
+depend_on_source((cl_begin, cl_stage, cl_record, cl_tick, cl_law_stage), _kernel, _kernel_loop, _motion)
+# (cl_stage compiles ncic.kernel.safety_filter in; cl_tick ncic.kernel_loop.tick_loop, cl_record its tick_stats)
 
 
 class ClosedLoopKernel:
@@ -291,3 +444,16 @@ def compile_stages() -> None:
         cl_begin.compile((a1, a1, a1, b1, f, f, i))
     if not cl_stage.signatures:
         cl_stage.compile((i, f, f, i, i, i, types.boolean, i))
+
+
+def compile_lean() -> None:
+    """Load (or, once, compile) the lean tick's calls (:func:`cl_tick`, :func:`cl_law_stage`,
+    :func:`cl_record`) for their one signature, before the loop starts; other types are refused
+    (TypeError) rather than compiled inside the loop."""
+    a1 = typeof(np.zeros(1))
+    f, i, b = types.float64, types.int64, types.boolean
+    for fn, sig in ((cl_record, (f, a1, a1, b, i, i)), (cl_tick, (f, a1, a1, f, i, b, b, i, i)),
+                    (cl_law_stage, (i, f, f, f, i, i, i))):
+        if not fn.signatures:
+            fn.compile(sig)
+        fn.disable_compile()

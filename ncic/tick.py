@@ -176,6 +176,10 @@ class TickPipeline:
     after the record stage (normal ticks only, not the safe-stop ones).
     """
 
+    #: bind the lean tick where it applies (False: every tick takes the stages; the lean tick's
+    #: equality test runs both)
+    lean_allowed = True
+
     def __init__(self, ctrl: Controller, safety: SafetyLayer, stop: SafeStop, backend: Backend | None = None, *,
                  period: float, closed_loop=None, flight: FlightRecorder | None = None,
                  status: RunStatus | None = None, decimate: int = 1, scene_every: int = 1,
@@ -206,6 +210,12 @@ class TickPipeline:
         self.max_ticks = max_ticks
         self.safe_stop_s = safe_stop_s
         self.on_compute, self.on_tick, self.on_read = on_compute, on_tick, on_read
+        #: ``on_tick_lean(t, ctrl)``: what ``on_tick`` does, for a tick that built no frame (the
+        #: lean tick: :mod:`ncic.sim_tick`); None with an ``on_tick``: every tick builds its frame
+        self.on_tick_lean: Callable[[float, Any], None] | None = None
+        #: the lean tick of a simulated ideal-mode run (:class:`ncic.sim_tick.LeanSimTick`), bound
+        #: by :meth:`start` when it applies
+        self._lean = None
         self.timing = _Timing()
         self._ddq_check = safety.limits.ddq_max is not None
         self._fade = safety._fade  # = safety.object_fade, one call less per tick
@@ -243,6 +253,8 @@ class TickPipeline:
         self._row = self.ctrl.row
         self._views = layout.views(self._row)
         self._h = {t: rec.add_topic(t, TOPIC_SCHEMAS[t]) for t in ("/tf", "/scene")}
+        if self._lean is not None:
+            self._lean.attach_recorder(rec, layout, self._row)
 
     def start(self, first: JointState, objects: ObjectReading, object_dt: float | None = None) -> None:
         """Bumpless start of the controller (``object_dt``: the object sample period, the
@@ -250,9 +262,14 @@ class TickPipeline:
         self.ctrl.start(first, objects, object_dt=object_dt)
         self.safety.reset(first.tau)
         self._bind_loop(int(objects.positions.shape[0]))
+        self._lean = None
         if self.closed_loop is not None:
             tau_max = self.safety.limits.tau_max
             self.closed_loop.reset(self._zero if first.tau is None else np.clip(first.tau, -tau_max, tau_max))
+            if self.lean_allowed:
+                from ncic.sim_tick import LeanSimTick
+
+                self._lean = LeanSimTick.bind(self, self.backend, self.source)
 
     def _enable_fused(self) -> None:
         """The safety filter runs inside the controller's kernel call (one compiled call per
@@ -291,9 +308,13 @@ class TickPipeline:
                     self.rec.event(t, kind, msg, data)
         if self.on_read is not None:
             self.on_read(t)
+        return self.frame(self.stats.ticks if k is None else k, state, objects)
+
+    def frame(self, k: int, state: JointState, objects: ObjectReading) -> TickFrame:
+        """The frame of tick ``k`` from what was read."""
         q = np.asarray(state.q, dtype=float)
         dq = self._zero if state.dq is None else np.asarray(state.dq, dtype=float)
-        return TickFrame(self.stats.ticks if k is None else k, t, state, objects, q, dq)
+        return TickFrame(k, state.t, state, objects, q, dq)
 
     def estimate(self, frame: TickFrame) -> None:
         """Camera dropout (no point valid): hold the last valid frame, its points at rest, so
@@ -486,6 +507,12 @@ class TickPipeline:
         q = frame.q
         if q.shape == dq.shape == self._shape and Controller.step is _STEP and "step" not in ctrl.__dict__:
             r = ctrl.step_loop(frame.state, frame.objects, q, dq, self._ddq_check and ctrl._out_fresh, loop_kernel)
+        return self.loop_result(frame, r)
+
+    def loop_result(self, frame: TickFrame, r: int | None) -> bool:
+        """The rest of :meth:`compute` after the compiled tick's result ``r``
+        (:meth:`ncic.controller.Controller.step_loop`: an output slot, an ``R_*`` code, or None)."""
+        ctrl, loop_kernel, q, dq = self.ctrl, self._loop, frame.q, frame.dq
         if r is not None and r >= 0:
             tick_state = self.state
             frame.fade = ctrl.fade
@@ -561,15 +588,31 @@ class TickPipeline:
     def tick(self, loop_tick=None) -> bool:
         """read → estimate → control → safety → write → record; False: the run is over.
 
-        ``loop_tick``: the loop's :class:`ncic.loop.Tick` (its ``k`` phases the decimation)."""
-        frame = self.read(None if loop_tick is None else loop_tick.k)
+        ``loop_tick``: the loop's :class:`ncic.loop.Tick` (its ``k`` phases the decimation).
+        A simulated ideal-mode run takes the lean tick (:mod:`ncic.sim_tick`: the same stages in
+        one or two compiled calls) on every tick it can."""
+        lean = self._lean
+        if lean is not None:
+            r = lean.tick(loop_tick)
+            if r is not None:
+                return r
+        return self.after_read(self.read(None if loop_tick is None else loop_tick.k))
+
+    def after_read(self, frame: TickFrame) -> bool:
+        """The tick after its read stage: a pending stop request starts the safe stop, then
+        compute and :meth:`finish_tick`."""
         status, stop = self.status, self.stop
         if status.signals and not stop.triggered:
             self.begin_stop(frame.t, status.stop_reason)
             reporter.fault(f"{status.stop_reason} at t={frame.t:.4f} s — safe stop")
             if self.rec is not None:
                 self.rec.event(frame.t, "stop", status.stop_reason)
-        if stop.triggered or not self.compute(frame):
+        return self.finish_tick(frame, not stop.triggered and self.compute(frame))
+
+    def finish_tick(self, frame: TickFrame, ok: bool) -> bool:
+        """The tick after its compute stage (``ok``: False after a fault or in the safe stop):
+        the safe stop's tick, or on_compute → write → record → on_tick."""
+        if not ok:
             return self._stopping_tick(frame)
         if self.on_compute is not None:
             self.on_compute(frame)

@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 EQUATION_MODULES = re.compile(
     r"ncic/(kernel|kernel_loop|sim_kernel|impedance|virtual|law|robust|design|filters|stability|linalg|model|"
     r"closed_loop|controller|safety|reach|resolve)\.py|"
-    r"hal/(linalg|sim/dynamics|sim/environment|can/simworld|objects/config|objects/vision|objects/sender)\.py")
+    r"hal/(linalg|sim/dynamics|sim/environment|sim/motion|can/simworld|objects/config|objects/vision|objects/sender)\.py")
 
 ALLOWED = {
     # the paper's symbols (impedances of eqs. 2, 7, 10; X0/X1 the quintic's ends, Xd eq. 2's X_d)
@@ -62,5 +62,5 @@ def test_the_equation_modules_are_the_ones_pyproject_exempts():
     text = (ROOT / "pyproject.toml").read_text(encoding="utf-8")
     for part in ("kernel,kernel_loop,sim_kernel,impedance,virtual,law,robust,design,filters,stability,linalg,model,"
                  "closed_loop,controller,safety,reach,resolve",
-                 "linalg,sim/dynamics,sim/environment,can/simworld,objects/config,objects/vision,objects/sender"):
+                 "linalg,sim/dynamics,sim/environment,sim/motion,can/simworld,objects/config,objects/vision,objects/sender"):
         assert part in text

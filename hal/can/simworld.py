@@ -19,7 +19,7 @@ import numpy as np
 import pinocchio as pin
 
 from hal.base import ObjectReading
-from hal.sim.environment import Plane, PointObject, observe
+from hal.sim.environment import Observer, Plane, PointObject
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
@@ -32,12 +32,13 @@ class SimWorld:
         self.ee = model.getFrameId(ee_frame)
         self.points, self.planes = points, planes
         self.contact_planes = [p for p in planes if p.contact]
+        self._observe = Observer(points, planes)
         # one Data per thread: the drive engine integrates, the master reads the sensor
         self._data_plant, self._data_sensor = model.createData(), model.createData()
 
     def objects(self, t: float) -> ObjectReading:
         """What an ideal camera sees at time ``t`` (same as the sim backend's ideal camera)."""
-        return observe(self.points, self.planes, t)
+        return self._observe(t)
 
     def _force(self, data: pin.Data, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         if not self.contact_planes:

@@ -28,7 +28,7 @@ from hal.base import Backend, HalError, JointState, ObjectReading, TorqueCommand
 from hal.registry import BackendContext, register_backend
 from hal.sim.config import SimCfg, torque_limits
 from hal.sim.dynamics import PlantDynamics
-from hal.sim.environment import Plane, PointObject, build_environment, observe
+from hal.sim.environment import Observer, Plane, PointObject, build_environment
 from hal.sim.plant import ArmPlant, true_model
 
 
@@ -62,6 +62,7 @@ class SimBackend(Backend):
             raise HalError(f"end-effector frame {ee_frame!r} not in the model")
         self.ee = model.getFrameId(ee_frame)
         self.points, self.planes = points, planes
+        self._observe = Observer(points, planes)
         self.dynamics = PlantDynamics(model, self.plant.damping, self.ee, planes)
         self._contact = self.dynamics.contact
         self.rng = np.random.default_rng(seed)
@@ -113,7 +114,7 @@ class SimBackend(Backend):
         # the closed-loop integrator's last stage reads the world at t_k + dt and the next tick's
         # camera at the same float t: one reading serves both (readings are never changed in place)
         if t != self._exact_t:
-            self._exact, self._exact_t = observe(self.points, self.planes, t), t
+            self._exact, self._exact_t = self._observe(t), t
         return self._exact
 
     def _on_read_objects(self) -> ObjectReading:

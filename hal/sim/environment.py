@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hal.base import ObjectReading
+from hal.sim.motion import compile_motion, motion_eval, motion_table
 
 
 @dataclass
@@ -37,47 +38,13 @@ class Motion:
     until: float = np.inf
 
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(position, velocity, acceleration) at time ``t``."""
-        out = np.zeros((3, 3))
-        self.into(t, out)
-        return out[0], out[1], out[2]
-
-    def into(self, t: float, out: np.ndarray) -> None:
-        """Position, velocity, acceleration at time ``t`` into the rows of ``out`` (3, 3), which
-        holds zeros (what a static point's velocity and acceleration are)."""
-        if self.kind == "static":
-            out[0] = self.p0
-            return
-        if self.kind == "cosine":
-            if t > self.until:
-                self.into(self.until, out)
-                out[1:] = 0.0
-                return
-            w = 2.0 * np.pi / self.period
-            arg = w * t + self.phase
-            A = self.amplitude
-            out[0] = self.p0 + A * np.cos(arg)
-            out[1] = -A * w * np.sin(arg)
-            out[2] = -A * w * w * np.cos(arg)
-            return
-        if self.kind == "linear":
-            out[0] = self.p0 + self.velocity * t
-            out[1] = self.velocity
-            return
-        if self.kind == "waypoints":
-            ts, ps = self.times, self.points
-            if t <= ts[0]:
-                out[0] = ps[0]
-                return
-            if t >= ts[-1]:
-                out[0] = ps[-1]
-                return
-            k = int(np.searchsorted(ts, t, side="right") - 1)
-            v = (ps[k + 1] - ps[k]) / (ts[k + 1] - ts[k])
-            out[0] = ps[k] + v * (t - ts[k])
-            out[1] = v
-            return
-        raise ValueError(f"unknown motion {self.kind!r}")
+        """(position, velocity, acceleration) at time ``t`` (:func:`hal.sim.motion.motion_eval`)."""
+        tab = getattr(self, "_table", None)
+        if tab is None:  # (the motion does not change after it is built)
+            tab = self._table = motion_table([self])
+        out = np.zeros((3, 1, 3))
+        motion_eval(float(t), tab[0], tab[1], out[0], out[1], out[2], np.zeros(1, dtype=bool))
+        return out[0, 0], out[1, 0], out[2, 0]
 
 
 @dataclass
@@ -114,17 +81,27 @@ class Plane:
 
 def observe(points: list[PointObject], planes: list[Plane], t: float) -> ObjectReading:
     """What an ideal camera sees at time ``t``: exact positions, velocities and accelerations."""
-    # called twice per simulated RK4 step (the tick's camera and the end stage share a reading,
-    # the midpoint stages another): one zeroed (3, n, 3) block for the three fields, each motion
-    # writing its column in place, keeps it cheap
-    n = len(points)
-    pva = np.zeros((3, n, 3))
-    valid = np.zeros(n, dtype=bool)
-    for i, o in enumerate(points):
-        o.motion.into(t, pva[:, i])
-        valid[i] = o.appear <= t < o.disappear  # = o.present(t)
-    return ObjectReading(t, pva[0], valid, pva[1], pva[2],
-                         tuple([(pl.point, pl.normal) for pl in planes]) if planes else ())
+    return Observer(points, planes)(t)
+
+
+class Observer:
+    """What an ideal camera sees of one world at time ``t`` (:func:`observe`), from the compiled
+    motion table (:mod:`hal.sim.motion`): the sim backend's camera, and the same bits the lean
+    simulated tick computes from the same table."""
+
+    def __init__(self, points: list[PointObject], planes: list[Plane]) -> None:
+        self.points = points
+        self.n = len(points)
+        self.planes = tuple([(pl.point, pl.normal) for pl in planes]) if planes else ()
+        self.table, self.waypoints = motion_table(points)
+        compile_motion()
+
+    def __call__(self, t: float) -> ObjectReading:
+        n = self.n
+        pva = np.empty((3, n, 3))
+        valid = np.empty(n, dtype=bool)
+        motion_eval(float(t), self.table, self.waypoints, pva[0], pva[1], pva[2], valid)
+        return ObjectReading(t, pva[0], valid, pva[1], pva[2], self.planes)
 
 
 def _vec3(v) -> np.ndarray:
