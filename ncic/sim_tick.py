@@ -230,8 +230,11 @@ class LeanSimTick:
                 self._overrun[0] = timing.last_overrun
                 rec.push_tick(self._row)
                 if k % pipe.scene_every == 0:
-                    self._sync()
-                    pipe._record_scene(t, ctrl.out)
+                    if pipe._scene_in_writer:  # (/tf only: the writer derives /scene from the row)
+                        pipe._record_scene(t, None)
+                    else:
+                        self._sync()
+                        pipe._record_scene(t, ctrl.out)
         ts_.regularised = reg
         if pipe.on_tick_lean is not None:
             pipe.on_tick_lean(t, ctrl)

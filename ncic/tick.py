@@ -229,6 +229,8 @@ class TickPipeline:
         if ctrl.layout is not None:
             self._bind_loop(ctrl.layout.p)
         self.rec = None
+        self._poses = None  # the /tf frames (ncic.frames.BodyPoses), bound at the first scene
+        self._scene_in_writer = False  # the recorder's writer derives /scene from the rows
         self._h: dict[str, int] = {}
         self._row = self._views = None
 
@@ -248,11 +250,23 @@ class TickPipeline:
         if kind == "simulated" and self.backend is not None:  # the backend's objects: simulated or replayed
             kind = self.backend.objects_origin
         layout = layout.with_source(kind)
-        rec.add_tick_layout(layout, self.names, self.radii)
+        # /scene from the rows in the writer process (ncic.record.Recorder, scene_every rows:
+        # the ticks k with k % decimate == 0 and k % scene_every == 0 are every (lcm / decimate)-th
+        # row); with a live stream attached (its fan-out) the control process builds it, the
+        # stream needs the same message at the same tick
+        from ncic.record import Recorder
+
+        self._scene_in_writer = isinstance(rec, Recorder)
+        if self._scene_in_writer:
+            rec.add_tick_layout(layout, self.names, self.radii,
+                                scene_every=math.lcm(self.decimate, self.scene_every) // self.decimate)
+        else:
+            rec.add_tick_layout(layout, self.names, self.radii)
         self._layout = layout
         self._row = self.ctrl.row
         self._views = layout.views(self._row)
-        self._h = {t: rec.add_topic(t, TOPIC_SCHEMAS[t]) for t in ("/tf", "/scene")}
+        self._h = {t: rec.add_topic(t, TOPIC_SCHEMAS[t]) for t in (("/tf",) if self._scene_in_writer else
+                                                                    ("/tf", "/scene"))}
         if self._lean is not None:
             self._lean.attach_recorder(rec, layout, self._row)
 
@@ -436,8 +450,14 @@ class TickPipeline:
         from ncic.record import frame_transforms, scene_update
 
         ctrl, k, names, rec = self.ctrl, self.k, self.names, self.rec
-        frames = [("world", name, p, quat) for name, p, quat in ctrl.model.link_frames()]
-        rec.push(self._h["/tf"], t, frame_transforms(t, frames))
+        poses = self._poses
+        if poses is None or poses.aomi != ctrl._tk.addr[5]:  # (the body frames of the tick's model pass)
+            from ncic.frames import BodyPoses
+
+            poses = self._poses = BodyPoses(ctrl.model.model, ctrl._tk.addr[5])
+        rec.push(self._h["/tf"], t, frame_transforms(t, poses()))
+        if self._scene_in_writer:  # (the writer derives /scene from this tick's row)
+            return
         spheres = [(names[i], out.centres3[i], float(self.radii[i]), bool(out.active[i])) for i in range(k)]
         o = self.state.objects
         objs = [p for p, ok in zip(o.positions, o.valid) if ok]

@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 #: the modules that compute equations (same set as pyproject's per-file N803/N806 ignores)
 EQUATION_MODULES = re.compile(
     r"ncic/(kernel|kernel_loop|sim_kernel|impedance|virtual|law|robust|design|filters|stability|linalg|model|"
-    r"closed_loop|controller|safety|reach|resolve)\.py|"
+    r"closed_loop|controller|safety|reach|resolve|frames)\.py|"
     r"hal/(linalg|sim/dynamics|sim/environment|sim/motion|can/simworld|objects/config|objects/vision|objects/sender)\.py")
 
 ALLOWED = {
@@ -61,6 +61,6 @@ def test_no_unexplained_two_letter_names_outside_the_equations():
 def test_the_equation_modules_are_the_ones_pyproject_exempts():
     text = (ROOT / "pyproject.toml").read_text(encoding="utf-8")
     for part in ("kernel,kernel_loop,sim_kernel,impedance,virtual,law,robust,design,filters,stability,linalg,model,"
-                 "closed_loop,controller,safety,reach,resolve",
+                 "closed_loop,controller,safety,reach,resolve,frames",
                  "linalg,sim/dynamics,sim/environment,sim/motion,can/simworld,objects/config,objects/vision,objects/sender"):
         assert part in text
