@@ -36,7 +36,7 @@ def test_body_poses_are_pinocchios_frame_placements(cfg):
             np.testing.assert_allclose(p, p_ref, rtol=0, atol=1e-15)
             np.testing.assert_allclose(quat, quat_ref, rtol=0, atol=4e-16)
             assert abs(np.linalg.norm(quat) - 1.0) < 1e-15
-        for _n, p_ref, quat_ref in ref:
+        for _n, _p, quat_ref in ref:
             R = pin.Quaternion(quat_ref).toRotationMatrix()
             branches.add(-1 if np.trace(R) > 0 else int(np.argmax(np.diag(R))))
     if "panda" in cfg:
