@@ -480,7 +480,12 @@ class Controller:
         else:
             v = dq
             stage = _S_ALL | chk
-        self._model_pass(tk, t, q, v, objects)
+        if tk.traj_kind != 2 and not objects.planes and tk._planes_src is None:  # = _model_pass, inlined
+            model, data = tk.model, tk.data
+            _cat(model, data, q, v)
+            _jjtv(model, data, q, v)
+        else:
+            self._model_pass(tk, t, q, v, objects)
         if self.row is not tk.row:
             tk.bind_row(self.row)
         try:

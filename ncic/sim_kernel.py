@@ -251,8 +251,11 @@ def cl_stage(k, h, ts, src, slot, msrc, use_prev, saddr):
 # --- the lean tick of a simulated run: law, step and record in one or two calls per tick -----
 # Z (int64): addresses and constants of one run (ncic.sim_tick.LeanSimTick builds it)
 (Z_I, Z_L, Z_S, Z_PI, Z_F3, Z_MS0, Z_SACC, Z_ROW, Z_OT, Z_OQ, Z_ODQ, Z_OTAU, Z_OSAT, Z_OPOS, Z_OVAL, Z_OSTAMP,
- Z_OLAT, Z_OCON, Z_P, Z_FT, Z_FQ, Z_FDQ, Z_FTAU, Z_PDQ, Z_LAT, Z_MT, Z_NOBJ, Z_WP, Z_NWP, Z_OBJ, Z_VAL) = range(31)
-Z_SIZE = 31
+ Z_OLAT, Z_OCON, Z_P, Z_FT, Z_FQ, Z_FDQ, Z_FTAU, Z_PDQ, Z_LAT, Z_MT, Z_NOBJ, Z_WP, Z_NWP, Z_OBJ, Z_VAL,
+ Z_RHDR, Z_RARR, Z_RSLOTS, Z_RWIDTH, Z_RFULL) = range(36)
+Z_SIZE = 36
+#: Z[Z_RHDR], Z[Z_RARR]: the recorder's row ring (ncic.record.ring.RowRing.addresses; 0: none),
+#: its slots and row width; Z[Z_RFULL]: set to 1 by cl_record when the ring had no room
 #: Z[Z_OBJ]: the objects' buffers (float64): the tick's pos, vel, acc (n, 3), the stage's pos,
 #: vel, acc; Z[Z_VAL]: the tick's and the stage's valid (n,) bool
 #: cl_law_stage: the policy's law failed (M̂ or J M̂⁻¹Jᵀ not SPD)
@@ -289,7 +292,9 @@ def cl_record(t, q, v, push, fi, zaddr):
     law wrote the tick kernel's current slot): the run statistics (:func:`tick_stats`), the
     flight recorder's row ``fi`` (t, θ, θ̇, the filtered τ), the tick's θ̇ for the safe stop's
     first θ̈, the step's first torque as the next step's previous command, and with ``push`` the
-    record row's fields the law does not write (t, θ, θ̇, τ, saturated, objects, contact)."""
+    record row's fields the law does not write (t, θ, θ̇, τ, saturated, objects, contact; the
+    loop's timing fields the caller wrote before the call) and the row's copy into the
+    recorder's ring when Z holds one."""
     Z = carray(_voidptr(zaddr), (Z_SIZE,), dtype=np.int64)
     iaddr = Z[Z_I]
     tick_stats(q, iaddr, Z[Z_SACC])
@@ -336,6 +341,16 @@ def cl_record(t, q, v, push, fi, zaddr):
     oc = Z[Z_OCON]
     for a in range(3):
         row[oc + a] = f3[a]
+    if Z[Z_RARR] != 0:  # into the recorder's row ring (Recorder.push_tick; the caller publishes it)
+        H = carray(_voidptr(Z[Z_RHDR]), (2,), dtype=np.int64)
+        w, slots, width = H[0], Z[Z_RSLOTS], Z[Z_RWIDTH]
+        if w - H[1] >= slots:
+            Z[Z_RFULL] = 1
+        else:
+            Z[Z_RFULL] = 0
+            dst = _mem(Z[Z_RARR] + 8 * (w % slots) * width, width)
+            for c in range(width):
+                dst[c] = row[c]
 
 
 @njit(cache=True)

@@ -52,12 +52,12 @@ class LeanSimTick:
         self._step = Controller.step
         self.tk, self.pk = ctrl._tk, ctrl._pk
         self.lk = pipe._loop
+        self._fade_state, self._fade_out = self.lk.fade_state, self.lk.FADE_OUT
         packed = sim._ck
         self.ck = packed
         w = sim.world
         self.world, self.plant = w, w.plant
         self.objects_at = w.objects_at
-        self._stepped = w.stepped
         self.dt = sim.dt
         packed.X[-1] = sim.dt  # (the step's dt, read by the stages; cl_begin writes the same)
         packed.views["prev"][:] = sim._prev  # (the compiled record stage keeps the previous command there)
@@ -111,6 +111,8 @@ class LeanSimTick:
         sk.compile_lean()
         self._cl_tick, self._cl_law_stage, self._cl_record = sk.cl_tick, sk.cl_law_stage, sk.cl_record
         self._E_BASE, self._E_LAW, self._E_NONFINITE = sk.E_BASE, sk.E_LAW, sk.E_NONFINITE
+        self._Z_RARR, self._Z_RFULL = sk.Z_RARR, sk.Z_RFULL
+        self._ring_hdr = None
 
     @staticmethod
     def bind(pipe, backend, source) -> LeanSimTick | None:
@@ -150,8 +152,16 @@ class LeanSimTick:
             z[field] = off[name][0]
         z[sk.Z_P] = layout.p
         self.rec, self._row = rec, row
-        v = layout.views(row)
-        self._period, self._compute, self._overrun = v["period"], v["compute"], v["overrun"]
+        rows = getattr(rec, "_rows", None)  # (Recorder in process or thread mode: its row ring)
+        if type(rec).__name__ == "Recorder" and rows is not None and rows.width == row.size:
+            z[sk.Z_RHDR], z[sk.Z_RARR] = rows.addresses()
+            z[sk.Z_RSLOTS], z[sk.Z_RWIDTH] = rows.slots, rows.width
+            self._ring_hdr = rows.hdr
+        else:
+            self._ring_hdr = None
+        o = off["period"][0]  # /loop's period, compute, overrun: consecutive fields of the row
+        assert off["compute"][0] == o + 1 and off["overrun"][0] == o + 2
+        self._loop_fields = row[o:o + 3]
 
     # --- one tick ----------------------------------------------------------------------
     def tick(self, loop_tick) -> bool | None:
@@ -185,10 +195,19 @@ class LeanSimTick:
         use_prev = False
         if self.ab2:
             prev = plant._ab2_prev
-            use_prev = prev is not None and abs(t - self.dt - prev[0]) <= 1e-12 * max(1.0, abs(t))
-            if use_prev and prev is not self._ab2_mine:  # (the multistep formula's previous (v, θ̈):
-                self.ck.views["vold"][:] = prev[1]         # the plant's; after a lean step X holds them)
-                self.ck.views["aold"][:] = prev[2]
+            if prev is self._ab2_mine and prev is not None:  # the previous step was this one's: X holds
+                use_prev = True                               # its (v, θ̈), and t − dt is its time
+            else:  # (the multistep formula's previous (v, θ̈): the plant's)
+                use_prev = prev is not None and abs(t - self.dt - prev[0]) <= 1e-12 * max(1.0, abs(t))
+                if use_prev:
+                    self.ck.views["vold"][:] = prev[1]
+                    self.ck.views["aold"][:] = prev[2]
+        if push:  # the row's /loop fields: the loop's timing of the last tick (known before this one)
+            timing = pipe.timing
+            self._loop_fields[:] = (timing.last_period_s, timing.last_compute_s, timing.last_overrun)
+            if self._ring_hdr is not None and rec._closed:  # (Recorder.push_tick: nothing after close)
+                self.Z[self._Z_RARR] = 0
+                self._ring_hdr = None
         stage = 5 if not (pipe._ddq_check and ctrl._out_fresh) else 13  # S_ALL (| S_DDQ)
         j = self._cl_tick(t, q, v, ctrl.manipulability_min, stage, use_prev, push, flight_row, self.zaddr)
         if j < 0:
@@ -198,7 +217,7 @@ class LeanSimTick:
         # the controller's bookkeeping of a control tick (Controller.step_loop)
         kern.slot = j
         ctrl._advance_schedule(t)
-        fade = ctrl.fade = self.lk.fade_state[self.lk.FADE_OUT]
+        fade = ctrl.fade = self._fade_state[self._fade_out]
         ctrl._controlled(t, j)
         ctrl.filtered = True
         ts_ = pipe.state
@@ -215,7 +234,7 @@ class LeanSimTick:
         plant.q = self.q0.copy()
         plant.v = self.v0.copy()
         plant.t = t + self.dt
-        self._stepped(self.tau_first.copy())
+        backend._tau = self.tau_first.copy()  # = SimBackend._stepped without a contact surface
         # the record stage (TickPipeline.record); the compiled calls did the arrays
         flight._count += 1
         ts_.prev_dq = self.prev_dq
@@ -224,11 +243,13 @@ class LeanSimTick:
             if reg != ts_.regularised:
                 pipe._singularity_event(t, reg)
             if push:
-                timing = pipe.timing
-                self._period[0] = timing.last_period_s
-                self._compute[0] = timing.last_compute_s
-                self._overrun[0] = timing.last_overrun
-                rec.push_tick(self._row)
+                hdr = self._ring_hdr
+                if hdr is None:
+                    rec.push_tick(self._row)
+                elif self.Z[self._Z_RFULL]:  # (Recorder.push_tick's drop: counted, reported)
+                    rec._drop(t)
+                else:
+                    hdr[0] = hdr[0] + 1  # publish the row cl_record copied into the ring
                 if k % pipe.scene_every == 0:
                     if pipe._scene_in_writer:  # (/tf only: the writer derives /scene from the row)
                         pipe._record_scene(t, None)

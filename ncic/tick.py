@@ -527,22 +527,22 @@ class TickPipeline:
         q = frame.q
         if q.shape == dq.shape == self._shape and Controller.step is _STEP and "step" not in ctrl.__dict__:
             r = ctrl.step_loop(frame.state, frame.objects, q, dq, self._ddq_check and ctrl._out_fresh, loop_kernel)
+            if r is not None and r >= 0:
+                tick_state = self.state
+                frame.fade = ctrl.fade
+                frame.cmd = ctrl._cmds[r]
+                frame.ctrl = ctrl
+                frame.tau = loop_kernel.tau_slots[r]  # (valid for N_SLOTS - 1 ticks; TickFrame: during the hooks)
+                o = frame.objects
+                tick_state.last_valid_stamp = o.stamp  # (the kernel ran: a point was valid, or there are none)
+                tick_state.last_valid_reading = o
+                return True
         return self.loop_result(frame, r)
 
     def loop_result(self, frame: TickFrame, r: int | None) -> bool:
-        """The rest of :meth:`compute` after the compiled tick's result ``r``
-        (:meth:`ncic.controller.Controller.step_loop`: an output slot, an ``R_*`` code, or None)."""
+        """The rest of :meth:`compute` after a compiled tick that did not complete (``r``: an
+        ``R_*`` code of :meth:`ncic.controller.Controller.step_loop`, or None: it did not run)."""
         ctrl, loop_kernel, q, dq = self.ctrl, self._loop, frame.q, frame.dq
-        if r is not None and r >= 0:
-            tick_state = self.state
-            frame.fade = ctrl.fade
-            frame.cmd = ctrl._cmds[r]
-            frame.ctrl = ctrl
-            frame.tau = loop_kernel.tau_slots[r]  # (valid for N_SLOTS - 1 ticks; TickFrame: during the hooks)
-            o = frame.objects
-            tick_state.last_valid_stamp = o.stamp  # (the kernel ran: a point was valid, or there are none)
-            tick_state.last_valid_reading = o
-            return True
         if r == R_LAW:
             self.fault(frame.t, "law", "control law failed: control law: M or J M^-1 J^T is not positive definite")
             return False

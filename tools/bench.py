@@ -251,9 +251,14 @@ class TickBench:
         dq = self.zero if s.dq is None else s.dq
         return self.JointState(self.t, s.q, s.dq, s.tau, s.f_ext), obj, s.q, dq
 
-    def tick(self, state, obj, q, dq):
-        """One control tick of the runner's pipeline, without backend I/O or recording."""
-        fr = self.TickFrame(0, state.t, state, obj, q, dq)
+    def frame(self, state, obj, q, dq):
+        """The read stage's frame of one tick (built before the timer: what is timed is the
+        pipeline's compute stage on it)."""
+        return self.TickFrame(0, state.t, state, obj, q, dq)
+
+    def tick(self, fr):
+        """One control tick of the runner's pipeline (its compute stage: state check, estimators,
+        model pass, law, safety filter), without backend I/O or recording."""
         if not self.pipe.compute(fr):
             raise RuntimeError(f"benchmark state faults: {self.pipe.status.fault}")
         return fr.tau
@@ -281,9 +286,10 @@ class TickBench:
         pc = time.perf_counter_ns
         tick, floor, floor_frames, policy = self.tick, self.floor, self.floor_frames, self.policy
         do_policy = self.ideal
+        frame = self.frame
         for _ in range(warmup):
             args = self.next_inputs()
-            tick(*args)
+            tick(frame(*args))
             floor(args[2], args[3])
             floor_frames(args[2], args[3])
             if do_policy:
@@ -300,8 +306,9 @@ class TickBench:
             for i in range(n):
                 args = self.next_inputs()
                 q, dq = args[2], args[3]
+                fr = frame(*args)
                 a = pc()
-                tick(*args)
+                tick(fr)
                 b = pc()
                 floor(q, dq)
                 c = pc()
@@ -337,13 +344,13 @@ class TickBench:
 
     def profile(self, n: int, sort: str = "tottime", top: int = 20) -> str:
         for _ in range(200):
-            self.tick(*self.next_inputs())
-        inputs = [self.next_inputs() for _ in range(n)]
+            self.tick(self.frame(*self.next_inputs()))
+        inputs = [self.frame(*self.next_inputs()) for _ in range(n)]
         pr = cProfile.Profile()
         tick = self.tick
         pr.enable()
-        for args in inputs:
-            tick(*args)
+        for fr in inputs:
+            tick(fr)
         pr.disable()
         s = io.StringIO()
         pstats.Stats(pr, stream=s).strip_dirs().sort_stats(sort).print_stats(top)

@@ -6,9 +6,13 @@
 Each case runs a config through :class:`ncic.runner.Session` with ``fast=True`` (the same tick
 pipeline as ``ncic run --fast``):
 
-* ``rtf`` — simulated s per wall s with the default MCAP recorder on; ``rtf_no_record`` off;
-* ``step_us`` — wall µs per simulated step without recording (one control tick plus one
-  closed-loop integration step);
+* ``rtf`` — simulated s per wall s of the run's loop (``RunSummary.loop_wall_time``: its ticks,
+  the safe stop's included) with the default MCAP recorder on; ``rtf_no_record`` off. The run's
+  fixed costs are reported beside it, not in it: ``setup_s`` (session built → first tick: the
+  compiled kernels' load, the recorder's writer process start) and ``finish_s`` (last tick →
+  closed: the writer's final flush), and ``rtf_total`` = sim s / (all of it);
+* ``step_us`` — wall µs per simulated step of the loop without recording (one control tick plus
+  one closed-loop integration step);
 * ``floor_us`` — the bare Pinocchio calls one simulated step needs, timed call by call on the
   run's own states: per integrator stage the law's (``computeAllTerms``,
   ``forwardKinematics(q, v, 0)``, ``updateFramePlacements``, one ``getFrameJacobian`` and one
@@ -68,6 +72,9 @@ class _Timer:
     def __init__(self, fn):
         self.fn, self.ns, self.calls = fn, 0, 0
 
+    def __getattr__(self, name):  # (a compiled function's own attributes: signatures, ...)
+        return getattr(self.fn, name)
+
     def __call__(self, *a, **k):
         t0 = time.perf_counter_ns()
         try:
@@ -78,37 +85,41 @@ class _Timer:
 
 
 def profile_run(raw: dict, duration: float) -> tuple[dict, list[tuple[np.ndarray, np.ndarray]]]:
-    """µs per simulated step in each part of a no-record run, and a sample of its states.
+    """µs per simulated step in each part of a no-record run of the lean tick (ncic.sim_tick), and
+    a sample of its states.
 
-    The timers wrap the parts where the run calls them (so that the compiled paths stay the ones
-    taken): the tick's law (``Controller.step_loop``), the law inside the
-    integrator (``ClosedLoopSim._law_at``, the compiled stages' law) and the plant's numpy model
-    pass and solve (only on the numpy stages); the rest is the object readings, the compiled
-    stages, the pipeline and the loop."""
-    from ncic.closed_loop import ClosedLoopSim
+    Timers wrap the parts where the lean tick calls them: its Pinocchio calls
+    (``computeAllTerms``, ``computeJointJacobiansTimeVariation``), the compiled tick
+    (``cl_tick``: objects, law, filter, first stage, record), RK4's other stages (``cl_law_stage``)
+    and the record stage after them (``cl_record``); the rest is the Python around them and the
+    loop. The states come from a second run with an observer (which takes the pipeline's stages:
+    the same states, bit for bit, tests/test_sim_tick.py)."""
+    import ncic.sim_kernel as sk
+    import ncic.sim_tick as st
 
-    s = _session(raw, duration)
-    ctrl, dyn = s.controller, s.backend.dynamics
-    timers = {"law_tick": _Timer(ctrl.step_loop), "law_in_integrator": _Timer(ClosedLoopSim._law_at),
-              "plant_model_pass": _Timer(dyn.terms),
-              "plant_solve": _Timer(dyn.solve)}
-    ctrl.step_loop = timers["law_tick"]  # (an instance attribute: the pipeline still takes step_loop)
-    dyn.terms, dyn.solve = timers["plant_model_pass"], timers["plant_solve"]
-    law_at = ClosedLoopSim._law_at
-    ClosedLoopSim._law_at = lambda self, *a: timers["law_in_integrator"](self, *a)
-    states: list[tuple[np.ndarray, np.ndarray]] = []
-    s.observer = lambda st, _o, _out: states.append((np.array(st.q), np.array(st.dq)))
+    timers = {"pinocchio": [_Timer(st._cat), _Timer(st._jjtv)], "compiled_tick": [_Timer(sk.cl_tick)],
+              "compiled_stages": [_Timer(sk.cl_law_stage)], "compiled_record": [_Timer(sk.cl_record)]}
+    saved = (st._cat, st._jjtv, sk.cl_tick, sk.cl_law_stage, sk.cl_record)
+    st._cat, st._jjtv = timers["pinocchio"]
+    sk.cl_tick, sk.cl_law_stage, sk.cl_record = (timers[k][0] for k in ("compiled_tick", "compiled_stages",
+                                                                         "compiled_record"))
     gc.collect()
     try:
+        s = _session(raw, duration)
         r = s.run()
     finally:
-        ClosedLoopSim._law_at = law_at
+        st._cat, st._jjtv, sk.cl_tick, sk.cl_law_stage, sk.cl_record = saved
     n = max(r.ticks, 1)
-    prof = {name: tm.ns / 1e3 / n for name, tm in timers.items()}
-    prof["calls_per_step"] = {name: tm.calls / n for name, tm in timers.items()}
-    step_us = 1e6 * r.wall_time / n
-    prof["step_us"] = step_us
+    prof = {name: sum(tm.ns for tm in tms) / 1e3 / n for name, tms in timers.items()}
+    prof["calls_per_step"] = {name: sum(tm.calls for tm in tms) / n for name, tms in timers.items()}
+    step_us = 1e6 * r.loop_wall_time / n
+    prof["step_us_timed"] = step_us
     prof["rest_us"] = step_us - sum(v for k, v in prof.items() if k in timers)
+    prof["lean_ticks"] = _lean_ticks(s)
+    states: list[tuple[np.ndarray, np.ndarray]] = []
+    s = _session(raw, duration)
+    s.observer = lambda st_, _o, _out: states.append((np.array(st_.q), np.array(st_.dq)))
+    s.run()
     return prof, states[:: max(1, len(states) // 300)]
 
 
@@ -168,6 +179,12 @@ def fig9_error(integrator: str) -> float:
     return float(np.max(np.abs(x - exact)))
 
 
+def _lean_ticks(session) -> int:
+    """Ticks the lean simulated tick ran (ncic.sim_tick; 0: every tick took the pipeline's stages)."""
+    lean = getattr(session.pipeline, "_lean", None)
+    return 0 if lean is None else int(lean.count)
+
+
 def bench_sim(name: str, quick: bool) -> dict:
     raw = _raw(name)
     duration = 0.5 if quick else float(raw.get("loop", {}).get("duration", 3.0))
@@ -178,11 +195,15 @@ def bench_sim(name: str, quick: bool) -> dict:
         gc.collect()
         s = _session(raw, duration, record=True, out=path)
         r = s.run()
-        out.update(rtf=r.sim_time / r.wall_time, wall_s=r.wall_time, mcap_mb=os.path.getsize(path) / 1e6,
-                   recorder=s.run_settings.record.mode, dropped=r.recorder_dropped, fault=r.fault)
+        out.update(rtf=r.sim_time / r.loop_wall_time, rtf_total=r.sim_time / r.wall_time, wall_s=r.wall_time,
+                   loop_s=r.loop_wall_time, setup_finish_s=r.wall_time - r.loop_wall_time,
+                   mcap_mb=os.path.getsize(path) / 1e6, recorder=s.run_settings.record.mode,
+                   dropped=r.recorder_dropped, fault=r.fault, lean_ticks=_lean_ticks(s))
     gc.collect()
-    r = _session(raw, duration).run()
-    out.update(rtf_no_record=r.sim_time / r.wall_time, wall_s_no_record=r.wall_time)
+    s = _session(raw, duration)
+    r = s.run()
+    out.update(rtf_no_record=r.sim_time / r.loop_wall_time, rtf_total_no_record=r.sim_time / r.wall_time,
+               wall_s_no_record=r.wall_time, ticks=r.ticks, lean_ticks_no_record=_lean_ticks(s))
     prof, states = profile_run(raw, min(duration, 1.0))
     fl = floor_us(_session(raw, 0.001), states, STAGES[integ])
     step = 1e6 / out["rtf_no_record"] / float(raw.get("loop", {}).get("rate_hz", 1000.0))
@@ -210,14 +231,17 @@ def lines(sims: dict) -> list[str]:
             L.append(f"sim.{case:<10} ERROR {r['error']}")
             continue
         L.append(f"sim.{case:<10} rtf {r['rtf']:7.1f} x (record, {r['recorder']}), {r['rtf_no_record']:7.1f} x "
-                 f"(no record); step {r['step_us']:.0f} µs vs Pinocchio floor {r['floor_us']:.1f} µs "
+                 f"(no record) in the loop; with set-up and finish {r['rtf_total']:.1f} x / "
+                 f"{r['rtf_total_no_record']:.1f} x ({r['setup_finish_s']:.2f} s fixed, recording); lean ticks "
+                 f"{r['lean_ticks_no_record']}/{r['ticks']}; dropped {r['dropped']}")
+        L.append(f"{'':15}step {r['step_us']:.1f} µs vs Pinocchio floor {r['floor_us']:.1f} µs "
                  f"({r['stages']} x ({r['law_floor_us']:.1f} law + {r['plant_floor_us']:.1f} plant)): ratio "
                  f"{r['ratio']:.1f}  [{r['sim_s']:g} s sim, {r['config']}, {r['integrator']}]")
         p = r["profile"]
-        L.append(f"{'':15}per step: tick law {p['law_tick']:.0f} µs, law in integrator {p['law_in_integrator']:.0f} "
-                 f"µs ({p['calls_per_step']['law_in_integrator']:.0f} calls), plant model pass "
-                 f"{p['plant_model_pass']:.0f} µs + solve {p['plant_solve']:.0f} µs, rest {p['rest_us']:.0f} µs "
-                 f"(objects, stages, safety, pipeline, loop)")
+        L.append(f"{'':15}per step (lean tick, timers on): Pinocchio {p['pinocchio']:.1f} µs "
+                 f"({p['calls_per_step']['pinocchio']:.0f} calls), compiled tick {p['compiled_tick']:.1f} µs, "
+                 f"RK4 stages {p['compiled_stages']:.1f} µs ({p['calls_per_step']['compiled_stages']:.0f} calls), "
+                 f"record {p['compiled_record']:.1f} µs, rest {p['rest_us']:.1f} µs (Python around them, the loop)")
         if "fig9_error_m" in r:
             L.append(f"{'':15}Fig. 9 max |x - closed form|: {r['fig9_error_m']:.2e} m ({r['integrator']}), "
                      f"{r['fig9_error_euler_m']:.2e} m (euler)")

@@ -140,6 +140,14 @@ class RowRing:
     def name(self) -> str:
         return self.shm.name
 
+    def addresses(self) -> tuple[int, int]:
+        """(address of the header words, address of row slot 0): for a producer in compiled code
+        (``ncic.sim_kernel.cl_record``), which copies a row into slot ``hdr[0] % slots`` when
+        ``hdr[0] − hdr[1] < slots`` and leaves the publish (``hdr[0] += 1``) to the caller, in
+        Python after the call — so the row is in place before the writer can see it."""
+        hdr = np.ndarray((2,), dtype=np.uint64, buffer=self.shm.buf)
+        return int(hdr.__array_interface__["data"][0]), int(self.arr.__array_interface__["data"][0])
+
     def try_write(self, row: np.ndarray) -> bool:
         w = self.hdr[0]
         if w - self.hdr[1] >= self.slots:
