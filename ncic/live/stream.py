@@ -128,6 +128,9 @@ class _Listener:
         s._last_sub = time.monotonic()
         s._clients.add(client.id)
         if channel.topic == ROBOT_DESCRIPTION:
+            # sent a moment later: the SDK calls this before the new subscriber is on the
+            # channel, and a message logged at once could miss it (seen under load)
+            s._resend_at = time.monotonic() + 0.05
             s._resend_description = True
 
     def on_unsubscribe(self, client, channel) -> None:
@@ -179,6 +182,7 @@ class LiveStream:
         self._tick_radii = np.zeros(0)
         self._description: bytes | None = None
         self._resend_description = False
+        self._resend_at = 0.0  # (monotonic time the description is due to a new subscriber)
         self._subs = 0
         self._last_sub = 0.0
         self._clients: set[int] = set()
@@ -343,7 +347,8 @@ class LiveStream:
     def _main(self) -> None:
         while True:
             try:
-                if self._resend_description and self._description is not None:
+                if (self._resend_description and self._description is not None
+                        and (self._closing or time.monotonic() >= self._resend_at)):
                     self._resend_description = False
                     self._send(ROBOT_DESCRIPTION, 0.0, self._description)
                 if self._ev:
