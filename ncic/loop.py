@@ -468,9 +468,15 @@ class FixedRateLoop:
         for a in (self.lateness_ns, self.compute_ns, self.overrun, self.missed):
             a.fill(0)
 
-    def run(self, callback: Callable[[Tick], bool], max_ticks: int | None = None) -> LoopStats:
+    def run(self, callback: Callable[[Tick], bool], max_ticks: int | None = None, *,
+            collect: bool = True) -> LoopStats:
         """Call ``callback`` once per period until it returns False, ``max_ticks`` ticks ran,
         :meth:`stop` was called, or ``max_consecutive_overruns`` overruns in a row.
+
+        ``collect`` (with ``gc`` "freeze" or "disable"): a full garbage-collection pass before the
+        first tick. False for a run that continues one that just ended (the safe stop after an
+        overrun storm): the pass over a large heap takes hundreds of ms, and there the drives are
+        enabled and the watchdog armed.
 
         An exception from the callback propagates (after the gc mode is restored and
         ``self.stats`` is filled with the ticks so far).
@@ -485,7 +491,8 @@ class FixedRateLoop:
 
         gc_was_enabled = gc.isenabled()
         if cfg.gc != "default":
-            gc.collect()
+            if collect:
+                gc.collect()
             if cfg.gc == "freeze":
                 gc.freeze()  # survivors move to the permanent generation: never scanned
             gc.disable()

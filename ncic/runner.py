@@ -365,10 +365,10 @@ class Session:
                 rec.event(stats.sim_time, "fault", status.fault, {"kind": kind, "flight_recorder": pipe.flight.dump(),
                                                                   "emergency_stop": done})
 
-        def run_loop(max_ticks: int):
+        def run_loop(max_ticks: int, collect: bool = True):
             t0 = time.perf_counter()
             try:
-                return loop.run(pipe.tick, max_ticks=max_ticks)
+                return loop.run(pipe.tick, max_ticks=max_ticks, collect=collect)
             except HalError as e:
                 hal_failed(e)
                 return loop.stats
@@ -413,7 +413,7 @@ class Session:
                 # the loop cannot keep its period: stop safely (the stop ticks are cheap)
                 pipe.fault(stats.sim_time, "overrun", f"{lstats.stop_detail} (loop.max_consecutive_overruns = "
                                                       f"{run.loop.max_consecutive_overruns})")
-                run_loop(stop_ticks)
+                run_loop(stop_ticks, collect=False)  # (no gc pass: the drives are on, the watchdog armed)
             if status.immediate is not None and not status.fault:  # the loop saw the stop request first
                 status.stop_reason = f"immediate stop by a second {signal.Signals(status.immediate).name}"
             if watchdog is not None and watchdog.fired and not status.fault:

@@ -223,6 +223,27 @@ def test_gc_freeze_mode_during_run_and_restored_after():
     assert gc.isenabled() and gc.get_freeze_count() == 0
 
 
+def test_a_continuing_run_skips_the_full_gc_pass(monkeypatch):
+    """``run(collect=False)`` (the runner's safe stop after an overrun storm, drives enabled and
+    watchdog armed) starts its ticks without gc.collect() — a full pass over a large heap takes
+    hundreds of ms — yet still runs frozen with the collector off; a fresh run does collect."""
+    calls = []
+    monkeypatch.setattr(gc, "collect", lambda *a: calls.append(a) or 0)
+    cfg = loop_config(gc="freeze")
+    seen = []
+
+    def cb(t: Tick) -> bool:
+        seen.append((gc.isenabled(), gc.get_freeze_count() > 0))
+        return True
+
+    loop = FixedRateLoop(cfg, SteppedClock())
+    loop.run(cb, max_ticks=2)
+    assert len(calls) == 1
+    loop.run(cb, max_ticks=2, collect=False)
+    assert len(calls) == 1 and seen == [(False, True)] * 4
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+
+
 # ---------------------------------------------------------------------------------------------
 # MonotonicClock: real time
 # ---------------------------------------------------------------------------------------------
