@@ -3,8 +3,11 @@
 One cycle = RPDOs out (controlword + target torque per drive), SYNC, every drive's TPDOs in,
 for 3 and 7 drives, through (a) this backend's lean struct codec and (b) canopen's PDO objects
 (``PdoMap`` variables, ``transmit()``, ``SyncProducer``, decoding callbacks), in one run.
-The simulated drives (and the plant step they do on SYNC) are in the same process, so the
-numbers are a round trip including the drive side, not the master's CPU alone.
+The simulated drives (and the plant step they do on SYNC) are in the same process, on their own
+thread (``sim-drives``): the wall time per cycle is a round trip including the drive side; the
+**master's CPU** per cycle (``cpu_*``: the calling thread's CPU time, ``time.thread_time``, over
+the write and the read — its encoding, sends, decoding and checks, not the drives' thread nor the
+time it waits for their replies) is the master side alone (goal ≤ 60 µs for 7 drives, lean codec).
 
     python tools/bench_can.py [--cycles 2000] [--json FILE]
 """
@@ -34,21 +37,30 @@ def _backend(n: int, channel: str):
     return build_can_backend(cfg, names, 0.001, lambda: ArmPlant(model, np.zeros(n)))
 
 
-def _stats(samples: list[float]) -> dict:
+def _stats(samples: list[float], cpu: list[float] | None = None) -> dict:
     a = np.asarray(samples) * 1e6
-    return {"p50_us": float(np.percentile(a, 50)), "p99_us": float(np.percentile(a, 99)),
-            "mean_us": float(a.mean()), "cycles": len(a)}
+    out = {"p50_us": float(np.percentile(a, 50)), "p99_us": float(np.percentile(a, 99)),
+           "mean_us": float(a.mean()), "cycles": len(a)}
+    if cpu is not None:
+        c = np.asarray(cpu) * 1e6
+        out.update(cpu_p50_us=float(np.percentile(c, 50)), cpu_p99_us=float(np.percentile(c, 99)),
+                   cpu_mean_us=float(c.mean()))
+    return out
 
 
 def bench_lean(be, cycles: int) -> dict:
     tau = np.full(len(be.joint_names), 0.01)
-    out = []
+    out, cpu = [], []
+    tt, pc = time.thread_time, time.perf_counter
     for _ in range(cycles):
-        t0 = time.perf_counter()
+        c0 = tt()
+        t0 = pc()
         be.write(TorqueCommand(tau))
         be.read()
-        out.append(time.perf_counter() - t0)
-    return _stats(out)
+        t1 = pc()
+        cpu.append(tt() - c0)
+        out.append(t1 - t0)
+    return _stats(out, cpu)
 
 
 def bench_canopen(be, cycles: int) -> dict:
@@ -108,9 +120,11 @@ def main(argv=None) -> int:
             rows.append({"drives": n, "path": "canopen PDO objects", **bench_canopen(be, args.cycles)})
         finally:
             be.close()
-    print(f"{'drives':>6}  {'path':<22} {'p50 µs':>8} {'p99 µs':>8} {'mean µs':>8}")
+    print(f"{'drives':>6}  {'path':<22} {'p50 µs':>8} {'p99 µs':>8} {'mean µs':>8}  {'master CPU p50':>14} {'p99':>6}")
     for r in rows:
-        print(f"{r['drives']:>6}  {r['path']:<22} {r['p50_us']:>8.0f} {r['p99_us']:>8.0f} {r['mean_us']:>8.0f}")
+        cpu = f"{r['cpu_p50_us']:>14.1f} {r['cpu_p99_us']:>6.1f}" if "cpu_p50_us" in r else f"{'-':>14} {'-':>6}"
+        print(f"{r['drives']:>6}  {r['path']:<22} {r['p50_us']:>8.0f} {r['p99_us']:>8.0f} {r['mean_us']:>8.0f}  {cpu}")
+    print("(wall: the round trip with the simulated drives' thread; master CPU: the calling thread's CPU time)")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"cycle": "RPDOs + SYNC + TPDOs, virtual bus, simulated drives", "rows": rows}, f, indent=2)
