@@ -10,10 +10,17 @@
   run), and the files are handed out in the order collected, with the longest first (not xdist's
   reorder by test count), so that neither worker ends the run alone on a long file. Set here,
   not in pyproject's addopts, so that a venv without pytest-xdist still runs ``pytest``.
+* Before each test the objects the worker holds so far (imports, module fixtures, earlier
+  tests: ~150 000 after a few files) go to gc's permanent generation (``gc.freeze()``, O(1)), so
+  that a run's full gc pass before the drives are enabled (``loop.gc: freeze``, the default)
+  scans what the test made, as in an ``ncic run`` process, not the whole suite's heap (80–140 ms
+  per run in a loaded worker). The loop's ``gc.unfreeze()`` at the end of a run releases them
+  again, so nothing stays uncollectable.
 """
 
 from __future__ import annotations
 
+import gc
 import os
 import subprocess
 import sys
@@ -30,6 +37,13 @@ _WAIT_S = 900.0  # a cold compile on a loaded 2-core machine is ~1.5 min; far be
 LONGEST_FIRST = ("test_sweep.py", "test_fuzz_configs.py", "test_live.py", "test_section5.py", "test_kernel.py",
                  "test_record.py", "test_pipeline.py", "test_fuzz_logs.py", "test_panda.py", "test_replay.py",
                  "test_log_roundtrip.py", "test_objects_udp.py", "test_paper_section4.py", "test_daemon.py")
+
+
+@pytest.fixture(autouse=True)
+def _gc_frozen_before_each_test():
+    """The heap the worker holds before this test: out of the run's gc pass (module doc)."""
+    gc.freeze()
+    yield
 
 
 def _is_xdist_controller(config: pytest.Config) -> bool:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import gc
 import io
 import json
 import math
@@ -32,6 +33,9 @@ LINE_RE = re.compile(r"^ncic(?: log \w+| replay)?: (?P<where>[^\n]+?): (?P<what>
 
 
 def call(argv: list[str]) -> tuple[int, str, str]:
+    # the heap so far out of a run's full gc pass (as tests/conftest.py does before each test:
+    # a hypothesis test makes many calls, and the runs among them each unfreeze it again)
+    gc.freeze()
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         try:
