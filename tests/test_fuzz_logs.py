@@ -41,6 +41,22 @@ def real_log(tmp_path_factory) -> Path:
     return out
 
 
+@pytest.fixture(scope="module")
+def short_log(tmp_path_factory) -> Path:
+    """A real 10 ms run's log: the same top-level records as the 50 ms one (header, schemas,
+    channels, one chunk per topic with its message indexes, metadata, attachments, the summary
+    section, footer), with fewer messages in each chunk, so each of its ~100 cuts reads faster."""
+    out = tmp_path_factory.mktemp("fuzzlog_short") / "run.mcap"
+    rc, _, err = call(["run", str(GOOD), "--fast", "--quiet", "--duration", "0.01", "--out", str(out)])
+    assert rc == 0 and out.is_file(), err
+    return out
+
+
+def _ops(data: bytes) -> list[int]:
+    """The opcode of each top-level record, in file order."""
+    return [data[b] for b in _boundaries(data)[:-1]]
+
+
 def _boundaries(data: bytes) -> list[int]:
     """Offsets of every top-level record (after the magic), and the end."""
     pos, out = len(MAGIC), [len(MAGIC)]
@@ -131,9 +147,11 @@ def test_empty_and_missing(tmp_path):
 
 
 @pytest.mark.slow
-def test_truncated_at_every_record_boundary(real_log, tmp_path):
-    data = real_log.read_bytes()
+def test_truncated_at_every_record_boundary(short_log, real_log, tmp_path):
+    data = short_log.read_bytes()
     bounds = _boundaries(data)
+    # the short log has every record of the 50 ms one, in the same order: the same cuts
+    assert _ops(data) == _ops(real_log.read_bytes())
     # every boundary; one byte past every other one (inside the next record's header)
     cuts = sorted({c for i, b in enumerate(bounds) for c in ((b, b + 1) if i % 2 else (b,)) if 0 < c < len(data)}
                   | {1, len(MAGIC) - 1})
