@@ -220,9 +220,10 @@ def test_killed_worker_run_is_retried_once_in_the_table(cluster, tmp_path):
     worker; the table has every run exactly once, the killed one with the serial run's numbers."""
     cl, client = cluster
     out = tmp_path / "killed"
-    # long enough that the kill, 0.05 s after the task is seen executing, lands mid-run (the
-    # compiled tick runs this contact scenario at a few times real time: 4 s of it is > 0.5 s wall)
-    dur = "4.0"
+    # long enough that the kill, 0.05 s after the task is seen executing, lands mid-run: a sweep
+    # task (the per-tick observer on) runs this contact scenario at ~0.75 s of wall time per s of
+    # it on a quiet machine, so 1.5 s of it is > 1 s wall, and longer on a loaded one
+    dur = "1.5"
     argv = [sys.executable, "-m", "ncic.cli", "sweep", str(FIG5), "--grid", f"{KO}=100,150,200",
             "--duration", dur, "--out", str(out), "--scheduler", cl.scheduler_address, "--quiet"]
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
