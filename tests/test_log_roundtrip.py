@@ -132,7 +132,7 @@ _KILL_SCRIPT = textwrap.dedent("""
 """)
 
 
-def _start_paced(tmp_path: Path, name: str, t_kill: float = 1.58):
+def _start_paced(tmp_path: Path, name: str, t_kill: float = 0.58):
     script = tmp_path / "paced.py"
     script.write_text(_KILL_SCRIPT)
     tfile = tmp_path / f"{name}.t"
@@ -143,7 +143,7 @@ def _start_paced(tmp_path: Path, name: str, t_kill: float = 1.58):
     last = np.memmap(tfile, dtype=float, mode="r", shape=(1,))
     deadline = time.monotonic() + 60
     # run until t_kill of controller time (≈ wall time: paced). Chunks close every 100 ms of log
-    # time, so 1.58 s is near the worst case: the open chunk then holds ≈ 80 ms
+    # time, so 0.58 s (five chunks closed) is near the worst case: the open chunk then holds ≈ 80 ms
     while last[0] < t_kill:
         assert p.poll() is None, p.stderr.read().decode()
         assert time.monotonic() < deadline
