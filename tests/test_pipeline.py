@@ -189,8 +189,7 @@ def test_sigterm_on_the_paced_demo_exits_0_with_a_complete_log(tmp_path):
     # controller time: ≈ 4 s less the deadlines a loaded machine made the loop skip
     assert stop["reason"] == "stopped by SIGTERM" and 1.0 < stop["t"] < 10.0
     assert kinds[-2:] == ["disabled", "stop"]
-    chk = subprocess.run(_ncic() + ["log", "check", str(log)], capture_output=True, text=True, timeout=120)
-    assert chk.returncode == 0, chk.stdout + chk.stderr
+    assert main(["log", "check", str(log)]) == 0  # in-process: the same command without a second start-up
 
 
 @pytest.mark.parametrize("rate, elapsed", [(None, 1e-3), (50.0, 1e-3), (50.0, 5e-4)])
