@@ -220,9 +220,10 @@ def test_killed_worker_run_is_retried_once_in_the_table(cluster, tmp_path):
     worker; the table has every run exactly once, the killed one with the serial run's numbers."""
     cl, client = cluster
     out = tmp_path / "killed"
-    # long enough that the kill, 0.05 s after the task is seen executing, lands mid-run (the
-    # compiled tick runs this contact scenario at a few times real time: 4 s of it is > 0.5 s wall)
-    dur = "4.0"
+    # long enough that the kill, 0.05 s after the task is seen executing, lands mid-run: a sweep
+    # task (the per-tick observer on) runs this contact scenario at ~0.75 s of wall time per s of
+    # it on a quiet machine, so 1.5 s of it is > 1 s wall, and longer on a loaded one
+    dur = "1.5"
     argv = [sys.executable, "-m", "ncic.cli", "sweep", str(FIG5), "--grid", f"{KO}=100,150,200",
             "--duration", dur, "--out", str(out), "--scheduler", cl.scheduler_address, "--quiet"]
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -258,7 +259,7 @@ def test_killed_worker_run_is_retried_once_in_the_table(cluster, tmp_path):
 
 
 @pytest.mark.slow
-def test_ctrl_c_cancels_and_keeps_what_is_done(cluster, tmp_path):
+def test_ctrl_c_cancels_and_keeps_what_is_done(cluster, tmp_path, capsys):
     """SIGINT after the first run finished: exit 130, the finished runs in the table and stored,
     the others ``pending``; the re-run runs only those.
 
@@ -294,7 +295,9 @@ def test_ctrl_c_cancels_and_keeps_what_is_done(cluster, tmp_path):
     while any(client.processing().values()) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not any(client.processing().values())
-    rerun = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert rerun.returncode == 0, rerun.stderr
-    assert f"{len(done)} already in" in rerun.stderr and f"{4 - len(done)} to run" in rerun.stderr
+    # the re-run in-process (the same command, as in the resume test): no second interpreter start-up
+    capsys.readouterr()
+    assert main(argv[3:]) == 0
+    err = capsys.readouterr().err
+    assert f"{len(done)} already in" in err and f"{4 - len(done)} to run" in err, err
     assert all(r["status"] == "ok" for r in results(out)["rows"])
