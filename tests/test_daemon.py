@@ -251,12 +251,12 @@ def test_overrun_storm_stops_safely(tmp_path, inject, monkeypatch):
         return cmd
 
     count = _step_patch(monkeypatch, slow)
-    # the watchdog at 100 periods (0.5 s): the safe stop's loop pass begins with the loop's full
-    # gc pass (loop.gc: freeze) over the process's heap, armed watchdog and all; in an xdist worker
-    # that heap is the whole suite's, and the pass took 285-294 ms on a loaded 2-core machine
-    # (> 50 periods: the watchdog e-stopped the safe stop); in an ``ncic run`` process ~70 ms
+    # the watchdog at 50 periods (250 ms): the safe stop's loop pass must not begin with a full gc
+    # pass over the process's heap (FixedRateLoop.run(collect=False)); in an xdist worker that heap
+    # is the whole suite's, and the pass took 285-294 ms on a loaded 2-core machine — the watchdog
+    # then e-stopped the safe stop (the failure this test showed before the fix)
     s = _session(tmp_path, "backend={kind: test-inject}", "loop.rate_hz=200", "loop.max_consecutive_overruns=5",
-                 "safety.safe_stop_s=0.1", "loop.watchdog_periods=100", fast=False, duration=5.0)
+                 "safety.safe_stop_s=0.1", "loop.watchdog_periods=50", fast=False, duration=5.0)
     summary = s.run()
     be = made[0]
     assert summary.exit_code == 1 and summary.fault.startswith("overrun: 5 consecutive overruns")
