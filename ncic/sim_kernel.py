@@ -252,8 +252,10 @@ def cl_stage(k, h, ts, src, slot, msrc, use_prev, saddr):
 # Z (int64): addresses and constants of one run (ncic.sim_tick.LeanSimTick builds it)
 (Z_I, Z_L, Z_S, Z_PI, Z_F3, Z_MS0, Z_SACC, Z_ROW, Z_OT, Z_OQ, Z_ODQ, Z_OTAU, Z_OSAT, Z_OPOS, Z_OVAL, Z_OSTAMP,
  Z_OLAT, Z_OCON, Z_P, Z_FT, Z_FQ, Z_FDQ, Z_FTAU, Z_PDQ, Z_LAT, Z_MT, Z_NOBJ, Z_WP, Z_NWP, Z_OBJ, Z_VAL,
- Z_RHDR, Z_RARR, Z_RSLOTS, Z_RWIDTH, Z_RFULL) = range(36)
-Z_SIZE = 36
+ Z_RHDR, Z_RARR, Z_RSLOTS, Z_RWIDTH, Z_RFULL, Z_OLOOP, Z_PLANT) = range(38)
+Z_SIZE = 38
+#: Z[Z_OLOOP]: the row offset of /loop's period (compute, overrun follow); Z[Z_PLANT]: the plant
+#: state ring (3, 4, m): per slot the step's end q, v, its first stage's θ̈ and applied torque
 #: Z[Z_RHDR], Z[Z_RARR]: the recorder's row ring (ncic.record.ring.RowRing.addresses; 0: none),
 #: its slots and row width; Z[Z_RFULL]: set to 1 by cl_record when the ring had no room
 #: Z[Z_OBJ]: the objects' buffers (float64): the tick's pos, vel, acc (n, 3), the stage's pos,
@@ -287,14 +289,15 @@ def _observe(Z, t, stage):
 
 
 @njit(cache=True)
-def cl_record(t, q, v, push, fi, zaddr):
+def cl_record(t, q, v, push, fi, ps, period, compute, overrun, zaddr):
     """The record stage of a lean tick (``TickPipeline.record`` and ``_push_row`` for a tick whose
     law wrote the tick kernel's current slot): the run statistics (:func:`tick_stats`), the
     flight recorder's row ``fi`` (t, θ, θ̇, the filtered τ), the tick's θ̇ for the safe stop's
-    first θ̈, the step's first torque as the next step's previous command, and with ``push`` the
-    record row's fields the law does not write (t, θ, θ̇, τ, saturated, objects, contact; the
-    loop's timing fields the caller wrote before the call) and the row's copy into the
-    recorder's ring when Z holds one."""
+    first θ̈, the step's first torque as the next step's previous command, the step's end state
+    (q, v, θ̈ of its first stage, the applied torque) into slot ``ps`` of the plant-state ring, and
+    with ``push`` the record row's fields the law does not write (t, θ, θ̇, τ, saturated, objects,
+    contact, the loop's ``period``, ``compute``, ``overrun`` of its last tick) and the row's copy
+    into the recorder's ring when Z holds one."""
     Z = carray(_voidptr(zaddr), (Z_SIZE,), dtype=np.int64)
     iaddr = Z[Z_I]
     tick_stats(q, iaddr, Z[Z_SACC])
@@ -310,12 +313,18 @@ def cl_record(t, q, v, push, fi, zaddr):
     pdq = _mem(Z[Z_PDQ], m)
     xa = SI[SI_AX]
     prev, tf = _x(xa, m, X_PREV), _x(xa, m, X_TF)
+    pst = _mem(Z[Z_PLANT] + 8 * 4 * m * ps, 4 * m)
+    q0, v0, a1 = _x(xa, m, X_Q0), _x(xa, m, X_V0), _x(xa, m, X_A1)
     for r in range(m):
         fq[r] = q[r]
         fdq[r] = v[r]
         ftau[r] = tau[r]
         pdq[r] = v[r]
         prev[r] = tf[r]
+        pst[r] = q0[r]
+        pst[m + r] = v0[r]
+        pst[2 * m + r] = a1[r]
+        pst[3 * m + r] = tf[r]
     if not push:
         return
     row = _mem(Z[Z_ROW], 1)
@@ -336,6 +345,10 @@ def cl_record(t, q, v, push, fi, zaddr):
                 row[op + 3 * i + a] = pos[i, a]
             row[ov + i] = 1.0 if valid[i] else 0.0
     row[Z[Z_OSTAMP]] = t  # (the exact objects' stamp)
+    ol = Z[Z_OLOOP]
+    row[ol] = period
+    row[ol + 1] = compute
+    row[ol + 2] = overrun
     row[Z[Z_OLAT]] = _mem(Z[Z_LAT], 1)[0]
     f3 = _mem(Z[Z_F3], 3)
     oc = Z[Z_OCON]
@@ -354,7 +367,7 @@ def cl_record(t, q, v, push, fi, zaddr):
 
 
 @njit(cache=True)
-def cl_tick(t, q, v, w_min, stage, use_prev, push, fi, zaddr):
+def cl_tick(t, q, v, w_min, stage, use_prev, push, fi, ps, period, compute, overrun, zaddr):
     """A lean tick's read → compute → write (→ record) in one call: the world's exact objects at
     ``t``, :func:`ncic.kernel_loop.tick_loop` (state check, fade, law, safety filter) at the
     plant's exact state (θ, θ̇) = (``q``, ``v``), then :func:`cl_begin` and the first integrator
@@ -379,7 +392,7 @@ def cl_tick(t, q, v, w_min, stage, use_prev, push, fi, zaddr):
     if r != OK:
         return -(E_BASE + r)
     if SI[SI_INTEG] != RK4:
-        cl_record(t, q, v, push, fi, zaddr)
+        cl_record(t, q, v, push, fi, ps, period, compute, overrun, zaddr)
     return j
 
 
@@ -467,7 +480,7 @@ def compile_lean() -> None:
     (TypeError) rather than compiled inside the loop."""
     a1 = typeof(np.zeros(1))
     f, i, b = types.float64, types.int64, types.boolean
-    for fn, sig in ((cl_record, (f, a1, a1, b, i, i)), (cl_tick, (f, a1, a1, f, i, b, b, i, i)),
+    for fn, sig in ((cl_record, (f, a1, a1, b, i, i, f, f, f, i)), (cl_tick, (f, a1, a1, f, i, b, b, i, i, f, f, f, i)),
                     (cl_law_stage, (i, f, f, f, i, i, i))):
         if not fn.signatures:
             fn.compile(sig)

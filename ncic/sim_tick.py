@@ -67,13 +67,12 @@ class LeanSimTick:
         self.ms_policy = sk.MS_POLICY if sim._shared else sk.MS_PLANT
         self.plant_cat = not sim._shared_tick
         self.pmodel, self.pdata = w.dynamics.model, w.dynamics.data
-        self.a1 = packed.views["a1"]
-        self.q0, self.v0 = packed.views["q0"], packed.views["v0"]
         self.qs, self.vs = packed.q_stage, packed.v_stage
-        self.tau_first = packed.views["tau_first"]
         m = ctrl.m
         self.f3 = np.zeros(3)
         self.prev_dq = np.zeros(m)
+        self._plant_ring = np.zeros((3, 4, m))
+        self._plant_rows = [tuple(self._plant_ring[i]) for i in range(3)]
         self.latency = np.array([float(getattr(source, "latency_s", np.nan))])
         flight = pipe.flight
         self.flight = flight
@@ -87,6 +86,7 @@ class LeanSimTick:
         z[sk.Z_FDQ], z[sk.Z_FTAU] = address(flight._data["dq"]), address(flight._data["tau"])
         z[sk.Z_PDQ] = address(self.prev_dq)
         z[sk.Z_LAT] = address(self.latency)
+        z[sk.Z_PLANT] = address(self._plant_ring)
         z[sk.Z_P] = -1
         # the world's motions (the sim backend's camera's table) and the lean tick's own object
         # buffers: the tick's (pos, vel, acc) and the integrator stage's, then their valid masks
@@ -161,7 +161,7 @@ class LeanSimTick:
             self._ring_hdr = None
         o = off["period"][0]  # /loop's period, compute, overrun: consecutive fields of the row
         assert off["compute"][0] == o + 1 and off["overrun"][0] == o + 2
-        self._loop_fields = row[o:o + 3]
+        z[sk.Z_OLOOP] = o
 
     # --- one tick ----------------------------------------------------------------------
     def tick(self, loop_tick) -> bool | None:
@@ -202,14 +202,18 @@ class LeanSimTick:
                 if use_prev:
                     self.ck.views["vold"][:] = prev[1]
                     self.ck.views["aold"][:] = prev[2]
+        period = compute = overrun = 0.0
         if push:  # the row's /loop fields: the loop's timing of the last tick (known before this one)
             timing = pipe.timing
-            self._loop_fields[:] = (timing.last_period_s, timing.last_compute_s, timing.last_overrun)
+            period, compute = timing.last_period_s, timing.last_compute_s
+            overrun = 1.0 if timing.last_overrun else 0.0
             if self._ring_hdr is not None and rec._closed:  # (Recorder.push_tick: nothing after close)
                 self.Z[self._Z_RARR] = 0
                 self._ring_hdr = None
+        ps = self.count % 3  # the plant-state ring's slot for this step's end
         stage = 5 if not (pipe._ddq_check and ctrl._out_fresh) else 13  # S_ALL (| S_DDQ)
-        j = self._cl_tick(t, q, v, ctrl.manipulability_min, stage, use_prev, push, flight_row, self.zaddr)
+        j = self._cl_tick(t, q, v, ctrl.manipulability_min, stage, use_prev, push, flight_row, ps, period, compute,
+                          overrun, self.zaddr)
         if j < 0:
             if j <= -self._E_BASE:
                 self._stage_failed(-j - self._E_BASE)
@@ -225,16 +229,18 @@ class LeanSimTick:
         self._t_last = t
         if self.rk4:
             self._rk4_stages(t, fade)
-            self._cl_record(t, q, v, push, flight_row, self.zaddr)
+            self._cl_record(t, q, v, push, flight_row, ps, period, compute, overrun, self.zaddr)
         # the plant after the step (ClosedLoopSim._step_compiled)
-        a1 = self.a1.copy()
+        # (the step's end state: rows of the plant-state ring the compiled record stage filled, each
+        # overwritten three steps later, when no one holds it any more)
+        q_end, v_end, a1, tau_applied = self._plant_rows[ps]
         if self.ab2:
             plant._ab2_prev = self._ab2_mine = (t, v, a1)  # (v: the step's start, which it did not change)
         plant.last_qdd = a1
-        plant.q = self.q0.copy()
-        plant.v = self.v0.copy()
+        plant.q = q_end
+        plant.v = v_end
         plant.t = t + self.dt
-        backend._tau = self.tau_first.copy()  # = SimBackend._stepped without a contact surface
+        backend._tau = tau_applied  # = SimBackend._stepped without a contact surface
         # the record stage (TickPipeline.record); the compiled calls did the arrays
         flight._count += 1
         ts_.prev_dq = self.prev_dq

@@ -267,8 +267,17 @@ class TickPipeline:
         self._views = layout.views(self._row)
         self._h = {t: rec.add_topic(t, TOPIC_SCHEMAS[t]) for t in (("/tf",) if self._scene_in_writer else
                                                                     ("/tf", "/scene"))}
+        self._bind_poses()  # (loads its compiled kernel now, not in the loop's first /tf)
         if self._lean is not None:
             self._lean.attach_recorder(rec, layout, self._row)
+
+    def _bind_poses(self):
+        """The ``/tf`` frames of the tick's model pass (:class:`ncic.frames.BodyPoses`)."""
+        from ncic.frames import BodyPoses
+
+        ctrl = self.ctrl
+        self._poses = BodyPoses(ctrl.model.model, ctrl._tk.addr[5])
+        return self._poses
 
     def start(self, first: JointState, objects: ObjectReading, object_dt: float | None = None) -> None:
         """Bumpless start of the controller (``object_dt``: the object sample period, the
@@ -451,10 +460,8 @@ class TickPipeline:
 
         ctrl, k, names, rec = self.ctrl, self.k, self.names, self.rec
         poses = self._poses
-        if poses is None or poses.aomi != ctrl._tk.addr[5]:  # (the body frames of the tick's model pass)
-            from ncic.frames import BodyPoses
-
-            poses = self._poses = BodyPoses(ctrl.model.model, ctrl._tk.addr[5])
+        if poses is None or poses.aomi != ctrl._tk.addr[5]:  # (a restarted controller's model pass)
+            poses = self._bind_poses()
         rec.push(self._h["/tf"], t, frame_transforms(t, poses()))
         if self._scene_in_writer:  # (the writer derives /scene from this tick's row)
             return
