@@ -153,7 +153,7 @@ class Backend(ABC):
         self.check_writable()
         tau = np.asarray(cmd.tau, dtype=float)
         joints = len(self.joint_names)
-        if (joints and tau.shape != (joints,)) or tau.ndim != 1 or not np.all(np.isfinite(tau)):
+        if (joints and tau.shape != (joints,)) or tau.ndim != 1 or not np.isfinite(tau).all():
             raise HalError(f"torque command must be {joints or 'one per joint:'} finite values, got {tau!r}")
         self._on_write(TorqueCommand(tau))
 

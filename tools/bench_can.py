@@ -48,19 +48,56 @@ def _stats(samples: list[float], cpu: list[float] | None = None) -> dict:
     return out
 
 
+class _TransportClock:
+    """CPU time this thread spends inside python-can's virtual bus ``send`` (it deep-copies every
+    frame for every other bus on the channel: a cost of the test transport, where SocketCAN pays
+    one system call), to give the master's CPU without it."""
+
+    def __init__(self) -> None:
+        from can.interfaces.virtual import VirtualBus
+
+        self.cls, self.orig, self.cpu = VirtualBus, VirtualBus.send, 0.0
+        me, clock = threading.get_ident(), self
+
+        def send(bus, msg, timeout=None):
+            if threading.get_ident() != me:
+                return clock.orig(bus, msg, timeout)
+            c0 = time.thread_time()
+            try:
+                return clock.orig(bus, msg, timeout)
+            finally:
+                clock.cpu += time.thread_time() - c0
+        self.wrapped = send
+
+    def __enter__(self):
+        self.cls.send = self.wrapped
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.cls.send = self.orig
+
+
 def bench_lean(be, cycles: int) -> dict:
     tau = np.full(len(be.joint_names), 0.01)
-    out, cpu = [], []
+    out, cpu, own = [], [], []
     tt, pc = time.thread_time, time.perf_counter
-    for _ in range(cycles):
-        c0 = tt()
-        t0 = pc()
-        be.write(TorqueCommand(tau))
-        be.read()
-        t1 = pc()
-        cpu.append(tt() - c0)
-        out.append(t1 - t0)
-    return _stats(out, cpu)
+    with _TransportClock() as transport:
+        for _ in range(cycles):
+            x0 = transport.cpu
+            c0 = tt()
+            t0 = pc()
+            be.write(TorqueCommand(tau))
+            be.read()
+            t1 = pc()
+            c = tt() - c0
+            cpu.append(c)
+            own.append(c - (transport.cpu - x0))
+            out.append(t1 - t0)
+    r = _stats(out, cpu)
+    o = np.asarray(own) * 1e6
+    r.update(cpu_own_p50_us=float(np.percentile(o, 50)), cpu_own_p99_us=float(np.percentile(o, 99)),
+             cpu_own_mean_us=float(o.mean()))
+    return r
 
 
 def bench_canopen(be, cycles: int) -> dict:
@@ -120,11 +157,15 @@ def main(argv=None) -> int:
             rows.append({"drives": n, "path": "canopen PDO objects", **bench_canopen(be, args.cycles)})
         finally:
             be.close()
-    print(f"{'drives':>6}  {'path':<22} {'p50 µs':>8} {'p99 µs':>8} {'mean µs':>8}  {'master CPU p50':>14} {'p99':>6}")
+    print(f"{'drives':>6}  {'path':<22} {'p50 µs':>8} {'p99 µs':>8} {'mean µs':>8}  {'master CPU p50':>14} {'p99':>6}"
+          f"  {'w/o virtual bus p50':>19} {'p99':>6}")
     for r in rows:
-        cpu = f"{r['cpu_p50_us']:>14.1f} {r['cpu_p99_us']:>6.1f}" if "cpu_p50_us" in r else f"{'-':>14} {'-':>6}"
+        cpu = (f"{r['cpu_p50_us']:>14.1f} {r['cpu_p99_us']:>6.1f}  "
+               f"{r['cpu_own_p50_us']:>19.1f} {r['cpu_own_p99_us']:>6.1f}"
+               if "cpu_p50_us" in r else f"{'-':>14} {'-':>6}  {'-':>19} {'-':>6}")
         print(f"{r['drives']:>6}  {r['path']:<22} {r['p50_us']:>8.0f} {r['p99_us']:>8.0f} {r['mean_us']:>8.0f}  {cpu}")
-    print("(wall: the round trip with the simulated drives' thread; master CPU: the calling thread's CPU time)")
+    print("(wall: the round trip with the simulated drives' thread; master CPU: the calling thread's CPU time;\n"
+          " w/o virtual bus: less its time in python-can's VirtualBus.send, which deep-copies each frame per receiver)")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"cycle": "RPDOs + SYNC + TPDOs, virtual bus, simulated drives", "rows": rows}, f, indent=2)

@@ -98,6 +98,7 @@ class Cia402Bus(DriveLink):
         self._lock = threading.Lock()
         self._done = threading.Event()
         self._outstanding = 0
+        self._frames_per_sync = 0
         #: drives already in OPERATION ENABLED during activate(): kept alive by :meth:`keepalive`
         self.live: list[_Slot] = []
         for s in self.slots:
@@ -209,6 +210,7 @@ class Cia402Bus(DriveLink):
         s.rpdo = PdoLayout(0x200 + nid, codec.RPDO_MAP)
         s.tpdos = [PdoLayout(0x180 + 0x100 * k + nid, m) for k, m in enumerate(maps)]
         s.need = (1 << len(s.tpdos)) - 1
+        self._frames_per_sync = sum(len(x.tpdos) for x in self.slots)  # (TPDOs a SYNC must bring back)
         for k, p in enumerate(s.tpdos):
             self.network.subscribe(p.cob_id, self._tpdo_callback(s, p, 1 << k))
 
@@ -275,12 +277,14 @@ class Cia402Bus(DriveLink):
 
     # --- cyclic ---------------------------------------------------------------------------
     def send_rpdo(self, s: _Slot, cw: int, permille: int) -> None:
-        if s.rpdo is not None:
-            send(self.bus, self.cfg.name, s.rpdo.cob_id, s.rpdo.fmt.pack(cw, permille), self.cfg.fd)
+        rpdo = s.rpdo
+        if rpdo is not None:
+            send(self.bus, self.cfg.name, rpdo.cob_id, rpdo.fmt.pack(cw, permille), self.cfg.fd)
 
     def write(self, tau) -> None:
         """RPDO per drive: enable operation + target torque (per mille of rated motor torque)."""
         self.watch.check()
+        tau = tau.tolist() if hasattr(tau, "tolist") else tau  # (Python floats: numpy scalar arithmetic is slow)
         for s in self.slots:
             self.send_rpdo(s, CW_ENABLE_OPERATION, s.units.torque_to_permille(tau[s.index]))
 
@@ -290,7 +294,7 @@ class Cia402Bus(DriveLink):
         with self._lock:
             for s in self.slots:
                 s.got = 0
-            self._outstanding = sum(bin(s.need).count("1") for s in self.slots)
+            self._outstanding = self._frames_per_sync
             self._done.clear()
         send(self.bus, self.cfg.name, 0x80, b"")
 

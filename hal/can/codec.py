@@ -7,6 +7,7 @@ packed here, from the very mapping that was written to the drive.
 
 from __future__ import annotations
 
+import functools
 import struct
 from dataclasses import dataclass
 
@@ -31,6 +32,13 @@ TPDO_MAPS_CLASSIC = (((STATUSWORD, 16), (POSITION_ACTUAL, 32), (TORQUE_ACTUAL, 1
 TPDO_MAPS_FD = (((STATUSWORD, 16), (POSITION_ACTUAL, 32), (TORQUE_ACTUAL, 16), (VELOCITY_ACTUAL, 32)),)
 
 
+@functools.cache
+def _struct_of(entries: tuple[tuple[int, int], ...]) -> struct.Struct:
+    """The little-endian ``struct`` of a PDO's mapped objects, built once per mapping (the cyclic
+    path packs and unpacks with it every cycle)."""
+    return struct.Struct("<" + "".join(_CODE[(bits, SIGNED.get(i, False))] for i, bits in entries))
+
+
 @dataclass(frozen=True)
 class PdoLayout:
     """One PDO: its COB-ID and the (index, bits) of its mapped objects, little-endian packed."""
@@ -40,7 +48,7 @@ class PdoLayout:
 
     @property
     def fmt(self) -> struct.Struct:
-        return struct.Struct("<" + "".join(_CODE[(bits, SIGNED.get(i, False))] for i, bits in self.entries))
+        return _struct_of(self.entries)
 
     @property
     def indices(self) -> tuple[int, ...]:
