@@ -210,9 +210,9 @@ class LeanSimTick:
             if self._ring_hdr is not None and rec._closed:  # (Recorder.push_tick: nothing after close)
                 self.Z[self._Z_RARR] = 0
                 self._ring_hdr = None
-        ps = self.count % 3  # the plant-state ring's slot for this step's end
+        plant_slot = self.count % 3  # the plant-state ring's slot for this step's end
         stage = 5 if not (pipe._ddq_check and ctrl._out_fresh) else 13  # S_ALL (| S_DDQ)
-        j = self._cl_tick(t, q, v, ctrl.manipulability_min, stage, use_prev, push, flight_row, ps, period, compute,
+        j = self._cl_tick(t, q, v, ctrl.manipulability_min, stage, use_prev, push, flight_row, plant_slot, period, compute,
                           overrun, self.zaddr)
         if j < 0:
             if j <= -self._E_BASE:
@@ -229,11 +229,11 @@ class LeanSimTick:
         self._t_last = t
         if self.rk4:
             self._rk4_stages(t, fade)
-            self._cl_record(t, q, v, push, flight_row, ps, period, compute, overrun, self.zaddr)
+            self._cl_record(t, q, v, push, flight_row, plant_slot, period, compute, overrun, self.zaddr)
         # the plant after the step (ClosedLoopSim._step_compiled)
         # (the step's end state: rows of the plant-state ring the compiled record stage filled, each
         # overwritten three steps later, when no one holds it any more)
-        q_end, v_end, a1, tau_applied = self._plant_rows[ps]
+        q_end, v_end, a1, tau_applied = self._plant_rows[plant_slot]
         if self.ab2:
             plant._ab2_prev = self._ab2_mine = (t, v, a1)  # (v: the step's start, which it did not change)
         plant.last_qdd = a1
