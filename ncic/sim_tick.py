@@ -212,8 +212,8 @@ class LeanSimTick:
                 self._ring_hdr = None
         plant_slot = self.count % 3  # the plant-state ring's slot for this step's end
         stage = 5 if not (pipe._ddq_check and ctrl._out_fresh) else 13  # S_ALL (| S_DDQ)
-        j = self._cl_tick(t, q, v, ctrl.manipulability_min, stage, use_prev, push, flight_row, plant_slot, period, compute,
-                          overrun, self.zaddr)
+        j = self._cl_tick(t, q, v, ctrl.manipulability_min, stage, use_prev, push, flight_row, plant_slot, period,
+                          compute, overrun, self.zaddr)
         if j < 0:
             if j <= -self._E_BASE:
                 self._stage_failed(-j - self._E_BASE)
