@@ -16,6 +16,11 @@
   scans what the test made, as in an ``ncic run`` process, not the whole suite's heap (80–140 ms
   per run in a loaded worker). The loop's ``gc.unfreeze()`` at the end of a run releases them
   again, so nothing stays uncollectable.
+* Bytecode caching is on for the suite's own processes, whatever ``PYTHONDONTWRITEBYTECODE``
+  says: the suite starts ~150 Python processes (xdist workers, ``ncic`` and tool subprocesses,
+  writer processes, Dask workers), and with the variable set each of them compiles every module
+  it imports from source again — 20 s of the suite's wall time on this 2-core machine (160 s
+  against 180 s). Where the tree cannot be written Python skips the cache silently.
 """
 
 from __future__ import annotations
@@ -29,6 +34,9 @@ import time
 from pathlib import Path
 
 import pytest
+
+os.environ.pop("PYTHONDONTWRITEBYTECODE", None)  # (module doc; inherited by every process started from here)
+sys.dont_write_bytecode = False
 
 _READY = "NCIC_TEST_KERNELS_READY"  # the files tests/warm_kernels.py writes when it has ended
 _WAIT_S = 900.0  # a cold compile on a loaded 2-core machine is ~1.5 min; far beyond that: go on
