@@ -327,8 +327,16 @@ class Session:
                             max_ticks=n_ticks, safe_stop_s=run.stop.duration_s, on_compute=self.on_compute,
                             on_tick=on_tick, on_read=on_read, source=self.source)
         pipe.timing = loop
-        if observer is None:  # the lean tick's hook (no frame): the progress only
-            pipe.on_tick_lean = lambda t, ctrl: progress.update(t, loop, ctrl)
+        # the lean tick's hook (no frame): the progress, and an observer that takes the tick's
+        # values without a frame (``observer.lean(t, q, dq, object positions, out)``, e.g. ncic.trace)
+        lean_observer = getattr(observer, "lean", None)
+        if observer is None:
+            pipe.on_tick_lean = lambda t, ctrl, q, dq, positions: progress.update(t, loop, ctrl)
+        elif lean_observer is not None:
+            def on_tick_lean(t, ctrl, q, dq, positions) -> None:
+                lean_observer(t, q, dq, positions, ctrl.out)
+                progress.update(t, loop, ctrl)
+            pipe.on_tick_lean = on_tick_lean
         self.pipeline = pipe
         stats = pipe.stats
         t_wall0 = time.monotonic()

@@ -95,6 +95,7 @@ class LeanSimTick:
         n = obs.n
         self._mt, self._wp = obs.table, obs.waypoints
         self._obj = np.zeros((2, 3, n, 3))
+        self._tick_positions = self._obj[0, 0]  # (the tick's object positions, for on_tick_lean)
         self._valid = np.zeros((2, n), dtype=bool)
         z[sk.Z_MT], z[sk.Z_NOBJ], z[sk.Z_WP], z[sk.Z_NWP] = address(self._mt), n, address(self._wp), self._wp.shape[0]
         z[sk.Z_OBJ], z[sk.Z_VAL] = address(self._obj), address(self._valid)
@@ -264,7 +265,7 @@ class LeanSimTick:
                         pipe._record_scene(t, ctrl.out)
         ts_.regularised = reg
         if pipe.on_tick_lean is not None:
-            pipe.on_tick_lean(t, ctrl)
+            pipe.on_tick_lean(t, ctrl, q, v, self._tick_positions)
         stats = pipe.stats
         stats.ticks += 1
         stats.sim_time = t + self.dt

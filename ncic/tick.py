@@ -210,9 +210,10 @@ class TickPipeline:
         self.max_ticks = max_ticks
         self.safe_stop_s = safe_stop_s
         self.on_compute, self.on_tick, self.on_read = on_compute, on_tick, on_read
-        #: ``on_tick_lean(t, ctrl)``: what ``on_tick`` does, for a tick that built no frame (the
-        #: lean tick: :mod:`ncic.sim_tick`); None with an ``on_tick``: every tick builds its frame
-        self.on_tick_lean: Callable[[float, Any], None] | None = None
+        #: ``on_tick_lean(t, ctrl, q, dq, object positions)``: what ``on_tick`` does, for a tick that
+        #: built no frame (the lean tick: :mod:`ncic.sim_tick`; the arrays valid during the call);
+        #: None with an ``on_tick``: every tick builds its frame
+        self.on_tick_lean: Callable[..., None] | None = None
         #: the lean tick of a simulated ideal-mode run (:class:`ncic.sim_tick.LeanSimTick`), bound
         #: by :meth:`start` when it applies
         self._lean = None

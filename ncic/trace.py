@@ -63,6 +63,24 @@ class _Collector:
         r["objects"].append(objects.positions.copy())
         r["Mo"].append(out.Mo_eff.copy())
 
+    def lean(self, t: float, q: np.ndarray, dq: np.ndarray, positions: np.ndarray, out) -> None:
+        """The same row from the lean simulated tick (``ncic.sim_tick``: no frame; the plant's exact
+        state, no contact surface, so the measured contact force is zero)."""
+        r = self.rows
+        r["t"].append(t)
+        r["q"].append(np.array(q, dtype=float))
+        r["dq"].append(np.array(dq, dtype=float))
+        r["tau"].append(out.tau.copy())
+        r["X"].append(out.X3.copy())
+        r["Xd"].append(out.Xd3.copy())
+        r["Xdot"].append(out.Xdot3.copy())
+        r["C"].append(out.centres3.copy())
+        r["F"].append(out.forces3.copy())
+        r["active"].append(out.active.copy())
+        r["f_ext"].append(np.zeros(3))
+        r["objects"].append(positions.copy())
+        r["Mo"].append(out.Mo_eff.copy())
+
     def trace(self) -> Trace:
         arr = {k: np.array(v) for k, v in self.rows.items()}
         return Trace(**arr, sphere_names=list(self.session.controller.sphere_names))

@@ -130,3 +130,23 @@ def test_lean_tick_hands_over_a_stop_request(tmp_path):
     s, r = _same_run(tmp_path, _raw("ab2"), 1.0, stop_at=0.5)
     assert r.stop_reason == "stopped by SIGTERM" and r.exit_code == 0
     assert s.pipeline._lean.count == 500
+
+
+@pytest.mark.parametrize("config", ["config/paper/fig11a_alpha1.yaml", "config/panda_demo.yaml"])
+def test_a_trace_from_the_lean_tick_equals_the_pipelines(config):
+    """ncic.trace.simulate takes its rows from the lean tick (the observer's ``lean`` hook, no
+    frame): every array of the trace equals the staged run's, bit for bit."""
+    from ncic.trace import simulate
+
+    old = TickPipeline.lean_allowed
+    try:
+        TickPipeline.lean_allowed = False
+        staged, rs, _ = simulate(ROOT / config, duration=1.8)
+        TickPipeline.lean_allowed = True
+        lean, rl, s = simulate(ROOT / config, duration=1.8)
+    finally:
+        TickPipeline.lean_allowed = old
+    assert s.pipeline._lean is not None and s.pipeline._lean.count == rl.ticks == rs.ticks
+    for name in ("t", "q", "dq", "tau", "X", "Xd", "Xdot", "C", "F", "active", "f_ext", "objects", "Mo"):
+        assert np.array_equal(getattr(lean, name), getattr(staged, name)), name
+    assert np.abs(lean.F).max() > 1.0  # the spheres pushed in this window
