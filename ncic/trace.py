@@ -48,28 +48,20 @@ class _Collector:
                                                       "active", "f_ext", "objects", "Mo")}
 
     def __call__(self, state, objects, out) -> None:
-        r = self.rows
-        r["t"].append(state.t)
-        r["q"].append(np.array(state.q, dtype=float))
-        r["dq"].append(np.zeros_like(r["q"][-1]) if state.dq is None else np.array(state.dq, dtype=float))
-        r["tau"].append(out.tau.copy())
-        r["X"].append(out.X3.copy())
-        r["Xd"].append(out.Xd3.copy())
-        r["Xdot"].append(out.Xdot3.copy())
-        r["C"].append(out.centres3.copy())
-        r["F"].append(out.forces3.copy())
-        r["active"].append(out.active.copy())
-        r["f_ext"].append(np.array(state.f_ext, dtype=float))  # as measured at this tick
-        r["objects"].append(objects.positions.copy())
-        r["Mo"].append(out.Mo_eff.copy())
+        self._append(state.t, state.q, state.dq, state.f_ext, objects.positions, out)
 
     def lean(self, t: float, q: np.ndarray, dq: np.ndarray, positions: np.ndarray, out) -> None:
         """The same row from the lean simulated tick (``ncic.sim_tick``: no frame; the plant's exact
         state, no contact surface, so the measured contact force is zero)."""
+        self._append(t, q, dq, self._no_force, positions, out)
+
+    _no_force = np.zeros(3)
+
+    def _append(self, t: float, q, dq, f_ext, positions: np.ndarray, out) -> None:
         r = self.rows
         r["t"].append(t)
         r["q"].append(np.array(q, dtype=float))
-        r["dq"].append(np.array(dq, dtype=float))
+        r["dq"].append(np.zeros_like(r["q"][-1]) if dq is None else np.array(dq, dtype=float))
         r["tau"].append(out.tau.copy())
         r["X"].append(out.X3.copy())
         r["Xd"].append(out.Xd3.copy())
@@ -77,7 +69,7 @@ class _Collector:
         r["C"].append(out.centres3.copy())
         r["F"].append(out.forces3.copy())
         r["active"].append(out.active.copy())
-        r["f_ext"].append(np.zeros(3))
+        r["f_ext"].append(np.array(f_ext, dtype=float))  # as measured at this tick
         r["objects"].append(positions.copy())
         r["Mo"].append(out.Mo_eff.copy())
 
