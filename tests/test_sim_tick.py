@@ -150,3 +150,22 @@ def test_a_trace_from_the_lean_tick_equals_the_pipelines(config):
     for name in ("t", "q", "dq", "tau", "X", "Xd", "Xdot", "C", "F", "active", "f_ext", "objects", "Mo"):
         assert np.array_equal(getattr(lean, name), getattr(staged, name)), name
     assert np.abs(lean.F).max() > 1.0  # the spheres pushed in this window
+
+
+def test_lean_tick_with_decimated_rows(tmp_path):
+    """``record.decimate: 2``: the lean run's log equals the staged one's, and /scene (derived by
+    the writer from every lcm(2, 33)/2-th row) comes at the ticks k with k % 2 == 0 and
+    k % 33 == 0 — every 66 ms, as the pipeline's own scene stage has them — with /tf at the same
+    ticks and one /joint_state per second tick."""
+    raw = _raw("ab2")
+    raw["record"] = {"decimate": 2}
+    s, r = _same_run(tmp_path, raw, 1.0)
+    msgs = _messages(tmp_path / "lean.mcap")
+    want = [k for k in range(r.ticks) if k % 2 == 0 and k % 33 == 0]
+    assert want[:3] == [0, 66, 132]
+    scene_t = [round(1000 * (m["entities"][0]["timestamp"]["sec"] + m["entities"][0]["timestamp"]["nsec"] * 1e-9))
+               for m in msgs["/scene"]]
+    tf_t = [round(1000 * (m["transforms"][0]["timestamp"]["sec"] + m["transforms"][0]["timestamp"]["nsec"] * 1e-9))
+            for m in msgs["/tf"]]
+    assert scene_t == want and tf_t == want
+    assert len(msgs["/joint_state"]) == len(range(0, r.ticks, 2))
