@@ -259,7 +259,7 @@ def test_killed_worker_run_is_retried_once_in_the_table(cluster, tmp_path):
 
 
 @pytest.mark.slow
-def test_ctrl_c_cancels_and_keeps_what_is_done(cluster, tmp_path, capsys):
+def test_ctrl_c_cancels_and_keeps_what_is_done(cluster, tmp_path):
     """SIGINT after the first run finished: exit 130, the finished runs in the table and stored,
     the others ``pending``; the re-run runs only those.
 
@@ -295,9 +295,7 @@ def test_ctrl_c_cancels_and_keeps_what_is_done(cluster, tmp_path, capsys):
     while any(client.processing().values()) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not any(client.processing().values())
-    # the re-run in-process (the same command, as in the resume test): no second interpreter start-up
-    capsys.readouterr()
-    assert main(argv[3:]) == 0
-    err = capsys.readouterr().err
-    assert f"{len(done)} already in" in err and f"{4 - len(done)} to run" in err, err
+    rerun = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr
+    assert f"{len(done)} already in" in rerun.stderr and f"{4 - len(done)} to run" in rerun.stderr
     assert all(r["status"] == "ok" for r in results(out)["rows"])
