@@ -56,7 +56,11 @@ class _Observer:
         self.saturated = 0
 
     def __call__(self, state, objects, out) -> None:
-        self.t.append(float(state.t))
+        self.lean(state.t, state.q, state.dq, objects.positions, out)
+
+    def lean(self, t: float, q, dq, positions, out) -> None:
+        """The same from the lean simulated tick (ncic.sim_tick: the tick's values, no frame)."""
+        self.t.append(float(t))
         self.X.append(np.array(out.X3, dtype=float))
         if self.min_d.size:
             np.minimum(self.min_d, out.distance + self.radius, out=self.min_d)
