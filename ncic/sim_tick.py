@@ -8,14 +8,16 @@ between them (a JointState and a TickFrame per tick, the stages' calls, copies, 
 recorder's dict of fields) cost several times the law itself. :class:`LeanSimTick` runs the
 same tick, in the same order and with the same arithmetic, as
 
-    Pinocchio (2 calls) → cl_tick (law, filter, stage 0, record) → [RK4: 3 × (objects at the
-    stage's time, Pinocchio, cl_law_stage)] → cl_record → a few attribute updates
+    Pinocchio (2 calls) → cl_tick (the world's objects, law, filter, stage 0, [record]) →
+    [RK4: 3 × (Pinocchio, cl_law_stage: objects, policy law, stage), then cl_record] →
+    a few attribute updates
 
 and hands every tick that is not the common case back to the pipeline before anything
-advanced: a stop request or a safe stop, a state-check failure or a camera dropout, a held
-multi-rate tick, a backend that is not active. A law failure or a refused torque after the law
-has run continues on the pipeline's own path from there (:meth:`TickPipeline.finish_compute`).
-``tests/test_sim_tick.py`` holds a lean run equal to the pipeline's, bit for bit.
+advanced (:meth:`ncic.tick.TickPipeline.after_read`): a stop request or a safe stop, a
+state-check failure or a camera dropout, a held multi-rate tick, a backend that is not active.
+A law failure or a refused torque after the law has run continues on the pipeline's own path
+from there (:meth:`ncic.tick.TickPipeline.loop_result`, then ``finish_tick``).
+``tests/test_sim_tick.py`` holds lean runs equal to the pipeline's, bit for bit.
 
 It applies (:meth:`LeanSimTick.bind`) when the run is the sim backend with an ideal camera in
 ideal mode with the compiled closed-loop stages, one sub-step, the plant's exact state, no joint
@@ -153,8 +155,10 @@ class LeanSimTick:
             z[field] = off[name][0]
         z[sk.Z_P] = layout.p
         self.rec, self._row = rec, row
+        from ncic.record import Recorder
+
         rows = getattr(rec, "_rows", None)  # (Recorder in process or thread mode: its row ring)
-        if type(rec).__name__ == "Recorder" and rows is not None and rows.width == row.size:
+        if isinstance(rec, Recorder) and rows is not None and rows.width == row.size:
             z[sk.Z_RHDR], z[sk.Z_RARR] = rows.addresses()
             z[sk.Z_RSLOTS], z[sk.Z_RWIDTH] = rows.slots, rows.width
             self._ring_hdr = rows.hdr
