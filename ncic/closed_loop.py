@@ -130,6 +130,8 @@ class ClosedLoopSim:
         #: the compiled stages (ncic.sim_kernel), bound at the first step when they apply
         self._ck = None
         self._ck_tried = False
+        #: the plant's AB2 history whose (v, θ̈) the compiled stages' X holds (ab2_continues)
+        self._ab2_in_x = None
 
     def _objects(self, t: float) -> ObjectReading:
         """The exact objects at t (RK4's two midpoint stages share one time: one reading)."""
@@ -216,6 +218,19 @@ class ClosedLoopSim:
         ctrl._pcmds[j].t = t
         return j
 
+    def ab2_continues(self, t: float, h: float) -> bool:
+        """Whether the AB2 step at ``t`` (width ``h``) continues the plant's previous one
+        (``plant._ab2_prev`` = (t − h, v, θ̈)); its (v, θ̈) are then the compiled stage's X[vold],
+        X[aold] — copied there unless the previous step was a compiled one, which left them."""
+        prev = self.world.plant._ab2_prev
+        if prev is None or abs(t - h - prev[0]) > 1e-12 * max(1.0, abs(t)):
+            return False
+        if prev is not self._ab2_in_x:
+            vw = self._ck.views
+            vw["vold"][:] = prev[1]
+            vw["aold"][:] = prev[2]
+        return True
+
     def _step_compiled(self, ck, first: AffineTorque | None, tau_first: np.ndarray, clamped_first: np.ndarray,
                        fade: float, dt: float) -> None:
         """:meth:`step` with the compiled stages (same stages, same order, same arithmetic)."""
@@ -243,11 +258,7 @@ class ClosedLoopSim:
         for sub in range(substeps):
             use_prev = False
             if integ == _AB2:
-                prev = plant._ab2_prev
-                use_prev = prev is not None and abs(t - h - prev[0]) <= 1e-12 * max(1.0, abs(t))
-                if use_prev:  # (the multistep formula's previous (v, θ̈): the plant's)
-                    vw["vold"][:] = prev[1]
-                    vw["aold"][:] = prev[2]
+                use_prev = self.ab2_continues(t, h)
                 v_before = plant.v if sub == 0 else vw["v0"].copy()
             for k in self._stages:
                 ts = t + _C[k] * h if k else t
@@ -269,7 +280,7 @@ class ClosedLoopSim:
                 if k == 0 and sub == substeps - 1 or integ == _AB2:
                     a1 = vw["a1"].copy()
             if integ == _AB2:
-                plant._ab2_prev = (t, np.array(v_before, dtype=float), a1)
+                plant._ab2_prev = self._ab2_in_x = (t, np.array(v_before, dtype=float), a1)
             t = t + h
         plant.last_qdd = a1
         plant.q = vw["q0"].copy()

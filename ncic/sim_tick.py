@@ -58,7 +58,7 @@ class LeanSimTick:
         packed = sim._ck
         self.ck = packed
         w = sim.world
-        self.world, self.plant = w, w.plant
+        self.plant = w.plant
         self.objects_at = w.objects_at
         self.dt = sim.dt
         packed.X[-1] = sim.dt  # (the step's dt, read by the stages; cl_begin writes the same)
@@ -66,8 +66,11 @@ class LeanSimTick:
         sim._prev = packed.views["prev"]
         self.rk4 = sim._integ == sk.RK4
         self.ab2 = sim._integ == sk.AB2
-        self.ms_policy = sk.MS_POLICY if sim._shared else sk.MS_PLANT
-        self.plant_cat = not sim._shared_tick
+        # the law's M and nle are the plant's (no model error): no plant model pass; else the
+        # plant's own computeAllTerms before each stage (sim._shared_tick is the same here: no
+        # joint estimator)
+        self.plant_cat = not sim._shared
+        self.ms_policy = sk.MS_PLANT if self.plant_cat else sk.MS_POLICY
         self.pmodel, self.pdata = w.dynamics.model, w.dynamics.data
         self.qs, self.vs = packed.q_stage, packed.v_stage
         m = ctrl.m
@@ -82,7 +85,7 @@ class LeanSimTick:
         self.Z = z = np.zeros(sk.Z_SIZE, dtype=np.int64)
         z[sk.Z_I], z[sk.Z_L], z[sk.Z_S], z[sk.Z_PI] = self.tk.iaddr, self.lk.laddr, packed.saddr, self.pk.iaddr
         z[sk.Z_F3] = address(self.f3)
-        z[sk.Z_MS0] = sk.MS_TICK if sim._shared_tick else sk.MS_PLANT
+        z[sk.Z_MS0] = sk.MS_PLANT if self.plant_cat else sk.MS_TICK
         z[sk.Z_SACC] = pipe._sacc_addr
         z[sk.Z_FT], z[sk.Z_FQ] = address(flight._t), address(flight._data["q"])
         z[sk.Z_FDQ], z[sk.Z_FTAU] = address(flight._data["dq"]), address(flight._data["tau"])
@@ -93,13 +96,12 @@ class LeanSimTick:
         # the world's motions (the sim backend's camera's table) and the lean tick's own object
         # buffers: the tick's (pos, vel, acc) and the integrator stage's, then their valid masks
         obs = backend._observe
-        self.observer = obs
         n = obs.n
-        self._mt, self._wp = obs.table, obs.waypoints
         self._obj = np.zeros((2, 3, n, 3))
         self._tick_positions = self._obj[0, 0]  # (the tick's object positions, for on_tick_lean)
         self._valid = np.zeros((2, n), dtype=bool)
-        z[sk.Z_MT], z[sk.Z_NOBJ], z[sk.Z_WP], z[sk.Z_NWP] = address(self._mt), n, address(self._wp), self._wp.shape[0]
+        z[sk.Z_MT], z[sk.Z_NOBJ] = address(obs.table), n
+        z[sk.Z_WP], z[sk.Z_NWP] = address(obs.waypoints), obs.waypoints.shape[0]
         z[sk.Z_OBJ], z[sk.Z_VAL] = address(self._obj), address(self._valid)
         #: the model passes need no reference function and no planes: two Pinocchio calls
         self.bare_pass = self.tk.traj_kind != 2 and not obs.planes
@@ -107,10 +109,9 @@ class LeanSimTick:
         self.zaddr = address(z)
         self.rec = None
         self._row = None
-        self._ab2_mine = None
         #: ticks the lean path completed
         self.count = 0
-        self._keep = (ctrl, packed, self.lk)
+        self._keep = (ctrl, packed, self.lk, obs)  # (what Z points into)
         sk.compile_lean()
         self._cl_tick, self._cl_law_stage, self._cl_record = sk.cl_tick, sk.cl_law_stage, sk.cl_record
         self._E_BASE, self._E_LAW, self._E_NONFINITE = sk.E_BASE, sk.E_LAW, sk.E_NONFINITE
@@ -197,16 +198,7 @@ class LeanSimTick:
         push = rec is not None and k % pipe.decimate == 0
         flight = self.flight
         flight_row = flight._count % self.fl_n
-        use_prev = False
-        if self.ab2:
-            prev = plant._ab2_prev
-            if prev is self._ab2_mine and prev is not None:  # the previous step was this one's: X holds
-                use_prev = True                               # its (v, θ̈), and t − dt is its time
-            else:  # (the multistep formula's previous (v, θ̈): the plant's)
-                use_prev = prev is not None and abs(t - self.dt - prev[0]) <= 1e-12 * max(1.0, abs(t))
-                if use_prev:
-                    self.ck.views["vold"][:] = prev[1]
-                    self.ck.views["aold"][:] = prev[2]
+        use_prev = self.ab2 and self.cl.ab2_continues(t, self.dt)
         period = compute = overrun = 0.0
         if push:  # the row's /loop fields: the loop's timing of the last tick (known before this one)
             timing = pipe.timing
@@ -240,7 +232,7 @@ class LeanSimTick:
         # overwritten three steps later, when no one holds it any more)
         q_end, v_end, a1, tau_applied = self._plant_rows[plant_slot]
         if self.ab2:
-            plant._ab2_prev = self._ab2_mine = (t, v, a1)  # (v: the step's start, which it did not change)
+            plant._ab2_prev = self.cl._ab2_in_x = (t, v, a1)  # (v: the step's start, which it did not change)
         plant.last_qdd = a1
         plant.q = q_end
         plant.v = v_end
@@ -292,7 +284,7 @@ class LeanSimTick:
         h, q_stage, v_stage, m_source, zaddr = self.dt, self.qs, self.vs, self.ms_policy, self.zaddr
         law_stage, w_min = self._cl_law_stage, ctrl.manipulability_min
         p_model, p_data = policy.model, policy.data
-        bare, plant_cat = self.bare_pass, m_source != 0 and self.plant_cat
+        bare, plant_cat = self.bare_pass, self.plant_cat
         pcmds = ctrl._pcmds
         for k in (1, 2, 3):
             ts = t + _C[k] * h

@@ -27,7 +27,7 @@ from hal.can import codec
 from hal.can.codec import PdoLayout
 from hal.can.config import BusConfig, CanBackendConfig, DriveConfig, Timing
 from hal.can.profile import PROFILES, CycleFrames, DriveLink, DriveProfile
-from hal.can.simdrive import EDS_PATH, SimArm, SimDriveEngine
+from hal.can.simdrive import EDS_PATH, SimArm, SimDriveEngine, engine_for
 from hal.can.transport import BusWatch, open_bus, send
 from hal.can.units import JointUnits
 
@@ -378,12 +378,8 @@ class Cia402Profile(DriveProfile):
                 f"{timing.heartbeat_timeout * 1e3:g} ms)")
 
     def simulate(self, arm: SimArm, cfg: CanBackendConfig) -> SimDriveEngine:
-        engine = SimDriveEngine(arm, canopen=True)
-        for bus in cfg.buses:
-            link = engine.add_bus(bus.channel)
-            for drive in bus.drives:
-                engine.add_cia402(link, drive.joint, drive.node_id, JointUnits.from_drive(drive))
-        return engine
+        return engine_for(arm, cfg, True, lambda engine, link, drive: engine.add_cia402(
+            link, drive.joint, drive.node_id, JointUnits.from_drive(drive)))
 
 
 PROFILES.add("cia402", Cia402Profile())

@@ -16,7 +16,7 @@ from hal.base import HalError
 from hal.can import codec
 from hal.can.config import BusConfig, CanBackendConfig, DriveConfig, MitLimits, Timing
 from hal.can.profile import PROFILES, CycleFrames, DriveLink, DriveProfile
-from hal.can.simdrive import SimArm, SimDriveEngine
+from hal.can.simdrive import SimArm, SimDriveEngine, engine_for
 from hal.can.transport import open_bus, send
 from hal.can.units import JointUnits
 
@@ -157,13 +157,9 @@ class MitProfile(DriveProfile):
                 f"(±{lim.t_max * gear:g})")
 
     def simulate(self, arm: SimArm, cfg: CanBackendConfig) -> SimDriveEngine:
-        engine = SimDriveEngine(arm, canopen=False)
-        for bus in cfg.buses:
-            link = engine.add_bus(bus.channel)
-            for drive in bus.drives:
-                engine.add_mit(link, drive.joint, drive.node_id, JointUnits.from_drive(drive), drive.mit,
-                               cfg.master_id, cfg.timing.watchdog)
-        return engine
+        return engine_for(arm, cfg, False, lambda engine, link, drive: engine.add_mit(
+            link, drive.joint, drive.node_id, JointUnits.from_drive(drive), drive.mit, cfg.master_id,
+            cfg.timing.watchdog))
 
 
 PROFILES.add("mit", MitProfile())

@@ -397,6 +397,17 @@ class SimLink:
             self.inbox.append(m)
 
 
+def engine_for(arm: SimArm, cfg, canopen: bool, add_drive) -> SimDriveEngine:
+    """A :class:`SimDriveEngine` with one simulated bus per configured bus and
+    ``add_drive(engine, link, drive)`` for each of its drives (a CAN profile's ``simulate``)."""
+    engine = SimDriveEngine(arm, canopen=canopen)
+    for bus in cfg.buses:
+        link = engine.add_bus(bus.channel)
+        for drive in bus.drives:
+            add_drive(engine, link, drive)
+    return engine
+
+
 class SimDriveEngine:
     """Runs the simulated drives of one :class:`SimArm` on one or more virtual channels.
 

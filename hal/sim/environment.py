@@ -17,7 +17,7 @@ applied at the end-effector; the Mw term makes it depend on the arm's accelerati
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -36,10 +36,12 @@ class Motion:
     points: np.ndarray | None = None
     times: np.ndarray | None = None
     until: float = np.inf
+    #: this motion's row of the compiled motion table, built at the first call
+    _table: tuple[np.ndarray, np.ndarray] | None = field(default=None, init=False, repr=False, compare=False)
 
     def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(position, velocity, acceleration) at time ``t`` (:func:`hal.sim.motion.motion_eval`)."""
-        tab = getattr(self, "_table", None)
+        tab = self._table
         if tab is None:  # (the motion does not change after it is built)
             tab = self._table = motion_table([self])
         out = np.zeros((3, 1, 3))
@@ -79,15 +81,10 @@ class Plane:
         return self.Kw * delta - self.Bw * vn - self.Mw * float(self.normal @ Jdv), self.Mw
 
 
-def observe(points: list[PointObject], planes: list[Plane], t: float) -> ObjectReading:
-    """What an ideal camera sees at time ``t``: exact positions, velocities and accelerations."""
-    return Observer(points, planes)(t)
-
-
 class Observer:
-    """What an ideal camera sees of one world at time ``t`` (:func:`observe`), from the compiled
-    motion table (:mod:`hal.sim.motion`): the sim backend's camera, and the same bits the lean
-    simulated tick computes from the same table."""
+    """What an ideal camera sees of one world at time ``t`` (exact positions, velocities and
+    accelerations), from the compiled motion table (:mod:`hal.sim.motion`): the sim backend's
+    camera, and the same bits the lean simulated tick computes from the same table."""
 
     def __init__(self, points: list[PointObject], planes: list[Plane]) -> None:
         self.points = points
