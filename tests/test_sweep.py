@@ -263,15 +263,16 @@ def test_ctrl_c_cancels_and_keeps_what_is_done(cluster, tmp_path):
     """SIGINT after the first run finished: exit 130, the finished runs in the table and stored,
     the others ``pending``; the re-run runs only those.
 
-    Two short runs (0.3 s of the scenario) and two long ones (3 s, ~1 s of wall time even on a
+    Two short runs (0.3 s of the scenario) and two long ones (8 s, ~2.5 s of wall time even on a
     quiet machine): the SIGINT, sent when the first result is stored, lands while the long runs
-    are still running. With five equal 1 s runs the compiled tick finished them all within the
+    are still running (with 3 s long runs it failed in 2 of ~6 full-suite runs from a fresh
+    clone, where every process also writes its bytecode cache). With five equal 1 s runs the compiled tick finished them all within the
     sweep's result polling: the first result file appeared with four others, and the fifth
     could be done before the signal."""
     cl, client = cluster
     out = tmp_path / "interrupted"
     argv = [sys.executable, "-m", "ncic.cli", "sweep", str(FIG5), "--grid", f"{KO}=100,150,200,250",
-            "--grid", "loop.duration=0.3,0.3,3.0,3.0", "--zip", "--out", str(out),
+            "--grid", "loop.duration=0.3,0.3,8.0,8.0", "--zip", "--out", str(out),
             "--scheduler", cl.scheduler_address, "--quiet"]
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
