@@ -268,6 +268,41 @@ def test_live_source_needs_measured_mode_and_an_estimator(tmp_path, capsys):
         parse(raw)
 
 
+def test_a_controller_paced_folder_waits_for_frame_0_even_when_the_worker_starts_late(tmp_path):
+    """With ``wait_s`` the first tick waits for the frame due at its time, as every later tick does:
+    a worker scheduled late (here held 0.3 s before it reads its first image) does not leave the
+    run's start without the object (CI saw it: 0.3 s of controller time with no LED, under --fast)."""
+    import threading
+
+    from hal.objects.camera import CameraSource
+    from hal.objects.config import parse_source
+
+    rng = np.random.default_rng(5)
+    d = tmp_path / "frames"
+    d.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(d / f"f{i:04d}.png"), render_led(to_pixel(CENTER, 0.5)[0], rng, size=(W // 2, H // 2)))
+    cfg = parse_source({"kind": "camera", "capture": {"images": str(d), "fps": 100, "pace": "controller",
+                                                      "wait_s": 2.0}, "tracker": led_tracker_cfg(0.5)})
+    src = CameraSource(cfg)
+    gate = threading.Event()
+    frames = src._frames
+
+    def late_frames():  # the real reader, after the scheduler let the worker run late
+        gate.wait(0.3)
+        yield from frames()
+
+    src._frames = late_frames
+    with src:
+        src.activate()
+        r0 = src.read(0.0)
+        r1 = src.read(0.01)
+    assert r0.valid.all() and r0.stamp == 0.0
+    np.testing.assert_allclose(r0.positions[0, :2], CENTER, atol=2e-3)
+    assert r1.valid.all() and r1.stamp == pytest.approx(0.01)
+    assert src.error is None
+
+
 @pytest.mark.slow
 def test_camera_that_dies_mid_run_fades_and_is_on_events(tmp_path):
     """An image folder whose 51st file is corrupt: the worker dies at t = 0.5 s, the run goes on,

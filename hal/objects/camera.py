@@ -115,6 +115,12 @@ class CameraSource(ObjectSource):
     def read(self, t: float):
         if self._t_ctrl0 is None:
             self._t_ctrl0 = t  # a controller-paced file starts at the first tick
+            if self.cfg.capture.pace == "controller":
+                with self._cond:  # frame 0 is due now: the first read waits for it, as every later one
+                    # does for its own (else a worker scheduled late leaves the start without frames);
+                    # a worker that already died has nothing to wait for
+                    if self._thread is not None and self._thread.is_alive():
+                        self.expected_next = t
         return super().read(t)
 
     # --- the worker -----------------------------------------------------------------------
