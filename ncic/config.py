@@ -623,8 +623,13 @@ def load_config(path: str | Path, sets: list[str] = ()) -> tuple[RunConfig, dict
     return parse(raw), raw
 
 
+_Dumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+
+
 def dump_yaml(cfg: RunConfig) -> str:
-    return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
+    """The resolved config as YAML (libyaml's emitter when available: ~10x the pure-Python one,
+    which made ``ncic check`` spend most of its time printing the config)."""
+    return yaml.dump(cfg.model_dump(mode="json"), Dumper=_Dumper, sort_keys=False)
 
 
 # --- matrices -------------------------------------------------------------------------------

@@ -301,16 +301,45 @@ def _load_file(path: Path, name: str, locked: Sequence[str]) -> LoadedRobot:
     return _finish(name, full, path, text, locked, continuous, q_pref)
 
 
-def _load_named(name: str, spec: NamedRobot, locked: Sequence[str] | None) -> LoadedRobot:
-    import example_robot_data  # lazy: the import and the mesh loading take ~0.2-1 s
+def _erd_model(erd_name: str) -> tuple[pin.Model, np.ndarray, str]:
+    """example-robot-data's (model, reference posture q0, URDF path) of ``erd_name``.
 
+    For a plain loader (a URDF, an optional SRDF, no ``__init__`` of its own, a fixed base) the
+    model is built the way the loader builds it — ``buildModelFromUrdf`` of its file, then
+    ``readParamsFromSrdf`` (rotor parameters, armature, reference posture) — without the visual
+    and collision meshes ``example_robot_data.load`` also reads, which are 0.55 s of the Panda's
+    0.58 s and nothing the controller uses. Any other loader goes through ``load`` itself.
+    """
+    import example_robot_data  # lazy: its import and the loaders are ~0.1 s
+    from example_robot_data import robots_loader as rl
+
+    cls = getattr(rl, "ROBOTS", {}).get(erd_name)
+    base = getattr(rl, "RobotLoader", None)
+    plain = (cls is not None and base is not None and cls.__init__ is base.__init__ and cls.urdf_filename
+             and not cls.sdf_filename and not cls.free_flyer)
+    if not plain:
+        wrapper = example_robot_data.load(erd_name)
+        return wrapper.model, np.asarray(wrapper.q0, dtype=float), str(wrapper.urdf)
+    from os.path import join
+
+    rel = join(cls.path, cls.urdf_subpath, cls.urdf_filename)
+    root = cls.model_path or rl.getModelPath(rel)
+    model = pin.buildModelFromUrdf(join(root, rel))
+    q0 = pin.neutral(model)
+    if cls.srdf_filename:
+        srdf = join(root, cls.path, cls.srdf_subpath, cls.srdf_filename)
+        q0 = rl.readParamsFromSrdf(model, srdf, False, cls.has_rotor_parameters, cls.ref_posture)
+    return model, np.asarray(q0, dtype=float), join(rl.getModelPath(cls.path), cls.path, cls.urdf_subpath,
+                                                     cls.urdf_filename)
+
+
+def _load_named(name: str, spec: NamedRobot, locked: Sequence[str] | None) -> LoadedRobot:
     try:
-        wrapper = example_robot_data.load(spec.erd_name)
+        erd_model, erd_q0, urdf = _erd_model(spec.erd_name)
     except Exception as e:
         raise RobotLoadError(f"example-robot-data could not load {spec.erd_name!r}: {e}") from None
-    path = Path(wrapper.urdf).resolve()
+    path = Path(urdf).resolve()
     text = path.read_text(encoding="utf-8")
-    erd_model = wrapper.model
     if erd_model.nq == erd_model.nv:
         full, continuous = erd_model, ()
     else:  # continuous joints: rebuild from the converted URDF, keep the loader's armature
@@ -340,7 +369,7 @@ def _load_named(name: str, spec: NamedRobot, locked: Sequence[str] | None) -> Lo
         if not erd_model.existJointName(joint_name):
             continue
         erd_joint = erd_model.joints[erd_model.getJointId(joint_name)]
-        q_erd = wrapper.q0[erd_joint.idx_q : erd_joint.idx_q + erd_joint.nq]
+        q_erd = erd_q0[erd_joint.idx_q : erd_joint.idx_q + erd_joint.nq]
         q_full[full.joints[j].idx_q] = math.atan2(q_erd[1], q_erd[0]) if erd_joint.nq == 2 else q_erd[0]
     lock = spec.locked_joints if locked is None else tuple(locked)
     keep = [full.joints[j].idx_q for j in range(1, full.njoints) if full.names[j] not in lock]

@@ -25,7 +25,6 @@ test of ``test_config_errors.py`` runs them).
 from __future__ import annotations
 
 import copy
-import functools
 import math
 import shutil
 import tempfile
@@ -99,28 +98,9 @@ BASES = {p.stem: _base(p) for p in SHIPPED}
 
 
 @pytest.fixture(scope="module", autouse=True)
-def cached_robots():
-    """Load each robot once for the whole module (the Panda takes ~1 s through example-robot-data).
-    Sessions copy the model before changing it (``RobotModel``, the simulator, the controller)."""
-    import ncic.runner as runner
-
-    real = runner.load_robot
-
-    @functools.cache
-    def cached(urdf=None, name=None, locked_joints=None, search_dirs=()):
-        return real(urdf=urdf, name=name, locked_joints=locked_joints, search_dirs=search_dirs)
-
-    def load(urdf=None, name=None, locked_joints=None, search_dirs=()):
-        try:
-            return cached(urdf, name, tuple(locked_joints) if locked_joints is not None else None,
-                          tuple(search_dirs))
-        except TypeError:  # an unhashable (hostile) argument: no cache
-            return real(urdf=urdf, name=name, locked_joints=locked_joints, search_dirs=search_dirs)
-
-    mp = pytest.MonkeyPatch()
-    mp.setattr(runner, "load_robot", load)
+def _work_dir():
+    """The module's scratch folder (the mutated files, the camera frames), removed at the end."""
     yield
-    mp.undo()
     shutil.rmtree(_WORK, ignore_errors=True)
 
 

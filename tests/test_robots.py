@@ -189,6 +189,33 @@ def test_panda_reduced_model_keeps_mass_and_locks_fingers():
     np.testing.assert_allclose(M, Mf[:7, :7], atol=1e-12)
 
 
+@pytest.mark.parametrize("name", sorted(NAMED_ROBOTS))
+def test_named_robot_model_is_example_robot_datas_without_its_meshes(name):
+    """The mesh-free load (ncic.robots._erd_model) builds the model example_robot_data.load builds:
+    every joint placement, inertia, limit, armature and frame, the SRDF reference posture and the
+    URDF path, bit for bit."""
+    import example_robot_data
+
+    from ncic.robots import _erd_model
+
+    model, q0, urdf = _erd_model(NAMED_ROBOTS[name].erd_name)
+    w = example_robot_data.load(NAMED_ROBOTS[name].erd_name)
+    ref = w.model
+    assert urdf == w.urdf and np.array_equal(q0, w.q0)
+    assert (model.nq, model.nv, model.njoints, model.nframes) == (ref.nq, ref.nv, ref.njoints, ref.nframes)
+    assert list(model.names) == list(ref.names) and [f.name for f in model.frames] == [f.name for f in ref.frames]
+    for a, b in zip(model.jointPlacements, ref.jointPlacements):
+        assert np.array_equal(a.homogeneous, b.homogeneous)
+    for a, b in zip(model.inertias, ref.inertias):
+        assert a.mass == b.mass and np.array_equal(a.lever, b.lever) and np.array_equal(a.inertia, b.inertia)
+    for a, b in zip(model.frames, ref.frames):
+        assert a.parentJoint == b.parentJoint and np.array_equal(a.placement.homogeneous, b.placement.homogeneous)
+    for field in ("lowerPositionLimit", "upperPositionLimit", "velocityLimit", "effortLimit", "armature", "damping",
+                  "friction", "rotorInertia", "rotorGearRatio"):
+        assert np.array_equal(getattr(model, field), getattr(ref, field)), field
+    assert np.array_equal(model.gravity.linear, ref.gravity.linear)
+
+
 def test_kinova_continuous_joints_become_unbounded_revolute():
     r = robot("kinova")
     assert len(r.continuous_joints) == 3

@@ -14,6 +14,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -261,7 +262,7 @@ def test_killed_worker_run_is_retried_once_in_the_table(cluster, tmp_path):
 @pytest.mark.slow
 def test_ctrl_c_cancels_and_keeps_what_is_done(cluster, tmp_path):
     """SIGINT after the first run finished: exit 130, the finished runs in the table and stored,
-    the others ``pending``; the re-run runs only those.
+    the others ``pending``; the re-run plans only those, and a second SIGINT keeps the first's.
 
     Two short runs (0.3 s of the scenario) and two long ones (8 s, ~2.5 s of wall time even on a
     quiet machine): the SIGINT, sent when the first result is stored, lands while the long runs
@@ -296,7 +297,24 @@ def test_ctrl_c_cancels_and_keeps_what_is_done(cluster, tmp_path):
     while any(client.processing().values()) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not any(client.processing().values())
-    rerun = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert rerun.returncode == 0, rerun.stderr
-    assert f"{len(done)} already in" in rerun.stderr and f"{4 - len(done)} to run" in rerun.stderr
-    assert all(r["status"] == "ok" for r in results(out)["rows"])
+    # the re-run plans only the unfinished runs; interrupted again once it said so (running the two
+    # long ones to the end would check nothing test_resume_skips_finished_runs does not)
+    rerun = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(rerun.stderr), daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 120
+        while not any("to run" in ln for ln in lines) and rerun.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        rerun.send_signal(signal.SIGINT)
+        rerun.wait(timeout=120)
+        reader.join(10)
+    finally:
+        if rerun.poll() is None:
+            rerun.kill()
+    err = "".join(lines)
+    assert f"{len(done)} already in" in err and f"{4 - len(done)} to run" in err, err
+    assert rerun.returncode == 130, err
+    again = results(out)["rows"]
+    assert {r["run"] for r in again if r["status"] == "ok"} >= done  # what was finished stays finished
