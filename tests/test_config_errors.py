@@ -92,7 +92,7 @@ def test_good_config_runs_and_records(capsys, activations, tmp_path):
 def test_subprocess_smoke(tmp_path):
     """The installed entry point: exit code 2, one stderr line, nothing recorded."""
     exe = Path(sys.executable).with_name("ncic")
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "ncic.cli"]
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "ncic"]
     bad = CORPUS / "sphere_link_missing.yaml"
     p = subprocess.run(cmd + ["run", str(bad), "--fast", "--out", str(tmp_path / "x.mcap")],
                        capture_output=True, text=True, cwd=tmp_path, timeout=120)

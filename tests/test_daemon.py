@@ -349,7 +349,7 @@ def test_joint_limit_violation_faults_naming_the_joint(tmp_path, inject, capsys)
 # --- daemon behaviour: signals, status ------------------------------------------------------
 def _ncic() -> list[str]:
     exe = Path(sys.executable).with_name("ncic")
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "ncic.cli"]
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "ncic"]
 
 
 def _start(tmp_path: Path, *extra: str) -> tuple[subprocess.Popen, list[str], threading.Event]:

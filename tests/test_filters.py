@@ -12,7 +12,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy.optimize import brentq
-from scipy.signal import lfilter
 
 from ncic.filters import (
     FirObjectEstimator,
@@ -122,6 +121,8 @@ def test_ring_buffer_equals_direct_convolution():
         f = LowPassDifferentiator(4, order=order)
         y = run(f, x)
         # warm start = history held at x[0]; with Σb = 0 that is lfilter on x − x[0] from rest
+        from scipy.signal import lfilter  # here: scipy.signal is 0.6 s of every worker's collection
+
         ref = lfilter(f.taps, [1.0], x - x[0], axis=0)
         np.testing.assert_allclose(y, ref, rtol=1e-10, atol=1e-9 * np.max(np.abs(ref)))
 

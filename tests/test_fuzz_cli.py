@@ -197,7 +197,7 @@ def test_random_bytes_as_config(blob, tmp_path):
 # --- the real entry point -------------------------------------------------------------------
 def _exe() -> list[str]:
     exe = Path(sys.executable).with_name("ncic")
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "ncic.cli"]
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "ncic"]
 
 
 @pytest.mark.parametrize("case", ["bomb", "binary", "big", "duration_nan", "set_bad"])

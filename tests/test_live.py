@@ -53,7 +53,7 @@ class _Proc:
     """``python -m ncic.cli ...`` in a subprocess; stderr read on a thread, the port parsed."""
 
     def __init__(self, *args: str) -> None:
-        self.p = subprocess.Popen([sys.executable, "-m", "ncic.cli", *args], cwd=ROOT, stdout=subprocess.PIPE,
+        self.p = subprocess.Popen([sys.executable, "-m", "ncic", *args], cwd=ROOT, stdout=subprocess.PIPE,
                                   stderr=subprocess.PIPE, text=True)
         self.err: list[str] = []
         self.port: int | None = None
@@ -266,7 +266,7 @@ def test_port_in_use_is_exit_2_before_anything_moves(tmp_path):
         s.listen(1)
         port = s.getsockname()[1]
         out = tmp_path / "never.mcap"
-        r = subprocess.run([sys.executable, "-m", "ncic.cli", "run", str(DEMO), "--fast", "--quiet", "--duration",
+        r = subprocess.run([sys.executable, "-m", "ncic", "run", str(DEMO), "--fast", "--quiet", "--duration",
                             "0.1", "--out", str(out), "--live", f"127.0.0.1:{port}"], cwd=ROOT,
                            capture_output=True, text=True, timeout=TIMEOUT)
     assert r.returncode == 2

@@ -148,7 +148,7 @@ def test_replay_is_fast_by_default_and_paced_on_request(small_log, tmp_path, cap
 # --- a paced run stopped by SIGTERM -----------------------------------------------------------
 def _ncic() -> list[str]:
     exe = Path(sys.executable).with_name("ncic")
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "ncic.cli"]
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "ncic"]
 
 
 @pytest.mark.slow

@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 import pytest
-import yourdfpy
 
 from ncic.robots import NAMED_ROBOTS, RobotLoadError, load_robot, shipped_urdf_dir
 
@@ -22,7 +21,9 @@ def robot(name: str):
     return load_robot(name=name)
 
 
-def ydf(path: Path) -> yourdfpy.URDF:
+def ydf(path: Path) -> yourdfpy.URDF:  # noqa: F821
+    import yourdfpy  # here: with trimesh, 0.33 s of every worker's collection
+
     return yourdfpy.URDF.load(
         str(path), load_meshes=False, build_collision_scene_graph=False, load_collision_meshes=False
     )

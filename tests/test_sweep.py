@@ -225,7 +225,7 @@ def test_killed_worker_run_is_retried_once_in_the_table(cluster, tmp_path):
     # task (the per-tick observer on) runs this contact scenario at ~0.75 s of wall time per s of
     # it on a quiet machine, so 1.5 s of it is > 1 s wall, and longer on a loaded one
     dur = "1.5"
-    argv = [sys.executable, "-m", "ncic.cli", "sweep", str(FIG5), "--grid", f"{KO}=100,150,200",
+    argv = [sys.executable, "-m", "ncic", "sweep", str(FIG5), "--grid", f"{KO}=100,150,200",
             "--duration", dur, "--out", str(out), "--scheduler", cl.scheduler_address, "--quiet"]
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -272,7 +272,7 @@ def test_ctrl_c_cancels_and_keeps_what_is_done(cluster, tmp_path):
     could be done before the signal."""
     cl, client = cluster
     out = tmp_path / "interrupted"
-    argv = [sys.executable, "-m", "ncic.cli", "sweep", str(FIG5), "--grid", f"{KO}=100,150,200,250",
+    argv = [sys.executable, "-m", "ncic", "sweep", str(FIG5), "--grid", f"{KO}=100,150,200,250",
             "--grid", "loop.duration=0.3,0.3,8.0,8.0", "--zip", "--out", str(out),
             "--scheduler", cl.scheduler_address, "--quiet"]
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

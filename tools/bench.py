@@ -480,7 +480,7 @@ def bench_startup(quick: bool) -> dict:
                      "first_tick_s": d["t_first_tick"] - t0, "process_wall_s": t1 - t0})
     out = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
     exe = Path(PY).with_name("ncic")
-    cmd = [str(exe)] if exe.exists() else [PY, "-m", "ncic.cli"]
+    cmd = [str(exe)] if exe.exists() else [PY, "-m", "ncic"]
     t0 = time.time()
     p = subprocess.run(cmd + ["run", "config/demo.yaml", "--duration", "0.001", "--no-record", "--quiet"],
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
