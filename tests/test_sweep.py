@@ -262,19 +262,30 @@ def test_killed_worker_run_is_retried_once_in_the_table(cluster, tmp_path):
 @pytest.mark.slow
 def test_ctrl_c_cancels_and_keeps_what_is_done(cluster, tmp_path):
     """SIGINT after the first run finished: exit 130, the finished runs in the table and stored,
-    the others ``pending``; the re-run plans only those, and a second SIGINT keeps the first's.
+    the others ``pending``, and the runs that were running stopped (not left to finish on the
+    cluster); the re-run plans only the unfinished ones, and a second SIGINT keeps the first's.
 
-    Two short runs (0.3 s of the scenario) and two long ones (8 s, ~2.5 s of wall time even on a
-    quiet machine): the SIGINT, sent when the first result is stored, lands while the long runs
-    are still running (with 3 s long runs it failed in 2 of ~6 full-suite runs from a fresh
-    clone, where every process also writes its bytecode cache). With five equal 1 s runs the compiled tick finished them all within the
-    sweep's result polling: the first result file appeared with four others, and the fifth
-    could be done before the signal."""
+    Two short runs (0.3 s of the scenario) and two long ones (60 s: ≥ 20 s of wall time), so
+    the SIGINT, sent when the first result is stored, always lands while the long ones run;
+    Dask cannot interrupt a running task, the sweep's cancellation event stops them (without it
+    the cluster would stay busy for those 20 s: the idle check allows 10)."""
     cl, client = cluster
     out = tmp_path / "interrupted"
     argv = [sys.executable, "-m", "ncic", "sweep", str(FIG5), "--grid", f"{KO}=100,150,200,250",
-            "--grid", "loop.duration=0.3,0.3,8.0,8.0", "--zip", "--out", str(out),
+            "--grid", "loop.duration=0.3,0.3,60.0,60.0", "--zip", "--out", str(out),
             "--scheduler", cl.scheduler_address, "--quiet"]
+
+    def running() -> int:
+        """Tasks a worker thread still executes: a cancelled one the scheduler has forgotten
+        (``client.processing()`` is empty at once) stays here until its function returns."""
+        return sum(client.run(lambda dask_worker: len(dask_worker.state.executing)).values())
+
+    def cluster_idle_within(seconds: float) -> bool:
+        deadline = time.monotonic() + seconds
+        while running() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return not running()
+
     proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 120
@@ -292,11 +303,7 @@ def test_ctrl_c_cancels_and_keeps_what_is_done(cluster, tmp_path):
     assert len(rows) == 4 and 1 <= len(done) < 4
     assert {r["status"] for r in rows} == {"ok", "pending"}
     assert done == {p.stem for p in (out / "runs").glob("*.json")}
-    # nothing of the cancelled sweep is left on the cluster
-    deadline = time.monotonic() + 60
-    while any(client.processing().values()) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert not any(client.processing().values())
+    assert cluster_idle_within(10.0)  # nothing of the cancelled sweep is left running
     # the re-run plans only the unfinished runs; interrupted again once it said so (running the two
     # long ones to the end would check nothing test_resume_skips_finished_runs does not)
     rerun = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -318,3 +325,4 @@ def test_ctrl_c_cancels_and_keeps_what_is_done(cluster, tmp_path):
     assert rerun.returncode == 130, err
     again = results(out)["rows"]
     assert {r["run"] for r in again if r["status"] == "ok"} >= done  # what was finished stays finished
+    assert cluster_idle_within(10.0)

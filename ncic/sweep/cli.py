@@ -109,7 +109,7 @@ def cmd_sweep(args) -> int:
                 where = args.scheduler or f"LocalCluster, {len(client.scheduler_info()['workers'])} workers"
                 reporter.err(f"ncic sweep: on {where}")
                 for job, row, err in run_tasks(client, run_point, jobs, progress=progress,
-                                               ok=lambda r: r.get("status") == "ok"):
+                                               ok=lambda r: r.get("status") == "ok", cancellable=True):
                     p = by_job[job]
                     if err is not None:
                         row = {"run": p.key, "status": "error", "error": f"{type(err).__name__}: {err}"}

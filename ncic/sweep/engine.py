@@ -138,14 +138,23 @@ class Progress:
 
 def run_tasks(client, fn: Callable[..., Any], jobs: list[tuple[str, tuple]], *,
               progress: Progress | None = None, ok: Callable[[Any], bool] = lambda r: True,
-              poll_s: float = 0.2) -> Iterator[tuple[str, Any, BaseException | None]]:
+              poll_s: float = 0.2, cancellable: bool = False) -> Iterator[tuple[str, Any, BaseException | None]]:
     """Submit ``fn(*args)`` for each ``(key, args)``; yield ``(key, result, None)`` or
     ``(key, None, exception)`` as each completes (a task that raised, or whose workers kept
     dying). The Dask key is ``key``, so a key already on the cluster is computed once.
-    Ctrl-C (or closing the generator) cancels the tasks not yet yielded."""
-    from distributed import as_completed
+    Ctrl-C (or closing the generator) cancels the tasks not yet yielded; ``cancellable``: each
+    task also gets ``cancel=<name>``, a ``distributed.Event`` set then, which a running task
+    polls to stop early (Dask cannot interrupt a running task: ``ncic.sweep.task``)."""
+    import uuid
 
-    futures = {client.submit(fn, *args, key=key, pure=False): key for key, args in jobs}
+    from distributed import Event, as_completed
+
+    extra: dict[str, Any] = {}
+    event = None
+    if cancellable:
+        event = Event(f"ncic-sweep-cancel-{uuid.uuid4().hex}", client=client)
+        extra["cancel"] = event.name
+    futures = {client.submit(fn, *args, key=key, pure=False, **extra): key for key, args in jobs}
     pending = dict(futures)
     completed = as_completed(list(futures))
     try:
@@ -168,6 +177,11 @@ def run_tasks(client, fn: Callable[..., Any], jobs: list[tuple[str, tuple]], *,
                 yield key, result, err
     finally:
         if pending:
+            if event is not None:
+                try:
+                    event.set()  # the running tasks stop their runs (before the cancel forgets them)
+                except Exception:  # noqa: BLE001 - a scheduler gone cancels nothing anyway
+                    pass
             client.cancel(list(pending))
         if progress is not None:
             progress.close()

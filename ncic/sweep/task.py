@@ -17,12 +17,18 @@ worker: the simulation is deterministic and nothing here feeds back into it. The
   that X(t_end) is the settled position;
 * ``saturation`` — the fraction of control ticks on which the law's torque exceeded
   ``tau_max`` on some joint (the safety layer clips it there).
+
+Cancellation: Dask cannot interrupt a running task, so a cancelled sweep (Ctrl-C) also sets a
+``distributed.Event`` it names in each task; a running task polls it every
+:data:`CANCEL_POLL_S` of wall time and, once set, stops its run as a signal would (the safe
+stop, then the end), so that nothing of an interrupted sweep keeps the cluster busy.
 """
 
 from __future__ import annotations
 
 import os
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +39,9 @@ from ncic.sweep.points import Point
 #: statuses of a finished run (stored, skipped on resume); anything else ("error") is retried
 FINISHED = ("ok", "fault", "unstable")
 SETTLING_BAND = 0.02
+#: how often [s of wall time] a running task asks whether its sweep was cancelled (one
+#: scheduler round trip, ~1 ms)
+CANCEL_POLL_S = 0.2
 
 
 def metric_names(spheres: list[str]) -> list[str]:
@@ -43,10 +52,34 @@ def metric_names(spheres: list[str]) -> list[str]:
             "settling_time", "saturation", "ticks", "sim_time", "wall_time"]
 
 
-class _Observer:
-    """Per-tick bookkeeping for the metrics the run summary does not carry."""
+class _Cancelled:
+    """Whether the sweep named the Dask event ``name`` was cancelled: asked at most every
+    :data:`CANCEL_POLL_S`; a cluster that does not answer counts as not cancelled."""
 
-    def __init__(self, session) -> None:
+    def __init__(self, name: str) -> None:
+        from distributed import Event, get_client
+
+        self.event = Event(name, client=get_client())
+        self.next = time.monotonic() + CANCEL_POLL_S
+
+    def __call__(self) -> bool:
+        now = time.monotonic()
+        if now < self.next:
+            return False
+        self.next = now + CANCEL_POLL_S
+        try:
+            return bool(self.event.is_set())
+        except Exception:  # noqa: BLE001 - the scheduler gone: the run ends by itself
+            return False
+
+
+class _Observer:
+    """Per-tick bookkeeping for the metrics the run summary does not carry (and the sweep's
+    cancellation: ``cancelled()`` true stops the run as a signal does)."""
+
+    def __init__(self, session, cancelled=None) -> None:
+        self.status = session.status
+        self.cancelled = cancelled
         ctrl = session.controller
         self.radius = np.asarray(ctrl.spheres.radius, dtype=float) if ctrl.sphere_names else np.zeros(0)
         self.min_d = np.full(len(ctrl.sphere_names), np.inf)
@@ -60,6 +93,9 @@ class _Observer:
 
     def lean(self, t: float, q, dq, positions, out) -> None:
         """The same from the lean simulated tick (ncic.sim_tick: the tick's values, no frame)."""
+        if self.cancelled is not None and not self.status.signals and self.cancelled():
+            self.status.stop_reason = "sweep cancelled"
+            self.status.signals = 1  # what a first SIGINT does: the safe stop at the next tick
         self.t.append(float(t))
         self.X.append(np.array(out.X3, dtype=float))
         if self.min_d.size:
@@ -94,12 +130,13 @@ def _worker_address() -> str:
         return f"local-{os.getpid()}"
 
 
-def run_point(point: Point, record: str = "none") -> dict[str, Any]:
+def run_point(point: Point, record: str = "none", cancel: str | None = None) -> dict[str, Any]:
     """Run one point; the row of its metrics (and ``_mcap``: the log's bytes when recorded).
 
     ``record``: ``none`` (as ``--no-record``), ``failed`` (keep the MCAP of a run that did not
     end ``ok``), ``all``. The log is written to a local temporary file and returned as bytes,
-    so workers on other machines need no shared file system.
+    so workers on other machines need no shared file system. ``cancel``: the name of the
+    sweep's cancellation event (module docstring); None: not cancellable (a local call).
     """
     row: dict[str, Any] = {"run": point.key, "status": "error", "error": "", "worker": _worker_address()}
     tmp = None
@@ -108,7 +145,7 @@ def run_point(point: Point, record: str = "none") -> dict[str, Any]:
         os.close(fd)
         tmp = Path(name)
     try:
-        _run(point, tmp, row)
+        _run(point, tmp, row, cancel)
         if tmp is not None and (record == "all" or row["status"] != "ok") and tmp.stat().st_size:
             row["_mcap"] = tmp.read_bytes()
     finally:
@@ -117,7 +154,7 @@ def run_point(point: Point, record: str = "none") -> dict[str, Any]:
     return row
 
 
-def _run(point: Point, log: Path | None, row: dict[str, Any]) -> None:
+def _run(point: Point, log: Path | None, row: dict[str, Any], cancel: str | None = None) -> None:
     from ncic.cli import _verdicts
     from ncic.config import ConfigError, parse
     from ncic.runner import Session
@@ -133,7 +170,7 @@ def _run(point: Point, log: Path | None, row: dict[str, Any]) -> None:
         if not ok and not session.run_settings.controller.allow_unstable:  # what `ncic run` refuses (exit 2)
             row.update(status="unstable", error=error)
             return
-        obs = _Observer(session)
+        obs = _Observer(session, _Cancelled(cancel) if cancel else None)
         session.observer = obs
         s = session.run()
     except ConfigError as e:
