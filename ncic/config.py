@@ -668,9 +668,12 @@ def as_matrix(value: Mat, n: int, path: str, kind: Literal["spd", "psd", "any"] 
     if not np.all(np.isfinite(mat)):
         raise ConfigError(f"{path}: must be finite")
     if kind != "any":
-        if not np.allclose(mat, mat.T, atol=1e-12, rtol=1e-9):
-            raise ConfigError(f"{path}: must be symmetric")
-        w = np.linalg.eigvalsh(mat)
+        if a.ndim < 2:  # s·I or diag(v): symmetric, its eigenvalues its diagonal (most configs)
+            w = np.sort(np.diagonal(mat))
+        else:
+            if not np.allclose(mat, mat.T, atol=1e-12, rtol=1e-9):
+                raise ConfigError(f"{path}: must be symmetric")
+            w = np.linalg.eigvalsh(mat)
         if kind == "spd" and w[0] <= 1e-12 * max(1.0, abs(w[-1])):  # 0 within rounding: not invertible
             raise ConfigError(f"{path}: must be positive definite (smallest eigenvalue {w[0]:.3g})")
         if kind == "psd" and w[0] < -1e-12 * max(1.0, abs(w[-1])):
