@@ -230,7 +230,7 @@ class Controller:
         self._oe_in_kernel = isinstance(self._obj_est, FirObjectEstimator) and self._obj_est.n_objects > 0
         if self._oe_in_kernel:
             self._tk.bind_object_estimator(self._obj_est)
-        #: an object estimator outside the compiled tick (step_loop defers to step)
+        #: an object estimator outside the compiled tick (loop_step defers to step)
         self._oe_outside = self._obj_est is not None and not self._oe_in_kernel
         self._prev_dq = self._tk.views["prev_dq"]
         self.row = self._tk.row
@@ -443,68 +443,101 @@ class Controller:
         self._out_fresh = self.recomputed = True
         return cmd
 
-    def step_loop(self, state: JointState, objects: ObjectReading, q: np.ndarray, dq: np.ndarray, ddq: bool,
-                  lk) -> int | None:
+    def loop_step(self, lk, shape: tuple[int, ...]):
         """:meth:`step` with the pipeline's state check, fade and safety filter in the same compiled
-        call (:func:`ncic.kernel_loop.tick_loop`, state ``lk``: a :class:`ncic.kernel_loop.LoopKernel`).
+        call (:func:`ncic.kernel_loop.tick_loop`, state ``lk``: a :class:`ncic.kernel_loop.LoopKernel`),
+        as a function ``step(state, objects, q, dq, ddq) -> int | None`` bound to this start of the
+        controller (its kernel, buffers and estimator: the pipeline binds it again after a restart).
 
-        ``q``, ``dq``: the measured joint position and velocity (shape (m,)), which the check and
-        the filter use; ``ddq``: also check the previous tick's θ̈. Returns the output slot (the
-        filtered torque is ``lk.tau_slots[slot]``), a negative ``ncic.kernel_loop.R_*`` code
-        (R_STATE, R_DROPOUT: nothing advanced, the caller takes the numpy path; R_LAW: the law
-        failed; R_FILTER: the filter refused the torque, bookkeeping done as by :meth:`step`), or
-        None when this tick needs :meth:`step` (a held multi-rate tick, an object estimator
-        outside the kernel, inputs of other types than the compiled call's:
-        :func:`ncic.kernel_loop.compile_tick_loop`)."""
-        t = state.t
-        if (t + 1e-12 < self._next_control and self._held is not None) or self._oe_outside:
-            return None
-        # (no type checks here: the compiled call has one signature and refuses others)
-        pos, vel, acc = objects.positions, objects.velocities, objects.accelerations
-        if vel is None or acc is None:
-            vel = acc = self._zero_pos if pos.shape == self._zero_pos.shape else np.zeros_like(pos)
-        valid, f3 = objects.valid, state.f_ext
+        ``q``, ``dq``: the measured joint position and velocity (``shape`` (m,): anything else is
+        None), which the check and the filter use; ``ddq``: also check the previous tick's θ̈.
+        Returns the output slot (the filtered torque is ``lk.tau_slots[slot]``, the command
+        ``self._cmds[slot]``), a negative ``ncic.kernel_loop.R_*`` code (R_STATE, R_DROPOUT:
+        nothing advanced, the caller takes the numpy path; R_LAW: the law failed; R_FILTER: the
+        filter refused the torque, bookkeeping done as by :meth:`step`), or None when this tick
+        needs :meth:`step` (a held multi-rate tick, an object estimator outside the kernel, a
+        :meth:`step` replaced by a test or tool, inputs of other types than the compiled call's:
+        :func:`ncic.kernel_loop.compile_tick_loop`).
+
+        A closure over what is fixed for the start, because the tick's Python part is a third of
+        a small arm's tick (attribute look-ups and calls of ~50 ns each; README "Performance")."""
         tk = self._tk
-        stamp = float(objects.stamp)
-        chk = _S_DDQ if ddq else 0
+        model, data, iaddr, laddr = tk.model, tk.data, tk.iaddr, lk.laddr
         je = self._joint_est
-        if je is not None:  # check + joint FIR first: Pinocchio needs the estimated θ̇
+        v_fir = je._y1 if je is not None else None  # the FIR's θ̇ (a view of its state: fixed)
+        zero_pos = self._zero_pos
+        fade_state, fade_out = lk.fade_state, lk.FADE_OUT
+        cmds, affs = self._cmds, self._affs
+        robust_state = self._robust.state if self._robust is not None else None
+        period = self.control_period
+        own = self.__dict__
+        cls = type(self)
+        step_fn = _OWN_STEP  # (not Controller.step now: a test may have replaced it before the start)
+        cat, jjtv, tick_loop, tick_pre = _cat, _jjtv, _tick_loop, _tick_pre
+        s_all, s_ddq, s_law, s_pre, r_filter, h_slot = _S_ALL, _S_DDQ, _S_LAW, _S_PRE, _R_FILTER, _H_SLOT
+        neg_inf = -np.inf
+
+        def step(state: JointState, objects: ObjectReading, q: np.ndarray, dq: np.ndarray, ddq: bool) -> int | None:
+            t = state.t
+            if (q.shape != shape or dq.shape != shape or cls.step is not step_fn or "step" in own
+                    or (t + 1e-12 < self._next_control and self._held is not None) or self._oe_outside):
+                return None
+            # (no type checks here: the compiled call has one signature and refuses others)
+            pos, vel, acc, valid = objects.positions, objects.velocities, objects.accelerations, objects.valid
+            if vel is None or acc is None:
+                vel = acc = zero_pos if pos.shape == zero_pos.shape else np.zeros_like(pos)
+            chk = s_ddq if ddq else 0
+            if v_fir is not None:  # check + joint FIR first: Pinocchio needs the estimated θ̇
+                try:
+                    r = tick_pre(q, dq, valid, s_pre | chk, iaddr, laddr)
+                except TypeError:
+                    return None
+                if r < 0:
+                    return r
+                v = v_fir
+                stage = s_law
+            else:
+                v = dq
+                stage = s_all | chk
+            if tk.traj_kind != 2 and not objects.planes and tk._planes_src is None:  # = _model_pass, inlined
+                cat(model, data, q, v)
+                jjtv(model, data, q, v)
+            else:
+                self._model_pass(tk, t, q, v, objects)
+            if self.row is not tk.row:
+                tk.bind_row(self.row)
             try:
-                r = _tick_pre(q, dq, valid, _S_PRE | chk, tk.iaddr, lk.laddr)
-            except TypeError:
+                r = tick_loop(t, q, dq, pos, vel, acc, valid, state.f_ext, float(objects.stamp),
+                              self.manipulability_min, stage, iaddr, laddr)
+            except TypeError:  # (the pre-stage took the same types: only without the joint FIR)
                 return None
             if r < 0:
-                return r
-            v = je._y1
-            stage = _S_LAW
-        else:
-            v = dq
-            stage = _S_ALL | chk
-        if tk.traj_kind != 2 and not objects.planes and tk._planes_src is None:  # = _model_pass, inlined
-            model, data = tk.model, tk.data
-            _cat(model, data, q, v)
-            _jjtv(model, data, q, v)
-        else:
-            self._model_pass(tk, t, q, v, objects)
-        if self.row is not tk.row:
-            tk.bind_row(self.row)
-        try:
-            r = _tick_loop(t, q, dq, pos, vel, acc, valid, f3, stamp, self.manipulability_min, stage, tk.iaddr,
-                           lk.laddr)
-        except TypeError:  # (the pre-stage took the same types: only without the joint FIR)
-            return None
-        if r < 0:
-            if r != _R_FILTER:
-                return r
-            j = int(tk.I[_H_SLOT])
-        else:
-            j = r
-        tk.slot = j
-        self._advance_schedule(t)
-        self.fade = lk.fade_state[lk.FADE_OUT]
-        self._controlled(t, j)
-        self.filtered = r >= 0
-        return r
+                if r != r_filter:
+                    return r
+                j = int(tk.I[h_slot])
+            else:
+                j = r
+            tk.slot = j
+            # _advance_schedule and _controlled, inlined (same statements)
+            nc = self._next_control
+            if nc == neg_inf:
+                nc = t
+            while nc <= t + 1e-12:
+                nc += period
+            self._next_control = nc
+            self.fade = fade_state[fade_out]
+            if robust_state is not None:
+                robust_state.calls += 1
+            if affs is not None:
+                aff = affs[j]
+                aff.t = t
+                self.affine = aff
+            self._held = cmds[j]
+            self._out_fresh = self.recomputed = True
+            self.filtered = r >= 0
+            return r
+
+        return step
 
     def _external_reference(self, tk: TickKernel, t: float) -> None:
         Xd, Xdd, Xddd = self.trajectory(t)
@@ -609,3 +642,7 @@ class Controller:
         qdd = (dq - self._prev_dq) / self.dt if self._prev_dq is not None else np.zeros(self.m)
         self._prev_dq = dq.copy()
         return dq, qdd
+
+
+#: Controller's own step, as defined here (loop_step declines when it has been replaced)
+_OWN_STEP = Controller.step

@@ -215,7 +215,7 @@ class LeanSimTick:
             if j <= -self._E_BASE:
                 self._stage_failed(-j - self._E_BASE)
             return self._handoff(j, k, t, q, v)
-        # the controller's bookkeeping of a control tick (Controller.step_loop)
+        # the controller's bookkeeping of a control tick (Controller.loop_step)
         kern.slot = j
         ctrl._advance_schedule(t)
         fade = ctrl.fade = self._fade_state[self._fade_out]
@@ -320,7 +320,7 @@ class LeanSimTick:
         code after which nothing advanced (the state check failed, a camera dropout): the
         pipeline runs the tick from its read on (:meth:`ncic.tick.TickPipeline.after_read`). The
         law failed, or the filter refused its torque (the law's state advanced): the
-        controller's bookkeeping as :meth:`ncic.controller.Controller.step_loop` does it, then the
+        controller's bookkeeping as :meth:`ncic.controller.Controller.loop_step` does it, then the
         pipeline goes on from its compute stage's result (:meth:`ncic.tick.TickPipeline.loop_result`)."""
         from ncic.kernel import H_SLOT
         from ncic.kernel_loop import R_FILTER, R_LAW

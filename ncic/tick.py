@@ -310,11 +310,12 @@ class TickPipeline:
     def _bind_loop(self, n_objects: int) -> None:
         """The compiled whole tick (:func:`ncic.kernel_loop.tick_loop`: check, fade, estimators,
         law, filter) when the safety layer and the controller are the compiled ones."""
-        self._loop = None
+        self._loop = self._loop_step = None
         ctrl = self.ctrl
         if not self._fused or type(ctrl) is not Controller:
             return
         self._loop = LoopKernel(self.m, self.safety, self._fade, ctrl._joint_est, n_objects)
+        self._loop_step = ctrl.loop_step(self._loop, self._shape)
 
     # --- stages -------------------------------------------------------------------------
     def read(self, k: int | None = None) -> TickFrame:
@@ -529,27 +530,23 @@ class TickPipeline:
             loop_kernel = self._loop
         if loop_kernel is None:
             return self._compute(frame)
-        # the compiled whole tick: Controller's own step (not one a test or tool replaced), q and
-        # dq of the m joints (their types: the compiled call checks them)
-        r = None
-        q = frame.q
-        if q.shape == dq.shape == self._shape and Controller.step is _STEP and "step" not in ctrl.__dict__:
-            r = ctrl.step_loop(frame.state, frame.objects, q, dq, self._ddq_check and ctrl._out_fresh, loop_kernel)
-            if r is not None and r >= 0:
-                tick_state = self.state
-                frame.fade = ctrl.fade
-                frame.cmd = ctrl._cmds[r]
-                frame.ctrl = ctrl
-                frame.tau = loop_kernel.tau_slots[r]  # (valid for N_SLOTS - 1 ticks; TickFrame: during the hooks)
-                o = frame.objects
-                tick_state.last_valid_stamp = o.stamp  # (the kernel ran: a point was valid, or there are none)
-                tick_state.last_valid_reading = o
-                return True
+        # the compiled whole tick (Controller.loop_step: it declines, with None, what it cannot run)
+        o = frame.objects
+        r = self._loop_step(frame.state, o, frame.q, dq, self._ddq_check and ctrl._out_fresh)
+        if r is not None and r >= 0:
+            tick_state = self.state
+            frame.fade = ctrl.fade
+            frame.cmd = ctrl._held
+            frame.ctrl = ctrl
+            frame.tau = loop_kernel.tau_slots[r]  # (valid for N_SLOTS - 1 ticks; TickFrame: during the hooks)
+            tick_state.last_valid_stamp = o.stamp  # (the kernel ran: a point was valid, or there are none)
+            tick_state.last_valid_reading = o
+            return True
         return self.loop_result(frame, r)
 
     def loop_result(self, frame: TickFrame, r: int | None) -> bool:
         """The rest of :meth:`compute` after a compiled tick that did not complete (``r``: an
-        ``R_*`` code of :meth:`ncic.controller.Controller.step_loop`, or None: it did not run)."""
+        ``R_*`` code of :meth:`ncic.controller.Controller.loop_step`, or None: it did not run)."""
         ctrl, loop_kernel, q, dq = self.ctrl, self._loop, frame.q, frame.dq
         if r == R_LAW:
             self.fault(frame.t, "law", "control law failed: control law: M or J M^-1 J^T is not positive definite")

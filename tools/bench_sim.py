@@ -20,7 +20,7 @@ pipeline as ``ncic run --fast``):
   (``computeAllTerms``, and the end-effector frame terms only with a contact surface), times the
   integrator's stages (4 for ``rk4``, 1 for ``euler`` / ``ab2``); ``ratio`` = step / floor;
 * ``profile`` — µs per step spent in each part (timers around the pipeline's calls): the
-  tick's law (``Controller.step_loop``), the law inside the integrator (``ClosedLoopSim._law_at``), the
+  tick's law (``Controller.loop_step``), the law inside the integrator (``ClosedLoopSim._law_at``), the
   plant side (model pass and algebraic-loop solve), and the rest (safety, bookkeeping, loop);
 * ``fig11_fast`` — Fig. 11 with ``backend.integrator`` = ``ab2`` (one law evaluation per
   step, the algebraic loop solved exactly), with ``fig9_error_m``: its max deviation from the
