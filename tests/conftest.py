@@ -42,11 +42,9 @@ _READY = "NCIC_TEST_KERNELS_READY"  # the files tests/warm_kernels.py writes whe
 _WAIT_S = 900.0  # a cold compile on a loaded 2-core machine is ~1.5 min; far beyond that: go on
 
 #: the longest files (measured with -n 2, ``--durations``), handed out first; the rest keep their order
-LONGEST_FIRST = ("test_fuzz_configs.py", "test_sweep.py", "test_section5.py", "test_log_roundtrip.py",
-                 "test_record_binary.py", "test_live.py", "test_daemon.py", "test_record.py", "test_paper_section4.py",
-                 "test_can_daemon.py", "test_pipeline.py", "test_objects_udp.py", "test_sim_tick.py",
-                 "test_fault_ends_safe.py", "test_can_drives.py", "test_fuzz_cli.py", "test_fuzz_logs.py",
-                 "test_replay.py")
+LONGEST_FIRST = ("test_sweep.py", "test_fuzz_configs.py", "test_live.py", "test_section5.py", "test_kernel.py",
+                 "test_record.py", "test_pipeline.py", "test_fuzz_logs.py", "test_panda.py", "test_replay.py",
+                 "test_log_roundtrip.py", "test_objects_udp.py", "test_paper_section4.py", "test_daemon.py")
 
 
 @pytest.fixture(autouse=True)

@@ -15,7 +15,7 @@ any level, a duplicated sphere name. The property, checked through ``ncic check`
   no fault.
 
 Hypothesis runs derandomized (a fixed sequence: CI is deterministic), without a deadline and
-without an example database. ``EXAMPLES`` per config × 17 configs ≥ 2000 cases; the counts are
+without an example database. ``EXAMPLES`` per config × 19 configs ≥ 2000 cases; the counts are
 printed by the last test (``NCIC_FUZZ_REPORT=file.json`` writes them).
 
 Examples hypothesis found are kept as regression cases in ``tests/bad_configs/`` (the corpus
@@ -41,7 +41,7 @@ from hypothesis import strategies as st
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ([ROOT / "config" / n for n in ("demo.yaml", "panda_demo.yaml", "demo_can.yaml")]
            + sorted((ROOT / "config" / "paper").glob("*.yaml")) + sorted((ROOT / "config" / "hardware").glob("*.yaml")))
-EXAMPLES = 125  # × 17 configs = 2125 generated configs
+EXAMPLES = 106  # × 19 configs = 2014 generated configs (the requirement: ≥ 2000)
 RUN_ONE_IN = 8  # one valid mutant in this many is given the 50 ms run (~2 per config)
 TOP_KEYS = {"name", "description", "seed", "robot", "controller", "objects", "backend", "loop", "record", "safety"}
 
