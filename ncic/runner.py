@@ -397,9 +397,14 @@ class Session:
                     raise ConfigError(f"record.path: cannot write {self.log_path}: {why}") from None
             if self.live is not None:  # fan out to the live stream; waits for a viewer (--live-wait) here
                 rec, _ = self.live.attach(self, rec)
-            if run.loop.gc == "freeze":  # the loop's full gc pass holds the GIL for tens of ms: do it
-                gc.collect()  # before the drives are enabled, whose watchdogs (e.g. a 20 ms CiA 402
-                gc.freeze()   # RPDO timeout) run from then on; the loop's own pass is then short
+            if run.loop.gc == "freeze":  # the loop's gc pass holds the GIL: do it before the drives are
+                # enabled, whose watchdogs (e.g. a 20 ms CiA 402 RPDO timeout) run from then on; the
+                # loop's own pass is then short. The young generations only: the old one holds the
+                # imports and what earlier runs left, a full pass over it finds next to nothing and
+                # costs 30-100 ms per run in a long-lived process (a sweep's worker: every task);
+                # the interpreter's own full passes deal with it between runs.
+                gc.collect(1)
+                gc.freeze()
             backend.configure()
             first = backend.activate()  # nothing moves before this returns: drives enabled
             src.activate()
