@@ -128,10 +128,11 @@ class _Listener:
         s._last_sub = time.monotonic()
         s._clients.add(client.id)
         if channel.topic == ROBOT_DESCRIPTION:
-            # sent a moment later: the SDK calls this before the new subscriber is on the
-            # channel, and a message logged at once could miss it (seen under load)
-            s._resend_at = time.monotonic() + 0.05
-            s._resend_description = True
+            # sent a moment later, and once more: the SDK calls this before the new subscriber
+            # is on the channel, and a message logged at once could miss it (seen under load,
+            # once also at +50 ms); a second copy of the URDF costs a viewer nothing
+            now = time.monotonic()
+            s._description_due.extend((now + 0.05, now + 0.5))
 
     def on_unsubscribe(self, client, channel) -> None:
         self.s._subs = max(0, self.s._subs - 1)
@@ -181,8 +182,8 @@ class LiveStream:
         self._tick_names: list[str] = []
         self._tick_radii = np.zeros(0)
         self._description: bytes | None = None
-        self._resend_description = False
-        self._resend_at = 0.0  # (monotonic time the description is due to a new subscriber)
+        #: monotonic times the description is due (to new subscribers; 0: at once)
+        self._description_due: collections.deque[float] = collections.deque()
         self._subs = 0
         self._last_sub = 0.0
         self._clients: set[int] = set()
@@ -243,7 +244,7 @@ class LiveStream:
         self.add_topic(ROBOT_DESCRIPTION, ROBOT_DESCRIPTION_SCHEMA)
         self._description = self.encoder.encode(ROBOT_DESCRIPTION, 0.0, {"data": urdf_text})
         self._assets = package_resolver(urdf_path)
-        self._resend_description = True
+        self._description_due.append(0.0)
 
     def wait_for_client(self, timeout: float, settle: float = 0.3,
                         cancelled: Callable[[], bool] = lambda: False) -> bool:
@@ -347,9 +348,10 @@ class LiveStream:
     def _main(self) -> None:
         while True:
             try:
-                if (self._resend_description and self._description is not None
-                        and (self._closing or time.monotonic() >= self._resend_at)):
-                    self._resend_description = False
+                due = self._description_due
+                if due and self._description is not None and (self._closing or time.monotonic() >= due[0]):
+                    while due and (self._closing or time.monotonic() >= due[0]):
+                        due.popleft()
                     self._send(ROBOT_DESCRIPTION, 0.0, self._description)
                 if self._ev:
                     self._one(self._ev.popleft())
