@@ -185,13 +185,17 @@ def posture_metrics(tr: Trace) -> dict:
 
 
 def run_fig19_20(quick: bool = False) -> tuple[dict, dict]:
-    dur = ["loop.duration=5.0"] if quick else []
-    runs = {"alpha0": (CONFIG / "fig19_joint2_alpha0.yaml", []),
-            "alpha1": (CONFIG / "fig20_joint2_alpha1.yaml", []),
-            "alpha1_no_joint_impedance": (CONFIG / "fig20_joint2_alpha1.yaml", ["controller.joint.enabled=false"])}
+    """α = 0, α = 1 and α = 1 without the joint impedance for the configs' 8 s. ``quick``: each only
+    as long as what is judged of it needs — α = 0 its end-effector motion during the push (until
+    the object is removed at 2 s: 2.5 s), α = 1 also the posture's return (6 s after the removal:
+    the full 8 s), without the joint impedance the self-motion friction stops by 3 s (4 s)."""
+    runs = {"alpha0": (CONFIG / "fig19_joint2_alpha0.yaml", [], 2.5),
+            "alpha1": (CONFIG / "fig20_joint2_alpha1.yaml", [], None),
+            "alpha1_no_joint_impedance": (CONFIG / "fig20_joint2_alpha1.yaml", ["controller.joint.enabled=false"], 4.0)}
     metrics, traces = {}, {}
-    for name, (cfg, sets) in runs.items():
+    for name, (cfg, sets, quick_s) in runs.items():
         t0 = time.monotonic()
+        dur = [f"loop.duration={quick_s}"] if quick and quick_s is not None else []
         tr = simulate(cfg, [*sets, *dur])
         traces[name] = tr
         metrics[name] = posture_metrics(tr)
