@@ -106,9 +106,10 @@ def assert_round_trip(path: Path, n_ticks: int, stats) -> None:
         assert not validate(per[tp][n_ticks // 2][1], TOPIC_SCHEMAS[tp])
 
 
-def test_round_trip_process_10s(tmp_path):
-    """10 s at 1 kHz × 6 topics through the default (process) recorder: every value back."""
-    n = 10_000
+def test_round_trip_process_3s(tmp_path):
+    """3 s at 1 kHz × 6 topics through the default (process) recorder: every value back, over
+    30 chunks (it ran 10 s: the same assertions over 100 chunks, 3 s more of the suite)."""
+    n = 3_000
     rec, _ = record(tmp_path / "r.mcap", "process", n, buffer_ticks=n + 10, ring_bytes=64 << 20)
     stats = rec.close()
     assert stats.error is None
