@@ -472,7 +472,7 @@ class Controller:
         period = self.control_period
         own = self.__dict__
         cls = type(self)
-        step_fn = _OWN_STEP  # (not Controller.step now: a test may have replaced it before the start)
+        step_fn = OWN_STEP  # (not Controller.step now: a test may have replaced it before the start)
         cat, jjtv, tick_loop, tick_pre = _cat, _jjtv, _tick_loop, _tick_pre
         s_all, s_ddq, s_law, s_pre, r_filter, h_slot = _S_ALL, _S_DDQ, _S_LAW, _S_PRE, _R_FILTER, _H_SLOT
         neg_inf = -np.inf
@@ -644,5 +644,6 @@ class Controller:
         return dq, qdd
 
 
-#: Controller's own step, as defined here (loop_step declines when it has been replaced)
-_OWN_STEP = Controller.step
+#: Controller's own step, as defined here: the compiled paths (loop_step, the pipeline's fused
+#: filter, the lean simulated tick) decline a controller whose step a test or tool replaced
+OWN_STEP = Controller.step

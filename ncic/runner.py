@@ -342,13 +342,11 @@ class Session:
         t_wall0 = time.monotonic()
 
         def on_signal(signum, _frame):
-            status.signals += 1
+            status.request_stop(f"stopped by {signal.Signals(signum).name}")
             if status.signals >= 2:
                 status.immediate = signum
                 loop.stop()  # a second signal: stop at once
                 backend.emergency_stop(f"second signal ({signal.Signals(signum).name}): immediate stop")
-            else:
-                status.stop_reason = f"stopped by {signal.Signals(signum).name}"
 
         def hal_failed(e: HalError) -> None:
             # before anything else: torque off at the drives. The safe stop needs a working HAL,

@@ -31,6 +31,7 @@ import numpy as np
 import pinocchio as pin
 
 from hal.base import JointState, Lifecycle
+from ncic.controller import OWN_STEP, Controller
 from ncic.kernel import address
 
 _cat = pin.computeAllTerms
@@ -46,12 +47,10 @@ class LeanSimTick:
 
     def __init__(self, pipe, sim, backend, source) -> None:
         from ncic import sim_kernel as sk
-        from ncic.controller import Controller
 
         self.pipe, self.cl, self.backend = pipe, sim, backend
         ctrl = pipe.ctrl
         self.ctrl = ctrl
-        self._step = Controller.step
         self.tk, self.pk = ctrl._tk, ctrl._pk
         self.lk = pipe._loop
         self._fade_state, self._fade_out = self.lk.fade_state, self.lk.FADE_OUT
@@ -123,7 +122,6 @@ class LeanSimTick:
         """The lean tick for ``pipe`` if it applies (module docstring), else None."""
         from hal.objects.simulated import SimulatedSource
         from hal.sim.backend import SimBackend
-        from ncic.controller import Controller
 
         sim = pipe.closed_loop
         ctrl = pipe.ctrl
@@ -175,7 +173,7 @@ class LeanSimTick:
         kern = self.tk
         if (pipe.status.signals or pipe.stop.triggered or backend.estop_reason is not None
                 or backend.lifecycle is not _ACTIVE or pipe._loop is not self.lk or ctrl._tk is not kern
-                or type(ctrl).step is not self._step or "step" in ctrl.__dict__ or ctrl.row is not kern.row):
+                or type(ctrl).step is not OWN_STEP or "step" in ctrl.__dict__ or ctrl.row is not kern.row):
             return self._sync()
         plant = self.plant
         t = plant.t

@@ -37,14 +37,13 @@ from typing import Any
 import numpy as np
 
 from hal.base import Backend, JointState, ObjectReading, TorqueCommand
-from ncic.controller import Controller
+from ncic.controller import OWN_STEP, Controller
 from ncic.kernel_loop import R_FILTER, R_LAW, LoopKernel, stats_state, tick_stats
 from ncic.report import reporter
 from ncic.safety import FaultError, FlightRecorder, SafeStop, SafetyLayer
 
 _F64 = np.dtype(np.float64)
 _C1 = (8,)  # the strides of a contiguous float64 vector
-_STEP = Controller.step
 
 
 @dataclass
@@ -56,6 +55,13 @@ class RunStatus:
     immediate: int | None = None
     fault: str | None = None
     stop_reason: str = "duration"
+
+    def request_stop(self, reason: str) -> None:
+        """A stop request (a signal, a cancelled sweep's run): the next tick starts the safe stop;
+        the first request names the reason."""
+        if not self.signals:
+            self.stop_reason = reason
+        self.signals += 1
 
 
 @dataclass
@@ -590,7 +596,7 @@ class TickPipeline:
             # and Controller's own step (not one a test or tool replaced)
             step = ctrl.step
             if (self._fused and dq.shape == self._shape and dq.dtype is _F64 and dq.strides == _C1
-                    and getattr(step, "__func__", None) is _STEP):
+                    and getattr(step, "__func__", None) is OWN_STEP):
                 frame.cmd = cmd = step(frame.state, frame.objects, frame.fade, filter_dq=dq, filter_addr=self._faddr)
             else:
                 frame.cmd = cmd = step(frame.state, frame.objects, frame.fade)

@@ -169,3 +169,23 @@ def test_lean_tick_with_decimated_rows(tmp_path):
             for m in msgs["/tf"]]
     assert scene_t == want and tf_t == want
     assert len(msgs["/joint_state"]) == len(range(0, r.ticks, 2))
+
+
+def test_a_step_replaced_before_the_start_takes_every_tick_off_the_lean_path(tmp_path, monkeypatch):
+    """A test or tool that wraps ``Controller.step`` before the run starts sees every control
+    tick: the lean tick (and the pipeline's compiled call) decline a replaced step, judged against
+    Controller's own step as defined (``ncic.controller.OWN_STEP``), not the one at the start."""
+    from ncic.controller import Controller
+
+    real, calls = Controller.step, []
+
+    def step(self, *a, **k):
+        calls.append(a[0].t)
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(Controller, "step", step)
+    s = Session(parse(_raw("rk4")), progress=False, record=False, fast=True, duration=0.1)
+    r = s.run()
+    assert r.exit_code == 0 and r.ticks == 100
+    assert s.pipeline._lean is not None and s.pipeline._lean.count == 0
+    assert len(calls) == r.ticks

@@ -94,8 +94,7 @@ class _Observer:
     def lean(self, t: float, q, dq, positions, out) -> None:
         """The same from the lean simulated tick (ncic.sim_tick: the tick's values, no frame)."""
         if self.cancelled is not None and not self.status.signals and self.cancelled():
-            self.status.stop_reason = "sweep cancelled"
-            self.status.signals = 1  # what a first SIGINT does: the safe stop at the next tick
+            self.status.request_stop("sweep cancelled")  # as a first SIGINT: the safe stop next tick
         self.t.append(float(t))
         self.X.append(np.array(out.X3, dtype=float))
         if self.min_d.size:
