@@ -326,3 +326,16 @@ def test_ctrl_c_cancels_and_keeps_what_is_done(cluster, tmp_path):
     again = results(out)["rows"]
     assert {r["run"] for r in again if r["status"] == "ok"} >= done  # what was finished stays finished
     assert cluster_idle_within(10.0)
+
+
+def test_a_run_stopped_by_its_sweeps_cancellation_is_not_a_finished_run(monkeypatch):
+    """The cancellation event seen at once: the run stops as on a first SIGINT (the safe stop,
+    exit 0), and its row says ``cancelled`` — not ``ok``, so a resumed sweep runs it again."""
+    import ncic.sweep.task as task
+
+    monkeypatch.setattr(task, "_Cancelled", lambda name: (lambda: True))
+    (p,) = build_points(FIG5, [f"{KO}=100"], duration=1.0, validate=False)
+    row = {"run": p.key, "status": "error", "error": ""}
+    task._run(p, None, row, cancel="ncic-sweep-cancel-test")
+    assert row["status"] == "cancelled" and row["status"] not in task.FINISHED
+    assert row["exit_code"] == 0 and row["sim_time"] < 1.0

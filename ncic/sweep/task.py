@@ -42,6 +42,8 @@ SETTLING_BAND = 0.02
 #: how often [s of wall time] a running task asks whether its sweep was cancelled (one
 #: scheduler round trip, ~1 ms)
 CANCEL_POLL_S = 0.2
+#: the stop reason (and row status) of a run its sweep's cancellation stopped
+CANCELLED = "sweep cancelled"
 
 
 def metric_names(spheres: list[str]) -> list[str]:
@@ -94,7 +96,7 @@ class _Observer:
     def lean(self, t: float, q, dq, positions, out) -> None:
         """The same from the lean simulated tick (ncic.sim_tick: the tick's values, no frame)."""
         if self.cancelled is not None and not self.status.signals and self.cancelled():
-            self.status.request_stop("sweep cancelled")  # as a first SIGINT: the safe stop next tick
+            self.status.request_stop(CANCELLED)  # as a first SIGINT: the safe stop next tick
         self.t.append(float(t))
         self.X.append(np.array(out.X3, dtype=float))
         if self.min_d.size:
@@ -180,7 +182,9 @@ def _run(point: Point, log: Path | None, row: dict[str, Any], cancel: str | None
         return
     overshoot, settle = step_metrics(np.asarray(obs.t), np.asarray(obs.X).reshape(-1, 3))
     names = session.controller.sphere_names
-    row.update(status="fault" if s.fault else "ok", fault=s.fault or "", exit_code=s.exit_code,
+    # a run its sweep's cancellation stopped is not a finished run (never stored as one)
+    status = "cancelled" if s.stop_reason == CANCELLED else "fault" if s.fault else "ok"
+    row.update(status=status, fault=s.fault or "", exit_code=s.exit_code,
                max_ee_deviation=s.max_ee_deviation, max_joint_deviation=s.max_joint_deviation,
                min_distance=s.min_object_distance,
                **{f"min_distance.{n}": float(v) for n, v in zip(names, obs.min_d)},
