@@ -32,7 +32,7 @@ import numpy as np
 import pinocchio as pin
 
 from ncic.impedance import manipulability
-from ncic.model import RobotModel
+from ncic.model import _LWA, RobotModel
 from ncic.trajectory import Quintic
 
 #: samples of a path (its ends included)
@@ -100,30 +100,44 @@ def unreachable_sample(bound: ReachBound, X: np.ndarray) -> int | None:
     return None
 
 
+def _posture_terms(rm: RobotModel, data: pin.Data, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(X (lp,), J (l, m), M⁻¹ (m, m)) at the posture q: forward kinematics, the end-effector's
+    frame Jacobian and Pinocchio's inverse joint inertia — the only terms a Newton step needs
+    (no velocity term, so not the control tick's full :meth:`RobotModel.update`)."""
+    model, fid = rm.model, rm.ee_frame
+    pin.computeJointJacobians(model, data, q)
+    pin.updateFramePlacement(model, data, fid)
+    J = pin.getFrameJacobian(model, data, fid, _LWA)[rm._rows]
+    Minv = pin.computeMinverse(model, data, q)  # the binding returns it whole (symmetric)
+    return data.oMf[fid].translation[: rm.lp], J, Minv
+
+
 def follow_path(rm: RobotModel, q_start: np.ndarray, t: np.ndarray, X: np.ndarray,
                 iterations: int = 20, tol: float = 1e-10) -> PathManipulability:
     """The least manipulability along the posture the controller is predicted to take (module
     docstring): damped Newton steps Δθ = M̂⁻¹Jᵀ(J M̂⁻¹Jᵀ + μ I)⁻¹ (X_d − X) per sample, from the
     previous sample's posture; μ = 1e-6 tr(J M̂⁻¹Jᵀ)/l keeps the step bounded at a singularity."""
     q = np.array(q_start, dtype=float)
-    zero = np.zeros(rm.m)
     lp = rm.lp
+    data = rm.model.createData()  # its own: the controller's data is left as it was
+    eye = np.eye(lp)
     best = PathManipulability(np.inf, float(t[0]), X[0].copy())
     for time, target in zip(t, X):
         for _ in range(iterations):
-            kin = rm.update(q, zero, rates=False)
-            err = target - kin.X
+            Xq, J, Minv = _posture_terms(rm, data, q)
+            err = target - Xq
             if float(np.linalg.norm(err)) < tol:
                 break
-            Jp = kin.J[:lp]  # position rows (pose: the orientation is left free)
-            A = np.linalg.solve(kin.M, Jp.T)
+            Jp = J[:lp]  # position rows (pose: the orientation is left free)
+            A = Minv @ Jp.T
             lam_inv = Jp @ A
             mu = 1e-6 * float(np.trace(lam_inv)) / lp
-            q = q + A @ np.linalg.solve(lam_inv + mu * np.eye(lp), err)
+            q = q + A @ np.linalg.solve(lam_inv + mu * eye, err)
             if not np.all(np.isfinite(q)):
                 raise FloatingPointError("follow_path: the predicted posture is not finite")
-        kin = rm.update(q, zero, rates=False)
-        w = manipulability(kin.J)
+        else:  # the iterations ran out: J at the last step's posture
+            Xq, J, Minv = _posture_terms(rm, data, q)
+        w = manipulability(J)
         if w < best.w:
             best = PathManipulability(w, float(time), target.copy())
     return best

@@ -70,6 +70,22 @@ def test_cia402_torque_units_per_mille_gear_direction():
     assert u2.counts_to_q(-100) == pytest.approx(0.21)
 
 
+def test_cyclic_decode_is_the_three_conversions_bit_for_bit():
+    """``joint_values`` (the cyclic path's one call per drive) writes out counts_to_q,
+    counts_to_dq and permille_to_torque: the same operations in the same order, so equal
+    exactly (not approximately) on random integers, gears, directions and offsets."""
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        u = JointUnits(gear_ratio=float(rng.uniform(0.5, 120.0)), direction=int(rng.choice([-1, 1])),
+                       zero_offset=float(rng.uniform(-3, 3)), counts_per_rad=float(rng.uniform(100, 1e6)),
+                       velocity_counts_per_rad_s=float(rng.uniform(10, 1e5)), rated_torque=float(rng.uniform(0.01, 20)))
+        pos, vel, trq = (int(x) for x in rng.integers(-(2**31), 2**31 - 1, 3))
+        trq = trq % 65536 - 32768
+        assert u.joint_values(pos, vel, trq) == (u.counts_to_q(pos), u.counts_to_dq(vel), u.permille_to_torque(trq))
+        tau = float(rng.normal(0, 50))
+        assert u.torque_to_permille(tau) == max(-32768, min(32767, round(1000.0 * u.motor_torque(tau) / u.rated_torque)))
+
+
 def test_counts_per_rev_equals_counts_per_rad():
     d = DriveConfig(joint="j", node_id=1, counts_per_rev=4096, rated_torque=1.0)
     assert d.cpr() == pytest.approx(4096 / (2 * math.pi))

@@ -6,8 +6,10 @@ for 3 and 7 drives, through (a) this backend's lean struct codec and (b) canopen
 The simulated drives (and the plant step they do on SYNC) are in the same process, on their own
 thread (``sim-drives``): the wall time per cycle is a round trip including the drive side; the
 **master's CPU** per cycle (``cpu_*``: the calling thread's CPU time, ``time.thread_time``, over
-the write and the read — its encoding, sends, decoding and checks, not the drives' thread nor the
-time it waits for their replies) is the master side alone (goal ≤ 60 µs for 7 drives, lean codec).
+the write and the read — its encoding, sends and checks, not the drives' thread nor the time it
+waits for their replies), plus the CPU of the master's receive thread (python-can's Notifier,
+which receives and decodes the TPDOs while the caller waits: ``cpu_rx_*``), is the master side
+alone, ``cpu_master_*`` without the virtual bus's frame copies (goal ≤ 60 µs for 7 drives, lean codec).
 
     python tools/bench_can.py [--cycles 2000] [--json FILE]
 """
@@ -77,26 +79,42 @@ class _TransportClock:
         self.cls.send = self.orig
 
 
+def _rx_clocks(be) -> list[int]:
+    """CPU clocks of the master's receive threads: python-can's Notifier of each bus, which
+    decodes the TPDOs (canopen's dispatch, the lean decoders) while the calling thread waits."""
+    threads = [t for link in be.links for t in getattr(link.network.notifier, "_readers", [])
+               if isinstance(t, threading.Thread)]
+    return [time.pthread_getcpuclockid(t.ident) for t in threads]
+
+
 def bench_lean(be, cycles: int) -> dict:
     tau = np.full(len(be.joint_names), 0.01)
-    out, cpu, own = [], [], []
+    out, cpu, own, rx = [], [], [], []
     tt, pc = time.thread_time, time.perf_counter
+    clocks = _rx_clocks(be)
+
+    def rx_cpu() -> float:
+        return sum(time.clock_gettime(c) for c in clocks)
     with _TransportClock() as transport:
         for _ in range(cycles):
             x0 = transport.cpu
+            r0 = rx_cpu()
             c0 = tt()
             t0 = pc()
             be.write(TorqueCommand(tau))
             be.read()
             t1 = pc()
             c = tt() - c0
+            rx.append(rx_cpu() - r0)
             cpu.append(c)
             own.append(c - (transport.cpu - x0))
             out.append(t1 - t0)
     r = _stats(out, cpu)
-    o = np.asarray(own) * 1e6
+    o, x = np.asarray(own) * 1e6, np.asarray(rx) * 1e6
     r.update(cpu_own_p50_us=float(np.percentile(o, 50)), cpu_own_p99_us=float(np.percentile(o, 99)),
-             cpu_own_mean_us=float(o.mean()))
+             cpu_own_mean_us=float(o.mean()), cpu_rx_p50_us=float(np.percentile(x, 50)),
+             cpu_rx_mean_us=float(x.mean()), cpu_master_p50_us=float(np.percentile(o + x, 50)),
+             cpu_master_mean_us=float((o + x).mean()))
     return r
 
 
@@ -157,15 +175,18 @@ def main(argv=None) -> int:
             rows.append({"drives": n, "path": "canopen PDO objects", **bench_canopen(be, args.cycles)})
         finally:
             be.close()
-    print(f"{'drives':>6}  {'path':<22} {'p50 µs':>8} {'p99 µs':>8} {'mean µs':>8}  {'master CPU p50':>14} {'p99':>6}"
-          f"  {'w/o virtual bus p50':>19} {'p99':>6}")
+    print(f"{'drives':>6}  {'path':<22} {'p50 µs':>8} {'p99 µs':>8} {'mean µs':>8}  {'caller CPU p50':>14} {'p99':>6}"
+          f"  {'w/o virtual bus p50':>19} {'p99':>6}  {'+ rx thread p50':>15}  {'master p50':>10}")
     for r in rows:
         cpu = (f"{r['cpu_p50_us']:>14.1f} {r['cpu_p99_us']:>6.1f}  "
-               f"{r['cpu_own_p50_us']:>19.1f} {r['cpu_own_p99_us']:>6.1f}"
-               if "cpu_p50_us" in r else f"{'-':>14} {'-':>6}  {'-':>19} {'-':>6}")
+               f"{r['cpu_own_p50_us']:>19.1f} {r['cpu_own_p99_us']:>6.1f}  {r['cpu_rx_p50_us']:>15.1f}"
+               f"  {r['cpu_master_p50_us']:>10.1f}"
+               if "cpu_p50_us" in r else f"{'-':>14} {'-':>6}  {'-':>19} {'-':>6}  {'-':>15}  {'-':>10}")
         print(f"{r['drives']:>6}  {r['path']:<22} {r['p50_us']:>8.0f} {r['p99_us']:>8.0f} {r['mean_us']:>8.0f}  {cpu}")
-    print("(wall: the round trip with the simulated drives' thread; master CPU: the calling thread's CPU time;\n"
-          " w/o virtual bus: less its time in python-can's VirtualBus.send, which deep-copies each frame per receiver)")
+    print("(wall: the round trip with the simulated drives' thread; caller CPU: the calling thread's CPU time;\n"
+          " w/o virtual bus: less its time in python-can's VirtualBus.send (it deep-copies each frame per receiver);\n"
+          " rx thread: the master's python-can Notifier thread, which receives and decodes the TPDOs meanwhile;\n"
+          " master: the two together, without the virtual bus's copies: the master side's whole CPU per cycle)")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"cycle": "RPDOs + SYNC + TPDOs, virtual bus, simulated drives", "rows": rows}, f, indent=2)

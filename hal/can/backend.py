@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from hal.base import Backend, HalError, JointState, ObjectReading, TorqueCommand
+from hal.base import Backend, HalError, JointState, Lifecycle, ObjectReading, TorqueCommand
 from hal.can.busload import BusLoad, bus_load
 from hal.can.config import CanBackendConfig, FaultInjection
 from hal.can.profile import PROFILES, DriveLink
@@ -192,8 +192,6 @@ class CanBackend(Backend):
             link.collect(deadline, self._q, self._dq, self._tau, require_enabled)
 
     def _on_read(self) -> JointState:
-        from hal.base import Lifecycle
-
         active = self.lifecycle is Lifecycle.ACTIVE
         if not (active and self._fresh):
             # lockstep like the simulator: a new cycle only after a command was written; a second

@@ -28,7 +28,7 @@ from hal.can.codec import PdoLayout
 from hal.can.config import BusConfig, CanBackendConfig, DriveConfig, Timing
 from hal.can.profile import PROFILES, CycleFrames, DriveLink, DriveProfile
 from hal.can.simdrive import EDS_PATH, SimArm, SimDriveEngine, engine_for
-from hal.can.transport import BusWatch, open_bus, send
+from hal.can.transport import BusWatch, frame, open_bus, send_frame
 from hal.can.units import JointUnits
 
 log = logging.getLogger(__name__)
@@ -73,6 +73,7 @@ class _Slot:
         self.nmt_state: int | None = None
         self.emcy: EmcyError | None = None
         self.rpdo: PdoLayout | None = None
+        self.rpdo_frame = None  # the RPDO's frame, filled in place each cycle (transport.frame)
         self.tpdos: list[PdoLayout] = []
         self.mode = MODE_CST
 
@@ -97,6 +98,7 @@ class Cia402Bus(DriveLink):
         self.nodes: list[_Node402] = []
         self._lock = threading.Lock()
         self._done = threading.Event()
+        self._sync_frame = frame(0x80, 0)
         self._outstanding = 0
         self._frames_per_sync = 0
         #: drives already in OPERATION ENABLED during activate(): kept alive by :meth:`keepalive`
@@ -279,7 +281,11 @@ class Cia402Bus(DriveLink):
     def send_rpdo(self, s: _Slot, cw: int, permille: int) -> None:
         rpdo = s.rpdo
         if rpdo is not None:
-            send(self.bus, self.cfg.name, rpdo.cob_id, rpdo.fmt.pack(cw, permille), self.cfg.fd)
+            msg = s.rpdo_frame
+            if msg is None or msg.arbitration_id != rpdo.cob_id or len(msg.data) != rpdo.fmt.size:
+                msg = s.rpdo_frame = frame(rpdo.cob_id, rpdo.fmt.size, self.cfg.fd)
+            rpdo.fmt.pack_into(msg.data, 0, cw, permille)
+            send_frame(self.bus, self.cfg.name, msg)
 
     def write(self, tau) -> None:
         """RPDO per drive: enable operation + target torque (per mille of rated motor torque)."""
@@ -296,7 +302,7 @@ class Cia402Bus(DriveLink):
                 s.got = 0
             self._outstanding = self._frames_per_sync
             self._done.clear()
-        send(self.bus, self.cfg.name, 0x80, b"")
+        send_frame(self.bus, self.cfg.name, self._sync_frame)
 
     def check(self) -> None:
         """Faults that arrive asynchronously: bus errors, EMCY, heartbeat lost or not operational."""
@@ -327,9 +333,9 @@ class Cia402Bus(DriveLink):
                 raise HalError(f"{s.name}: drive fault (statusword 0x{sw:04X})")
             if require_enabled and (sw & 0x6F) != 0x27:
                 raise HalError(f"{s.name}: not operation enabled (statusword 0x{sw:04X})")
-            q[s.index] = s.units.counts_to_q(v[codec.POSITION_ACTUAL])
-            dq[s.index] = s.units.counts_to_dq(v[codec.VELOCITY_ACTUAL])
-            tau[s.index] = s.units.permille_to_torque(v[codec.TORQUE_ACTUAL])
+            i = s.index
+            q[i], dq[i], tau[i] = s.units.joint_values(v[codec.POSITION_ACTUAL], v[codec.VELOCITY_ACTUAL],
+                                                        v[codec.TORQUE_ACTUAL])
 
 
 class Cia402Profile(DriveProfile):

@@ -46,6 +46,22 @@ class BusWatch(can.Listener):
             raise HalError(self.error)
 
 
+def frame(can_id: int, size: int, fd: bool = False) -> can.Message:
+    """A standard-ID frame of ``size`` zero data bytes, to be filled in place (``struct.pack_into``
+    on its ``data``) and sent every cycle: python-can's send copies or serialises the frame
+    before it returns, so one object can carry every cycle's value (no Message built per frame
+    on the control thread: ~1.3 µs each)."""
+    return can.Message(arbitration_id=can_id, data=bytearray(size), is_extended_id=False, is_fd=fd and size > 8)
+
+
+def send_frame(bus: can.BusABC, name: str, msg: can.Message) -> None:
+    """Send a prepared frame (:func:`frame`); any python-can failure is a HalError."""
+    try:
+        bus.send(msg)
+    except (can.CanError, OSError, ValueError) as exc:
+        raise HalError(f"bus {name}: send of 0x{msg.arbitration_id:X} failed ({exc})") from exc
+
+
 def send(bus: can.BusABC, name: str, can_id: int, data: bytes, fd: bool = False) -> None:
     """Send one frame; any python-can failure (bus-off, closed, buffer full) is a HalError."""
     try:

@@ -61,9 +61,19 @@ class JointUnits:
 
     # --- CiA 402 integers -------------------------------------------------------------------
     def torque_to_permille(self, tau: float) -> int:
-        """0x6071 for a joint torque τ [N·m]: round(1000 s τ / (N τ_rated)), int16-saturated."""
-        v = round(1000.0 * self.motor_torque(tau) / self.rated_torque)
-        return max(_I16[0], min(_I16[1], v))
+        """0x6071 for a joint torque τ [N·m]: round(1000 s τ / (N τ_rated)), int16-saturated.
+        (``motor_torque`` written out: this runs per drive and cycle on the control thread.)"""
+        v = round(1000.0 * (self.direction * tau / self.gear_ratio) / self.rated_torque)
+        return -32768 if v < -32768 else (32767 if v > 32767 else v)
+
+    def joint_values(self, position: int, velocity: int, torque: int) -> tuple[float, float, float]:
+        """(q, q̇, τ) of one drive's 0x6064 / 0x606C / 0x6077: :meth:`counts_to_q`,
+        :meth:`counts_to_dq` and :meth:`permille_to_torque` written out in one call (the same
+        operations in the same order, so the same bits; the cyclic path calls it per drive)."""
+        d, n = self.direction, self.gear_ratio
+        return (self.zero_offset + d * (position / self.counts_per_rad) / n,
+                d * (velocity / self.velocity_counts_per_rad_s) / n,
+                d * n * (torque * self.rated_torque / 1000.0))
 
     def permille_to_torque(self, permille: int) -> float:
         """Joint torque of a 0x6071 / 0x6077 value."""
