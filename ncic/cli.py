@@ -26,9 +26,9 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _session(args, **session_kwargs):
-    from ncic.runner import Session
-
     cfg, raw = load_config(args.config, args.set or [])
+    from ncic.runner import Session  # (after the config: a refused one exits before the ~0.5 s import)
+
     text = Path(args.config).read_text()
     return Session(cfg, config_text=text if not args.set else dump_yaml(cfg),
                    base_dir=Path(args.config).resolve().parent, **session_kwargs)
