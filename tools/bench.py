@@ -73,7 +73,7 @@ TICK_CASES = ("planar4_1sphere", "planar4_8spheres", "dd3_robust_2spheres", "pan
 SIM_CASES = {"fig11": "config/paper/fig11a_alpha1.yaml", "panda": "config/panda_demo.yaml"}
 # name -> (description, comparison, threshold); value looked up by _target_values
 TARGETS = {"tick_ratio": "<= 3", "tick_p99": "<= 2", "tick_per_sphere": "<= 0.5",
-           "startup_s": "<= 1.5", "soak.growth_mb": "<= 1"}  # sim.*: tools/bench_sim.py
+           "startup_s": "<= 1.5", "soak.growth_mb": "<= 1", "can.master_cpu_us": "<= 60"}  # sim.*: tools/bench_sim.py
 #: sphere counts of the scaling table (Panda translation, half of them active)
 SCALING_K = (1, 8, 32, 64)
 
@@ -646,7 +646,12 @@ def _fmt_record(rc: dict) -> str:
 
 
 def _fmt_can(cn: dict) -> str:
-    return "; ".join(f"{r['drives']} drives {r['path']} p50 {r['p50_us']:.0f} µs p99 {r['p99_us']:.0f} µs"
+    def master(r: dict) -> str:
+        if "cpu_master_p50_us" not in r:
+            return ""
+        return (f" (master CPU p50 {r['cpu_master_p50_us']:.0f} µs: calling thread {r['cpu_own_p50_us']:.0f} + "
+                f"receive thread {r['cpu_rx_p50_us']:.0f})")
+    return "; ".join(f"{r['drives']} drives {r['path']} p50 {r['p50_us']:.0f} µs p99 {r['p99_us']:.0f} µs{master(r)}"
                      for r in cn["rows"])
 
 
@@ -671,6 +676,10 @@ def targets(res: dict) -> list[dict]:
     rows += bs.target_rows(res.get("sim", {}))
     if "startup_s" in res:
         rows.append({"name": "startup_s", "value": res["startup_s"], "target": TARGETS["startup_s"]})
+    for r in res.get("can", {}).get("rows", []):  # the master side's CPU per cycle, 7 drives, lean codec
+        if r.get("drives") == 7 and "cpu_master_p50_us" in r:
+            rows.append({"name": "can.7_drives.master_cpu_us", "value": r["cpu_master_p50_us"],
+                         "target": TARGETS["can.master_cpu_us"]})
     soak = res.get("soak")
     if soak and soak.get("growth_mb") is not None:
         rows.append({"name": "soak.growth_mb", "value": soak["growth_mb"], "target": TARGETS["soak.growth_mb"]})
