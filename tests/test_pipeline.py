@@ -153,8 +153,9 @@ def _ncic() -> list[str]:
 
 @pytest.mark.slow
 def test_sigterm_on_the_paced_demo_exits_0_with_a_complete_log(tmp_path):
-    """``ncic run config/demo.yaml --duration 30`` (paced, recording on), SIGTERM after ≈ 1.5 s
-    of running (when is immaterial: any tick of a running loop; 4 s in the issue's check): a ``stop`` event naming SIGTERM, the safe stop (drives disabled), exit 0 and a log
+    """``ncic run config/demo.yaml --duration 30`` (paced, recording on), SIGTERM 0.5 s after its
+    first status line (when is immaterial: any tick of a running loop; 4 s in the issue's check):
+    a ``stop`` event naming SIGTERM, the safe stop (drives disabled), exit 0 and a log
     that ``ncic log check`` passes. The demo's law with the one-evaluation integrator at 200 Hz,
     so that the numpy law keeps its deadlines on a loaded 2-core machine."""
     log = tmp_path / "demo.mcap"
@@ -173,7 +174,7 @@ def test_sigterm_on_the_paced_demo_exits_0_with_a_complete_log(tmp_path):
     threading.Thread(target=pump, daemon=True).start()
     try:
         assert running.wait(60), "no status line: " + "".join(err)
-        time.sleep(0.5)  # the first status line comes after 1 s of running: SIGTERM at ≈ 1.5 s
+        time.sleep(0.5)  # the loop is running (the first status line is a second of wall time in)
         p.send_signal(signal.SIGTERM)
         out, _ = p.communicate(timeout=60)
     finally:
@@ -186,9 +187,9 @@ def test_sigterm_on_the_paced_demo_exits_0_with_a_complete_log(tmp_path):
     kinds = [e["kind"] for e in ev]
     assert kinds[0] == "start" and "fault" not in kinds
     stop = next(e for e in ev if e["kind"] == "stop")
-    # controller time: ≈ 1.5 s less the deadlines a loaded machine made the loop skip (the status
-    # line at 1 s of it came first)
-    assert stop["reason"] == "stopped by SIGTERM" and 1.0 <= stop["t"] < 10.0
+    # mid-run: after the loop's start, long before its 30 s end (controller time is less than the
+    # wall time since the start by the deadlines a loaded machine made the loop skip: 0.5 s in CI)
+    assert stop["reason"] == "stopped by SIGTERM" and 0.0 < stop["t"] < 10.0
     assert kinds[-2:] == ["disabled", "stop"]
     assert main(["log", "check", str(log)]) == 0  # in-process: the same command without a second start-up
 
