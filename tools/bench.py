@@ -36,6 +36,9 @@ Measured side by side in one process (medians and p99 over per-call samples, µs
   1 and 10 simulated minutes (``--quick``: 10 s and 30 s), in a subprocess.
 * ``loop``, ``record``, ``can``: ``tools/bench_loop.py``, ``tools/bench_record.py``,
   ``tools/bench_can.py`` run as subprocesses, their JSON collected.
+* ``machine`` (before the tick cases): the periodic stall a busy loop sees (:func:`machine_stalls`,
+  this VM's timer tick: ≈ 8 µs every ≈ 0.9 ms), which sets the p99 of any tick longer than
+  ≈ 9 µs.
 
 Targets (printed with pass/miss): every ``tick.*.ratio`` ≤ 3 and ``tick.*.p99_over_median`` ≤ 2;
 ``tick.scaling.us_per_active_sphere`` ≤ 0.5; ``sim.fig11.rtf`` ≥ 50 with recording on;
@@ -713,6 +716,12 @@ def table(res: dict) -> str:
                  "computeJointJacobiansTimeVariation; ratio = median tick / median floor; old floor = those plus "
                  "forwardKinematics, updateFramePlacements and per point frame getFrameJacobian + "
                  "getFrameClassicalAcceleration)")
+        mc = res.get("machine")
+        if mc and mc.get("stalls"):
+            L.append(f"machine: a {mc['stall_us']:.1f} µs stall every {mc['stall_period_us']:.0f} µs of wall time "
+                     f"(a busy loop's view: the timer tick); a tick of d µs is hit with probability "
+                     f"d/{mc['stall_period_us']:.0f}: of ticks longer than {mc['stall_period_us'] / 100:.1f} µs more "
+                     "than 1 % are hit, so their p99 is a hit tick (about median + stall)")
         L.append("")
     sc = res.get("tick_scaling")
     if sc and "rows" in sc:
@@ -742,6 +751,40 @@ def table(res: dict) -> str:
             L.append(f"{r['name']:<36} {v:>10.3f} {r['target']:>8}  {r['verdict']}" if abs(v) >= 0.01 else
                      f"{r['name']:<36} {v:>10.2e} {r['target']:>8}  {r['verdict']}")
     return "\n".join(L)
+
+
+def machine_stalls(seconds: float = 0.3) -> dict:
+    """The machine's periodic stalls as a busy loop sees them: ~6 µs chunks of pure Python timed
+    back to back for ``seconds``; a chunk more than 3 µs over the median was interrupted. Here
+    (a VM) that is a ~8 µs stall every ~0.93 ms of wall time: the guest's timer tick. A tick of
+    d µs is hit with probability d / period, so for a tick longer than period / 100 more than 1 %
+    of the ticks are hit and the p99 is a hit tick, about median + stall, whatever it computes."""
+    pc = time.perf_counter_ns
+    starts, durs = [], []
+    gc_was = gc.isenabled()
+    gc.disable()
+    try:
+        end = pc() + int(seconds * 1e9)
+        while True:
+            a = pc()
+            x = 0
+            for i in range(180):
+                x += i
+            b = pc()
+            starts.append(a)
+            durs.append(b - a)
+            if b > end:
+                break
+    finally:
+        if gc_was:
+            gc.enable()
+    d, t = np.asarray(durs) / 1e3, np.asarray(starts) / 1e3
+    med = float(np.median(d))
+    hit = d > med + 3.0
+    gaps = np.diff(t[hit])
+    return {"chunk_us": med, "stalls": int(hit.sum()), "hit_fraction": float(hit.mean()),
+            "stall_period_us": float(np.median(gaps)) if gaps.size else float("nan"),
+            "stall_us": float(np.median(d[hit] - med)) if hit.any() else 0.0}
 
 
 # ------------------------------------------------------------------------------------------
@@ -803,6 +846,8 @@ def main(argv: list[str] | None = None) -> int:
         res["meta"]["pinocchio"] = pinocchio.__version__
     except Exception:  # pragma: no cover
         pass
+    if any(n.startswith("tick.") for n in names):
+        res["machine"] = machine_stalls()
     t_start = time.monotonic()
     # timing-sensitive work first, subprocess benchmarks and the long soak last
     for n in names:
