@@ -32,7 +32,7 @@ import numpy as np
 import pinocchio as pin
 
 from ncic.impedance import manipulability
-from ncic.model import _LWA, RobotModel
+from ncic.model import TASK_ROWS, RobotModel
 from ncic.trajectory import Quintic
 
 #: samples of a path (its ends included)
@@ -105,9 +105,10 @@ def _posture_terms(rm: RobotModel, data: pin.Data, q: np.ndarray) -> tuple[np.nd
     frame Jacobian and Pinocchio's inverse joint inertia — the only terms a Newton step needs
     (no velocity term, so not the control tick's full :meth:`RobotModel.update`)."""
     model, fid = rm.model, rm.ee_frame
+    r0, r1 = TASK_ROWS[rm.task_space]
     pin.computeJointJacobians(model, data, q)
     pin.updateFramePlacement(model, data, fid)
-    J = pin.getFrameJacobian(model, data, fid, _LWA)[rm._rows]
+    J = pin.getFrameJacobian(model, data, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)[r0:r1]
     Minv = pin.computeMinverse(model, data, q)  # the binding returns it whole (symmetric)
     return data.oMf[fid].translation[: rm.lp], J, Minv
 

@@ -73,7 +73,7 @@ class _Slot:
         self.nmt_state: int | None = None
         self.emcy: EmcyError | None = None
         self.rpdo: PdoLayout | None = None
-        self.rpdo_frame = None  # the RPDO's frame, filled in place each cycle (transport.frame)
+        self.rpdo_frame = None  # rpdo's frame (transport.frame), filled in place each cycle
         self.tpdos: list[PdoLayout] = []
         self.mode = MODE_CST
 
@@ -210,6 +210,7 @@ class Cia402Bus(DriveLink):
             if t.cob_id in self.network.subscribers and t.on_message in self.network.subscribers[t.cob_id]:
                 self.network.unsubscribe(t.cob_id, t.on_message)
         s.rpdo = PdoLayout(0x200 + nid, codec.RPDO_MAP)
+        s.rpdo_frame = frame(s.rpdo.cob_id, s.rpdo.fmt.size, self.cfg.fd)
         s.tpdos = [PdoLayout(0x180 + 0x100 * k + nid, m) for k, m in enumerate(maps)]
         s.need = (1 << len(s.tpdos)) - 1
         self._frames_per_sync = sum(len(x.tpdos) for x in self.slots)  # (TPDOs a SYNC must bring back)
@@ -279,12 +280,9 @@ class Cia402Bus(DriveLink):
 
     # --- cyclic ---------------------------------------------------------------------------
     def send_rpdo(self, s: _Slot, cw: int, permille: int) -> None:
-        rpdo = s.rpdo
-        if rpdo is not None:
-            msg = s.rpdo_frame
-            if msg is None or msg.arbitration_id != rpdo.cob_id or len(msg.data) != rpdo.fmt.size:
-                msg = s.rpdo_frame = frame(rpdo.cob_id, rpdo.fmt.size, self.cfg.fd)
-            rpdo.fmt.pack_into(msg.data, 0, cw, permille)
+        msg = s.rpdo_frame
+        if msg is not None:
+            s.rpdo.fmt.pack_into(msg.data, 0, cw, permille)
             send_frame(self.bus, self.cfg.name, msg)
 
     def write(self, tau) -> None:

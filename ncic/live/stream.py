@@ -23,6 +23,7 @@ rate; each message carries its controller time as log time (``round(t·1e9)`` ns
 from __future__ import annotations
 
 import collections
+import math
 import os
 import threading
 import time
@@ -349,10 +350,12 @@ class LiveStream:
         while True:
             try:
                 due = self._description_due
-                if due and self._description is not None and (self._closing or time.monotonic() >= due[0]):
-                    while due and (self._closing or time.monotonic() >= due[0]):
-                        due.popleft()
-                    self._send(ROBOT_DESCRIPTION, 0.0, self._description)
+                if due and self._description is not None:
+                    now = math.inf if self._closing else time.monotonic()
+                    if now >= due[0]:  # one send for every copy due by now
+                        while due and now >= due[0]:
+                            due.popleft()
+                        self._send(ROBOT_DESCRIPTION, 0.0, self._description)
                 if self._ev:
                     self._one(self._ev.popleft())
                     continue
