@@ -129,14 +129,18 @@ class _Listener:
         s._last_sub = time.monotonic()
         s._clients.add(client.id)
         if channel.topic == ROBOT_DESCRIPTION:
-            # sent a moment later, and once more: the SDK calls this before the new subscriber
-            # is on the channel, and a message logged at once could miss it (seen under load,
-            # once also at +50 ms); a second copy of the URDF costs a viewer nothing
+            # sent a moment later, and again: the SDK calls this before the new subscriber is
+            # on the channel, and a message logged at once could miss it (seen under load at
+            # +50 ms, and on a CI machine compiling on both cores even at +500 ms); a few more
+            # copies of the URDF cost a viewer nothing. LiveStream.close sends one more.
+            s._desc_subs += 1
             now = time.monotonic()
-            s._description_due.extend((now + 0.05, now + 0.5))
+            s._description_due.extend((now + 0.05, now + 0.5, now + 2.0))
 
     def on_unsubscribe(self, client, channel) -> None:
         self.s._subs = max(0, self.s._subs - 1)
+        if channel.topic == ROBOT_DESCRIPTION:
+            self.s._desc_subs = max(0, self.s._desc_subs - 1)
 
 
 class LiveStream:
@@ -186,6 +190,7 @@ class LiveStream:
         #: monotonic times the description is due (to new subscribers; 0: at once)
         self._description_due: collections.deque[float] = collections.deque()
         self._subs = 0
+        self._desc_subs = 0  # subscriptions to ROBOT_DESCRIPTION
         self._last_sub = 0.0
         self._clients: set[int] = set()
         self._closing = False
@@ -392,6 +397,8 @@ class LiveStream:
     def _close(self, timeout: float) -> LiveStats:
         if self._stats_out is not None:
             return self._stats_out
+        if self._desc_subs > 0:  # a last copy (the closing pass sends what is due), then the linger
+            self._description_due.append(0.0)
         self._closing = True
         self._thread.join(timeout)
         self._closed = True
