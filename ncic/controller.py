@@ -24,8 +24,8 @@ from ncic.config import ConfigError, RunConfig
 from ncic.impedance import OperationalSpace, operational_space
 from ncic.kernel import F_W, N_SLOTS, TickKernel, announce_compile
 from ncic.kernel import H_SLOT as _H_SLOT
+from ncic.kernel import safety_filter_addr as _safety_filter_addr
 from ncic.kernel import tick as _tick
-from ncic.kernel import tick_filtered as _tick_filtered
 from ncic.kernel_loop import R_FILTER as _R_FILTER
 from ncic.kernel_loop import S_ALL as _S_ALL
 from ncic.kernel_loop import S_DDQ as _S_DDQ
@@ -158,6 +158,8 @@ class Controller:
         self.filtered = False
         self._oe_in_kernel = False
         self._oe_outside = False
+        #: how many times :meth:`start` ran (what :meth:`loop_step` binds is one start's)
+        self.starts = 0
         #: the per-tick record row (ncic.record.layout) and its layout, set by :meth:`start`
         self.layout: TickLayout | None = None
         self.row: np.ndarray | None = None
@@ -168,6 +170,7 @@ class Controller:
 
         ``object_dt``: the object sample period [s] (the camera's frame period), which the
         object estimators assume; default the loop period."""
+        self.starts += 1
         c, est = self.run.controller, self.run.estimator
         self.object_dt = self.dt if object_dt is None else float(object_dt)
         q = np.asarray(state.q, dtype=float)
@@ -244,14 +247,15 @@ class Controller:
 
     def _bind_robust_state(self) -> None:
         """The robust law's filter/integrator state lives in the kernel's workspace (views)."""
-        from ncic.robust import RobustState
+        from ncic.kernel import F_CALLS
+        from ncic.robust import KernelRobustState
 
         vw, l, law = self._tk.views, self.l, self._robust
         rx = vw["rx"]
         rx[:] = law._x
         law._x = rx
-        law.state = RobustState(rx[:l], rx[l:], vw["integral"], vw["Xv"], vw["Xvd"], vw["e"], vw["EV"],
-                                law.state.calls)
+        law.state = KernelRobustState(vw["flags"], F_CALLS, rx[:l], rx[l:], vw["integral"], vw["Xv"], vw["Xvd"],
+                                      vw["e"], vw["EV"], law.state.calls)
 
     # --- the tick -------------------------------------------------------------------------
     def _reference(self, t: float, theta_d: np.ndarray) -> Reference:
@@ -347,8 +351,8 @@ class Controller:
 
         ``filter_addr`` (:attr:`ncic.safety.SafetyLayer.kernel_filter`) with ``filter_dq`` (the
         measured velocity, shape (m,)): on a control tick the kernel also runs the safety layer's
-        ``filter_torque(τ, q, filter_dq)`` in the same compiled call (:func:`ncic.kernel.tick_filtered`)
-        and :attr:`filtered` is True: the filtered torque is in the layer's output buffer. False
+        ``filter_torque(τ, q, filter_dq)`` compiled (:func:`ncic.kernel.safety_filter_addr`, on the
+        command's τ in place) and :attr:`filtered` is True: the filtered torque is in the layer's output buffer. False
         (a held tick, or the filter refused non-finite inputs): the caller filters as usual.
         """
         self.fade = fade
@@ -398,16 +402,11 @@ class Controller:
         valid = objects.valid
         if type(valid) is not np.ndarray or valid.dtype is not _BOOL:
             valid = _valid(valid)
-        if filter_addr is None:
-            ok = _tick(t, q, dq, pos, vel, acc, valid, f3, self.fade, self.manipulability_min, j,
-                       float(objects.stamp), tk.iaddr)
-        else:  # law + safety filter in one call; 2: the filter refused (the caller's numpy path faults)
-            r = _tick_filtered(t, q, dq, pos, vel, acc, valid, f3, self.fade, self.manipulability_min, j,
-                               float(objects.stamp), tk.iaddr, filter_dq, *filter_addr)
-            ok = r != 1
-            self.filtered = r == 0
-        if not ok:
+        if not _tick(t, q, dq, pos, vel, acc, valid, f3, self.fade, self.manipulability_min, j,
+                     float(objects.stamp), tk.iaddr):
             raise np.linalg.LinAlgError("control law: M or J M^-1 J^T is not positive definite")
+        if filter_addr is not None:  # the safety filter on the slot's τ; non-zero: it refused (the caller faults)
+            self.filtered = _safety_filter_addr(self._cmds[j].tau, q, filter_dq, *filter_addr) == 0
         return self._controlled(t, j)
 
     def _model_pass(self, kern: TickKernel, t: float, q: np.ndarray, v: np.ndarray, objects: ObjectReading) -> None:
@@ -432,8 +431,6 @@ class Controller:
 
     def _controlled(self, t: float, j: int) -> TorqueCommand:
         """The bookkeeping of a control tick whose law wrote output slot ``j``."""
-        if self._robust is not None:
-            self._robust.state.calls += 1
         if self._affs is not None:
             aff = self._affs[j]
             aff.t = t
@@ -459,37 +456,45 @@ class Controller:
         :meth:`step` replaced by a test or tool, inputs of other types than the compiled call's:
         :func:`ncic.kernel_loop.compile_tick_loop`).
 
-        A closure over what is fixed for the start, because the tick's Python part is a third of
-        a small arm's tick (attribute look-ups and calls of ~50 ns each; README "Performance")."""
+        A closure over what is fixed for the start (:attr:`starts`: bind again after another), because
+        the tick's Python part is a third of a small arm's tick (attribute look-ups and calls of
+        ~50 ns each; README "Performance")."""
         tk = self._tk
         model, data, iaddr, laddr = tk.model, tk.data, tk.iaddr, lk.laddr
         je = self._joint_est
         v_fir = je._y1 if je is not None else None  # the FIR's θ̇ (a view of its state: fixed)
         zero_pos = self._zero_pos
+        # the FIR object estimator inside the kernel replaces the reading's velocities and
+        # accelerations (any (p, 3) array fills the call's slots); one outside it needs step
+        oe_in, oe_outside = self._oe_in_kernel, self._oe_outside
+        ext_ref = tk.traj_kind == 2  # an external reference: _model_pass sets it each tick
         fade_state, fade_out = lk.fade_state, lk.FADE_OUT
         cmds, affs = self._cmds, self._affs
-        robust_state = self._robust.state if self._robust is not None else None
         period = self.control_period
         own = self.__dict__
         cls = type(self)
         step_fn = OWN_STEP  # (not Controller.step now: a test may have replaced it before the start)
         cat, jjtv, tick_loop, tick_pre = _cat, _jjtv, _tick_loop, _tick_pre
-        s_all, s_ddq, s_law, s_pre, r_filter, h_slot = _S_ALL, _S_DDQ, _S_LAW, _S_PRE, _R_FILTER, _H_SLOT
+        s_all, s_ddq, s_law, r_filter, h_slot = _S_ALL, _S_DDQ, _S_LAW, _R_FILTER, _H_SLOT
+        pre_plain, pre_ddq = _S_PRE, _S_PRE | _S_DDQ
         neg_inf = -np.inf
 
         def step(state: JointState, objects: ObjectReading, q: np.ndarray, dq: np.ndarray, ddq: bool) -> int | None:
             t = state.t
             if (q.shape != shape or dq.shape != shape or cls.step is not step_fn or "step" in own
-                    or (t + 1e-12 < self._next_control and self._held is not None) or self._oe_outside):
+                    or (t + 1e-12 < self._next_control and self._held is not None) or oe_outside):
                 return None
             # (no type checks here: the compiled call has one signature and refuses others)
-            pos, vel, acc, valid = objects.positions, objects.velocities, objects.accelerations, objects.valid
-            if vel is None or acc is None:
-                vel = acc = zero_pos if pos.shape == zero_pos.shape else np.zeros_like(pos)
-            chk = s_ddq if ddq else 0
+            pos, valid = objects.positions, objects.valid
+            if oe_in:
+                vel = acc = zero_pos
+            else:
+                vel, acc = objects.velocities, objects.accelerations
+                if vel is None or acc is None:
+                    vel = acc = zero_pos if pos.shape == zero_pos.shape else np.zeros_like(pos)
             if v_fir is not None:  # check + joint FIR first: Pinocchio needs the estimated θ̇
                 try:
-                    r = tick_pre(q, dq, valid, s_pre | chk, iaddr, laddr)
+                    r = tick_pre(q, dq, valid, pre_ddq if ddq else pre_plain, iaddr, laddr)
                 except TypeError:
                     return None
                 if r < 0:
@@ -498,8 +503,8 @@ class Controller:
                 stage = s_law
             else:
                 v = dq
-                stage = s_all | chk
-            if tk.traj_kind != 2 and not objects.planes and tk._planes_src is None:  # = _model_pass, inlined
+                stage = s_all | s_ddq if ddq else s_all
+            if not ext_ref and not objects.planes and tk._planes_src is None:  # = _model_pass, inlined
                 cat(model, data, q, v)
                 jjtv(model, data, q, v)
             else:
@@ -518,16 +523,18 @@ class Controller:
             else:
                 j = r
             tk.slot = j
-            # _advance_schedule and _controlled, inlined (same statements)
+            # _advance_schedule and _controlled, inlined (the same values: the tick was due, so one
+            # period on is next unless this is the first tick, −inf, or the loop fell behind)
             nc = self._next_control
-            if nc == neg_inf:
-                nc = t
-            while nc <= t + 1e-12:
+            if nc <= t + 1e-12:
                 nc += period
+                if nc <= t + 1e-12:
+                    if nc == neg_inf:
+                        nc = t
+                    while nc <= t + 1e-12:
+                        nc += period
             self._next_control = nc
             self.fade = fade_state[fade_out]
-            if robust_state is not None:
-                robust_state.calls += 1
             if affs is not None:
                 aff = affs[j]
                 aff.t = t

@@ -84,8 +84,9 @@ W_PARTS = ("Ms", "Lm", "h", "g", "Jt", "Jdv", "X3", "Xdot", "R", "C3", "Cdot", "
 H_SIZE = H_WOFF + len(W_PARTS)
 
 # W[flags] slots
-#: F_W: the manipulability w of the last tick (computed when w_min > 0)
-F_REG, F_OK, F_W = 0, 1, 2
+#: F_W: the manipulability w of the last tick (computed when w_min > 0); F_CALLS: the robust law's
+#: filter updates (RobustState.calls: counted here, not by the Python around the call)
+F_REG, F_OK, F_W, F_CALLS = 0, 1, 2, 3
 #: output slots (τ, T, S, F_ext) written in turn, so that the arrays of a returned command stay
 #: valid for the next N_SLOTS − 1 ticks without a copy
 N_SLOTS = 8
@@ -1083,6 +1084,7 @@ def _law(t, q, v, qdd_meas, ideal, f3, fade, sens, P, I, W, m, l, lp, k):
             s += Gam[r, c] * null[c]
         tau[r] += s
     if robust:  # the filter update with the input held over the period (ZOH)
+        _v(W, I, W_FLAGS, 4)[F_CALLS] += 1.0
         rx = _v(W, I, W_RX, 2 * l)
         xn = _v(W, I, W_XNEW, 2 * l)
         Phi = _pm(P, I, P_PHI, 2 * l, 2 * l)
@@ -1747,20 +1749,6 @@ def safety_check(q, dq, ddq, has_ddq, C):
     return 0
 
 
-@njit(cache=True)
-def tick_filtered(t, q, v, pos, vel, acc, valid, f3, fade, w_min, slot, stamp, iaddr, fdq, aF, nF, aB, aT):
-    """:func:`tick`, then :func:`safety_filter_addr` on the slot's τ with (``q``, ``fdq``): the
-    law and the safety layer's torque filter of one tick in one call (``fdq``: the measured
-    joint velocity the filter damps with, not the estimate ``v`` the law may use). Returns 1 if
-    the law failed (M̂ or J M̂⁻¹Jᵀ not SPD; nothing filtered), 2 if the filter refused non-finite
-    inputs (its state untouched: the caller's numpy path names the fault), else 0."""
-    if not tick(t, q, v, pos, vel, acc, valid, f3, fade, w_min, slot, stamp, iaddr):
-        return 1
-    I = carray(_voidptr(iaddr), (H_SIZE,), dtype=np.int64)
-    tau = _sv(_mem(I[H_WADDR], 1), I, W_TAU, I[H_M])
-    return 2 if safety_filter_addr(tau, q, fdq, aF, nF, aB, aT) != 0 else 0
-
-
 def compile_tick() -> None:
     """Load (or, once, compile) :func:`tick` as ``Controller.policy`` calls it (ideal mode, at every
     integrator stage), before the loop starts: not inside the first paced tick."""
@@ -1771,15 +1759,3 @@ def compile_tick() -> None:
     a1, a2 = typeof(np.zeros(1)), typeof(np.zeros((1, 3)))
     f, i = types.float64, types.int64
     tick.compile((f, a1, a1, a2, a2, a2, typeof(np.zeros(1, dtype=bool)), a1, f, f, i, f, i))
-
-
-def compile_tick_filtered() -> None:
-    """Load (or, once, compile) :func:`tick_filtered` for contiguous float64 inputs, before the
-    first tick (what :func:`tick` gets from ``Controller.step``)."""
-    from numba import typeof
-
-    if tick_filtered.signatures:
-        return
-    a1, a2 = typeof(np.zeros(1)), typeof(np.zeros((1, 3)))
-    f, i = types.float64, types.int64
-    tick_filtered.compile((f, a1, a1, a2, a2, a2, typeof(np.zeros(1, dtype=bool)), a1, f, f, i, f, i, a1, i, i, i, i))

@@ -156,6 +156,24 @@ class RobustState:
     calls: int = 0
 
 
+class KernelRobustState(RobustState):
+    """A :class:`RobustState` whose arrays are views of the compiled tick's workspace and whose
+    ``calls`` is the kernel's own count of filter updates (``counter[index]``): counted in the
+    compiled call, not by the Python around it on every tick."""
+
+    def __init__(self, counter: np.ndarray, index: int, *fields) -> None:
+        self._counter, self._index = counter, index
+        super().__init__(*fields)
+
+    @property
+    def calls(self) -> int:
+        return int(self._counter[self._index])
+
+    @calls.setter
+    def calls(self, n: int) -> None:
+        self._counter[self._index] = float(n)
+
+
 class RobustLaw:
     """Eqs. (29)–(51): impedance filter, Kuo–Wang feedback E_V and the torque (48)–(51).
 

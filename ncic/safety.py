@@ -299,7 +299,7 @@ class SafetyLayer:
         self._addr = (_address(self._F), self._F.size, _address(self._B), _address(self.saturation_ticks))
         self._caddr = _address(self._C)
         #: :meth:`filter_torque`'s compiled state by address, for a kernel that runs the filter
-        #: inside the control tick (:func:`ncic.kernel.tick_filtered`, ``Controller.step``)
+        #: right after the control tick's kernel (``Controller.step``) or inside it (``tick_loop``)
         self.kernel_filter = self._addr
         # load (or, once, compile) the compiled paths now, not in the loop: on scratch state
         z = np.zeros(m)

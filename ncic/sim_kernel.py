@@ -465,19 +465,25 @@ class ClosedLoopKernel:
 def compile_stages() -> None:
     """Load (or, once, compile) :func:`cl_begin` and :func:`cl_stage` for the one signature
     :class:`ncic.closed_loop.ClosedLoopSim` calls them with (contiguous float64 state, a bool
-    clamp mask, Python floats and ints), before the loop starts."""
+    clamp mask, Python floats and ints), before the loop starts. Then compiling is off for both:
+    the lean tick's calls of cl_stage with constants (stage 0, ``SRC_FIRST``, ``False``) use
+    this one machine code instead of numba compiling cl_stage again for their literal types
+    (two more specialisations, ≈ 5 s of a cold compile)."""
     a1, b1 = typeof(np.zeros(1)), typeof(np.zeros(1, dtype=bool))
     f, i = types.float64, types.int64
     if not cl_begin.signatures:
         cl_begin.compile((a1, a1, a1, b1, f, f, i))
     if not cl_stage.signatures:
         cl_stage.compile((i, f, f, i, i, i, types.boolean, i))
+    cl_begin.disable_compile()
+    cl_stage.disable_compile()
 
 
 def compile_lean() -> None:
     """Load (or, once, compile) the lean tick's calls (:func:`cl_tick`, :func:`cl_law_stage`,
     :func:`cl_record`) for their one signature, before the loop starts; other types are refused
     (TypeError) rather than compiled inside the loop."""
+    compile_stages()  # first: the calls below link its one cl_stage
     a1 = typeof(np.zeros(1))
     f, i, b = types.float64, types.int64, types.boolean
     for fn, sig in ((cl_record, (f, a1, a1, b, i, i, f, f, f, i)), (cl_tick, (f, a1, a1, f, i, b, b, i, i, f, f, f, i)),

@@ -302,15 +302,17 @@ class TickPipeline:
                 self._lean = LeanSimTick.bind(self, self.backend, self.source)
 
     def _enable_fused(self) -> None:
-        """The safety filter runs inside the controller's kernel call (one compiled call per
-        control tick, :func:`ncic.kernel.tick_filtered`) when the layer is the compiled one of
-        the controller's m joints; loaded (or, once, compiled) here, not in the first tick."""
-        from ncic.kernel import compile_tick_filtered
+        """On the stage-by-stage path the controller's step runs the safety filter compiled, right
+        after its kernel (:func:`ncic.kernel.safety_filter_addr`, no numpy filter call) when the
+        layer is the compiled one of the controller's m joints; the tick kernel is loaded (or,
+        once, compiled) here, not in the first tick. (No third compiled entry that links the law
+        and the filter: numba re-optimises everything an entry links, ≈ 2 s of a cold compile.)"""
+        from ncic.kernel import compile_tick
 
         s = self.safety
         self._fused = type(s) is SafetyLayer and s.m == self.m and isinstance(self.ctrl, Controller)
         if self._fused:
-            compile_tick_filtered()
+            compile_tick()
             self._faddr = s.kernel_filter
 
     def _bind_loop(self, n_objects: int) -> None:
@@ -322,6 +324,7 @@ class TickPipeline:
             return
         self._loop = LoopKernel(self.m, self.safety, self._fade, ctrl._joint_est, n_objects)
         self._loop_step = ctrl.loop_step(self._loop, self._shape)
+        self._loop_starts = ctrl.starts
 
     # --- stages -------------------------------------------------------------------------
     def read(self, k: int | None = None) -> TickFrame:
@@ -531,7 +534,7 @@ class TickPipeline:
         stop has begun; :meth:`fault` reported it)."""
         dq, ctrl = frame.dq, self.ctrl
         loop_kernel = self._loop
-        if loop_kernel is not None and loop_kernel.joint_est is not ctrl._joint_est:  # the controller was restarted
+        if loop_kernel is not None and self._loop_starts != ctrl.starts:  # the controller was restarted
             self._bind_loop(ctrl.layout.p)
             loop_kernel = self._loop
         if loop_kernel is None:

@@ -251,7 +251,7 @@ def _filtered_run(monkeypatch, path: Path, sets: list[str], fused: bool) -> list
     (DEMO, []),
 ])
 def test_the_filter_inside_the_kernel_call_is_filter_torque(monkeypatch, path, sets):
-    """The safety filter run inside the controller's compiled call (ncic.kernel.tick_filtered)
+    """The safety filter run compiled right after the controller's kernel (Controller.step's filter_addr)
     gives bit for bit the torque, flags and counts of the separate ``filter_torque`` call."""
     fused = _filtered_run(monkeypatch, path, sets, True)
     plain = _filtered_run(monkeypatch, path, sets, False)

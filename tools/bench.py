@@ -76,7 +76,8 @@ TICK_CASES = ("planar4_1sphere", "planar4_8spheres", "dd3_robust_2spheres", "pan
 SIM_CASES = {"fig11": "config/paper/fig11a_alpha1.yaml", "panda": "config/panda_demo.yaml"}
 # name -> (description, comparison, threshold); value looked up by _target_values
 TARGETS = {"tick_ratio": "<= 3", "tick_p99": "<= 2", "tick_per_sphere": "<= 0.5",
-           "startup_s": "<= 1.5", "soak.growth_mb": "<= 1", "can.master_cpu_us": "<= 60"}  # sim.*: tools/bench_sim.py
+           "startup_s": "<= 1.5", "cold_start_s": "<= 20", "soak.growth_mb": "<= 1",
+           "can.master_cpu_us": "<= 60"}  # sim.*: tools/bench_sim.py
 #: sphere counts of the scaling table (Panda translation, half of them active)
 SCALING_K = (1, 8, 32, 64)
 
@@ -494,6 +495,59 @@ def bench_startup(quick: bool) -> dict:
     return out
 
 
+#: the startup child with numba's compile events timed: seconds per compiled function, its own
+#: part (callees compiled for it excluded) and with them
+_COLD_CHILD = r"""
+import time
+from numba.core import event
+_stack, _own, _with = [], {}, {}
+class _Timer(event.Listener):
+    def on_start(self, ev):
+        _stack.append([time.perf_counter(), 0.0])
+    def on_end(self, ev):
+        t0, inner = _stack.pop()
+        d = time.perf_counter() - t0
+        f = ev.data["dispatcher"].py_func
+        name = f.__module__ + "." + f.__name__
+        _own[name] = _own.get(name, 0.0) + d - inner
+        _with[name] = _with.get(name, 0.0) + d
+        if _stack:
+            _stack[-1][1] += d
+event.register("numba:compile", _Timer())
+""" + _STARTUP_CHILD.replace('"rc": rc}', '"rc": rc, "compile": {k: [_own[k], _with[k]] for k in _own}}')
+assert '"compile":' in _COLD_CHILD  # (the startup child's JSON line is where the times go)
+
+
+def bench_cold_start(quick: bool) -> dict:
+    """``ncic run config/demo.yaml`` from spawn to its first tick with an empty numba cache (a
+    fresh install: every kernel the run needs is compiled), its CPU time, the seconds numba spent
+    per compiled function, and the same start again on the cache that run wrote (warm)."""
+    import resource
+
+    with tempfile.TemporaryDirectory(prefix="ncic_cold_cache_") as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache, "NCIC_QUIET_COMPILE": "1"}
+        out: dict = {}
+        for label in ("cold", "warm"):
+            ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            t0 = time.time()
+            p = subprocess.run([PY, "-c", _COLD_CHILD], cwd=ROOT, capture_output=True, text=True, timeout=600,
+                               env=env)
+            ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            line = next((ln for ln in p.stdout.splitlines() if ln.startswith("NCIC_BENCH ")), None)
+            if line is None or p.returncode != 0:
+                return {"error": (p.stderr or p.stdout)[-800:]}
+            d = json.loads(line[len("NCIC_BENCH "):])
+            out[f"{label}_start_s"] = d["t_first_tick"] - t0
+            out[f"{label}_cpu_s"] = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
+            comp = d["compile"]
+            out[f"{label}_compile_s"] = sum(own for own, _ in comp.values())
+            if label == "cold":
+                out["compiled_functions"] = len(comp)
+                out["compile_top"] = [{"function": k, "own_s": v[0], "with_callees_s": v[1]}
+                                      for k, v in sorted(comp.items(), key=lambda kv: -kv[1][0])[:12]]
+    return out
+
+
 # ------------------------------------------------------------------------------------------
 # soak
 # ------------------------------------------------------------------------------------------
@@ -624,6 +678,13 @@ def _fmt_startup(st: dict) -> str:
             f"{st['import_s']:.3f} s); `ncic run --duration 0.001` wall {st['cli_wall_s']:.3f} s")
 
 
+def _fmt_cold(cs: dict) -> str:
+    top = ", ".join(f"{r['function'].rsplit('.', 1)[-1]} {r['own_s']:.1f}" for r in cs["compile_top"][:6])
+    return (f"empty numba cache: first tick {cs['cold_start_s']:.1f} s after spawn ({cs['cold_cpu_s']:.1f} s CPU, "
+            f"{cs['cold_compile_s']:.1f} s compiling {cs['compiled_functions']} functions; most: {top} s); "
+            f"then on that cache {cs['warm_start_s']:.2f} s")
+
+
 def _fmt_soak(sk: dict) -> str:
     ex = (f" (stopped at the {sk['max_wall_s']:g} s wall budget, extrapolated to "
           f"{sk['t2_requested_s'] - sk['t1_requested_s']:g} s: "
@@ -659,8 +720,8 @@ def _fmt_can(cn: dict) -> str:
 
 
 #: the one-line sections of the table after the tick and sim rows, in print order
-_SECTION_FORMATS = (("startup", _fmt_startup), ("soak", _fmt_soak), ("loop", _fmt_loop), ("record", _fmt_record),
-                    ("can", _fmt_can))
+_SECTION_FORMATS = (("startup", _fmt_startup), ("cold_start", _fmt_cold), ("soak", _fmt_soak), ("loop", _fmt_loop),
+                    ("record", _fmt_record), ("can", _fmt_can))
 
 
 def targets(res: dict) -> list[dict]:
@@ -679,6 +740,8 @@ def targets(res: dict) -> list[dict]:
     rows += bs.target_rows(res.get("sim", {}))
     if "startup_s" in res:
         rows.append({"name": "startup_s", "value": res["startup_s"], "target": TARGETS["startup_s"]})
+    if "cold_start_s" in res:
+        rows.append({"name": "cold_start_s", "value": res["cold_start_s"], "target": TARGETS["cold_start_s"]})
     for r in res.get("can", {}).get("rows", []):  # the master side's CPU per cycle, 7 drives, lean codec
         if r.get("drives") == 7 and "cpu_master_p50_us" in r:
             rows.append({"name": "can.7_drives.master_cpu_us", "value": r["cpu_master_p50_us"],
@@ -741,7 +804,8 @@ def table(res: dict) -> str:
     for name, fmt in _SECTION_FORMATS:
         r = res.get(name)
         if r:
-            L.append(f"{name:<12} " + (f"ERROR {r['error'][-200:]}" if "error" in r else fmt(r)))
+            L.append(f"{name:<12} " + (f"ERROR {r['error'][-200:]}" if "error" in r else
+                                       f"skipped: {r['skipped']}" if "skipped" in r else fmt(r)))
     tg = res.get("targets", [])
     if tg:
         L.append("")
@@ -792,7 +856,7 @@ def machine_stalls(seconds: float = 0.3) -> dict:
 # ------------------------------------------------------------------------------------------
 def all_names() -> list[str]:
     return ([f"tick.{c}" for c in TICK_CASES] + ["tick.scaling"] + [f"sim.{c}" for c in SIM_CASES]
-            + ["startup", "loop", "record", "can", "soak"])
+            + ["startup", "cold_start", "loop", "record", "can", "soak"])
 
 
 def selected(names: list[str], only: str | None) -> list[str]:
@@ -865,6 +929,13 @@ def main(argv: list[str] | None = None) -> int:
                 res["startup"] = bench_startup(a.quick)
                 if "startup_s" in res["startup"]:
                     res["startup_s"] = res["startup"]["startup_s"]
+            elif n == "cold_start":
+                if a.quick and not a.only:
+                    res["cold_start"] = {"skipped": "--quick (a cold compile takes ~40 s; --only cold_start runs it)"}
+                else:
+                    res["cold_start"] = bench_cold_start(a.quick)
+                    if "cold_start_s" in res["cold_start"]:
+                        res["cold_start_s"] = res["cold_start"]["cold_start_s"]
             elif n == "soak":
                 res["soak"] = bench_soak(a.quick, *soak_t, a.soak_max_wall)
             elif n == "loop":
