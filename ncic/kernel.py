@@ -53,10 +53,10 @@ from numba.extending import intrinsic
 (H_M, H_L, H_LP, H_K, H_POSE, H_EE, H_FULL, H_JIMP, H_EXACT, H_ROBUST, H_REN, H_TRAJ, H_NJ,
  H_AM, H_ANLE, H_AG, H_AJ, H_ADJ, H_AOMI, H_NV, H_ANYDESIGN, H_EEPT, H_WADDR, H_PADDR,
  H_IADDR, H_MODE, H_SENS, H_QDDADDR, H_PLADDR, H_NPL, H_SLOT, H_ROWADDR, H_ROWSIZE, H_OE, H_OE_SO, H_OE_NO,
- H_OE_S1, H_OE_N1, H_OE_S2, H_OE_N2) = range(40)
+ H_OE_S1, H_OE_N1, H_OE_S2, H_OE_N2, H_TICKFN) = range(41)
 ROW_FIELDS = ("t", "qdd", "tau", "X", "Xd", "Xdot", "centres", "forces", "active", "distance", "fade",
               "regularised", "Xv", "e", "EV")
-H_ROW = 40  # 15 row offsets (−1: field absent)
+H_ROW = 41  # 15 row offsets (−1: field absent)
 H_POFF = H_ROW + len(ROW_FIELDS)
 
 P_PARTS = ("Me_inv", "MeinvKe", "MeinvBe", "Mj", "Bj", "Kj", "alpha", "damping", "theta_d", "X0", "X1",
@@ -125,9 +125,23 @@ def _voidptr(typingctx, src):
     return sig, codegen
 
 
-@njit(cache=True, inline="always")
-def _mem(addr, n):
-    return carray(_voidptr(addr), (n,), dtype=np.float64)
+@intrinsic
+def _mem(typingctx, addr, n):
+    """int64 address, length n -> the float64 (n,) array there (``carray(_voidptr(addr), (n,))``
+    emitted as LLVM directly: nothing to inline and type at each use; no reference count)."""
+    arrty = types.Array(types.float64, 1, "C")
+
+    def codegen(context, builder, sig, args):
+        ptr = builder.inttoptr(context.cast(builder, args[0], sig.args[0], types.int64),
+                               context.get_data_type(types.float64).as_pointer())
+        n = context.cast(builder, args[1], sig.args[1], types.intp)
+        item = context.get_constant(types.intp, 8)
+        ary = context.make_array(arrty)(context, builder)
+        context.populate_array(ary, data=ptr, shape=cgutils.pack_array(builder, [n]),
+                               strides=cgutils.pack_array(builder, [item]), itemsize=item, meminfo=None)
+        return ary._getvalue()
+
+    return arrty(addr, n), codegen
 
 
 def address(a: np.ndarray) -> int:
@@ -269,41 +283,71 @@ _TAYLOR3 = float(np.finfo(np.float64).eps ** (1.0 / 4.0))
 # --------------------------------------------------------------------------------------------
 # views of the flat arrays
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, inline="always")
-def _v(W, I, part, n):
-    # carray over the workspace's address: no reshape, no reference counting (W lives in TickKernel)
-    return carray(_voidptr(I[H_WADDR] + 8 * I[H_WOFF + part]), (n,), dtype=np.float64)
+def _view_codegen(addr_slot: int, off_slot: int, dtype, ndim: int, slotted: bool, first: int):
+    """LLVM of a view (see :func:`_view_intrinsic`): args ([X,] I, part, *shape), I at ``first``."""
+    arrty = types.Array(dtype, ndim, "C")
+
+    def codegen(context, builder, sig, args):
+        i64 = types.int64
+        sig_args, args = sig.args[first:], args[first:]
+        Iary = context.make_array(sig_args[0])(context, builder, args[0])
+
+        def load(idx):
+            return builder.load(cgutils.gep(builder, Iary.data, idx))
+
+        part = context.cast(builder, args[1], sig_args[1], i64)
+        dims = [context.cast(builder, a, t, types.intp) for a, t in zip(args[2:], sig_args[2:])]
+        off = load(builder.add(part, context.get_constant(i64, off_slot)))
+        if slotted:
+            off = builder.add(off, builder.mul(dims[0], load(context.get_constant(i64, H_SLOT))))
+        item = context.get_abi_sizeof(context.get_data_type(dtype))
+        base = load(context.get_constant(i64, addr_slot))
+        addr = builder.add(base, builder.mul(off, context.get_constant(i64, item)))
+        strides, stride = [], context.get_constant(types.intp, item)
+        for d in reversed(dims):  # C order: item · the product of the later dimensions
+            strides.insert(0, stride)
+            stride = builder.mul(stride, d)
+        ary = context.make_array(arrty)(context, builder)
+        context.populate_array(ary, data=builder.inttoptr(addr, context.get_data_type(dtype).as_pointer()),
+                               shape=cgutils.pack_array(builder, dims), strides=cgutils.pack_array(builder, strides),
+                               itemsize=context.get_constant(types.intp, item), meminfo=None)
+        return ary._getvalue()
+
+    return arrty, codegen
 
 
-@njit(cache=True, inline="always")
-def _m(W, I, part, r, c):
-    return carray(_voidptr(I[H_WADDR] + 8 * I[H_WOFF + part]), (r, c), dtype=np.float64)
+def _view_intrinsic(addr_slot: int, off_slot: int, dtype, ndim: int, slotted: bool = False, flat_arg: bool = True):
+    """An intrinsic ``f(X, I, part, *shape)``: the C-contiguous array of ``dtype`` and that shape
+    at address ``I[addr_slot] + itemsize · (I[off_slot + part] (+ n · I[H_SLOT] when slotted))``
+    (``X``, the flat array, is not read: its address is in I; ``flat_arg`` False: no X).
+
+    It is what ``carray(_voidptr(...), shape)`` gives, emitted as LLVM directly: no numba IR to
+    inline and type again at each of the ~160 uses (the front end of a cold compile), and, as
+    with carray, no reference count."""
+    arrty, codegen = _view_codegen(addr_slot, off_slot, dtype, ndim, slotted, 1 if flat_arg else 0)
+    if not flat_arg:
+        def typer(typingctx, I, part, n):
+            return arrty(I, part, n), codegen
+    elif ndim == 1:
+        def typer(typingctx, X, I, part, n):
+            return arrty(X, I, part, n), codegen
+    elif ndim == 2:
+        def typer(typingctx, X, I, part, r, c):
+            return arrty(X, I, part, r, c), codegen
+    else:
+        def typer(typingctx, X, I, part, a, r, c):
+            return arrty(X, I, part, a, r, c), codegen
+    return intrinsic(typer)
 
 
-@njit(cache=True, inline="always")
-def _t3(W, I, part, a, r, c):
-    return carray(_voidptr(I[H_WADDR] + 8 * I[H_WOFF + part]), (a, r, c), dtype=np.float64)
-
-
-@njit(cache=True, inline="always")
-def _sv(W, I, part, n):
-    """The current output slot (I[H_SLOT]) of a slotted part, as a flat (n,) array."""
-    return carray(_voidptr(I[H_WADDR] + 8 * (I[H_WOFF + part] + n * I[H_SLOT])), (n,), dtype=np.float64)
-
-
-@njit(cache=True, inline="always")
-def _pv(P, I, part, n):
-    return carray(_voidptr(I[H_PADDR] + 8 * I[H_POFF + part]), (n,), dtype=np.float64)
-
-
-@njit(cache=True, inline="always")
-def _pm(P, I, part, r, c):
-    return carray(_voidptr(I[H_PADDR] + 8 * I[H_POFF + part]), (r, c), dtype=np.float64)
-
-
-@njit(cache=True, inline="always")
-def _iv(I, part, n):
-    return carray(_voidptr(I[H_IADDR] + 8 * I[H_IOFF + part]), (n,), dtype=np.int64)
+#: the views of the flat arrays: workspace W (and its current output slot), parameters P, integers I
+_v = _view_intrinsic(H_WADDR, H_WOFF, types.float64, 1)
+_m = _view_intrinsic(H_WADDR, H_WOFF, types.float64, 2)
+_t3 = _view_intrinsic(H_WADDR, H_WOFF, types.float64, 3)
+_sv = _view_intrinsic(H_WADDR, H_WOFF, types.float64, 1, slotted=True)
+_pv = _view_intrinsic(H_PADDR, H_POFF, types.float64, 1)
+_pm = _view_intrinsic(H_PADDR, H_POFF, types.float64, 2)
+_iv = _view_intrinsic(H_IADDR, H_IOFF, types.int64, 1, flat_arg=False)
 
 
 # --------------------------------------------------------------------------------------------
@@ -751,9 +795,12 @@ def _opspace(W, I, m, l, w_min):
                     Gam[r, c] -= arb * Bm[b, c]
 
 
-@njit(cache=True)
-def tick(t, q, v, pos, vel, acc, valid, f3, fade, w_min, slot, stamp, iaddr):
-    """One control tick (see module docstring). Returns False if M̂ or J M̂⁻¹Jᵀ is not SPD.
+def _tick_c(t, qa, va, pa, vla, aa, vda, p, f3a, fade, w_min, slot, stamp, iaddr):
+    """One control tick (see module docstring), compiled as a C function (:func:`tick_fn_address`;
+    :func:`tick` is its caller with arrays): ``qa``, ``va``, ``f3a`` the addresses of θ (m,), θ̇ (m,)
+    and F_ext (3,); ``pa``, ``vla``, ``aa``, ``vda`` of the p object points' positions, velocities,
+    accelerations (p, 3) and valid flags (p,). Returns :data:`TICK_OK`, or :data:`TICK_NOT_SPD`
+    if M̂ or J M̂⁻¹Jᵀ is not SPD.
 
     ``iaddr``: address of the kernel's integer parameters I (:class:`TickKernel`), which hold the
     addresses of P, W, the record row, Pinocchio's buffers and the planes; ``slot`` the output
@@ -767,6 +814,12 @@ def tick(t, q, v, pos, vel, acc, valid, f3, fade, w_min, slot, stamp, iaddr):
     manipulability below which the operational space is regularised (:func:`_opspace`; 0: never).
     """
     I = carray(_voidptr(iaddr), (H_SIZE,), dtype=np.int64)
+    m = I[H_M]
+    q, v, f3 = _mem(qa, m), _mem(va, m), _mem(f3a, 3)
+    pos = carray(_voidptr(pa), (p, 3), dtype=np.float64)
+    vel = carray(_voidptr(vla), (p, 3), dtype=np.float64)
+    acc = carray(_voidptr(aa), (p, 3), dtype=np.float64)
+    valid = carray(_voidptr(vda), (p,), dtype=np.bool_)
     I[H_SLOT] = slot
     po = I[H_OE]
     if po > 0:
@@ -893,14 +946,69 @@ def tick(t, q, v, pos, vel, acc, valid, f3, fade, w_min, slot, stamp, iaddr):
     # --- operational space
     _opspace(W, I, m, l, w_min)
     if flags[F_OK] == 0.0:
-        return False
+        return TICK_NOT_SPD
     _law(t, q, v, qdd, ideal, f3, fade, sens, P, I, W, m, l, lp, k)
     fo = _sv(W, I, W_FEXT, 3)
     for a in range(3):
         fo[a] = f3[a]
     # --- the record row
     _row(t, fade, P, I, W, row, m, l, lp, k)
-    return True
+    return TICK_OK
+
+
+#: returns of :func:`_tick_c` (0: it raised; numba's C wrapper then prints the exception and
+#: returns 0)
+TICK_OK, TICK_NOT_SPD = 1, 2
+#: the C signature of :func:`_tick_c`: t, the addresses of q, v, positions, velocities,
+#: accelerations, valid, the points p, the address of f3, fade, w_min, slot, stamp, iaddr
+_TICK_SIG = types.int64(types.float64, *(types.int64,) * 8, types.float64, types.float64, types.int64,
+                        types.float64, types.int64)
+
+
+@intrinsic
+def _call_tick(typingctx, fn, t, qa, va, pa, vla, aa, vda, p, f3a, fade, w_min, slot, stamp, iaddr):
+    """Call the C function at address ``fn`` with :data:`_TICK_SIG` (the compiled :func:`_tick_c`)."""
+    sig = types.int64(fn, t, qa, va, pa, vla, aa, vda, p, f3a, fade, w_min, slot, stamp, iaddr)
+
+    def codegen(context, builder, sig, args):
+        from llvmlite import ir
+
+        fnty = ir.FunctionType(context.get_value_type(_TICK_SIG.return_type),
+                               [context.get_value_type(a) for a in _TICK_SIG.args])
+        ptr = builder.inttoptr(context.cast(builder, args[0], sig.args[0], types.int64), fnty.as_pointer())
+        vals = [context.cast(builder, a, at, ct) for a, at, ct in zip(args[1:], sig.args[1:], _TICK_SIG.args)]
+        return builder.call(ptr, vals)
+
+    return sig, codegen
+
+
+_tick_cfunc = None
+
+
+def tick_fn_address() -> int:
+    """The address of :func:`_tick_c` compiled as a C function (numba ``cfunc``, cached on disk
+    like the rest; compiled, or loaded, at the first call)."""
+    global _tick_cfunc
+    if _tick_cfunc is None:
+        from numba import cfunc
+
+        _tick_cfunc = cfunc(_TICK_SIG, cache=True)(_tick_c)
+    return _tick_cfunc.address
+
+
+@njit(cache=True)
+def tick(t, q, v, pos, vel, acc, valid, f3, fade, w_min, slot, stamp, iaddr):
+    """One control tick (see :func:`_tick_c`, module docstring). Returns False if M̂ or J M̂⁻¹Jᵀ is
+    not SPD (or the tick raised: numba printed it).
+
+    The tick itself is compiled once, as a C function whose address is in ``I[H_TICKFN]``: every
+    compiled caller (this, :func:`ncic.kernel_loop.tick_loop`, the lean simulated tick's stages)
+    calls it there instead of linking it in, which would have numba optimise and generate the
+    whole law again for each (≈ 2–3 s of a cold compile apiece)."""
+    I = carray(_voidptr(iaddr), (H_SIZE,), dtype=np.int64)
+    return _call_tick(I[H_TICKFN], t, q.ctypes.data, v.ctypes.data, pos.ctypes.data, vel.ctypes.data,
+                      acc.ctypes.data, valid.ctypes.data, pos.shape[0], f3.ctypes.data, fade, w_min, slot, stamp,
+                      iaddr) == TICK_OK
 
 
 @njit(cache=True)
@@ -1247,12 +1355,12 @@ def _row(t, fade, P, I, W, row, m, l, lp, k):
 def cache_is_warm() -> bool:
     """Whether numba's on-disk cache already holds the tick and safety kernels (else the first
     call compiles them: tens of seconds once, then a fraction of a second per process)."""
-    for fn in (tick, safety_filter_addr, safety_check_addr):
-        try:
-            path = Path(fn._cache._cache_path)  # numba's FunctionCache location
-        except AttributeError:
-            return True
-        if not (path.is_dir() and any(path.glob(f"{Path(__file__).stem}.{fn.__name__}-*.nbi"))):
+    try:
+        path = Path(tick._cache._cache_path)  # numba's FunctionCache location (the same for all here)
+    except AttributeError:
+        return True
+    for name in ("_tick_c", "tick", "safety_filter_addr", "safety_check_addr"):  # (_tick_c: the cfunc)
+        if not (path.is_dir() and any(path.glob(f"{Path(__file__).stem}.{name}-*.nbi"))):
             return False
     return True
 
@@ -1463,6 +1571,7 @@ class TickKernel:
         self.I = np.concatenate([head, Ia])
         # the kernel reads its three arrays by address (they live as long as this object)
         self.I[H_WADDR], self.I[H_PADDR], self.I[H_IADDR] = address(self.W), address(self.P), address(self.I)
+        self.I[H_TICKFN] = tick_fn_address()
         self.iaddr = address(self.I)
         self.I[H_MODE] = mode
         self.I[H_SENS] = int(bool(sens))
