@@ -987,12 +987,16 @@ _tick_cfunc = None
 
 def tick_fn_address() -> int:
     """The address of :func:`_tick_c` compiled as a C function (numba ``cfunc``, cached on disk
-    like the rest; compiled, or loaded, at the first call)."""
+    like the rest; compiled, or loaded, at the first call, and then the process waits for a
+    second one compiling the other kernels, if :func:`announce_compile` started one)."""
     global _tick_cfunc
     if _tick_cfunc is None:
         from numba import cfunc
 
         _tick_cfunc = cfunc(_TICK_SIG, cache=True)(_tick_c)
+        from ncic import precompile
+
+        precompile.wait()  # a cold cache: what the second process compiled meanwhile is loaded, not compiled
     return _tick_cfunc.address
 
 
@@ -1369,12 +1373,18 @@ _announced = False
 
 
 def announce_compile(stream=None) -> None:
-    """One line on stderr the first time this process must compile the kernels (cold cache)."""
+    """One line on stderr the first time this process must compile the kernels (cold cache), and
+    the second process that compiles the kernels around the tick meanwhile (:mod:`ncic.precompile`)."""
     global _announced
-    if _announced or os.environ.get("NCIC_QUIET_COMPILE"):
+    if _announced:
         return
     _announced = True
-    if not cache_is_warm():
+    if cache_is_warm():
+        return
+    from ncic import precompile
+
+    precompile.start_background()
+    if not os.environ.get("NCIC_QUIET_COMPILE"):
         message = "ncic: compiling the control kernels (numba, once; cached for later runs)"
         if stream is not None:
             stream.write(message + "\n")
@@ -1383,6 +1393,7 @@ def announce_compile(stream=None) -> None:
             from ncic.report import reporter
 
             reporter.err(message, flush=True)
+    tick_fn_address()  # the tick first (the longer part), before anything the second process compiles
 
 
 # --------------------------------------------------------------------------------------------

@@ -15,9 +15,12 @@ their dispatchers show no signature here; a cold compile, which would list them,
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -53,3 +56,42 @@ def test_each_kernel_has_one_signature():
     for name in ("ncic.sim_kernel.cl_stage", "ncic.sim_kernel.cl_begin", "ncic.sim_kernel.cl_tick",
                  "ncic.kernel_loop.tick_loop"):
         assert sigs[name][1] is False, f"{name} may still compile another specialisation"
+
+
+_COLD = r"""
+import json, sys
+from numba.core import event
+compiled = []
+class _L(event.Listener):
+    def on_start(self, ev):
+        pass
+    def on_end(self, ev):
+        f = ev.data["dispatcher"].py_func
+        compiled.append(f.__module__ + "." + f.__name__)
+event.register("numba:compile", _L())
+from ncic.cli import main
+rc = main(["run", "config/demo.yaml", "--duration", "0.01", "--no-record", "--quiet", "--fast"])
+print("COMPILED " + json.dumps(compiled))
+sys.exit(rc)
+"""
+
+
+@pytest.mark.slow
+def test_cold_cache_compiles_the_law_and_the_rest_in_a_second_process(tmp_path):
+    """An empty numba cache (a fresh install): the run says once that it compiles, compiles the
+    tick, and loads the law and the kernels around the tick that the second process
+    (ncic.precompile) compiled meanwhile into the same cache, instead of compiling them again."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    env.pop("NCIC_QUIET_COMPILE", None)
+    env.pop("NCIC_PRECOMPILE", None)
+    p = subprocess.run([sys.executable, "-c", _COLD], cwd=ROOT, capture_output=True, text=True, timeout=600,
+                       env=env)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert p.stderr.count("ncic: compiling the control kernels") == 1, p.stderr[-2000:]
+    main_compiled = set(json.loads(next(ln for ln in p.stdout.splitlines() if ln.startswith("COMPILED "))[9:]))
+    assert "ncic.kernel._forces" in main_compiled  # (this process did compile the tick)
+    for name in ("ncic.kernel._law", "ncic.kernel._sensitivities", "ncic.sim_kernel.cl_stage",
+                 "ncic.sim_kernel.cl_tick", "ncic.kernel_loop.tick_loop", "ncic.kernel.safety_filter"):
+        assert name not in main_compiled, (name, sorted(main_compiled))
+    cached = {f.name.split("-")[0] for f in (tmp_path / "cache").rglob("*.nbi")}
+    assert {"kernel._law", "kernel._tick_c", "sim_kernel.cl_tick", "kernel_loop.tick_loop"} <= cached, cached
