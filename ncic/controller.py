@@ -351,8 +351,8 @@ class Controller:
 
         ``filter_addr`` (:attr:`ncic.safety.SafetyLayer.kernel_filter`) with ``filter_dq`` (the
         measured velocity, shape (m,)): on a control tick the kernel also runs the safety layer's
-        ``filter_torque(τ, q, filter_dq)`` compiled (:func:`ncic.kernel.safety_filter_addr`, on the
-        command's τ in place) and :attr:`filtered` is True: the filtered torque is in the layer's output buffer. False
+        ``filter_torque(τ, q, filter_dq)`` compiled, right after the kernel (:func:`ncic.kernel.safety_filter_addr`
+        on the command's τ) and :attr:`filtered` is True: the filtered torque is in the layer's output buffer. False
         (a held tick, or the filter refused non-finite inputs): the caller filters as usual.
         """
         self.fade = fade
@@ -460,7 +460,7 @@ class Controller:
         the tick's Python part is a third of a small arm's tick (attribute look-ups and calls of
         ~50 ns each; README "Performance")."""
         tk = self._tk
-        model, data, iaddr, laddr = tk.model, tk.data, tk.iaddr, lk.laddr
+        model, data, laddr = tk.model, tk.data, lk.laddr
         je = self._joint_est
         v_fir = je._y1 if je is not None else None  # the FIR's θ̇ (a view of its state: fixed)
         zero_pos = self._zero_pos
@@ -494,7 +494,7 @@ class Controller:
                     vel = acc = zero_pos if pos.shape == zero_pos.shape else np.zeros_like(pos)
             if v_fir is not None:  # check + joint FIR first: Pinocchio needs the estimated θ̇
                 try:
-                    r = tick_pre(q, dq, valid, pre_ddq if ddq else pre_plain, iaddr, laddr)
+                    r = tick_pre(q, dq, valid, pre_ddq if ddq else pre_plain, laddr)
                 except TypeError:
                     return None
                 if r < 0:
@@ -513,7 +513,7 @@ class Controller:
                 tk.bind_row(self.row)
             try:
                 r = tick_loop(t, q, dq, pos, vel, acc, valid, state.f_ext, float(objects.stamp),
-                              self.manipulability_min, stage, iaddr, laddr)
+                              self.manipulability_min, stage, laddr)
             except TypeError:  # (the pre-stage took the same types: only without the joint FIR)
                 return None
             if r < 0:

@@ -125,21 +125,31 @@ def _voidptr(typingctx, src):
     return sig, codegen
 
 
+def _emit_array(context, builder, arrty, addr, dims):
+    """LLVM: the C-contiguous array of type ``arrty`` and shape ``dims`` (intp values) at the int64
+    address ``addr``, without a reference count (what ``carray`` builds)."""
+    dtype = context.get_data_type(arrty.dtype)
+    item = context.get_abi_sizeof(dtype)
+    strides, stride = [], context.get_constant(types.intp, item)
+    for d in reversed(dims):  # C order: item · the product of the later dimensions
+        strides.insert(0, stride)
+        stride = builder.mul(stride, d)
+    ary = context.make_array(arrty)(context, builder)
+    context.populate_array(ary, data=builder.inttoptr(addr, dtype.as_pointer()),
+                           shape=cgutils.pack_array(builder, dims), strides=cgutils.pack_array(builder, strides),
+                           itemsize=context.get_constant(types.intp, item), meminfo=None)
+    return ary._getvalue()
+
+
 @intrinsic
 def _mem(typingctx, addr, n):
     """int64 address, length n -> the float64 (n,) array there (``carray(_voidptr(addr), (n,))``
-    emitted as LLVM directly: nothing to inline and type at each use; no reference count)."""
+    emitted as LLVM directly: nothing to inline and type at each use)."""
     arrty = types.Array(types.float64, 1, "C")
 
     def codegen(context, builder, sig, args):
-        ptr = builder.inttoptr(context.cast(builder, args[0], sig.args[0], types.int64),
-                               context.get_data_type(types.float64).as_pointer())
-        n = context.cast(builder, args[1], sig.args[1], types.intp)
-        item = context.get_constant(types.intp, 8)
-        ary = context.make_array(arrty)(context, builder)
-        context.populate_array(ary, data=ptr, shape=cgutils.pack_array(builder, [n]),
-                               strides=cgutils.pack_array(builder, [item]), itemsize=item, meminfo=None)
-        return ary._getvalue()
+        return _emit_array(context, builder, arrty, context.cast(builder, args[0], sig.args[0], types.int64),
+                           [context.cast(builder, args[1], sig.args[1], types.intp)])
 
     return arrty(addr, n), codegen
 
@@ -300,18 +310,9 @@ def _view_codegen(addr_slot: int, off_slot: int, dtype, ndim: int, slotted: bool
         off = load(builder.add(part, context.get_constant(i64, off_slot)))
         if slotted:
             off = builder.add(off, builder.mul(dims[0], load(context.get_constant(i64, H_SLOT))))
-        item = context.get_abi_sizeof(context.get_data_type(dtype))
-        base = load(context.get_constant(i64, addr_slot))
-        addr = builder.add(base, builder.mul(off, context.get_constant(i64, item)))
-        strides, stride = [], context.get_constant(types.intp, item)
-        for d in reversed(dims):  # C order: item · the product of the later dimensions
-            strides.insert(0, stride)
-            stride = builder.mul(stride, d)
-        ary = context.make_array(arrty)(context, builder)
-        context.populate_array(ary, data=builder.inttoptr(addr, context.get_data_type(dtype).as_pointer()),
-                               shape=cgutils.pack_array(builder, dims), strides=cgutils.pack_array(builder, strides),
-                               itemsize=context.get_constant(types.intp, item), meminfo=None)
-        return ary._getvalue()
+        item = context.get_constant(i64, context.get_abi_sizeof(context.get_data_type(dtype)))
+        addr = builder.add(load(context.get_constant(i64, addr_slot)), builder.mul(off, item))
+        return _emit_array(context, builder, arrty, addr, dims)
 
     return arrty, codegen
 
@@ -322,8 +323,7 @@ def _view_intrinsic(addr_slot: int, off_slot: int, dtype, ndim: int, slotted: bo
     (``X``, the flat array, is not read: its address is in I; ``flat_arg`` False: no X).
 
     It is what ``carray(_voidptr(...), shape)`` gives, emitted as LLVM directly: no numba IR to
-    inline and type again at each of the ~160 uses (the front end of a cold compile), and, as
-    with carray, no reference count."""
+    inline and type again at each of its ~160 uses (the front end of a cold compile)."""
     arrty, codegen = _view_codegen(addr_slot, off_slot, dtype, ndim, slotted, 1 if flat_arg else 0)
     if not flat_arg:
         def typer(typingctx, I, part, n):

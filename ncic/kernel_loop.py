@@ -82,8 +82,8 @@ def depend_on_source(functions, *modules) -> None:
 
 
 # L: addresses and flags
-(L_AF, L_NF, L_AB, L_AT, L_AC, L_FIR, L_A1, L_N1, L_A2, L_N2, L_AY1, L_AFADE, L_ATAU) = range(13)
-L_SIZE = 13
+(L_AF, L_NF, L_AB, L_AT, L_AC, L_FIR, L_A1, L_N1, L_A2, L_N2, L_AY1, L_AFADE, L_ATAU, L_IADDR) = range(14)
+L_SIZE = 14
 # fade state (float64): timeout, fade_s, value, has_value, t_prev, last fade, objects present
 FD_TIMEOUT, FD_FADE_S, FD_VALUE, FD_HAS, FD_TPREV, FD_OUT, FD_ON = range(7)
 #: stage bits of :func:`tick_loop`
@@ -142,7 +142,7 @@ def _before_law(q, dq, valid, stage, L, I, m, W):
 
 
 @njit(cache=True)
-def tick_loop(t, q, dq, pos, vel, acc, valid, f3, stamp, w_min, stage, iaddr, laddr):
+def tick_loop(t, q, dq, pos, vel, acc, valid, f3, stamp, w_min, stage, laddr):
     """One tick of the pipeline (module docstring); returns the output slot (≥ 0) or
     :data:`R_STATE` (state check failed, nothing advanced), :data:`R_LAW` (M̂ or J M̂⁻¹Jᵀ not
     SPD), :data:`R_FILTER` (the filter refused a non-finite τ, its state untouched),
@@ -154,6 +154,7 @@ def tick_loop(t, q, dq, pos, vel, acc, valid, f3, stamp, w_min, stage, iaddr, la
     is the FIR's when ``L[L_FIR]``, else ``dq``). A reading with a valid point is the last valid
     one: the fade's age is ``t − stamp``."""
     L = carray(_voidptr(laddr), (L_SIZE,), dtype=np.int64)
+    iaddr = L[L_IADDR]
     I = carray(_voidptr(iaddr), (H_SIZE,), dtype=np.int64)
     m = I[H_M]
     W = _mem(I[H_WADDR], 1)
@@ -183,13 +184,13 @@ def tick_loop(t, q, dq, pos, vel, acc, valid, f3, stamp, w_min, stage, iaddr, la
 
 
 @njit(cache=True)
-def tick_pre(q, dq, valid, stage, iaddr, laddr):
+def tick_pre(q, dq, valid, stage, laddr):
     """The first half of :func:`tick_loop` with the joint FIR (the dropout rule, stage bits
     :data:`S_CHECK`, :data:`S_DDQ`, :data:`S_FIR`) in a call with only the arrays it reads
     (dispatch cost grows per argument). Returns 0, :data:`R_DROPOUT` or :data:`R_STATE`
     (nothing advanced)."""
     L = carray(_voidptr(laddr), (L_SIZE,), dtype=np.int64)
-    I = carray(_voidptr(iaddr), (H_SIZE,), dtype=np.int64)
+    I = carray(_voidptr(L[L_IADDR]), (H_SIZE,), dtype=np.int64)
     m = I[H_M]
     return _before_law(q, dq, valid, stage, L, I, m, _mem(I[H_WADDR], 1))
 
@@ -202,7 +203,7 @@ class LoopKernel:
     over when a tick takes the numpy path); ``joint_est``: the controller's JointEstimator or
     None; ``n_objects``: object points of the run (0: the fade is 1)."""
 
-    def __init__(self, m: int, safety, fade, joint_est, n_objects: int) -> None:
+    def __init__(self, m: int, safety, fade, joint_est, n_objects: int, iaddr: int) -> None:
         aF, nF, aB, aT = safety.kernel_filter
         self.fade_state = np.zeros(7)
         fs = self.fade_state
@@ -220,6 +221,7 @@ class LoopKernel:
             Lv[L_AY1] = address(joint_est._y1)
         Lv[L_AFADE] = address(self.fade_state)
         Lv[L_ATAU] = address(self.tau_ring)
+        Lv[L_IADDR] = iaddr  # the controller's tick kernel (its I): fewer arguments per call
         self.L = Lv
         self.laddr = address(Lv)
         self.safety, self.joint_est = safety, joint_est  # (their arrays are read by address)
@@ -314,7 +316,7 @@ def compile_tick_loop() -> None:
         tick_stats.compile((a1, i, i))
     if tick_loop.signatures and tick_pre.signatures:
         return
-    tick_loop.compile((f, a1, a1, a2, a2, a2, typeof(np.zeros(1, dtype=bool)), a1, f, f, i, i, i))
+    tick_loop.compile((f, a1, a1, a2, a2, a2, typeof(np.zeros(1, dtype=bool)), a1, f, f, i, i))
     tick_loop.disable_compile()
-    tick_pre.compile((a1, a1, typeof(np.zeros(1, dtype=bool)), i, i, i))
+    tick_pre.compile((a1, a1, typeof(np.zeros(1, dtype=bool)), i, i))
     tick_pre.disable_compile()

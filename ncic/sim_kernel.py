@@ -377,7 +377,7 @@ def cl_tick(t, q, v, w_min, stage, use_prev, push, fi, ps, period, compute, over
     error)."""
     Z = carray(_voidptr(zaddr), (Z_SIZE,), dtype=np.int64)
     pos, vel, acc, valid = _observe(Z, t, False)
-    j = _tick_loop(t, q, v, pos, vel, acc, valid, _mem(Z[Z_F3], 3), t, w_min, stage, Z[Z_I], Z[Z_L])
+    j = _tick_loop(t, q, v, pos, vel, acc, valid, _mem(Z[Z_F3], 3), t, w_min, stage, Z[Z_L])
     if j < 0:
         return j
     L = carray(_voidptr(Z[Z_L]), (L_SIZE,), dtype=np.int64)

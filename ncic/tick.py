@@ -322,7 +322,7 @@ class TickPipeline:
         ctrl = self.ctrl
         if not self._fused or type(ctrl) is not Controller:
             return
-        self._loop = LoopKernel(self.m, self.safety, self._fade, ctrl._joint_est, n_objects)
+        self._loop = LoopKernel(self.m, self.safety, self._fade, ctrl._joint_est, n_objects, ctrl._tk.iaddr)
         self._loop_step = ctrl.loop_step(self._loop, self._shape)
         self._loop_starts = ctrl.starts
 
