@@ -461,6 +461,7 @@ class Controller:
         ~50 ns each; README "Performance")."""
         tk = self._tk
         model, data, laddr = tk.model, tk.data, lk.laddr
+        m = shape[0]
         je = self._joint_est
         v_fir = je._y1 if je is not None else None  # the FIR's θ̇ (a view of its state: fixed)
         zero_pos = self._zero_pos
@@ -481,7 +482,9 @@ class Controller:
 
         def step(state: JointState, objects: ObjectReading, q: np.ndarray, dq: np.ndarray, ddq: bool) -> int | None:
             t = state.t
-            if (q.shape != shape or dq.shape != shape or cls.step is not step_fn or "step" in own
+            # (a size check is enough: the compiled calls take only 1-D contiguous float64 arrays
+            # and refuse others with TypeError, which returns None below)
+            if (q.size != m or dq.size != m or cls.step is not step_fn or "step" in own
                     or (t + 1e-12 < self._next_control and self._held is not None) or oe_outside):
                 return None
             # (no type checks here: the compiled call has one signature and refuses others)
