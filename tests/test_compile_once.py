@@ -9,18 +9,16 @@ filter); then each kernel called from Python holds one signature, and the kernel
 code calls with constants are closed to compiling (their one signature serves those calls).
 
 (A warm cache loads only the kernels Python calls: the callees' code is inside theirs, so
-their dispatchers show no signature here; a cold compile, which would list them, takes ~40 s.)
+their dispatchers show no signature here; numba's on-disk index lists every kernel it saved:
+the second test reads it.)
 """
 
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
-
-import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -58,40 +56,35 @@ def test_each_kernel_has_one_signature():
         assert sigs[name][1] is False, f"{name} may still compile another specialisation"
 
 
-_COLD = r"""
-import json, sys
-from numba.core import event
-compiled = []
-class _L(event.Listener):
-    def on_start(self, ev):
-        pass
-    def on_end(self, ev):
-        f = ev.data["dispatcher"].py_func
-        compiled.append(f.__module__ + "." + f.__name__)
-event.register("numba:compile", _L())
-from ncic.cli import main
-rc = main(["run", "config/demo.yaml", "--duration", "0.01", "--no-record", "--quiet", "--fast"])
-print("COMPILED " + json.dumps(compiled))
-sys.exit(rc)
+_INDEX = r"""
+import gc, json
+import ncic.kernel, ncic.kernel_loop, ncic.sim_kernel, hal.sim.motion
+from numba.core.registry import CPUDispatcher
+ncic.kernel.tick_fn_address()  # (the tick's cfunc: its cache object)
+out = {}
+for d in [o for o in gc.get_objects() if isinstance(o, CPUDispatcher)] + [ncic.kernel._tick_cfunc]:
+    f = getattr(d, "py_func", None) or d.__wrapped__
+    if f.__module__.startswith(("ncic", "hal")):
+        index = d._cache._cache_file._load_index()  # {} unless saved for this very source (numba checks its stamp)
+        out[f.__module__ + "." + f.__name__] = [str(key[0]) for key in index]
+print("INDEX " + json.dumps(out))
 """
 
 
-@pytest.mark.slow
-def test_cold_cache_compiles_the_law_and_the_rest_in_a_second_process(tmp_path):
-    """An empty numba cache (a fresh install): the run says once that it compiles, compiles the
-    tick, and loads the law and the kernels around the tick that the second process
-    (ncic.precompile) compiled meanwhile into the same cache, instead of compiling them again."""
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
-    env.pop("NCIC_QUIET_COMPILE", None)
-    env.pop("NCIC_PRECOMPILE", None)
-    p = subprocess.run([sys.executable, "-c", _COLD], cwd=ROOT, capture_output=True, text=True, timeout=600,
-                       env=env)
+def test_the_cache_holds_one_machine_code_per_kernel():
+    """What numba's on-disk cache holds for the current source of each kernel: at most one
+    signature. A second one is a kernel compiled again for other argument types — literal
+    constants, or the second process of a cold start (ncic.precompile) compiling the law for
+    other types than the tick passes, so that the tick compiles it once more. Run after that
+    second process has run here (it loads or compiles its kernels), and after whatever this
+    suite, or any run since the source changed, compiled into this cache."""
+    p = subprocess.run([sys.executable, "-m", "ncic.precompile"], cwd=ROOT, capture_output=True, text=True,
+                       timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
-    assert p.stderr.count("ncic: compiling the control kernels") == 1, p.stderr[-2000:]
-    main_compiled = set(json.loads(next(ln for ln in p.stdout.splitlines() if ln.startswith("COMPILED "))[9:]))
-    assert "ncic.kernel._forces" in main_compiled  # (this process did compile the tick)
-    for name in ("ncic.kernel._law", "ncic.kernel._sensitivities", "ncic.sim_kernel.cl_stage",
-                 "ncic.sim_kernel.cl_tick", "ncic.kernel_loop.tick_loop", "ncic.kernel.safety_filter"):
-        assert name not in main_compiled, (name, sorted(main_compiled))
-    cached = {f.name.split("-")[0] for f in (tmp_path / "cache").rglob("*.nbi")}
-    assert {"kernel._law", "kernel._tick_c", "sim_kernel.cl_tick", "kernel_loop.tick_loop"} <= cached, cached
+    p = subprocess.run([sys.executable, "-c", _INDEX], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    index = json.loads(next(ln for ln in p.stdout.splitlines() if ln.startswith("INDEX "))[6:])
+    for name in ("ncic.kernel._law", "ncic.kernel._tick_c", "ncic.sim_kernel.cl_stage", "ncic.kernel_loop.tick_loop"):
+        assert index.get(name), (name, "not in the cache")  # (compiled by the runs and the second process)
+    several = {name: sigs for name, sigs in index.items() if len(sigs) > 1}
+    assert not several, several

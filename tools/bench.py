@@ -543,6 +543,8 @@ def bench_cold_start(quick: bool) -> dict:
             out[f"{label}_compile_s"] = sum(own for own, _ in comp.values())
             if label == "cold":
                 out["compiled_functions"] = len(comp)
+                # the law is the second process's (ncic.precompile): the run loads it unless it came too late
+                out["law_compiled_by_run"] = "ncic.kernel._law" in comp
                 out["compile_top"] = [{"function": k, "own_s": v[0], "with_callees_s": v[1]}
                                       for k, v in sorted(comp.items(), key=lambda kv: -kv[1][0])[:12]]
     return out
@@ -681,7 +683,8 @@ def _fmt_startup(st: dict) -> str:
 def _fmt_cold(cs: dict) -> str:
     top = ", ".join(f"{r['function'].rsplit('.', 1)[-1]} {r['own_s']:.1f}" for r in cs["compile_top"][:6])
     return (f"empty numba cache: first tick {cs['cold_start_s']:.1f} s after spawn ({cs['cold_cpu_s']:.1f} s CPU, "
-            f"{cs['cold_compile_s']:.1f} s compiling {cs['compiled_functions']} functions; most: {top} s); "
+            f"{cs['cold_compile_s']:.1f} s compiling {cs['compiled_functions']} functions; most: {top} s; the law "
+            f"{'compiled here' if cs.get('law_compiled_by_run') else 'loaded: the second process compiled it'}); "
             f"then on that cache {cs['warm_start_s']:.2f} s")
 
 
