@@ -121,8 +121,7 @@ def bench_lean(be, cycles: int) -> dict:
 def bench_canopen(be, cycles: int) -> dict:
     link = be.links[0]
     net = link.network
-    for cob in [p.cob_id for s in link.slots for p in s.tpdos]:
-        net.unsubscribe(cob)  # drop the lean decoders: canopen's PdoMap decodes instead
+    link.cyclic_decoders.clear()  # drop the lean decoders: canopen's PdoMap decodes instead
     maps = []
     for node in link.nodes:
         node.tpdo.read()  # re-upload the mapping; subscribes canopen's PdoMap decoding

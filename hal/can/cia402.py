@@ -8,7 +8,8 @@ all transmission type 1 = every SYNC), RPDO timeout 0x1400:05 = the drive's watc
 activate: target torque 0, then canopen's :class:`BaseNode402` walks shutdown → switch on →
 enable operation over SDO (fault reset only when configured), then one SYNC exchange.
 Cyclic: RPDOs and SYNC are ``struct``-packed raw frames; TPDOs are decoded by lean callbacks on
-the very COB-IDs that were mapped (canopen's own PDO decoding is unsubscribed).
+the very COB-IDs that were mapped, called by the bus's one Notifier listener before canopen's
+dispatch (canopen's own PDO decoding is unsubscribed).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import logging
 import threading
 import time
 
+import can
 import canopen
 from canopen.emcy import EmcyError
 from canopen.profiles.p402 import BaseNode402
@@ -82,6 +84,33 @@ class _Slot:
         return f"drive {self.cfg.joint} (node {self.cfg.node_id})"
 
 
+class _CyclicDispatch(can.Listener):
+    """The Notifier's one listener on a CiA 402 bus: a cyclic TPDO (its COB-ID in ``decoders``)
+    is decoded at once; every other frame goes to canopen's listener and the bus watch.
+
+    python-can calls each listener of the Notifier for each frame, and canopen's then looks the
+    COB-ID up among its subscribers: for the 14 TPDOs a cycle of 7 drives that dispatch was a
+    fifth of the master's receive thread."""
+
+    def __init__(self, decoders: dict, others: list) -> None:
+        self.decoders, self.others = decoders, others
+
+    def on_message_received(self, msg: can.Message) -> None:
+        decode = self.decoders.get(msg.arbitration_id)
+        if decode is not None and not (msg.is_error_frame or msg.is_remote_frame):
+            decode(msg.data)
+            return
+        for listener in self.others:
+            listener.on_message_received(msg)
+
+    def on_error(self, exc: Exception) -> None:
+        for listener in self.others:
+            try:
+                listener.on_error(exc)
+            except NotImplementedError:  # (can.Listener's default)
+                pass
+
+
 class Cia402Bus(DriveLink):
     """The CiA 402 drives of one bus, in config order; ``index`` maps each to a controller joint."""
 
@@ -93,7 +122,10 @@ class Cia402Bus(DriveLink):
         self.watch = BusWatch(cfg.name)
         self.bus = open_bus(cfg)
         self.network = canopen.Network(self.bus)
-        self.network.listeners.append(self.watch)
+        #: COB-ID -> decoder of the cyclic TPDOs (configure maps them; _CyclicDispatch calls them)
+        self.cyclic_decoders: dict = {}
+        listeners = self.network.listeners  # (canopen's own; its Notifier is made from this list at connect)
+        listeners[:] = [_CyclicDispatch(self.cyclic_decoders, [*listeners, self.watch])]
         self.network.connect()
         self.nodes: list[_Node402] = []
         self._lock = threading.Lock()
@@ -125,7 +157,7 @@ class Cia402Bus(DriveLink):
     def _tpdo_callback(self, s: _Slot, layout: PdoLayout, bit: int):
         fmt, indices, values = layout.fmt, layout.indices, s.values
 
-        def on_tpdo(can_id: int, data: bytes, timestamp: float) -> None:
+        def on_tpdo(data: bytes) -> None:
             for i, v in zip(indices, fmt.unpack_from(data)):
                 values[i] = v
             with self._lock:
@@ -215,7 +247,7 @@ class Cia402Bus(DriveLink):
         s.need = (1 << len(s.tpdos)) - 1
         self._frames_per_sync = sum(len(x.tpdos) for x in self.slots)  # (TPDOs a SYNC must bring back)
         for k, p in enumerate(s.tpdos):
-            self.network.subscribe(p.cob_id, self._tpdo_callback(s, p, 1 << k))
+            self.cyclic_decoders[p.cob_id] = self._tpdo_callback(s, p, 1 << k)
 
     # --- activate / deactivate ------------------------------------------------------------
     def enable(self) -> None:
