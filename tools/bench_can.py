@@ -2,7 +2,8 @@
 
 One cycle = RPDOs out (controlword + target torque per drive), SYNC, every drive's TPDOs in,
 for 3 and 7 drives, through (a) this backend's lean struct codec and (b) canopen's PDO objects
-(``PdoMap`` variables, ``transmit()``, ``SyncProducer``, decoding callbacks), in one run.
+(``PdoMap`` variables, ``transmit()``, ``SyncProducer``, decoding callbacks), in one run; and 7
+drives on CAN FD (``fd: true``: one 12-byte TPDO per drive instead of two, lean codec).
 The simulated drives (and the plant step they do on SYNC) are in the same process, on their own
 thread (``sim-drives``): the wall time per cycle is a round trip including the drive side; the
 **master's CPU** per cycle (``cpu_*``: the calling thread's CPU time, ``time.thread_time``, over
@@ -29,10 +30,10 @@ from hal.can.testarm import planar_chain
 from hal.sim.plant import ArmPlant
 
 
-def _backend(n: int, channel: str):
+def _backend(n: int, channel: str, fd: bool = False):
     names = tuple(f"joint{k + 1}" for k in range(n))
     cfg = {"profile": "cia402", "simulate": True, "timing": {"reply_timeout": 0.1, "watchdog": 1.0},
-           "buses": [{"name": "bench", "interface": "virtual", "channel": channel, "drives": [
+           "buses": [{"name": "bench", "interface": "virtual", "channel": channel, "fd": fd, "drives": [
                {"joint": j, "node_id": k + 1, "counts_per_rev": 2**17, "rated_torque": 1.0}
                for k, j in enumerate(names)]}]}
     model = planar_chain(n)
@@ -174,6 +175,15 @@ def main(argv=None) -> int:
             rows.append({"drives": n, "path": "canopen PDO objects", **bench_canopen(be, args.cycles)})
         finally:
             be.close()
+    # CAN FD: one 12-byte TPDO per drive (statusword, position, velocity, torque) instead of two
+    be = _backend(7, "bench7fd", fd=True)
+    try:
+        be.configure()
+        be.activate()
+        bench_lean(be, 100)
+        rows.append({"drives": 7, "path": "lean codec, CAN FD", **bench_lean(be, args.cycles)})
+    finally:
+        be.close()
     print(f"{'drives':>6}  {'path':<22} {'p50 µs':>8} {'p99 µs':>8} {'mean µs':>8}  {'caller CPU p50':>14} {'p99':>6}"
           f"  {'w/o virtual bus p50':>19} {'p99':>6}  {'+ rx thread p50':>15}  {'master p50':>10}")
     for r in rows:
