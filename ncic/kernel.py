@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import math
 import os
-from pathlib import Path
 
 import numpy as np
 from numba import carray, njit, types
@@ -1357,16 +1356,18 @@ def _row(t, fade, P, I, W, row, m, l, lp, k):
 # compile-cache note
 # --------------------------------------------------------------------------------------------
 def cache_is_warm() -> bool:
-    """Whether numba's on-disk cache already holds the tick and safety kernels (else the first
-    call compiles them: tens of seconds once, then a fraction of a second per process)."""
+    """Whether numba's on-disk cache holds the tick (its C function and its Python caller) and
+    the safety kernels *for the current source* (else the first call compiles them: seconds once,
+    then a fraction of a second per process). numba's own index is asked, which is empty when
+    the source changed since it was written (an edit, an upgrade over an old cache)."""
     try:
-        path = Path(tick._cache._cache_path)  # numba's FunctionCache location (the same for all here)
-    except AttributeError:
+        from numba.core.caching import FunctionCache
+
+        caches = [FunctionCache(_tick_c)._cache_file] + [fn._cache._cache_file for fn in
+                                                         (tick, safety_filter_addr, safety_check_addr)]
+        return all(cf._load_index() for cf in caches)
+    except (ImportError, AttributeError, OSError):  # another numba: assume warm (no notice, no second process)
         return True
-    for name in ("_tick_c", "tick", "safety_filter_addr", "safety_check_addr"):  # (_tick_c: the cfunc)
-        if not (path.is_dir() and any(path.glob(f"{Path(__file__).stem}.{name}-*.nbi"))):
-            return False
-    return True
 
 
 _announced = False
