@@ -747,8 +747,9 @@ def targets(res: dict) -> list[dict]:
         rows.append({"name": "cold_start_s", "value": res["cold_start_s"], "target": TARGETS["cold_start_s"]})
     for r in res.get("can", {}).get("rows", []):  # the master side's CPU per cycle, 7 drives, lean codec
         if r.get("drives") == 7 and "cpu_master_p50_us" in r:
-            rows.append({"name": "can.7_drives.master_cpu_us", "value": r["cpu_master_p50_us"],
-                         "target": TARGETS["can.master_cpu_us"]})
+            fd = "FD" in r.get("path", "")  # (the CAN FD row: one TPDO per drive)
+            rows.append({"name": "can.7_drives_fd.master_cpu_us" if fd else "can.7_drives.master_cpu_us",
+                         "value": r["cpu_master_p50_us"], "target": TARGETS["can.master_cpu_us"]})
     soak = res.get("soak")
     if soak and soak.get("growth_mb") is not None:
         rows.append({"name": "soak.growth_mb", "value": soak["growth_mb"], "target": TARGETS["soak.growth_mb"]})
