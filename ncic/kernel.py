@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 
 import numpy as np
 from numba import carray, njit, types
@@ -982,6 +983,7 @@ def _call_tick(typingctx, fn, t, qa, va, pa, vla, aa, vda, p, f3a, fade, w_min, 
 
 
 _tick_cfunc = None
+_tick_cfunc_lock = threading.Lock()
 
 
 def tick_fn_address() -> int:
@@ -990,12 +992,15 @@ def tick_fn_address() -> int:
     second one compiling the other kernels, if :func:`announce_compile` started one)."""
     global _tick_cfunc
     if _tick_cfunc is None:
-        from numba import cfunc
+        with _tick_cfunc_lock:  # one C function per process: every kernel's I holds its address
+            if _tick_cfunc is None:
+                from numba import cfunc
 
-        _tick_cfunc = cfunc(_TICK_SIG, cache=True)(_tick_c)
-        from ncic import precompile
+                from ncic import precompile
 
-        precompile.wait()  # a cold cache: what the second process compiled meanwhile is loaded, not compiled
+                fn = cfunc(_TICK_SIG, cache=True)(_tick_c)
+                precompile.wait()  # a cold cache: what the second process compiled meanwhile is loaded
+                _tick_cfunc = fn
     return _tick_cfunc.address
 
 
