@@ -22,7 +22,7 @@ import pinocchio as pin
 from hal.base import JointState, ObjectReading, TorqueCommand
 from ncic.config import ConfigError, RunConfig
 from ncic.impedance import OperationalSpace, operational_space
-from ncic.kernel import F_W, N_SLOTS, TickKernel, announce_compile
+from ncic.kernel import F_W, N_SLOTS, TickKernel, prepare_kernels
 from ncic.kernel import H_SLOT as _H_SLOT
 from ncic.kernel import safety_filter_addr as _safety_filter_addr
 from ncic.kernel import tick as _tick
@@ -143,7 +143,7 @@ class Controller:
         #: object sample period [s] the estimators were started with (an input of :meth:`start`)
         self.object_dt = self.dt
         # the compiled tick (ncic.kernel): one for step, one for the pure ideal-mode policy
-        announce_compile()
+        prepare_kernels()
         self._tk = TickKernel(self.model, self.spheres, self.ee_index, robust=c.kind == "robust", own_data=False)
         self._pk = TickKernel(self.model, self.spheres, self.ee_index)
         self._sens = c.acceleration == "ideal" and c.kind != "robust"
@@ -476,8 +476,9 @@ class Controller:
         cls = type(self)
         step_fn = OWN_STEP  # (not Controller.step now: a test may have replaced it before the start)
         cat, jjtv, tick_loop, tick_pre = _cat, _jjtv, _tick_loop, _tick_pre
-        s_all, s_ddq, s_law, r_filter, h_slot = _S_ALL, _S_DDQ, _S_LAW, _R_FILTER, _H_SLOT
+        s_law, r_filter, h_slot = _S_LAW, _R_FILTER, _H_SLOT
         pre_plain, pre_ddq = _S_PRE, _S_PRE | _S_DDQ
+        all_plain, all_ddq = _S_ALL, _S_ALL | _S_DDQ
         neg_inf = -np.inf
 
         def step(state: JointState, objects: ObjectReading, q: np.ndarray, dq: np.ndarray, ddq: bool) -> int | None:
@@ -506,7 +507,7 @@ class Controller:
                 stage = s_law
             else:
                 v = dq
-                stage = s_all | s_ddq if ddq else s_all
+                stage = all_ddq if ddq else all_plain
             if not ext_ref and not objects.planes and tk._planes_src is None:  # = _model_pass, inlined
                 cat(model, data, q, v)
                 jjtv(model, data, q, v)

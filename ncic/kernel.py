@@ -989,7 +989,7 @@ _tick_cfunc_lock = threading.Lock()
 def tick_fn_address() -> int:
     """The address of :func:`_tick_c` compiled as a C function (numba ``cfunc``, cached on disk
     like the rest; compiled, or loaded, at the first call, and then the process waits for a
-    second one compiling the other kernels, if :func:`announce_compile` started one)."""
+    second one compiling the other kernels, if :func:`prepare_kernels` started one)."""
     global _tick_cfunc
     if _tick_cfunc is None:
         with _tick_cfunc_lock:  # one C function per process: every kernel's I holds its address
@@ -1378,9 +1378,11 @@ def cache_is_warm() -> bool:
 _announced = False
 
 
-def announce_compile(stream=None) -> None:
-    """One line on stderr the first time this process must compile the kernels (cold cache), and
-    the second process that compiles the kernels around the tick meanwhile (:mod:`ncic.precompile`)."""
+def prepare_kernels(stream=None) -> None:
+    """Once per process, before the first controller's kernels: on a cold cache, one line on
+    stderr that the kernels compile, the second process that compiles the kernels around the tick
+    meanwhile (:mod:`ncic.precompile`), and the tick's C function compiled first; on a warm cache
+    nothing (the kernels load when first used)."""
     global _announced
     if _announced:
         return

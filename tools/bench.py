@@ -935,7 +935,7 @@ def main(argv: list[str] | None = None) -> int:
                     res["startup_s"] = res["startup"]["startup_s"]
             elif n == "cold_start":
                 if a.quick and not a.only:
-                    res["cold_start"] = {"skipped": "--quick (a cold compile takes ~40 s; --only cold_start runs it)"}
+                    res["cold_start"] = {"skipped": "--quick (a cold compile takes ~17 s; --only cold_start runs it)"}
                 else:
                     res["cold_start"] = bench_cold_start(a.quick)
                     if "cold_start_s" in res["cold_start"]:

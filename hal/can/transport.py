@@ -63,8 +63,10 @@ def send_frame(bus: can.BusABC, name: str, msg: can.Message) -> None:
 
 
 def send(bus: can.BusABC, name: str, can_id: int, data: bytes, fd: bool = False) -> None:
-    """Send one frame; any python-can failure (bus-off, closed, buffer full) is a HalError."""
+    """Send one frame built from ``data`` (:func:`send_frame`); any python-can failure (a bad
+    payload, bus-off, closed, buffer full) is a HalError."""
     try:
-        bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False, is_fd=fd and len(data) > 8))
-    except (can.CanError, OSError, ValueError) as exc:
+        msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=False, is_fd=fd and len(data) > 8)
+    except ValueError as exc:
         raise HalError(f"bus {name}: send of 0x{can_id:X} failed ({exc})") from exc
+    send_frame(bus, name, msg)
