@@ -40,6 +40,33 @@ def _sigint_ignored():
 
 
 @contextlib.contextmanager
+def _quiet_from_sigint():
+    """From a Ctrl-C on, Dask's teardown is quiet (:func:`_quiet_teardown`): the interrupt
+    cuts the client's calls short, and its event loop thread can log the traceback of a callback
+    they left half made before this thread reaches the sweep's ``finally`` (seen on CI: a
+    ``NameError`` from tornado's ``_run_callback``). Then the previous handler runs (Python's
+    raises ``KeyboardInterrupt``). Main thread only; restored on exit."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.getsignal(signal.SIGINT)
+
+    def on_sigint(signum, frame):
+        if old is signal.SIG_IGN:  # (an ignored Ctrl-C stays ignored)
+            return None
+        _quiet_teardown()
+        if callable(old):
+            return old(signum, frame)
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, on_sigint)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+@contextlib.contextmanager
 def open_client(workers: int | None = None, scheduler: str | None = None) -> Iterator[Any]:
     """A ``distributed.Client``: to ``scheduler`` (``tcp://HOST:PORT``) if given, else to an
     embedded ``LocalCluster`` of ``workers`` processes (default: one per core) on 127.0.0.1,
@@ -54,7 +81,8 @@ def open_client(workers: int | None = None, scheduler: str | None = None) -> Ite
 
             raise ConfigError(f"--scheduler: cannot connect to {scheduler}: {e}") from None
         try:
-            yield client
+            with _quiet_from_sigint():
+                yield client
         finally:
             _quiet_teardown()
             client.close()
@@ -65,7 +93,8 @@ def open_client(workers: int | None = None, scheduler: str | None = None) -> Ite
                                dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR)
     client = Client(cluster)
     try:
-        yield client
+        with _quiet_from_sigint():
+            yield client
     finally:
         _quiet_teardown()
         client.close()
