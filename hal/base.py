@@ -12,6 +12,7 @@ backend only implements the ``_on_*`` hooks.
 from __future__ import annotations
 
 import enum
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
@@ -151,11 +152,14 @@ class Backend(ABC):
         is refused here, for every backend, before it reaches the hardware: :class:`HalError`
         ``"torque command must be <n> finite values, got ..."``."""
         self.check_writable()
-        tau = np.asarray(cmd.tau, dtype=float)
+        tau = cmd.tau
+        if type(tau) is not np.ndarray or tau.dtype != np.float64:
+            tau = np.asarray(tau, dtype=float)
         joints = len(self.joint_names)
-        if (joints and tau.shape != (joints,)) or tau.ndim != 1 or not np.isfinite(tau).all():
+        # (math.isfinite over the Python floats: a quarter of np.isfinite(tau).all() on a few joints)
+        if (joints and tau.shape != (joints,)) or tau.ndim != 1 or not all(map(math.isfinite, tau.tolist())):
             raise HalError(f"torque command must be {joints or 'one per joint:'} finite values, got {tau!r}")
-        self._on_write(TorqueCommand(tau))
+        self._on_write(cmd if tau is cmd.tau else TorqueCommand(tau))
 
     def check_writable(self) -> None:
         """Raise what :meth:`write` would raise now: after an emergency stop :class:`HalError`,

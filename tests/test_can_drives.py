@@ -156,6 +156,33 @@ def test_closed_loop_matches_direct_plant(closing, profile, buses, law):
     assert moved > 0.05  # the arm really moved (PD towards q_ref, or falling under gravity)
 
 
+def test_write_starts_the_measurement_and_the_caller_receives(closing):
+    """write() = the commands, then SYNC: the arm steps with them while the loop waits for its
+    next period, and read() only collects that SYNC's TPDOs. No receive thread runs in the cyclic
+    phase; disabling (SDO) starts canopen's Notifier again."""
+    be = make()
+    closing.append(be)
+    be.configure()
+    st0 = be.activate()
+    link = be.links[0]
+    assert link.network.notifier.stopped  # (activation's zero-torque cycle: the caller receives)
+    cycle = be.arm.cycle
+    be.write(TorqueCommand(np.array([0.5, -0.3, 0.2])))
+    deadline = time.monotonic() + 2.0
+    while be.arm.cycle == cycle and time.monotonic() < deadline:
+        time.sleep(0.001)
+    assert be.arm.cycle == cycle + 1  # stepped on the write's SYNC, before any read
+    q_arm = be.arm.plant.q.copy()
+    st = be.read()
+    assert be.arm.cycle == cycle + 1  # the read sent no SYNC
+    assert st.t == pytest.approx(st0.t + DT)
+    assert np.all(np.abs(st.q - q_arm) <= 0.5 / CPR + 1e-12)  # the state that SYNC measured
+    assert be.read().t == st.t and be.arm.cycle == cycle + 1  # a read without write measures nothing
+    be.deactivate()
+    assert not link.network.notifier.stopped
+    assert _all_off(be)
+
+
 def _active(profile="cia402", **kw):
     be = make(profile, **kw)
     be.configure()

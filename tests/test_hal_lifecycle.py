@@ -23,7 +23,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from hal.base import HalError, Lifecycle, LifecycleError, ObjectReading, TorqueCommand
+from hal.base import Backend, HalError, JointState, Lifecycle, LifecycleError, ObjectReading, TorqueCommand
 from hal.can.config import CanBackendConfig
 from hal.can.testarm import planar_chain
 from hal.registry import BackendContext, create_backend
@@ -302,3 +302,46 @@ def test_contract_on_every_backend(kind):
     assert be.lifecycle is Lifecycle.FINALIZED
     with pytest.raises(LifecycleError):
         be.read()
+
+
+class _Recorder(Backend):
+    """The least backend: it keeps the commands that reach it (the HAL's own checks before it)."""
+
+    joint_names = ("a", "b", "c")
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.sent: list[np.ndarray] = []
+
+    def _on_configure(self) -> None:
+        pass
+
+    def _on_activate(self) -> None:
+        pass
+
+    def _on_read(self) -> JointState:
+        return JointState(t=0.0, q=np.zeros(3))
+
+    def _on_write(self, cmd: TorqueCommand) -> None:
+        self.sent.append(np.array(cmd.tau))
+
+    def _on_deactivate(self) -> None:
+        pass
+
+
+def test_write_refuses_exactly_the_non_finite_commands():
+    """Backend.write refuses a command with any non-finite value and nothing else: huge finite
+    values (whose squares overflow) pass, ±inf and NaN anywhere do not, and an int or list
+    command reaches the backend as float64."""
+    be = _Recorder()
+    be.configure()
+    be.activate()
+    huge = np.array([1e200, -1e200, 1e200])  # (Σ τᵢ² = inf, yet every value is finite)
+    be.write(TorqueCommand(huge))
+    be.write(TorqueCommand([1, 2, 3]))
+    for bad in ([np.inf, -np.inf, 0.0], [0.0, 0.0, -np.inf], [np.nan, 0.0, 0.0], [1e200, np.nan, 0.0]):
+        with pytest.raises(HalError, match="torque command must be 3 finite values"):
+            be.write(TorqueCommand(np.array(bad)))
+    assert len(be.sent) == 2
+    np.testing.assert_array_equal(be.sent[0], huge)
+    assert be.sent[1].dtype == np.float64 and be.sent[1].tolist() == [1.0, 2.0, 3.0]

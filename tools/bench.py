@@ -716,8 +716,8 @@ def _fmt_can(cn: dict) -> str:
     def master(r: dict) -> str:
         if "cpu_master_p50_us" not in r:
             return ""
-        return (f" (master CPU p50 {r['cpu_master_p50_us']:.0f} µs: calling thread {r['cpu_own_p50_us']:.0f} + "
-                f"receive thread {r['cpu_rx_p50_us']:.0f})")
+        return (f" (master CPU p50 {r['cpu_master_p50_us']:.0f} µs, p99 {r['cpu_master_p99_us']:.0f}; "
+                f"receive threads {r['rx_threads']})")
     return "; ".join(f"{r['drives']} drives {r['path']} p50 {r['p50_us']:.0f} µs p99 {r['p99_us']:.0f} µs{master(r)}"
                      for r in cn["rows"])
 
@@ -746,7 +746,7 @@ def targets(res: dict) -> list[dict]:
     if "cold_start_s" in res:
         rows.append({"name": "cold_start_s", "value": res["cold_start_s"], "target": TARGETS["cold_start_s"]})
     for r in res.get("can", {}).get("rows", []):  # the master side's CPU per cycle, 7 drives, lean codec
-        if r.get("drives") == 7 and "cpu_master_p50_us" in r:
+        if r.get("drives") == 7 and "cpu_master_p50_us" in r and r.get("paced", True):
             fd = "FD" in r.get("path", "")  # (the CAN FD row: one TPDO per drive)
             rows.append({"name": "can.7_drives_fd.master_cpu_us" if fd else "can.7_drives.master_cpu_us",
                          "value": r["cpu_master_p50_us"], "target": TARGETS["can.master_cpu_us"]})

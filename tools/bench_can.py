@@ -1,16 +1,22 @@
 """Benchmark one CiA 402 control cycle over python-can's virtual bus against simulated drives.
 
-One cycle = RPDOs out (controlword + target torque per drive), SYNC, every drive's TPDOs in,
-for 3 and 7 drives, through (a) this backend's lean struct codec and (b) canopen's PDO objects
-(``PdoMap`` variables, ``transmit()``, ``SyncProducer``, decoding callbacks), in one run; and 7
-drives on CAN FD (``fd: true``: one 12-byte TPDO per drive instead of two, lean codec).
+One cycle = RPDOs out (controlword + target torque per drive) and SYNC (the backend's ``write``),
+every drive's TPDOs in (its ``read``), for 3 and 7 drives, through (a) this backend's lean struct
+codec and (b) canopen's PDO objects (``PdoMap`` variables, ``transmit()``, ``SyncProducer``,
+decoding callbacks), in one run; and 7 drives on CAN FD (``fd: true``: one 12-byte TPDO per drive
+instead of two, lean codec).
+
 The simulated drives (and the plant step they do on SYNC) are in the same process, on their own
-thread (``sim-drives``): the wall time per cycle is a round trip including the drive side; the
-**master's CPU** per cycle (``cpu_*``: the calling thread's CPU time, ``time.thread_time``, over
-the write and the read — its encoding, sends and checks, not the drives' thread nor the time it
-waits for their replies), plus the CPU of the master's receive thread (python-can's Notifier,
-which receives and decodes the TPDOs while the caller waits: ``cpu_rx_*``), is the master side
-alone, ``cpu_master_*`` without the virtual bus's frame copies (goal ≤ 60 µs for 7 drives, lean codec).
+thread (``sim-drives``). The lean rows run the cycle as the paced control loop does: ``write``,
+wait for the next 1 ms period, ``read`` (the TPDOs travel meanwhile); the ``lockstep`` row reads
+at once, as ``--fast`` does, and waits for the round trip. The **master's CPU** per cycle
+(``cpu_*``: the calling thread's CPU time, ``time.thread_time``, over ``write`` and ``read``: its
+encoding, sends, receives, decoding and checks; not the drives' thread, nor the period's wait)
+is counted without the virtual bus's ``send`` (it deep-copies each frame for every other bus on
+the channel, a cost of the test transport where SocketCAN pays one system call:
+``cpu_master_*``), less the clock's own cost per timed send (calibrated in the run). The master
+has no receive thread in the cyclic phase (the calling thread receives); ``rx_threads`` counts
+live receive threads to show it. Goal ≤ 60 µs for 7 drives, lean codec.
 
     python tools/bench_can.py [--cycles 2000] [--json FILE]
 """
@@ -54,23 +60,50 @@ def _stats(samples: list[float], cpu: list[float] | None = None) -> dict:
 class _TransportClock:
     """CPU time this thread spends inside python-can's virtual bus ``send`` (it deep-copies every
     frame for every other bus on the channel: a cost of the test transport, where SocketCAN pays
-    one system call), to give the master's CPU without it."""
+    one system call), to give the master's CPU without it. ``overhead`` is this clock's own cost
+    per timed call outside what it counts (two ``thread_time`` reads, the wrapper), measured on a
+    no-op at start, so that ``own = cpu - clock.cpu - clock.calls * clock.overhead``."""
 
     def __init__(self) -> None:
         from can.interfaces.virtual import VirtualBus
 
-        self.cls, self.orig, self.cpu = VirtualBus, VirtualBus.send, 0.0
-        me, clock = threading.get_ident(), self
+        self.cls, self.orig = VirtualBus, VirtualBus.send
+        self.cpu, self.calls = 0.0, 0
+        self.wrapped = self._timed(self.orig)
+        self.overhead = self._calibrate()
+
+    def _timed(self, fn):
+        me, clock, tt, ident = threading.get_ident(), self, time.thread_time, threading.get_ident
 
         def send(bus, msg, timeout=None):
-            if threading.get_ident() != me:
-                return clock.orig(bus, msg, timeout)
-            c0 = time.thread_time()
+            if ident() != me:
+                return fn(bus, msg, timeout)
+            c0 = tt()
             try:
-                return clock.orig(bus, msg, timeout)
+                return fn(bus, msg, timeout)
             finally:
-                clock.cpu += time.thread_time() - c0
-        self.wrapped = send
+                clock.cpu += tt() - c0
+                clock.calls += 1
+        return send
+
+    def _calibrate(self, n: int = 20000) -> float:
+        def nothing(bus, msg, timeout=None):
+            return None
+        timed, tt = self._timed(nothing), time.thread_time
+        best = float("inf")
+        for _ in range(5):
+            self.cpu, self.calls = 0.0, 0
+            c0 = tt()
+            for _ in range(n):
+                timed(None, None)
+            outer = tt() - c0
+            c0 = tt()
+            for _ in range(n):
+                nothing(None, None)
+            bare = tt() - c0
+            best = min(best, (outer - self.cpu - bare) / n)
+        self.cpu, self.calls = 0.0, 0
+        return max(best, 0.0)
 
     def __enter__(self):
         self.cls.send = self.wrapped
@@ -80,42 +113,47 @@ class _TransportClock:
         self.cls.send = self.orig
 
 
-def _rx_clocks(be) -> list[int]:
-    """CPU clocks of the master's receive threads: python-can's Notifier of each bus, which
-    decodes the TPDOs (canopen's dispatch, the lean decoders) while the calling thread waits."""
-    threads = [t for link in be.links for t in getattr(link.network.notifier, "_readers", [])
-               if isinstance(t, threading.Thread)]
-    return [time.pthread_getcpuclockid(t.ident) for t in threads]
+def _rx_threads(be) -> int:
+    """Live receive threads of the master (python-can Notifiers of its buses)."""
+    return sum(1 for link in be.links for t in getattr(link.network.notifier, "_readers", [])
+               if isinstance(t, threading.Thread) and t.is_alive())
 
 
-def bench_lean(be, cycles: int) -> dict:
-    tau = np.full(len(be.joint_names), 0.01)
-    out, cpu, own, rx = [], [], [], []
+def bench_lean(be, cycles: int, paced: bool = True, period: float = 0.001) -> dict:
+    """``cycles`` control cycles: write, (paced) wait for the next period, read."""
+    cmd = TorqueCommand(np.full(len(be.joint_names), 0.01))
+    out, cpu, own = [], [], []
     tt, pc = time.thread_time, time.perf_counter
-    clocks = _rx_clocks(be)
-
-    def rx_cpu() -> float:
-        return sum(time.clock_gettime(c) for c in clocks)
     with _TransportClock() as transport:
+        be.read()
+        rx = _rx_threads(be)
+        due = pc()
         for _ in range(cycles):
-            x0 = transport.cpu
-            r0 = rx_cpu()
+            x0, n0 = transport.cpu, transport.calls
             c0 = tt()
             t0 = pc()
-            be.write(TorqueCommand(tau))
+            be.write(cmd)
+            c1 = tt()
+            if paced:
+                due += period
+                wait = due - pc()
+                if wait > 0:
+                    time.sleep(wait)
+                else:
+                    due = pc()
+            c2 = tt()
             be.read()
             t1 = pc()
-            c = tt() - c0
-            rx.append(rx_cpu() - r0)
+            c = (c1 - c0) + (tt() - c2)
             cpu.append(c)
-            own.append(c - (transport.cpu - x0))
+            own.append(c - (transport.cpu - x0) - (transport.calls - n0) * transport.overhead)
             out.append(t1 - t0)
+        rx = max(rx, _rx_threads(be))
     r = _stats(out, cpu)
-    o, x = np.asarray(own) * 1e6, np.asarray(rx) * 1e6
-    r.update(cpu_own_p50_us=float(np.percentile(o, 50)), cpu_own_p99_us=float(np.percentile(o, 99)),
-             cpu_own_mean_us=float(o.mean()), cpu_rx_p50_us=float(np.percentile(x, 50)),
-             cpu_rx_mean_us=float(x.mean()), cpu_master_p50_us=float(np.percentile(o + x, 50)),
-             cpu_master_mean_us=float((o + x).mean()))
+    o = np.asarray(own) * 1e6
+    r.update(cpu_master_p50_us=float(np.percentile(o, 50)), cpu_master_p99_us=float(np.percentile(o, 99)),
+             cpu_master_mean_us=float(o.mean()), rx_threads=rx, clock_overhead_us=transport.overhead * 1e6,
+             paced=paced)
     return r
 
 
@@ -123,6 +161,7 @@ def bench_canopen(be, cycles: int) -> dict:
     link = be.links[0]
     net = link.network
     link.cyclic_decoders.clear()  # drop the lean decoders: canopen's PdoMap decodes instead
+    link._receive_in_thread()  # canopen's path: its Notifier thread receives (and answers the SDO below)
     maps = []
     for node in link.nodes:
         node.tpdo.read()  # re-upload the mapping; subscribes canopen's PdoMap decoding
@@ -172,6 +211,8 @@ def main(argv=None) -> int:
             be.activate()
             bench_lean(be, 100)  # warm-up
             rows.append({"drives": n, "path": "lean struct codec", **bench_lean(be, args.cycles)})
+            if n == 7:
+                rows.append({"drives": n, "path": "lean, lockstep", **bench_lean(be, args.cycles, paced=False)})
             rows.append({"drives": n, "path": "canopen PDO objects", **bench_canopen(be, args.cycles)})
         finally:
             be.close()
@@ -184,18 +225,17 @@ def main(argv=None) -> int:
         rows.append({"drives": 7, "path": "lean codec, CAN FD", **bench_lean(be, args.cycles)})
     finally:
         be.close()
-    print(f"{'drives':>6}  {'path':<22} {'p50 µs':>8} {'p99 µs':>8} {'mean µs':>8}  {'caller CPU p50':>14} {'p99':>6}"
-          f"  {'w/o virtual bus p50':>19} {'p99':>6}  {'+ rx thread p50':>15}  {'master p50':>10}")
+    print(f"{'drives':>6}  {'path':<22} {'wall p50 µs':>11} {'p99':>6}  {'caller CPU p50':>14} {'p99':>6}"
+          f"  {'master CPU p50':>14} {'p99':>6} {'mean':>6}  {'rx threads':>10}")
     for r in rows:
-        cpu = (f"{r['cpu_p50_us']:>14.1f} {r['cpu_p99_us']:>6.1f}  "
-               f"{r['cpu_own_p50_us']:>19.1f} {r['cpu_own_p99_us']:>6.1f}  {r['cpu_rx_p50_us']:>15.1f}"
-               f"  {r['cpu_master_p50_us']:>10.1f}"
-               if "cpu_p50_us" in r else f"{'-':>14} {'-':>6}  {'-':>19} {'-':>6}  {'-':>15}  {'-':>10}")
-        print(f"{r['drives']:>6}  {r['path']:<22} {r['p50_us']:>8.0f} {r['p99_us']:>8.0f} {r['mean_us']:>8.0f}  {cpu}")
-    print("(wall: the round trip with the simulated drives' thread; caller CPU: the calling thread's CPU time;\n"
-          " w/o virtual bus: less its time in python-can's VirtualBus.send (it deep-copies each frame per receiver);\n"
-          " rx thread: the master's python-can Notifier thread, which receives and decodes the TPDOs meanwhile;\n"
-          " master: the two together, without the virtual bus's copies: the master side's whole CPU per cycle)")
+        cpu = (f"{r['cpu_p50_us']:>14.1f} {r['cpu_p99_us']:>6.1f}  {r['cpu_master_p50_us']:>14.1f}"
+               f" {r['cpu_master_p99_us']:>6.1f} {r['cpu_master_mean_us']:>6.1f}  {r['rx_threads']:>10d}"
+               if "cpu_p50_us" in r else f"{'-':>14} {'-':>6}  {'-':>14} {'-':>6} {'-':>6}  {'-':>10}")
+        print(f"{r['drives']:>6}  {r['path']:<22} {r['p50_us']:>11.0f} {r['p99_us']:>6.0f}  {cpu}")
+    print("(wall: write to read's return, with the paced rows' wait for the next 1 ms period, or the round trip\n"
+          " with the simulated drives' thread (lockstep, canopen); caller CPU: the calling thread's CPU time in\n"
+          " write and read; master CPU: less python-can's VirtualBus.send (it deep-copies each frame per\n"
+          " receiver) and the timing clock's own cost per send; rx threads: live receive threads of the master)")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"cycle": "RPDOs + SYNC + TPDOs, virtual bus, simulated drives", "rows": rows}, f, indent=2)

@@ -1,8 +1,12 @@
 """The CAN / serial drive backend: ``kind: can`` (CiA 402 or MIT on python-can buses) and
 ``kind: serial`` (ODrive ASCII over pyserial), optionally against simulated drives.
 
-One tick: :meth:`read` sends SYNC on every bus (CiA 402) and collects the TPDOs / replies;
-:meth:`write` sends one command per drive. Any fault (missing TPDO or reply for
+One tick: :meth:`write` sends one command per drive and then starts the next measurement
+(CiA 402: SYNC on every bus); :meth:`read` collects the TPDOs / replies it brings. So the drives'
+answers travel while the control loop waits for its next period, and a paced tick does not wait
+a round trip at its start. The data are those of a read that sends SYNC first: the drives step
+on SYNC with the commands just written (lockstep in simulation), and ``read`` returns the state
+that SYNC measured. Any fault (missing TPDO or reply for
 ``timing.missed_cycles`` cycles, drive fault bit or EMCY, bus error / bus-off, heartbeat lost,
 a drive that does not enable within ``timing.enable_timeout``) raises :class:`HalError` with
 the reason. Nothing moves before every drive reported "operation enabled" (activate waits), and
@@ -68,7 +72,11 @@ class CanBackend(Backend):
         self._q, self._dq, self._tau = np.zeros(self._n), np.zeros(self._n), np.zeros(self._n)
         self._cycles = 0
         self._t0 = time.monotonic()
-        self._fresh = False
+        #: a SYNC went out with the last write and its replies are not yet collected
+        self._pending = False
+        #: when they are due (monotonic s): the SYNC's time + timing.reply_timeout
+        self._deadline = 0.0
+        self._sync_error: HalError | None = None
         self._t = 0.0
         self._keepalive: tuple[threading.Event, threading.Thread] | None = None
         #: what the last deactivation could not send (drive or bus unreachable)
@@ -143,7 +151,7 @@ class CanBackend(Backend):
         else:
             for link in self.links:
                 link.collect(time.monotonic(), self._q, self._dq, self._tau, False)
-        self._fresh = True
+        self._pending = False
 
     def _enable_keeping_alive(self) -> None:
         """Enable every drive (CiA 402: over SDO) while a helper thread sends zero-torque RPDOs to
@@ -184,23 +192,43 @@ class CanBackend(Backend):
             keepalive[0].set()
             keepalive[1].join(1.0)
 
-    def _exchange(self, require_enabled: bool) -> None:
+    def _sync(self) -> None:
         for link in self.links:
             link.sync()
-        deadline = time.monotonic() + self.cfg.timing.reply_timeout
+        self._deadline = time.monotonic() + self.cfg.timing.reply_timeout
+
+    def _collect(self, require_enabled: bool) -> None:
         for link in self.links:
-            link.collect(deadline, self._q, self._dq, self._tau, require_enabled)
+            link.collect(self._deadline, self._q, self._dq, self._tau, require_enabled)
+
+    def _exchange(self, require_enabled: bool) -> None:
+        self._sync()
+        self._collect(require_enabled)
+
+    def _start_cycle(self) -> None:
+        """After the commands: the injected faults due now, then the measurement (SYNC). A
+        failure to start it (bus-off) is the next read's fault: the measurement it wanted."""
+        if self._faults:
+            self._inject_due((self._cycles + 1) * self.period)
+        self._cycles += 1
+        self._pending = True
+        try:
+            self._sync()
+        except HalError as exc:
+            self._sync_error = exc
 
     def _on_read(self) -> JointState:
-        active = self.lifecycle is Lifecycle.ACTIVE
-        if not (active and self._fresh):
+        if self.lifecycle is not Lifecycle.ACTIVE:
+            self._exchange(require_enabled=False)
+            self._cycles += 1
+        elif self._pending:
             # lockstep like the simulator: a new cycle only after a command was written; a second
             # read() without write() returns the state already measured (e.g. right after activate)
-            if self._faults and active:
-                self._inject_due((self._cycles + 1) * self.period)
-            self._exchange(require_enabled=active)
-            self._cycles += 1
-            self._fresh = active
+            self._pending = False
+            if self._sync_error is not None:
+                exc, self._sync_error = self._sync_error, None
+                raise exc
+            self._collect(require_enabled=True)
         else:
             for link in self.links:
                 link.check()
@@ -233,16 +261,17 @@ class CanBackend(Backend):
 
     def _on_write(self, cmd: TorqueCommand) -> None:
         tau = cmd.tau  # one finite value per joint: checked by Backend.write
-        self._fresh = False
         if self._keepalive is not None:
             self._stop_keepalive()
         for link in self.links:
             link.write(tau)
+        if not self._pending:  # (a second write before the read replaces the command the next SYNC applies)
+            self._start_cycle()
 
     def _on_deactivate(self) -> None:
         """Zero torque and disable on every link, best effort (never raises: close() calls it);
         what could not be sent is kept in ``disable_errors``."""
-        self._fresh = False
+        self._pending, self._sync_error = False, None
         self._stop_keepalive()
         self.disable_errors = []
         for link in self.links:

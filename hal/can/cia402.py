@@ -8,8 +8,13 @@ all transmission type 1 = every SYNC), RPDO timeout 0x1400:05 = the drive's watc
 activate: target torque 0, then canopen's :class:`BaseNode402` walks shutdown → switch on →
 enable operation over SDO (fault reset only when configured), then one SYNC exchange.
 Cyclic: RPDOs and SYNC are ``struct``-packed raw frames; TPDOs are decoded by lean callbacks on
-the very COB-IDs that were mapped, called by the bus's one Notifier listener before canopen's
-dispatch (canopen's own PDO decoding is unsubscribed).
+the very COB-IDs that were mapped, called by the bus's one listener before canopen's dispatch
+(canopen's own PDO decoding is unsubscribed). From the first SYNC on, the calling thread
+receives: :meth:`Cia402Bus.collect` drains the bus itself and feeds every other frame (heartbeat,
+EMCY, error frames) to canopen and the bus watch, and canopen's Notifier thread is stopped. A
+receive thread cost every cycle two thread wakes and a cross-thread event (measured on a 2-core
+VM: ≈ 16–22 µs of CPU each, as much as receiving and decoding all 14 TPDOs of 7 drives); SDO
+traffic (enable, disable) starts the Notifier again.
 """
 
 from __future__ import annotations
@@ -66,8 +71,10 @@ class _Slot:
     def __init__(self, cfg: DriveConfig, index: int) -> None:
         self.cfg, self.index = cfg, index
         self.units = JointUnits.from_drive(cfg)
-        self.values: dict[int, int] = {codec.STATUSWORD: 0, codec.POSITION_ACTUAL: 0,
-                                       codec.VELOCITY_ACTUAL: 0, codec.TORQUE_ACTUAL: 0}
+        #: the last decoded values of each TPDO (configure maps them), and where statusword,
+        #: position, velocity and torque are in their concatenation
+        self.raw: list[tuple[int, ...]] = [(0, 0, 0, 0)]
+        self.order = (0, 1, 2, 3)
         self.got = 0
         self.need = 0
         self.misses = 0
@@ -85,8 +92,9 @@ class _Slot:
 
 
 class _CyclicDispatch(can.Listener):
-    """The Notifier's one listener on a CiA 402 bus: a cyclic TPDO (its COB-ID in ``decoders``)
-    is decoded at once; every other frame goes to canopen's listener and the bus watch.
+    """The one listener on a CiA 402 bus (of the Notifier, or called by :meth:`Cia402Bus.collect`):
+    a cyclic TPDO (its COB-ID in ``decoders``) is decoded at once; every other frame goes to
+    canopen's listener and the bus watch.
 
     python-can calls each listener of the Notifier for each frame, and canopen's then looks the
     COB-ID up among its subscribers: for the 14 TPDOs a cycle of 7 drives that dispatch was a
@@ -114,6 +122,9 @@ class _CyclicDispatch(can.Listener):
 class Cia402Bus(DriveLink):
     """The CiA 402 drives of one bus, in config order; ``index`` maps each to a controller joint."""
 
+    #: canopen's Notifier's receive timeout [s] (its default 1 s would make the first SYNC wait)
+    NOTIFIER_CYCLE = 0.02
+
     def __init__(self, cfg: BusConfig, joint_index: dict[str, int], timing: Timing, mode: str,
                  fault_reset: bool) -> None:
         self.cfg, self.timing, self.fault_reset = cfg, timing, fault_reset
@@ -125,12 +136,15 @@ class Cia402Bus(DriveLink):
         #: COB-ID -> decoder of the cyclic TPDOs (configure maps them; _CyclicDispatch calls them)
         self.cyclic_decoders: dict = {}
         listeners = self.network.listeners  # (canopen's own; its Notifier is made from this list at connect)
-        listeners[:] = [_CyclicDispatch(self.cyclic_decoders, [*listeners, self.watch])]
+        self._dispatch = _CyclicDispatch(self.cyclic_decoders, [*listeners, self.watch])
+        listeners[:] = [self._dispatch]
+        # the Notifier's receive timeout: how long stopping it at the first SYNC can take
+        self.network.NOTIFIER_CYCLE = self.NOTIFIER_CYCLE
         self.network.connect()
         self.nodes: list[_Node402] = []
-        self._lock = threading.Lock()
-        self._done = threading.Event()
+        self._notifier_lock = threading.Lock()
         self._sync_frame = frame(0x80, 0)
+        self._rpdos: list = []
         self._outstanding = 0
         self._frames_per_sync = 0
         #: drives already in OPERATION ENABLED during activate(): kept alive by :meth:`keepalive`
@@ -154,19 +168,35 @@ class Cia402Bus(DriveLink):
         s.last_heartbeat = time.monotonic()
         s.nmt_state = data[0] & 0x7F if data else None
 
-    def _tpdo_callback(self, s: _Slot, layout: PdoLayout, bit: int):
-        fmt, indices, values = layout.fmt, layout.indices, s.values
+    def _tpdo_callback(self, s: _Slot, k: int):
+        unpack, raw, bit = s.tpdos[k].fmt.unpack_from, s.raw, 1 << k
 
         def on_tpdo(data: bytes) -> None:
-            for i, v in zip(indices, fmt.unpack_from(data)):
-                values[i] = v
-            with self._lock:
-                if not s.got & bit:
-                    s.got |= bit
-                    self._outstanding -= 1
-                    if self._outstanding == 0:
-                        self._done.set()
+            # (no lock: in the cyclic phase only the thread in collect() receives)
+            raw[k] = unpack(data)
+            if not s.got & bit:
+                s.got |= bit
+                self._outstanding -= 1
         return on_tpdo
+
+    # --- who receives ---------------------------------------------------------------------
+    def _receive_here(self) -> None:
+        """From now on the caller of :meth:`collect` receives: stop canopen's Notifier thread
+        (it returns within ``NOTIFIER_CYCLE``)."""
+        with self._notifier_lock:
+            notifier = self.network.notifier
+            if notifier is not None and not notifier.stopped:
+                notifier.stop(timeout=10 * self.NOTIFIER_CYCLE)
+                if notifier.exception is not None:
+                    self.watch.on_error(notifier.exception)
+
+    def _receive_in_thread(self) -> None:
+        """SDO needs its answers received while the caller waits: start canopen's Notifier again
+        (any thread; the watchdog's emergency stop disables from its own)."""
+        with self._notifier_lock:
+            notifier = self.network.notifier
+            if self.network.bus is not None and (notifier is None or notifier.stopped):
+                self.network.notifier = can.Notifier(self.bus, self.network.listeners, self.NOTIFIER_CYCLE)
 
     # --- configure ------------------------------------------------------------------------
     def _sdo(self, s: _Slot, what: str, fn):
@@ -246,11 +276,19 @@ class Cia402Bus(DriveLink):
         s.tpdos = [PdoLayout(0x180 + 0x100 * k + nid, m) for k, m in enumerate(maps)]
         s.need = (1 << len(s.tpdos)) - 1
         self._frames_per_sync = sum(len(x.tpdos) for x in self.slots)  # (TPDOs a SYNC must bring back)
+        s.raw = [(0,) * len(p.indices) for p in s.tpdos]
+        flat = [i for p in s.tpdos for i in p.indices]
+        s.order = tuple(flat.index(i) for i in (codec.STATUSWORD, codec.POSITION_ACTUAL,
+                                                codec.VELOCITY_ACTUAL, codec.TORQUE_ACTUAL))
         for k, p in enumerate(s.tpdos):
-            self.cyclic_decoders[p.cob_id] = self._tpdo_callback(s, p, 1 << k)
+            self.cyclic_decoders[p.cob_id] = self._tpdo_callback(s, k)
+        #: per drive what write() needs, looked up once: joint index, torque → 0x6071, the frame
+        self._rpdos = [(x.index, x.units.torque_to_permille, x.rpdo.fmt.pack_into, x.rpdo_frame)
+                       for x in self.slots if x.rpdo_frame is not None]
 
     # --- activate / deactivate ------------------------------------------------------------
     def enable(self) -> None:
+        self._receive_in_thread()
         self.live = []
         for s, node in zip(self.slots, self.nodes):
             self._sdo(s, "0x6071 := 0", lambda node=node: setattr(node.sdo[codec.TARGET_TORQUE], "raw", 0))
@@ -292,6 +330,7 @@ class Cia402Bus(DriveLink):
         Returns what could not be sent (empty when every drive got its shutdown)."""
         self.live = []
         errors = []
+        self._receive_in_thread()
         for s, node in zip(self.slots, self.nodes):
             try:
                 self.send_rpdo(s, CW_SHUTDOWN, 0)
@@ -321,35 +360,72 @@ class Cia402Bus(DriveLink):
         """RPDO per drive: enable operation + target torque (per mille of rated motor torque)."""
         self.watch.check()
         tau = tau.tolist() if hasattr(tau, "tolist") else tau  # (Python floats: numpy scalar arithmetic is slow)
-        for s in self.slots:
-            self.send_rpdo(s, CW_ENABLE_OPERATION, s.units.torque_to_permille(tau[s.index]))
+        bus, name = self.bus, self.cfg.name
+        for i, permille, pack, msg in self._rpdos:  # (send_rpdo for each drive, written out)
+            pack(msg.data, 0, CW_ENABLE_OPERATION, permille(tau[i]))
+            send_frame(bus, name, msg)
 
     def sync(self) -> None:
-        """Send SYNC; the TPDOs it triggers are collected by :meth:`collect`."""
+        """Send SYNC; the TPDOs it triggers are received and decoded by :meth:`collect`."""
         self.watch.check()
-        with self._lock:
-            for s in self.slots:
-                s.got = 0
-            self._outstanding = self._frames_per_sync
-            self._done.clear()
+        self._receive_here()
+        for s in self.slots:
+            s.got = 0
+        self._outstanding = self._frames_per_sync
         send_frame(self.bus, self.cfg.name, self._sync_frame)
 
+    def _drain_queued(self) -> None:
+        """Receive what is already queued, without waiting (only while this thread receives)."""
+        notifier = self.network.notifier
+        if notifier is None or notifier.stopped:
+            self._drain(0.0)
+
     def check(self) -> None:
+        """Faults that arrived since the last cycle (a read without a new SYNC): what is queued
+        is received first."""
+        self._drain_queued()
+        self._check()
+
+    def _check(self) -> None:
         """Faults that arrive asynchronously: bus errors, EMCY, heartbeat lost or not operational."""
         now = time.monotonic()
+        hb_timeout = self.timing.heartbeat_timeout
         self.watch.check()
         for s in self.slots:
             if s.emcy is not None:
                 raise HalError(f"{s.name}: EMCY 0x{s.emcy.code:04X} ({s.emcy.get_desc() or 'no description'})")
-            if now - s.last_heartbeat > self.timing.heartbeat_timeout:
+            if now - s.last_heartbeat > hb_timeout:
                 raise HalError(f"{s.name}: heartbeat lost (none for {now - s.last_heartbeat:.3f} s)")
             if s.nmt_state is not None and s.nmt_state != 5:
                 raise HalError(f"{s.name}: left NMT OPERATIONAL (heartbeat state {s.nmt_state})")
 
+    def _drain(self, deadline: float) -> None:
+        """Receive until every TPDO of the last SYNC is in or ``deadline`` (monotonic s) has
+        passed, then what else is queued without waiting; the other frames (heartbeat, EMCY,
+        error frames) go to canopen and the bus watch, so every fault that arrived before the
+        read is seen by it."""
+        recv, dispatch, mono = self.bus.recv, self._dispatch.on_message_received, time.monotonic
+        decoders = self.cyclic_decoders
+        try:
+            while self._outstanding > 0:
+                msg = recv(max(0.0, deadline - mono()))
+                if msg is None:
+                    return
+                # (_CyclicDispatch's first branch, inline: one call less per TPDO)
+                decode = decoders.get(msg.arbitration_id)
+                if decode is not None and not (msg.is_error_frame or msg.is_remote_frame):
+                    decode(msg.data)
+                else:
+                    dispatch(msg)
+            while (msg := recv(0.0)) is not None:
+                dispatch(msg)
+        except (can.CanError, OSError, ValueError) as exc:
+            self.watch.on_error(exc)
+
     def collect(self, deadline: float, q, dq, tau, require_enabled: bool) -> None:
-        """Wait for this cycle's TPDOs, decode into q/dq/tau (joint side), raise on any fault."""
-        self._done.wait(max(0.0, deadline - time.monotonic()))
-        self.check()
+        """Receive this cycle's TPDOs, decode into q/dq/tau (joint side), raise on any fault."""
+        self._drain(deadline)
+        self._check()
         for s in self.slots:
             if s.got != s.need:
                 s.misses += 1
@@ -357,15 +433,16 @@ class Cia402Bus(DriveLink):
                     raise HalError(f"{s.name}: no TPDO for {s.misses} cycles")
             else:
                 s.misses = 0
-            v = s.values
-            sw = v[codec.STATUSWORD]
+            raw = s.raw
+            v = raw[0] if len(raw) == 1 else sum(raw, ())
+            o_sw, o_pos, o_vel, o_tq = s.order
+            sw = v[o_sw]
             if sw & 0x0008:
                 raise HalError(f"{s.name}: drive fault (statusword 0x{sw:04X})")
             if require_enabled and (sw & 0x6F) != 0x27:
                 raise HalError(f"{s.name}: not operation enabled (statusword 0x{sw:04X})")
             i = s.index
-            q[i], dq[i], tau[i] = s.units.joint_values(v[codec.POSITION_ACTUAL], v[codec.VELOCITY_ACTUAL],
-                                                        v[codec.TORQUE_ACTUAL])
+            q[i], dq[i], tau[i] = s.units.joint_values(v[o_pos], v[o_vel], v[o_tq])
 
 
 class Cia402Profile(DriveProfile):
