@@ -1378,7 +1378,7 @@ def cache_is_warm() -> bool:
 _announced = False
 
 
-def prepare_kernels(stream=None) -> None:
+def prepare_kernels() -> None:
     """Once per process, before the first controller's kernels: on a cold cache, one line on
     stderr that the kernels compile, the second process that compiles the kernels around the tick
     meanwhile (:mod:`ncic.precompile`), and the tick's C function compiled first; on a warm cache
@@ -1393,14 +1393,9 @@ def prepare_kernels(stream=None) -> None:
 
     precompile.start_background()
     if not os.environ.get("NCIC_QUIET_COMPILE"):
-        message = "ncic: compiling the control kernels (numba, once; cached for later runs)"
-        if stream is not None:
-            stream.write(message + "\n")
-            stream.flush()
-        else:
-            from ncic.report import reporter
+        from ncic.report import reporter
 
-            reporter.err(message, flush=True)
+        reporter.err("ncic: compiling the control kernels (numba, once; cached for later runs)", flush=True)
     tick_fn_address()  # the tick first (the longer part), before anything the second process compiles
 
 

@@ -62,19 +62,20 @@ from ncic.kernel import tick as _tick
 def depend_on_source(functions, *modules) -> None:
     """Key the numba caches of ``functions`` on the source files of ``modules`` too.
 
-    numba's on-disk cache is keyed on the stamp (mtime, size) of the function's *own* file only,
-    while a compiled caller carries the code of its callees and the constants it read from other
-    modules as they were when it was cached: after an edit of :mod:`ncic.kernel` a cached
-    :func:`tick_loop` would still run the old :func:`ncic.kernel.tick` (or read its workspace at
-    the old offsets). The stamp of each module's file joins the cache's own, so any edit of them
-    recompiles these functions once. (Relies on numba's ``FunctionCache._cache_file``; without
-    it the functions compile as before and only this guard is lost.)"""
-    import os
+    numba's on-disk cache is keyed on the function's *own* source file only (a hash of its
+    contents, numba 0.68), while a compiled caller carries the code of its callees and the
+    constants it read from other modules as they were when it was cached: after an edit of
+    :mod:`ncic.kernel` a cached :func:`tick_loop` would still run the old :func:`ncic.kernel.tick`
+    (or read its workspace at the old offsets). A hash of each module's file joins the cache's
+    own stamp, so any edit of them recompiles these functions once, and a checkout or a touch
+    that changes nothing does not. (Relies on numba's ``FunctionCache._cache_file``; without it
+    the functions compile as before and only this guard is lost.)"""
+    import hashlib
 
     extra = []
     for mod in modules:
-        st = os.stat(mod.__file__)
-        extra.append((mod.__name__, st.st_mtime, st.st_size))
+        with open(mod.__file__, "rb") as f:
+            extra.append((mod.__name__, hashlib.sha256(f.read()).hexdigest()))
     for fn in functions:
         cf = getattr(getattr(fn, "_cache", None), "_cache_file", None)
         if cf is not None and hasattr(cf, "_source_stamp"):

@@ -33,6 +33,10 @@ import pinocchio as pin
 from hal.base import JointState, Lifecycle
 from ncic.controller import OWN_STEP, Controller
 from ncic.kernel import address
+from ncic.kernel_loop import S_ALL as _S_ALL
+from ncic.kernel_loop import S_DDQ as _S_DDQ
+
+_S_ALL_DDQ = _S_ALL | _S_DDQ  # (the stage bits of a tick that also checks the joint acceleration)
 
 _cat = pin.computeAllTerms
 _jjtv = pin.computeJointJacobiansTimeVariation
@@ -206,7 +210,7 @@ class LeanSimTick:
                 self.Z[self._Z_RARR] = 0
                 self._ring_hdr = None
         plant_slot = self.count % 3  # the plant-state ring's slot for this step's end
-        stage = 5 if not (pipe._ddq_check and ctrl._out_fresh) else 13  # S_ALL (| S_DDQ)
+        stage = _S_ALL_DDQ if pipe._ddq_check and ctrl._out_fresh else _S_ALL
         j = self._cl_tick(t, q, v, ctrl.manipulability_min, stage, use_prev, push, flight_row, plant_slot, period,
                           compute, overrun, self.zaddr)
         if j < 0:

@@ -114,9 +114,8 @@ class _TransportClock:
 
 
 def _rx_threads(be) -> int:
-    """Live receive threads of the master (python-can Notifiers of its buses)."""
-    return sum(1 for link in be.links for t in getattr(link.network.notifier, "_readers", [])
-               if isinstance(t, threading.Thread) and t.is_alive())
+    """Receive threads of the master: its buses' python-can Notifiers that are not stopped."""
+    return sum(1 for link in be.links if link.network.notifier is not None and not link.network.notifier.stopped)
 
 
 def bench_lean(be, cycles: int, paced: bool = True, period: float = 0.001) -> dict:

@@ -175,7 +175,7 @@ def _make_sim(ctx: BackendContext) -> SimBackend:
     robot = ctx.robot
     model = true_model(robot.model, ctx.gravity)
     q0 = robot.q_neutral.copy() if ctx.q0 is None else np.asarray(ctx.q0, dtype=float)
-    torque_limits(sim_cfg, model.nv)
+    torque_limits(sim_cfg, model.nv)  # (its ConfigError before the environment is built; the backend keeps its own)
     points, planes = build_environment(ctx.world)
     return SimBackend(model, robot.damping, ctx.end_effector or robot.end_effector, q0, ctx.period,
                       sim_cfg, points, planes, seed=ctx.seed, joint_names=tuple(robot.joint_names))
