@@ -143,6 +143,8 @@ class Cia402Bus(DriveLink):
         self.network.connect()
         self.nodes: list[_Node402] = []
         self._notifier_lock = threading.Lock()
+        #: the cyclic phase: canopen's Notifier is stopped and collect() receives
+        self._receiving_here = False
         self._sync_frame = frame(0x80, 0)
         self._rpdos: list = []
         self._outstanding = 0
@@ -183,7 +185,10 @@ class Cia402Bus(DriveLink):
     def _receive_here(self) -> None:
         """From now on the caller of :meth:`collect` receives: stop canopen's Notifier thread
         (it returns within ``NOTIFIER_CYCLE``)."""
+        if self._receiving_here:
+            return
         with self._notifier_lock:
+            self._receiving_here = True
             notifier = self.network.notifier
             if notifier is not None and not notifier.stopped:
                 notifier.stop(timeout=10 * self.NOTIFIER_CYCLE)
@@ -194,6 +199,7 @@ class Cia402Bus(DriveLink):
         """SDO needs its answers received while the caller waits: start canopen's Notifier again
         (any thread; the watchdog's emergency stop disables from its own)."""
         with self._notifier_lock:
+            self._receiving_here = False
             notifier = self.network.notifier
             if self.network.bus is not None and (notifier is None or notifier.stopped):
                 self.network.notifier = can.Notifier(self.bus, self.network.listeners, self.NOTIFIER_CYCLE)
@@ -276,6 +282,7 @@ class Cia402Bus(DriveLink):
         s.tpdos = [PdoLayout(0x180 + 0x100 * k + nid, m) for k, m in enumerate(maps)]
         s.need = (1 << len(s.tpdos)) - 1
         self._frames_per_sync = sum(len(x.tpdos) for x in self.slots)  # (TPDOs a SYNC must bring back)
+        assert 1 <= len(s.tpdos) <= 2  # (collect() joins at most two)
         s.raw = [(0,) * len(p.indices) for p in s.tpdos]
         flat = [i for p in s.tpdos for i in p.indices]
         s.order = tuple(flat.index(i) for i in (codec.STATUSWORD, codec.POSITION_ACTUAL,
@@ -376,8 +383,7 @@ class Cia402Bus(DriveLink):
 
     def _drain_queued(self) -> None:
         """Receive what is already queued, without waiting (only while this thread receives)."""
-        notifier = self.network.notifier
-        if notifier is None or notifier.stopped:
+        if self._receiving_here:
             self._drain(0.0)
 
     def check(self) -> None:
@@ -431,10 +437,10 @@ class Cia402Bus(DriveLink):
                 s.misses += 1
                 if s.misses >= self.timing.missed_cycles:
                     raise HalError(f"{s.name}: no TPDO for {s.misses} cycles")
-            else:
+            elif s.misses:
                 s.misses = 0
             raw = s.raw
-            v = raw[0] if len(raw) == 1 else sum(raw, ())
+            v = raw[0] if len(raw) == 1 else raw[0] + raw[1]  # (one TPDO on FD, two on classic CAN)
             o_sw, o_pos, o_vel, o_tq = s.order
             sw = v[o_sw]
             if sw & 0x0008:
