@@ -183,6 +183,22 @@ def test_write_starts_the_measurement_and_the_caller_receives(closing):
     assert _all_off(be)
 
 
+@pytest.mark.parametrize("profile", ["cia402", "mit"])
+def test_a_read_later_than_the_reply_timeout_still_collects_the_cycle(closing, profile):
+    """The reply timeout counts from the write that started the measurement (SYNC / the command);
+    a loop whose period is longer than it reads the replies already queued, misses no cycle."""
+    be = _active(profile, timing={"reply_timeout": 0.005, "missed_cycles": 1})
+    closing.append(be)
+    st = be.read()
+    for _ in range(3):
+        be.write(TorqueCommand(np.array([0.5, -0.5, 0.5])))
+        time.sleep(0.03)  # six reply timeouts
+        after = be.read()
+        assert after.t == pytest.approx(st.t + DT)
+        st = after
+    assert np.max(np.abs(st.q - Q0)) > 0  # the measurements are the stepped arm's
+
+
 def _active(profile="cia402", **kw):
     be = make(profile, **kw)
     be.configure()

@@ -49,13 +49,11 @@ class MitBus(DriveLink):
         send(self.bus, self.cfg.name, m.cfg.node_id, data)
 
     def _receive(self, deadline: float) -> None:
-        """Read replies until every motor answered or the deadline passed."""
+        """Read replies until every motor answered or the deadline passed; replies already
+        queued are read even after it (a loop slower than the reply timeout collects them late)."""
         while not all(m.got for m in self.motors):
-            left = deadline - time.monotonic()
-            if left <= 0:
-                return
             try:
-                msg = self.bus.recv(left)
+                msg = self.bus.recv(max(0.0, deadline - time.monotonic()))
             except (can.CanError, OSError) as exc:
                 raise HalError(f"bus {self.cfg.name}: receive failed ({exc})") from exc
             if msg is None:
