@@ -234,7 +234,7 @@ def test_fault_drive_fault_and_emcy(closing):
     be = _active()
     closing.append(be)
     be.arm.drives[0].inject_fault(0x2310)
-    time.sleep(0.02)  # the EMCY reaches the master's receive thread
+    time.sleep(0.02)  # the EMCY is queued for the master's next read
     with pytest.raises(HalError, match=r"joint1 \(node 1\): EMCY 0x2310"):
         be.read()
 

@@ -268,7 +268,7 @@ class SimCia402Drive(SimulatedDrive):
             self.stop_heartbeat()
         else:  # fault
             self.inject_fault(code)
-            time.sleep(0.002)  # the EMCY reaches the master's receive thread
+            time.sleep(0.002)  # the EMCY is on the bus (the master's next read, or its Notifier, receives it)
 
     @property
     def enabled(self) -> bool:
@@ -457,7 +457,7 @@ class SimDriveEngine:
         """An error frame on simulated bus ``bus`` (SocketCAN: CAN_ERR_BUSERROR), as a drive sees it."""
         self.links[bus].bus.send(can.Message(arbitration_id=0x20000080, is_extended_id=True,
                                              is_error_frame=True, data=bytes(8)))
-        time.sleep(0.002)  # let the master's receive thread see it
+        time.sleep(0.002)  # on the bus before what follows (the master's next read, or its Notifier, receives it)
 
     def start(self) -> SimDriveEngine:
         self._thread = threading.Thread(target=self._run, name="sim-drives", daemon=True)
