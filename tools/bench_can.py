@@ -160,7 +160,7 @@ def bench_canopen(be, cycles: int) -> dict:
     link = be.links[0]
     net = link.network
     link.cyclic_decoders.clear()  # drop the lean decoders: canopen's PdoMap decodes instead
-    link._receive_in_thread()  # canopen's path: its Notifier thread receives (and answers the SDO below)
+    link.receive_in_thread()  # canopen's path: its Notifier thread receives (and answers the SDO below)
     maps = []
     for node in link.nodes:
         node.tpdo.read()  # re-upload the mapping; subscribes canopen's PdoMap decoding

@@ -146,7 +146,6 @@ class Cia402Bus(DriveLink):
         #: the cyclic phase: canopen's Notifier is stopped and collect() receives
         self._receiving_here = False
         self._sync_frame = frame(0x80, 0)
-        self._rpdos: list = []
         self._outstanding = 0
         self._frames_per_sync = 0
         #: drives already in OPERATION ENABLED during activate(): kept alive by :meth:`keepalive`
@@ -195,9 +194,10 @@ class Cia402Bus(DriveLink):
                 if notifier.exception is not None:
                     self.watch.on_error(notifier.exception)
 
-    def _receive_in_thread(self) -> None:
-        """SDO needs its answers received while the caller waits: start canopen's Notifier again
-        (any thread; the watchdog's emergency stop disables from its own)."""
+    def receive_in_thread(self) -> None:
+        """Hand receiving back to canopen's Notifier thread, e.g. for SDO, whose answers must be
+        received while the caller waits (any thread; the watchdog's emergency stop disables from
+        its own). The next SYNC takes it back (:meth:`_receive_here`)."""
         with self._notifier_lock:
             self._receiving_here = False
             notifier = self.network.notifier
@@ -289,13 +289,10 @@ class Cia402Bus(DriveLink):
                                                 codec.VELOCITY_ACTUAL, codec.TORQUE_ACTUAL))
         for k, p in enumerate(s.tpdos):
             self.cyclic_decoders[p.cob_id] = self._tpdo_callback(s, k)
-        #: per drive what write() needs, looked up once: joint index, torque → 0x6071, the frame
-        self._rpdos = [(x.index, x.units.torque_to_permille, x.rpdo.fmt.pack_into, x.rpdo_frame)
-                       for x in self.slots if x.rpdo_frame is not None]
 
     # --- activate / deactivate ------------------------------------------------------------
     def enable(self) -> None:
-        self._receive_in_thread()
+        self.receive_in_thread()
         self.live = []
         for s, node in zip(self.slots, self.nodes):
             self._sdo(s, "0x6071 := 0", lambda node=node: setattr(node.sdo[codec.TARGET_TORQUE], "raw", 0))
@@ -337,7 +334,7 @@ class Cia402Bus(DriveLink):
         Returns what could not be sent (empty when every drive got its shutdown)."""
         self.live = []
         errors = []
-        self._receive_in_thread()
+        self.receive_in_thread()
         for s, node in zip(self.slots, self.nodes):
             try:
                 self.send_rpdo(s, CW_SHUTDOWN, 0)
@@ -367,10 +364,8 @@ class Cia402Bus(DriveLink):
         """RPDO per drive: enable operation + target torque (per mille of rated motor torque)."""
         self.watch.check()
         tau = tau.tolist() if hasattr(tau, "tolist") else tau  # (Python floats: numpy scalar arithmetic is slow)
-        bus, name = self.bus, self.cfg.name
-        for i, permille, pack, msg in self._rpdos:  # (send_rpdo for each drive, written out)
-            pack(msg.data, 0, CW_ENABLE_OPERATION, permille(tau[i]))
-            send_frame(bus, name, msg)
+        for s in self.slots:
+            self.send_rpdo(s, CW_ENABLE_OPERATION, s.units.torque_to_permille(tau[s.index]))
 
     def sync(self) -> None:
         """Send SYNC; the TPDOs it triggers are received and decoded by :meth:`collect`."""
@@ -381,15 +376,11 @@ class Cia402Bus(DriveLink):
         self._outstanding = self._frames_per_sync
         send_frame(self.bus, self.cfg.name, self._sync_frame)
 
-    def _drain_queued(self) -> None:
-        """Receive what is already queued, without waiting (only while this thread receives)."""
-        if self._receiving_here:
-            self._drain(0.0)
-
     def check(self) -> None:
         """Faults that arrived since the last cycle (a read without a new SYNC): what is queued
-        is received first."""
-        self._drain_queued()
+        is received first (while this thread receives)."""
+        if self._receiving_here:
+            self._drain(0.0)
         self._check()
 
     def _check(self) -> None:
@@ -411,18 +402,12 @@ class Cia402Bus(DriveLink):
         error frames) go to canopen and the bus watch, so every fault that arrived before the
         read is seen by it."""
         recv, dispatch, mono = self.bus.recv, self._dispatch.on_message_received, time.monotonic
-        decoders = self.cyclic_decoders
         try:
             while self._outstanding > 0:
                 msg = recv(max(0.0, deadline - mono()))
                 if msg is None:
                     return
-                # (_CyclicDispatch's first branch, inline: one call less per TPDO)
-                decode = decoders.get(msg.arbitration_id)
-                if decode is not None and not (msg.is_error_frame or msg.is_remote_frame):
-                    decode(msg.data)
-                else:
-                    dispatch(msg)
+                dispatch(msg)
             while (msg := recv(0.0)) is not None:
                 dispatch(msg)
         except (can.CanError, OSError, ValueError) as exc:
